@@ -1,0 +1,1 @@
+"""The ``polo`` command. Each module here adds its commands through ``register(tree)``."""

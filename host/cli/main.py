@@ -1,0 +1,78 @@
+"""Entry point of the ``polo`` command.
+
+Every module of this package that defines ``register(tree: CommandTree)`` contributes commands, so each
+command lives beside the code it drives and this file never lists them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import pkgutil
+import sys
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from polo import __version__
+from polo.errors import PoloError
+
+Handler = Callable[[argparse.Namespace], int | None]
+
+
+@dataclass(frozen=True)
+class CommandTree:
+    """Where commands attach: the top level, and the ``eval`` and ``bench`` groups."""
+
+    top: argparse._SubParsersAction
+    eval: argparse._SubParsersAction
+    bench: argparse._SubParsersAction
+
+
+def add_array_option(parser: argparse.ArgumentParser) -> None:
+    """The ``--array FILE`` option of every command that uses an array."""
+    parser.add_argument(
+        "--array",
+        metavar="FILE",
+        default=None,
+        help="array definition (TOML file, or a shipped name: default, strong-coupling)",
+    )
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="polo", description="POLO portable RFID locator")
+    parser.add_argument("--version", action="version", version=f"polo {__version__}")
+    top = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    eval_parser = top.add_parser("eval", help="accuracy against the emulator's ground truth (--json)")
+    bench_parser = top.add_parser("bench", help="speed benchmarks (--json)")
+    tree = CommandTree(
+        top=top,
+        eval=eval_parser.add_subparsers(dest="what", metavar="WHAT", required=True),
+        bench=bench_parser.add_subparsers(dest="what", metavar="WHAT", required=True),
+    )
+    import polo.cli as package
+
+    for info in sorted(pkgutil.iter_modules(package.__path__), key=lambda m: m.name):
+        if info.name == "main":
+            continue
+        module = importlib.import_module(f"polo.cli.{info.name}")
+        register = getattr(module, "register", None)
+        if register is not None:
+            register(tree)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        code = args.handler(args)
+    except PoloError as exc:
+        print(f"polo: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("polo: interrupted", file=sys.stderr)
+        return 130
+    return int(code or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,21 @@
+"""The hardware as data: array definitions (``arrays/*.toml``), the board's pin map and protocol.
+
+This package only locates the files; :mod:`polo.array` parses array definitions.
+"""
+
+from importlib import resources
+from pathlib import Path
+
+DEFAULT_ARRAY = "default"
+STRONG_COUPLING_ARRAY = "strong-coupling"
+
+
+def array_path(name: str) -> Path:
+    """Path of a shipped array definition, by name (``default``, ``strong-coupling``)."""
+    return Path(str(resources.files(__name__).joinpath("arrays", f"{name}.toml")))
+
+
+def shipped_arrays() -> list[str]:
+    """Names of the array definitions shipped with the package."""
+    folder = resources.files(__name__).joinpath("arrays")
+    return sorted(p.name.removesuffix(".toml") for p in folder.iterdir() if p.name.endswith(".toml"))

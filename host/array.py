@@ -96,7 +96,7 @@ def parse_array(text: str, path: Path) -> ArrayDefinition:
     try:
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
-        raise ArrayDefinitionError(f"{path}: not valid TOML ({exc}); fix the file or pass another --array")
+        raise ArrayDefinitionError(f"{path}: not valid TOML ({exc}); fix the file or pass another --array") from None
     if doc.get("schema") != SCHEMA_VERSION:
         raise ArrayDefinitionError(f"{path}: schema {doc.get('schema')!r} is not {SCHEMA_VERSION}")
     carrier = doc.get("carrier", {})
@@ -121,7 +121,7 @@ def parse_array(text: str, path: Path) -> ArrayDefinition:
             source_text=text,
         )
     except (TypeError, ValueError) as exc:
-        raise ArrayDefinitionError(f"{path}: a value has the wrong type ({exc})")
+        raise ArrayDefinitionError(f"{path}: a value has the wrong type ({exc})") from None
     _validate(definition, path)
     return definition
 

@@ -1,0 +1,1 @@
+"""Serial link to the tag array board (MSP430 firmware)."""

@@ -1,0 +1,30 @@
+"""ArrayTrack baseline (Xiong & Jamieson, NSDI 2013) as POLO section V applies it: spatial-smoothing MUSIC on
+the nominal uniform array, with CCC but no coupling model. Same smoothing, order selection and refinement as
+SSDE, so the comparison isolates the coupling model."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from polo.array import ArrayDefinition
+from polo.calibration.model import CccReference
+from polo.localize.doa import DirectionFix, SmoothedMusic, SsdeConfig, calibrated_noise_power
+from polo.localize.music import minimum_subarrays
+from polo.sdr.snapshot import ChannelSnapshot
+
+
+class ArrayTrack:
+    def __init__(self, array: ArrayDefinition, ccc: CccReference, config: SsdeConfig = SsdeConfig()):
+        self.ccc = ccc
+        n = array.count
+        k = config.subarrays if config.subarrays is not None else minimum_subarrays(n)
+        kd = array.wavenumber_rad_m * array.spacing_m
+
+        def nominal(theta: np.ndarray, size: int) -> np.ndarray:
+            return np.exp(1j * kd * np.outer(np.sin(theta), np.arange(size)))
+
+        self.music = SmoothedMusic(n, lambda t: nominal(t, n - k + 1), lambda t: nominal(t, n), config)
+
+    def estimate(self, snapshot: ChannelSnapshot) -> DirectionFix:
+        hc = self.ccc.apply(snapshot.h)
+        return self.music.estimate(hc, calibrated_noise_power(snapshot, self.ccc))

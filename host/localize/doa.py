@@ -1,0 +1,190 @@
+"""Direction finding on a shift-invariant array model: spatial smoothing, MUSIC, model order, refinement.
+
+Shared by SSDE (POLO III-E, on the equivalent or an interpolated array) and the ArrayTrack baseline (on the
+nominal array). MUSIC on a K-subarray smoothed matrix uses only N - K + 1 elements of aperture; the
+deterministic maximum-likelihood refinement uses all N.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from polo.calibration.model import CccReference
+from polo.errors import EstimationError
+from polo.localize.music import (
+    count_paths,
+    find_peaks_1d,
+    minimum_subarrays,
+    music_spectrum,
+    parabolic_offset,
+    smoothed_covariance,
+    subspaces,
+)
+from polo.sdr.snapshot import ChannelSnapshot
+
+# Marchenko-Pastur upper edge for an m x m sample covariance of K = m noise vectors: (1 + sqrt(m/K))^2.
+# Relative misfit assumed for an array model nobody measured (the nominal array of a baseline).
+DEFAULT_MODEL_ERROR = 1e-3
+_REFINE_HALF_WIDTH_DEG = 1.0
+_REFINE_STEP_DEG = 0.02
+_REFINE_PASSES = 2
+
+
+@dataclass(frozen=True)
+class SsdeConfig:
+    """SSDE options. ``subarrays`` None = the smallest K with K >= (N + 1) / 2 (the paper's condition)."""
+
+    mode: str = "equivalent"
+    subarrays: int | None = None
+    grid_step_deg: float = 0.1
+    search_min_deg: float = -90.0
+    search_max_deg: float = 90.0
+    max_paths: int | None = None
+    refine: bool = True
+
+
+@dataclass(frozen=True)
+class DirectionFix:
+    """One SSDE result. ``theta_rad`` is the strongest path; every detected path is listed, strongest first."""
+
+    theta_rad: float
+    paths_theta_rad: np.ndarray
+    paths_amplitude: np.ndarray
+    grid_theta_rad: np.ndarray
+    spectrum: np.ndarray
+    eigenvalues: np.ndarray
+    flags: tuple[str, ...] = field(default=())
+
+    @property
+    def theta_deg(self) -> float:
+        return float(np.rad2deg(self.theta_rad))
+
+    @property
+    def n_paths(self) -> int:
+        return int(self.paths_theta_rad.size)
+
+
+def calibrated_noise_power(snapshot: ChannelSnapshot, ccc: CccReference) -> float:
+    """Mean per-element noise power of h^c = h / h^0, from the snapshot's own noise estimate."""
+    return float(np.mean((snapshot.noise_std / np.abs(ccc.h0)) ** 2))
+
+
+@dataclass(frozen=True)
+class ManifoldTable:
+    """A full-aperture array model tabulated on a fine direction grid, for the refinement step."""
+
+    theta_rad: np.ndarray  # (F,)
+    vectors: np.ndarray  # (F, N)
+
+    @classmethod
+    def tabulate(cls, fn: Callable[[np.ndarray], np.ndarray], lo_deg: float, hi_deg: float) -> ManifoldTable:
+        theta = np.deg2rad(np.arange(lo_deg, hi_deg + 0.5 * _REFINE_STEP_DEG, _REFINE_STEP_DEG))
+        return cls(theta, fn(theta))
+
+
+def refine_paths(h: np.ndarray, theta0_rad: np.ndarray, table: ManifoldTable) -> tuple[np.ndarray, np.ndarray]:
+    """Deterministic ML refinement of several path directions by alternating projection.
+
+    Minimises ||h - A(theta) s||^2 over the directions near ``theta0_rad``, one path at a time with the
+    others fixed, on the tabulated manifold; then least-squares path amplitudes. Returns (theta, s).
+    """
+    step = table.theta_rad[1] - table.theta_rad[0]
+    half = int(round(np.deg2rad(_REFINE_HALF_WIDTH_DEG) / step))
+    idx = np.clip(np.searchsorted(table.theta_rad, theta0_rad), 0, table.theta_rad.size - 1)
+    theta = table.theta_rad[idx].astype(float)
+    m = theta.size
+    for _ in range(_REFINE_PASSES):
+        for p in range(m):
+            others = np.delete(np.arange(m), p)
+            if others.size:
+                q, _r = np.linalg.qr(table.vectors[idx[others]].T)
+                r = h - q @ (q.conj().T @ h)
+            else:
+                q, r = None, h
+            lo = max(idx[p] - half, 0)
+            hi = min(idx[p] + half + 1, table.theta_rad.size)
+            b = table.vectors[lo:hi]
+            if q is not None:
+                b = b - (b @ q.conj()) @ q.T
+            score = np.abs(b.conj() @ r) ** 2 / np.maximum(np.einsum("gn,gn->g", b, b.conj()).real, 1e-30)
+            best = int(np.argmax(score))
+            idx[p] = lo + best
+            theta[p] = table.theta_rad[idx[p]]
+            if 0 < best < score.size - 1:
+                theta[p] += step * float(parabolic_offset(score[best - 1], score[best], score[best + 1]))
+    a = table.vectors[idx].T
+    s, *_ = np.linalg.lstsq(a, h, rcond=None)
+    return theta, s
+
+
+class SmoothedMusic:
+    """Spatial smoothing + MUSIC + refinement over a given shift-invariant subarray model (eq. 16-18)."""
+
+    def __init__(
+        self,
+        n_elements: int,
+        subarray_steering: Callable[[np.ndarray], np.ndarray],
+        full_manifold: Callable[[np.ndarray], np.ndarray],
+        config: SsdeConfig,
+        model_error: float = DEFAULT_MODEL_ERROR,
+    ) -> None:
+        k = config.subarrays if config.subarrays is not None else minimum_subarrays(n_elements)
+        if k < minimum_subarrays(n_elements):
+            raise EstimationError(
+                f"{k} subarrays leave R_bar rank-deficient for {n_elements} elements; use K >= "
+                f"{minimum_subarrays(n_elements)}"
+            )
+        self.subarrays = k
+        self.m = n_elements - k + 1
+        if self.m < 2:
+            raise EstimationError(f"{n_elements} elements are too few for {k} subarrays; use fewer subarrays")
+        self.n_elements = n_elements
+        self.config = config
+        self.model_error = model_error
+        self.grid_theta_rad = np.deg2rad(
+            np.arange(config.search_min_deg, config.search_max_deg + 0.5 * config.grid_step_deg, config.grid_step_deg)
+        )
+        self.steering = subarray_steering(self.grid_theta_rad)
+        self.table = ManifoldTable.tabulate(full_manifold, config.search_min_deg, config.search_max_deg)
+
+    def estimate(self, h: np.ndarray, noise_power: float | None = None) -> DirectionFix:
+        """Directions in one calibrated channel vector ``h`` (N,)."""
+        if h.shape != (self.n_elements,):
+            raise EstimationError(f"expected {self.n_elements} channel coefficients, got shape {h.shape}")
+        if not np.all(np.isfinite(h)):
+            raise EstimationError("channel vector contains NaN or inf; discard this snapshot and measure again")
+        r = smoothed_covariance(h, self.subarrays)
+        eig = np.sort(np.linalg.eigvalsh(r))[::-1]
+        n_paths = count_paths(eig, noise_power or 0.0, self.model_error)
+        if self.config.max_paths is not None:
+            n_paths = min(n_paths, self.config.max_paths)
+        sub = subspaces(r, n_paths)
+        spectrum = music_spectrum(self.steering, sub.noise)
+        peaks = find_peaks_1d(spectrum, n_paths)
+        step = self.grid_theta_rad[1] - self.grid_theta_rad[0]
+        inner = np.clip(peaks, 1, spectrum.size - 2)
+        theta = self.grid_theta_rad[peaks] + step * parabolic_offset(
+            spectrum[inner - 1], spectrum[inner], spectrum[inner + 1]
+        ) * (peaks == inner)
+        if self.config.refine:
+            theta, amp = refine_paths(h, theta, self.table)
+        else:
+            idx = np.clip(np.searchsorted(self.table.theta_rad, theta), 0, self.table.theta_rad.size - 1)
+            amp, *_ = np.linalg.lstsq(self.table.vectors[idx].T, h, rcond=None)
+        order = np.argsort(np.abs(amp))[::-1]
+        theta, amp = theta[order], amp[order]
+        flags: list[str] = []
+        if abs(theta[0]) > np.deg2rad(75.0):
+            flags.append("outside_calibrated_range")
+        return DirectionFix(
+            theta_rad=float(theta[0]),
+            paths_theta_rad=theta,
+            paths_amplitude=amp,
+            grid_theta_rad=self.grid_theta_rad,
+            spectrum=spectrum,
+            eigenvalues=eig,
+            flags=tuple(flags),
+        )

@@ -1,0 +1,127 @@
+"""The equivalent uniform array of SSDE (POLO eq. 12-13) and the calibrated array manifold it approximates.
+
+The paper fits an equivalent spacing d_v(theta) per calibration direction (eq. 13). Near theta = 0 the spacing
+is unidentifiable (sin theta -> 0 multiplies it), so the fit is done on the well-conditioned quantity
+u(theta) = d_v(theta) sin(theta), the equivalent path difference between adjacent elements; d_v is derived
+from u away from broadside and interpolated across it, which is what Fig. 20 plots.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import cached_property
+
+import numpy as np
+from scipy.interpolate import CubicSpline
+
+from polo.calibration.model import CimFar
+
+_FFT_POINTS = 8192
+_BROADSIDE_GAP_RAD = np.deg2rad(4.0)
+
+
+def fit_phase_slope(phase_rad: np.ndarray, wavelength_m: float, spacing_m: float, theta_rad: np.ndarray) -> tuple[
+    np.ndarray, np.ndarray
+]:
+    """Per row of ``phase_rad`` (L, N), the u maximising |sum_i exp(j[k i u - phi_i])| (POLO eq. 13 in u).
+
+    Returns u (L,) in metres and the fit quality |sum| / N in [0, 1]. The search is restricted to within
+    lambda/4 of the nominal d sin(theta) so the fit cannot jump to an aliased slope.
+    """
+    k = 2.0 * np.pi / wavelength_m
+    n = phase_rad.shape[1]
+    z = np.exp(-1j * phase_rad)
+    # sum_i z_i exp(j w i) for w on an FFT grid: an inverse DFT, zero padded.
+    spectrum = np.abs(np.fft.ifft(z, _FFT_POINTS, axis=1)) * _FFT_POINTS
+    w = 2.0 * np.pi * np.fft.fftfreq(_FFT_POINTS)  # rad per element, in [-pi, pi)
+    u_grid = w / k
+    nominal = spacing_m * np.sin(theta_rad)
+    allowed = np.abs(u_grid[None, :] - nominal[:, None]) < wavelength_m / 4.0
+    masked = np.where(allowed, spectrum, -1.0)
+    best = np.argmax(masked, axis=1)
+    rows = np.arange(phase_rad.shape[0])
+    y0 = spectrum[rows, best]
+    ym = spectrum[rows, (best - 1) % _FFT_POINTS]
+    yp = spectrum[rows, (best + 1) % _FFT_POINTS]
+    denom = ym - 2.0 * y0 + yp
+    offset = np.where(np.abs(denom) > 0, 0.5 * (ym - yp) / np.where(denom == 0, 1.0, denom), 0.0)
+    step_u = (2.0 * np.pi / _FFT_POINTS) / k
+    u = u_grid[best] + np.clip(offset, -1.0, 1.0) * step_u
+    i = np.arange(n)
+    quality = np.abs(np.sum(np.exp(1j * (k * i[None, :] * u[:, None] - phase_rad)), axis=1)) / n
+    return u, quality
+
+
+@dataclass(frozen=True)
+class EquivalentArray:
+    """u(theta) and d_v(theta) of the equivalent uniform array, fitted on the CIM far model."""
+
+    theta_rad: np.ndarray  # (L,) calibration directions
+    u_m: np.ndarray  # (L,) equivalent path difference per element
+    fit_quality: np.ndarray  # (L,) |eq. 13 sum| / N
+    wavelength_m: float
+    spacing_m: float
+
+    @classmethod
+    def fit(cls, cim_far: CimFar, wavelength_m: float, spacing_m: float) -> EquivalentArray:
+        u, q = fit_phase_slope(cim_far.phase_rad, wavelength_m, spacing_m, cim_far.theta_rad)
+        return cls(cim_far.theta_rad, u, q, wavelength_m, spacing_m)
+
+    @cached_property
+    def _spline(self) -> CubicSpline:
+        return CubicSpline(self.theta_rad, self.u_m)
+
+    def u_at(self, theta_rad: np.ndarray) -> np.ndarray:
+        """u(theta) for any theta; beyond the calibrated range d_v is held at its edge value."""
+        theta = np.asarray(theta_rad, dtype=float)
+        lo, hi = self.theta_rad[0], self.theta_rad[-1]
+        inside = self._spline(np.clip(theta, lo, hi))
+        d_lo = self.u_m[0] / np.sin(lo)
+        d_hi = self.u_m[-1] / np.sin(hi)
+        return np.where(theta < lo, d_lo * np.sin(theta), np.where(theta > hi, d_hi * np.sin(theta), inside))
+
+    @property
+    def model_error(self) -> float:
+        """Worst relative power the equivalent array leaves unexplained, 1 - |eq. 13 sum / N|^2 (floored)."""
+        return float(max(np.max(1.0 - self.fit_quality**2), 1e-3))
+
+    @cached_property
+    def spacing_v_m(self) -> np.ndarray:
+        """d_v(theta_l) (POLO eq. 13, Fig. 20); interpolated across |theta| < 4 deg where it is unidentifiable."""
+        s = np.sin(self.theta_rad)
+        ok = np.abs(self.theta_rad) >= _BROADSIDE_GAP_RAD
+        d = np.full_like(self.u_m, np.nan)
+        d[ok] = self.u_m[ok] / s[ok]
+        return np.interp(self.theta_rad, self.theta_rad[ok], d[ok])
+
+    def steering(self, theta_rad: np.ndarray, n_elements: int) -> np.ndarray:
+        """a_v(theta) (POLO eq. 12), shape (G, n_elements), first element 1."""
+        k = 2.0 * np.pi / self.wavelength_m
+        return np.exp(1j * k * np.outer(self.u_at(theta_rad), np.arange(n_elements)))
+
+
+@dataclass(frozen=True)
+class CalibratedManifold:
+    """The measured far-field array response h_cm(i, theta), interpolated smoothly between directions.
+
+    Each direction's vector is written as a slowly varying envelope times the equivalent array's phase ramp;
+    the envelope (with its common phase removed) is spline-interpolated, the ramp comes from u(theta).
+    """
+
+    equivalent: EquivalentArray
+    envelope_spline: CubicSpline
+    n_elements: int
+
+    @classmethod
+    def fit(cls, cim_far: CimFar, equivalent: EquivalentArray) -> CalibratedManifold:
+        n = cim_far.h.shape[1]
+        ramp = equivalent.steering(cim_far.theta_rad, n)
+        g = cim_far.h * ramp.conj()
+        g = g / np.abs(g).mean(axis=1, keepdims=True)
+        g = g * np.exp(-1j * np.angle(g.sum(axis=1, keepdims=True)))
+        return cls(equivalent, CubicSpline(cim_far.theta_rad, g, axis=0), n)
+
+    def vectors(self, theta_rad: np.ndarray) -> np.ndarray:
+        """Array response for each direction, shape (G, N), mean element magnitude 1."""
+        theta = np.clip(np.asarray(theta_rad, dtype=float), self.equivalent.theta_rad[0], self.equivalent.theta_rad[-1])
+        return self.envelope_spline(theta) * self.equivalent.steering(np.asarray(theta_rad), self.n_elements)

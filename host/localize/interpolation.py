@@ -1,0 +1,155 @@
+"""Array interpolation for SSDE on strongly coupled arrays (Friedlander & Weiss, "Direction finding using
+spatial smoothing with interpolated arrays", IEEE T-AES 1992).
+
+The equivalent uniform array only absorbs a linear phase slope. Where coupling distorts more than that, the
+calibrated manifold A(theta) is mapped, sector by sector, onto a virtual uniform array A_v(theta) by the
+least-squares matrix B_s = argmin ||B A_s - A_v,s||_F. The virtual data B_s h^c are shift-invariant inside the
+sector, so spatial smoothing and MUSIC apply there; peaks are kept only inside their own sector. The final
+directions are refined by maximum likelihood on the calibrated manifold itself.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from polo.array import ArrayDefinition
+from polo.localize.doa import (
+    DEFAULT_MODEL_ERROR,
+    DirectionFix,
+    ManifoldTable,
+    SsdeConfig,
+    refine_paths,
+)
+from polo.localize.equivalent_array import CalibratedManifold
+from polo.localize.music import (
+    count_paths,
+    find_peaks_1d,
+    minimum_subarrays,
+    music_spectrum,
+    parabolic_offset,
+    smoothed_covariance,
+    subspaces,
+)
+
+# One sector over the whole calibrated span by default: with multipath arriving from every direction, narrow
+# sectors leak the sources outside them into the virtual data (measured: mean errors of 9-30 deg with 10-20 deg
+# sectors on two coherent paths, 0.003 deg with one sector on an ideal array).
+SECTOR_WIDTH_DEG = 150.0
+SECTOR_MARGIN_DEG = 2.0
+DESIGN_STEP_DEG = 0.25
+TARGET_ERROR = 1e-3
+# A sector's MUSIC peak counts as a path when at least this share of the steering vector's energy lies in the
+# signal subspace; sectors without a source still show pseudo-spectrum maxima, far below it.
+MIN_SIGNAL_FRACTION = 0.8
+
+
+@dataclass(frozen=True)
+class Sector:
+    """One angular sector: its bounds, interpolation matrix and relative interpolation error."""
+
+    lo_rad: float
+    hi_rad: float
+    mapping: np.ndarray  # (N, N)
+    relative_error: float
+    grid_index: np.ndarray  # indices into the search grid inside this sector
+
+
+def interpolation_matrix(a: np.ndarray, av: np.ndarray) -> tuple[np.ndarray, float]:
+    """Least-squares B with B a ~= av over a sector, from a truncated SVD of the sector's manifold ``a`` (N, L).
+
+    A narrow sector's manifold spans only a few dimensions; the plain least-squares B amplifies the remaining
+    ones enormously, and with them every source outside the sector. The rank is the smallest that brings the
+    relative interpolation error under ``TARGET_ERROR``, which keeps B's gain, and so the leakage, low.
+    """
+    u, sv, vh = np.linalg.svd(a, full_matrices=False)
+    norm = np.linalg.norm(av)
+    for rank in range(1, sv.size + 1):
+        mapping = (av @ vh[:rank].conj().T / sv[:rank]) @ u[:, :rank].conj().T
+        err = float(np.linalg.norm(mapping @ a - av) / norm)
+        if err <= TARGET_ERROR:
+            break
+    return mapping, err
+
+
+class InterpolatedMusic:
+    """Spatial smoothing MUSIC on sector-wise interpolated virtual uniform arrays."""
+
+    def __init__(self, array: ArrayDefinition, manifold: CalibratedManifold, config: SsdeConfig) -> None:
+        n = array.count
+        self.n_elements = n
+        self.subarrays = config.subarrays if config.subarrays is not None else minimum_subarrays(n)
+        self.m = n - self.subarrays + 1
+        self.config = config
+        k = array.wavenumber_rad_m
+        positions = np.arange(n) * array.spacing_m
+
+        def virtual(theta: np.ndarray) -> np.ndarray:
+            return np.exp(1j * k * np.outer(np.sin(theta), positions))
+
+        lo_cal = float(np.rad2deg(manifold.equivalent.theta_rad[0]))
+        hi_cal = float(np.rad2deg(manifold.equivalent.theta_rad[-1]))
+        self.grid_theta_rad = np.deg2rad(np.arange(lo_cal, hi_cal + 0.5 * config.grid_step_deg, config.grid_step_deg))
+        self.steering = virtual(self.grid_theta_rad)[:, : self.m]
+        edges = np.arange(lo_cal, hi_cal + 1e-9, SECTOR_WIDTH_DEG)
+        if edges[-1] < hi_cal:
+            edges = np.append(edges, hi_cal)
+        self.sectors: list[Sector] = []
+        for lo, hi in zip(edges[:-1], edges[1:], strict=True):
+            design = np.deg2rad(np.arange(lo - SECTOR_MARGIN_DEG, hi + SECTOR_MARGIN_DEG + 1e-9, DESIGN_STEP_DEG))
+            a = manifold.vectors(design).T  # (N, L)
+            av = virtual(design).T
+            mapping, err = interpolation_matrix(a, av)
+            inside = np.flatnonzero(
+                (self.grid_theta_rad >= np.deg2rad(lo) - 1e-12) & (self.grid_theta_rad <= np.deg2rad(hi) + 1e-12)
+            )
+            self.sectors.append(Sector(np.deg2rad(lo), np.deg2rad(hi), mapping, err, inside))
+        self.table = ManifoldTable.tabulate(manifold.vectors, lo_cal, hi_cal)
+
+    def estimate(self, h: np.ndarray, noise_power: float | None = None) -> DirectionFix:
+        spectrum = np.zeros(self.grid_theta_rad.size)
+        candidates: list[tuple[float, float]] = []
+        all_eig = []
+        step = self.grid_theta_rad[1] - self.grid_theta_rad[0]
+        for sector in self.sectors:
+            y = sector.mapping @ h
+            r = smoothed_covariance(y, self.subarrays)
+            eig = np.sort(np.linalg.eigvalsh(r))[::-1]
+            all_eig.append(eig)
+            # B_s colours and scales the noise: its mean row power is the noise gain of the virtual array.
+            gain = float(np.mean(np.sum(np.abs(sector.mapping) ** 2, axis=1)))
+            n_paths = count_paths(eig, (noise_power or 0.0) * gain, max(sector.relative_error**2, DEFAULT_MODEL_ERROR))
+            sub = subspaces(r, n_paths)
+            # Extend the sector by one grid point each side so that a peak on its edge is seen as a maximum.
+            lo = max(int(sector.grid_index[0]) - 1, 0)
+            hi = min(int(sector.grid_index[-1]) + 2, self.grid_theta_rad.size)
+            local = music_spectrum(self.steering[lo:hi], sub.noise)
+            spectrum[sector.grid_index] = local[sector.grid_index - lo]
+            for p in find_peaks_1d(local, n_paths):
+                in_sector = 0 < p < local.size - 1 and sector.grid_index[0] <= lo + p <= sector.grid_index[-1]
+                if in_sector and 1.0 - 1.0 / (self.m * local[p]) >= MIN_SIGNAL_FRACTION:
+                    theta = self.grid_theta_rad[lo + p] + step * float(
+                        parabolic_offset(local[p - 1], local[p], local[p + 1])
+                    )
+                    candidates.append((theta, float(local[p] / np.max(local))))
+        if not candidates:
+            candidates.append((float(self.grid_theta_rad[int(np.argmax(spectrum))]), 1.0))
+        candidates.sort(key=lambda c: -c[1])
+        max_paths = self.m - 1 if self.config.max_paths is None else self.config.max_paths
+        theta0 = np.array([c[0] for c in candidates[:max_paths]])
+        if self.config.refine:
+            theta, amp = refine_paths(h, theta0, self.table)
+        else:
+            idx = np.clip(np.searchsorted(self.table.theta_rad, theta0), 0, self.table.theta_rad.size - 1)
+            theta = theta0
+            amp, *_ = np.linalg.lstsq(self.table.vectors[idx].T, h, rcond=None)
+        order = np.argsort(np.abs(amp))[::-1]
+        return DirectionFix(
+            theta_rad=float(theta[order][0]),
+            paths_theta_rad=theta[order],
+            paths_amplitude=amp[order],
+            grid_theta_rad=self.grid_theta_rad,
+            spectrum=spectrum,
+            eigenvalues=np.concatenate(all_eig),
+        )

@@ -1,0 +1,93 @@
+"""Forward spatial smoothing and MUSIC (POLO eq. 16-18), with model-order selection and peak refinement."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from polo.errors import EstimationError
+
+NOISE_EIGEN_EDGE = 4.0
+
+
+def smoothed_covariance(h: np.ndarray, subarrays: int) -> np.ndarray:
+    """Forward spatially smoothed correlation matrix R_bar (POLO eq. 16-17).
+
+    ``h`` has shape (N,); the K = ``subarrays`` overlapping subarrays have length m = N - K + 1. Eq. (16)
+    writes the row-vector product h_k^H h_k; the correlation matrix of a column snapshot is h_k h_k^H,
+    which is what this computes (the two differ by a transpose/conjugate and give the same subspaces).
+    """
+    n = h.shape[-1]
+    m = n - subarrays + 1
+    if subarrays < 1 or m < 2:
+        raise EstimationError(f"cannot smooth {n} elements into {subarrays} subarrays; use fewer subarrays")
+    windows = np.lib.stride_tricks.sliding_window_view(h, m)  # (K, m), row k = h[k : k + m]
+    return windows.T @ windows.conj() / subarrays
+
+
+def minimum_subarrays(n_elements: int) -> int:
+    """Smallest K with K >= (N + 1) / 2, the paper's full-rank condition for R_bar."""
+    return (n_elements + 2) // 2
+
+
+def count_paths(eigenvalues_desc: np.ndarray, noise_power: float, model_error: float) -> int:
+    """Number of paths: eigenvalues of R_bar above both the noise edge and the model-error floor.
+
+    With K = m smoothed snapshots, noise-only eigenvalues stay below (1 + sqrt(m / K))^2 sigma^2 = 4 sigma^2
+    (Marchenko-Pastur edge), where sigma^2 is the calibrated noise power the snapshot itself reports; the array
+    model's own misfit (``model_error``, relative power) puts a floor under the strongest eigenvalue. Information
+    criteria such as MDL need many more snapshots than the K = 6 subarrays available here, and overcount.
+    Returns at least 1 and at most m - 1, since MUSIC needs a noise subspace.
+    """
+    lam = np.asarray(eigenvalues_desc, dtype=float)
+    floor = max(NOISE_EIGEN_EDGE * noise_power, model_error * lam[0])
+    return int(min(max(np.count_nonzero(lam > floor), 1), lam.size - 1))
+
+
+@dataclass(frozen=True)
+class Subspaces:
+    """Eigen-decomposition of R_bar: descending eigenvalues and the split into signal and noise subspaces."""
+
+    eigenvalues: np.ndarray
+    signal: np.ndarray  # (m, M)
+    noise: np.ndarray  # (m, m - M)
+
+    @property
+    def n_paths(self) -> int:
+        return self.signal.shape[1]
+
+
+def subspaces(r: np.ndarray, n_paths: int) -> Subspaces:
+    """Split R_bar into E_S and E_N (POLO eq. 17) for a given number of paths."""
+    w, v = np.linalg.eigh(r)
+    order = np.argsort(w)[::-1]
+    w, v = w[order], v[:, order]
+    return Subspaces(eigenvalues=w, signal=v[:, :n_paths], noise=v[:, n_paths:])
+
+
+def music_spectrum(steering: np.ndarray, noise: np.ndarray) -> np.ndarray:
+    """MUSIC pseudo-spectrum P(theta) = 1 / ||E_N^H a(theta)||^2 (POLO eq. 18).
+
+    ``steering`` has shape (G, m): one subarray steering vector per grid direction, unit-modulus entries.
+    """
+    proj = steering.conj() @ noise  # (G, m - M)
+    denom = np.einsum("gk,gk->g", proj, proj.conj()).real
+    return 1.0 / np.maximum(denom, 1e-15)
+
+
+def find_peaks_1d(spectrum: np.ndarray, count: int) -> np.ndarray:
+    """Indices of the ``count`` highest interior local maxima of a 1-D spectrum, highest first."""
+    s = spectrum
+    interior = np.flatnonzero((s[1:-1] > s[:-2]) & (s[1:-1] >= s[2:])) + 1
+    if interior.size == 0:
+        interior = np.array([int(np.argmax(s))])
+    return interior[np.argsort(s[interior])[::-1][:count]]
+
+
+def parabolic_offset(y_minus: np.ndarray, y0: np.ndarray, y_plus: np.ndarray) -> np.ndarray:
+    """Vertex offset, in grid steps, of the parabola through three equally spaced samples."""
+    denom = y_minus - 2.0 * y0 + y_plus
+    with np.errstate(divide="ignore", invalid="ignore"):
+        offset = 0.5 * (y_minus - y_plus) / denom
+    return np.where(np.isfinite(offset) & (np.abs(offset) <= 1.0), offset, 0.0)

@@ -1,0 +1,48 @@
+"""RFly baseline (Ma et al., SIGCOMM 2017) as POLO section V applies it: a location hologram on the nominal
+array geometry, P(x, y) = |sum_i h_i^c exp(+j k L_OT(i, x, y))| / sum |h_i^c|, with CCC but no coupling model."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from polo.array import ArrayDefinition
+from polo.calibration.model import CccReference, CimNear
+from polo.localize.music import parabolic_offset
+from polo.localize.nrp import LocationFix, to_world, unit_phasors
+from polo.sdr.snapshot import ChannelSnapshot
+
+COARSE_STEP_M = 0.01
+FINE_STEP_M = 0.001
+FINE_HALF_WIDTH_M = 0.015
+
+
+class RFly:
+    """Hologram over the near-range area of the calibration's reference grid."""
+
+    def __init__(self, array: ArrayDefinition, ccc: CccReference, cim_near: CimNear):
+        self.array = array
+        self.ccc = ccc
+        valid_x = cim_near.x_m[np.any(cim_near.valid, axis=1)]
+        xs = np.arange(valid_x[0], cim_near.x_m[-1] + 1e-9, COARSE_STEP_M)
+        ys = np.arange(cim_near.y_m[0], cim_near.y_m[-1] + 1e-9, COARSE_STEP_M)
+        self.gx, self.gy = np.meshgrid(xs, ys, indexing="ij")
+        self.coarse_conj = array.ideal_channel(to_world(self.gx, self.gy)).conj()
+
+    def _hologram(self, z: np.ndarray, ideal_conj: np.ndarray) -> np.ndarray:
+        return np.abs(ideal_conj @ z) / z.size
+
+    def estimate(self, snapshot: ChannelSnapshot) -> LocationFix:
+        hc = self.ccc.apply(snapshot.h)
+        z = unit_phasors(hc)
+        coarse = self._hologram(z, self.coarse_conj)
+        i, j = np.unravel_index(int(np.argmax(coarse)), coarse.shape)
+        off = np.arange(-FINE_HALF_WIDTH_M, FINE_HALF_WIDTH_M + 0.5 * FINE_STEP_M, FINE_STEP_M)
+        fx, fy = np.meshgrid(self.gx[i, j] + off, self.gy[i, j] + off, indexing="ij")
+        fine = self._hologram(z, self.array.ideal_channel(to_world(fx, fy)).conj())
+        a, b = np.unravel_index(int(np.argmax(fine)), fine.shape)
+        x_hat, y_hat = float(fx[a, b]), float(fy[a, b])
+        if 0 < a < fine.shape[0] - 1:
+            x_hat += FINE_STEP_M * float(parabolic_offset(fine[a - 1, b], fine[a, b], fine[a + 1, b]))
+        if 0 < b < fine.shape[1] - 1:
+            y_hat += FINE_STEP_M * float(parabolic_offset(fine[a, b - 1], fine[a, b], fine[a, b + 1]))
+        return LocationFix(x_hat, y_hat, (float(self.gx[i, j]), float(self.gy[i, j])), float(fine[a, b]), coarse)

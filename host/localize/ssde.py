@@ -1,0 +1,53 @@
+"""Spatial smoothing direction estimation, SSDE (POLO III-E).
+
+The calibrated channel h^c (eq. 10) is matched against an array model: the equivalent uniform array
+(eq. 12-13, mode ``equivalent``, the paper's) or a virtual uniform array obtained by array interpolation
+(mode ``interpolated``, :mod:`polo.localize.interpolation`). Spatial smoothing (eq. 16-17) decorrelates the
+coherent multipath, MUSIC (eq. 18) finds the path directions, and a maximum-likelihood step on the full
+aperture refines them below the grid (:mod:`polo.localize.doa`).
+"""
+
+from __future__ import annotations
+
+from polo.array import ArrayDefinition
+from polo.calibration.model import CccReference, CimFar
+from polo.errors import EstimationError
+from polo.localize.doa import DirectionFix, SmoothedMusic, SsdeConfig, calibrated_noise_power
+from polo.localize.equivalent_array import CalibratedManifold, EquivalentArray
+from polo.localize.interpolation import InterpolatedMusic
+from polo.localize.music import minimum_subarrays
+from polo.sdr.snapshot import ChannelSnapshot
+
+MODES = ("equivalent", "interpolated")
+
+
+class Ssde:
+    """SSDE for one array and calibration: CCC (eq. 10), then smoothing + MUSIC on the chosen array model."""
+
+    def __init__(self, array: ArrayDefinition, ccc: CccReference, cim_far: CimFar, config: SsdeConfig = SsdeConfig()):
+        if config.mode not in MODES:
+            raise EstimationError(f"unknown SSDE mode '{config.mode}'; choose one of {', '.join(MODES)}")
+        self.array = array
+        self.ccc = ccc
+        self.config = config
+        n = array.count
+        self.music: SmoothedMusic | InterpolatedMusic
+        self.equivalent = EquivalentArray.fit(cim_far, array.wavelength_m, array.spacing_m)
+        if config.mode == "equivalent":
+            k = config.subarrays if config.subarrays is not None else minimum_subarrays(n)
+            m = n - k + 1
+            self.music = SmoothedMusic(
+                n,
+                lambda t: self.equivalent.steering(t, m),
+                lambda t: self.equivalent.steering(t, n),
+                config,
+                model_error=self.equivalent.model_error,
+            )
+        else:
+            manifold = CalibratedManifold.fit(cim_far, self.equivalent)
+            self.music = InterpolatedMusic(array, manifold, config)
+
+    def estimate(self, snapshot: ChannelSnapshot) -> DirectionFix:
+        """Direction of the object in ``snapshot`` (radians from broadside, positive towards +x)."""
+        hc = self.ccc.apply(snapshot.h)
+        return self.music.estimate(hc, calibrated_noise_power(snapshot, self.ccc))

@@ -120,6 +120,39 @@ def refine_paths(h: np.ndarray, theta0_rad: np.ndarray, table: ManifoldTable) ->
     return theta, s
 
 
+def finish_fix(h: np.ndarray, theta0_rad: np.ndarray, table: ManifoldTable, config: SsdeConfig,
+               grid_theta_rad: np.ndarray, spectrum: np.ndarray, eigenvalues: np.ndarray) -> DirectionFix:
+    """Refine the MUSIC directions, rank the paths and package the fix.
+
+    Paths are ranked by their beamformer power |a^H h|^2 / |a|^2 on the full aperture, not by least-squares
+    amplitude: two spurious paths a few degrees apart make the least-squares system ill-conditioned and give
+    both large opposite amplitudes, while their beam power stays small.
+    """
+    if config.refine:
+        theta, amp = refine_paths(h, theta0_rad, table)
+    else:
+        idx = np.clip(np.searchsorted(table.theta_rad, theta0_rad), 0, table.theta_rad.size - 1)
+        theta = theta0_rad
+        amp, *_ = np.linalg.lstsq(table.vectors[idx].T, h, rcond=None)
+    idx = np.clip(np.searchsorted(table.theta_rad, theta), 0, table.theta_rad.size - 1)
+    a = table.vectors[idx]
+    beam_power = np.abs(a.conj() @ h) ** 2 / np.einsum("pn,pn->p", a, a.conj()).real
+    order = np.argsort(beam_power)[::-1]
+    theta, amp = theta[order], amp[order]
+    flags: list[str] = []
+    if abs(theta[0]) > np.deg2rad(75.0):
+        flags.append("outside_calibrated_range")
+    return DirectionFix(
+        theta_rad=float(theta[0]),
+        paths_theta_rad=theta,
+        paths_amplitude=amp,
+        grid_theta_rad=grid_theta_rad,
+        spectrum=spectrum,
+        eigenvalues=eigenvalues,
+        flags=tuple(flags),
+    )
+
+
 class SmoothedMusic:
     """Spatial smoothing + MUSIC + refinement over a given shift-invariant subarray model (eq. 16-18)."""
 
@@ -169,22 +202,4 @@ class SmoothedMusic:
         theta = self.grid_theta_rad[peaks] + step * parabolic_offset(
             spectrum[inner - 1], spectrum[inner], spectrum[inner + 1]
         ) * (peaks == inner)
-        if self.config.refine:
-            theta, amp = refine_paths(h, theta, self.table)
-        else:
-            idx = np.clip(np.searchsorted(self.table.theta_rad, theta), 0, self.table.theta_rad.size - 1)
-            amp, *_ = np.linalg.lstsq(self.table.vectors[idx].T, h, rcond=None)
-        order = np.argsort(np.abs(amp))[::-1]
-        theta, amp = theta[order], amp[order]
-        flags: list[str] = []
-        if abs(theta[0]) > np.deg2rad(75.0):
-            flags.append("outside_calibrated_range")
-        return DirectionFix(
-            theta_rad=float(theta[0]),
-            paths_theta_rad=theta,
-            paths_amplitude=amp,
-            grid_theta_rad=self.grid_theta_rad,
-            spectrum=spectrum,
-            eigenvalues=eig,
-            flags=tuple(flags),
-        )
+        return finish_fix(h, theta, self.table, self.config, self.grid_theta_rad, spectrum, eig)

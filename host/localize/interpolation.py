@@ -20,7 +20,7 @@ from polo.localize.doa import (
     DirectionFix,
     ManifoldTable,
     SsdeConfig,
-    refine_paths,
+    finish_fix,
 )
 from polo.localize.equivalent_array import CalibratedManifold
 from polo.localize.music import (
@@ -39,7 +39,6 @@ from polo.localize.music import (
 SECTOR_WIDTH_DEG = 150.0
 SECTOR_MARGIN_DEG = 2.0
 DESIGN_STEP_DEG = 0.25
-TARGET_ERROR = 1e-3
 # A sector's MUSIC peak counts as a path when at least this share of the steering vector's energy lies in the
 # signal subspace; sectors without a source still show pseudo-spectrum maxima, far below it.
 MIN_SIGNAL_FRACTION = 0.8
@@ -51,26 +50,33 @@ class Sector:
 
     lo_rad: float
     hi_rad: float
-    mapping: np.ndarray  # (N, N)
-    relative_error: float
+    mappings: np.ndarray  # (R, N, N), one per truncation rank
+    relative_errors: np.ndarray  # (R,)
+    noise_gains: np.ndarray  # (R,)
     grid_index: np.ndarray  # indices into the search grid inside this sector
 
+    def best_rank(self, noise_to_signal: float) -> int:
+        """Rank index minimising interpolation error power plus amplified noise power, both relative."""
+        return int(np.argmin(self.relative_errors**2 + self.noise_gains * noise_to_signal))
 
-def interpolation_matrix(a: np.ndarray, av: np.ndarray) -> tuple[np.ndarray, float]:
-    """Least-squares B with B a ~= av over a sector, from a truncated SVD of the sector's manifold ``a`` (N, L).
 
-    A narrow sector's manifold spans only a few dimensions; the plain least-squares B amplifies the remaining
-    ones enormously, and with them every source outside the sector. The rank is the smallest that brings the
-    relative interpolation error under ``TARGET_ERROR``, which keeps B's gain, and so the leakage, low.
+def interpolation_matrices(a: np.ndarray, av: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Least-squares maps B_r with B_r a ~= av over a sector, one per rank r of a truncated SVD of ``a`` (N, L).
+
+    A sector's manifold has a few strong singular directions and many weak ones; the full-rank least-squares
+    B amplifies the weak ones, and the noise with them, by orders of magnitude (measured: noise gain 6000 on
+    the default array at rank 11, 1.0 at rank 8). Returns the maps (R, N, N), their relative interpolation
+    errors (R,) and noise power gains (R,), so the estimator can trade one against the other per snapshot.
     """
     u, sv, vh = np.linalg.svd(a, full_matrices=False)
     norm = np.linalg.norm(av)
+    maps, errors, gains = [], [], []
     for rank in range(1, sv.size + 1):
         mapping = (av @ vh[:rank].conj().T / sv[:rank]) @ u[:, :rank].conj().T
-        err = float(np.linalg.norm(mapping @ a - av) / norm)
-        if err <= TARGET_ERROR:
-            break
-    return mapping, err
+        maps.append(mapping)
+        errors.append(float(np.linalg.norm(mapping @ a - av) / norm))
+        gains.append(float(np.mean(np.sum(np.abs(mapping) ** 2, axis=1))))
+    return np.array(maps), np.array(errors), np.array(gains)
 
 
 class InterpolatedMusic:
@@ -100,11 +106,11 @@ class InterpolatedMusic:
             design = np.deg2rad(np.arange(lo - SECTOR_MARGIN_DEG, hi + SECTOR_MARGIN_DEG + 1e-9, DESIGN_STEP_DEG))
             a = manifold.vectors(design).T  # (N, L)
             av = virtual(design).T
-            mapping, err = interpolation_matrix(a, av)
+            maps, errs, gains = interpolation_matrices(a, av)
             inside = np.flatnonzero(
                 (self.grid_theta_rad >= np.deg2rad(lo) - 1e-12) & (self.grid_theta_rad <= np.deg2rad(hi) + 1e-12)
             )
-            self.sectors.append(Sector(np.deg2rad(lo), np.deg2rad(hi), mapping, err, inside))
+            self.sectors.append(Sector(np.deg2rad(lo), np.deg2rad(hi), maps, errs, gains, inside))
         self.table = ManifoldTable.tabulate(manifold.vectors, lo_cal, hi_cal)
 
     def estimate(self, h: np.ndarray, noise_power: float | None = None) -> DirectionFix:
@@ -112,14 +118,19 @@ class InterpolatedMusic:
         candidates: list[tuple[float, float]] = []
         all_eig = []
         step = self.grid_theta_rad[1] - self.grid_theta_rad[0]
+        noise_to_signal = (noise_power or 0.0) / float(np.mean(np.abs(h) ** 2))
         for sector in self.sectors:
-            y = sector.mapping @ h
+            r_best = sector.best_rank(noise_to_signal)
+            y = sector.mappings[r_best] @ h
             r = smoothed_covariance(y, self.subarrays)
             eig = np.sort(np.linalg.eigvalsh(r))[::-1]
             all_eig.append(eig)
             # B_s colours and scales the noise: its mean row power is the noise gain of the virtual array.
-            gain = float(np.mean(np.sum(np.abs(sector.mapping) ** 2, axis=1)))
-            n_paths = count_paths(eig, (noise_power or 0.0) * gain, max(sector.relative_error**2, DEFAULT_MODEL_ERROR))
+            n_paths = count_paths(
+                eig,
+                (noise_power or 0.0) * sector.noise_gains[r_best],
+                max(sector.relative_errors[r_best] ** 2, DEFAULT_MODEL_ERROR),
+            )
             sub = subspaces(r, n_paths)
             # Extend the sector by one grid point each side so that a peak on its edge is seen as a maximum.
             lo = max(int(sector.grid_index[0]) - 1, 0)
@@ -138,18 +149,4 @@ class InterpolatedMusic:
         candidates.sort(key=lambda c: -c[1])
         max_paths = self.m - 1 if self.config.max_paths is None else self.config.max_paths
         theta0 = np.array([c[0] for c in candidates[:max_paths]])
-        if self.config.refine:
-            theta, amp = refine_paths(h, theta0, self.table)
-        else:
-            idx = np.clip(np.searchsorted(self.table.theta_rad, theta0), 0, self.table.theta_rad.size - 1)
-            theta = theta0
-            amp, *_ = np.linalg.lstsq(self.table.vectors[idx].T, h, rcond=None)
-        order = np.argsort(np.abs(amp))[::-1]
-        return DirectionFix(
-            theta_rad=float(theta[order][0]),
-            paths_theta_rad=theta[order],
-            paths_amplitude=amp[order],
-            grid_theta_rad=self.grid_theta_rad,
-            spectrum=spectrum,
-            eigenvalues=np.concatenate(all_eig),
-        )
+        return finish_fix(h, theta0, self.table, self.config, self.grid_theta_rad, spectrum, np.concatenate(all_eig))

@@ -19,12 +19,21 @@ from polo.sdr.snapshot import ChannelSnapshot
 
 @dataclass(frozen=True)
 class NrpConfig:
-    """``window_m``: half-width of the fine search around each candidate reference point (the paper's region is
-    one grid cell, 5 cm); ``candidates``: how many of the most similar reference points are examined."""
+    """``window_m``: half-width of the search around each candidate reference point (the paper's region is one
+    grid cell, 5 cm), scanned at ``coarse_step_m`` and then at ``fine_step_m`` around the best point;
+    ``candidates``: how many of the most similar reference points are examined.
 
-    fine_step_m: float = 0.002
+    ``interpolate_coupling``: the paper takes the coupling offset phi_delta of the nearest reference point
+    (eq. 21); it varies across the 5 cm cell, which leaves about a centimetre of error between reference
+    points. With this option the offset is interpolated bilinearly at the current estimate and the spectrum
+    search repeated ``coupling_iterations`` times, a fixed-point refinement of eq. (21)-(23)."""
+
+    coarse_step_m: float = 0.005
+    fine_step_m: float = 0.001
     window_m: float = 0.05
     candidates: int = 3
+    interpolate_coupling: bool = True
+    coupling_iterations: int = 2
 
 
 @dataclass(frozen=True)
@@ -67,8 +76,6 @@ class Nrp:
         # eq. (21) as phasors: exp(j phi_delta) = exp(j phi_cm) / exp(j ideal)
         self.delta = cm * ideal.conj()
         self.cm_conj = cm.conj().reshape(-1, array.count)
-        offsets = np.arange(-config.window_m, config.window_m + 0.5 * config.fine_step_m, config.fine_step_m)
-        self.offsets_m = offsets
 
     def similarity(self, hc: np.ndarray) -> np.ndarray:
         """Gamma(x_l, y_l) (POLO eq. 19) for a calibrated channel ``hc`` (N,); invalid points are 0."""
@@ -76,34 +83,62 @@ class Nrp:
         gamma = np.abs(self.cm_conj @ z).reshape(self.cim.valid.shape) / self.array.count
         return np.where(self.cim.valid, gamma, 0.0)
 
+    def delta_at(self, x_m: float, y_m: float) -> np.ndarray:
+        """Coupling offset phasors exp(j phi_delta) at any point, bilinear between reference points (N,)."""
+        xs, ys = self.cim.x_m, self.cim.y_m
+        fx = np.clip(np.interp(x_m, xs, np.arange(xs.size)), 0, xs.size - 1 - 1e-9)
+        fy = np.clip(np.interp(y_m, ys, np.arange(ys.size)), 0, ys.size - 1 - 1e-9)
+        ix, iy = int(fx), int(fy)
+        tx, ty = fx - ix, fy - iy
+        corners = [(ix, iy, (1 - tx) * (1 - ty)), (ix + 1, iy, tx * (1 - ty)), (ix, iy + 1, (1 - tx) * ty),
+                   (ix + 1, iy + 1, tx * ty)]
+        acc = np.zeros(self.array.count, dtype=complex)
+        for cx, cy, w in corners:
+            if self.cim.valid[cx, cy]:
+                acc += w * self.delta[cx, cy]
+        return unit_phasors(acc) if np.any(acc) else self.delta[ix, iy]
+
     def estimate(self, snapshot: ChannelSnapshot) -> LocationFix:
         return self.estimate_calibrated(self.ccc.apply(snapshot.h))
 
+    def _peak(self, corrected: np.ndarray, x0: float, y0: float, half_m: float, step_m: float) -> tuple[
+        float, float, float
+    ]:
+        """Maximum of the location spectrum P_L (POLO eq. 22) on a square grid centred on (x0, y0)."""
+        offsets = np.arange(-half_m, half_m + 0.5 * step_m, step_m)
+        gx, gy = np.meshgrid(x0 + offsets, y0 + offsets, indexing="ij")
+        ideal = self.array.ideal_channel(to_world(gx, gy))
+        spectrum = np.abs(ideal.conj() @ corrected) / self.array.count
+        i, j = np.unravel_index(int(np.argmax(spectrum)), spectrum.shape)
+        x_hat, y_hat = float(gx[i, j]), float(gy[i, j])
+        if 0 < i < spectrum.shape[0] - 1:
+            x_hat += step_m * float(parabolic_offset(spectrum[i - 1, j], spectrum[i, j], spectrum[i + 1, j]))
+        if 0 < j < spectrum.shape[1] - 1:
+            y_hat += step_m * float(parabolic_offset(spectrum[i, j - 1], spectrum[i, j], spectrum[i, j + 1]))
+        return x_hat, y_hat, float(spectrum[i, j])
+
     def estimate_calibrated(self, hc: np.ndarray) -> LocationFix:
-        """Eq. (19)-(23) on one calibrated channel vector."""
+        """Eq. (19)-(23) on one calibrated channel vector: the search runs coarse, then fine around the peak."""
         gamma = self.similarity(hc)
         z = unit_phasors(hc)
-        flat = np.argsort(gamma, axis=None)[::-1][: self.config.candidates]
+        cfg = self.config
         best: tuple[float, float, float, tuple[float, float]] | None = None
-        xx, yy = np.meshgrid(self.offsets_m, self.offsets_m, indexing="ij")
-        for f in flat:
+        for f in np.argsort(gamma, axis=None)[::-1][: cfg.candidates]:
             ix, iy = np.unravel_index(f, gamma.shape)
             x_l, y_l = float(self.cim.x_m[ix]), float(self.cim.y_m[iy])
-            corrected = z * self.delta[ix, iy].conj()  # phi_c - phi_delta
-            gx, gy = x_l + xx, y_l + yy
-            ideal = self.array.ideal_channel(to_world(gx, gy))  # (W, W, N)
-            spectrum = np.abs(ideal.conj() @ corrected) / self.array.count  # eq. (22)
-            i, j = np.unravel_index(int(np.argmax(spectrum)), spectrum.shape)
-            x_hat, y_hat = float(gx[i, j]), float(gy[i, j])
-            step = self.config.fine_step_m
-            if 0 < i < spectrum.shape[0] - 1:
-                x_hat += step * float(parabolic_offset(spectrum[i - 1, j], spectrum[i, j], spectrum[i + 1, j]))
-            if 0 < j < spectrum.shape[1] - 1:
-                y_hat += step * float(parabolic_offset(spectrum[i, j - 1], spectrum[i, j], spectrum[i, j + 1]))
-            peak = float(spectrum[i, j])
+            corrected = z * self.delta[ix, iy].conj()  # phi_c - phi_delta, eq. (21)
+            xc, yc, _ = self._peak(corrected, x_l, y_l, cfg.window_m, cfg.coarse_step_m)
+            x_hat, y_hat, peak = self._peak(corrected, xc, yc, cfg.coarse_step_m, cfg.fine_step_m)
             if best is None or peak > best[2]:
                 best = (x_hat, y_hat, peak, (x_l, y_l))
         assert best is not None
+        if cfg.interpolate_coupling:
+            x_hat, y_hat = best[0], best[1]
+            for _ in range(cfg.coupling_iterations):
+                corrected = z * self.delta_at(x_hat, y_hat).conj()
+                xc, yc, _ = self._peak(corrected, x_hat, y_hat, 2 * cfg.coarse_step_m, cfg.coarse_step_m)
+                x_hat, y_hat, peak = self._peak(corrected, xc, yc, cfg.coarse_step_m, cfg.fine_step_m)
+            best = (x_hat, y_hat, peak, best[3])
         flags: list[str] = []
         xs, ys = self.cim.x_m, self.cim.y_m
         if not (xs[0] <= best[0] <= xs[-1] and ys[0] <= best[1] <= ys[-1]):

@@ -1,0 +1,47 @@
+"""Pieces shared by the command modules: JSON output, progress lines, array and calibration options."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from polo.array import ArrayDefinition, load_array
+from polo.calibration.fileformat import load_calibration
+from polo.calibration.model import Calibration
+
+
+def emit_json(obj: dict) -> None:
+    """The one JSON object a ``--json`` command prints on stdout."""
+    json.dump(obj, sys.stdout, indent=2, sort_keys=False)
+    sys.stdout.write("\n")
+    sys.stdout.flush()
+
+
+def progress(message: str) -> None:
+    """Progress goes to stderr so stdout stays machine-readable."""
+    print(f"polo: {message}", file=sys.stderr, flush=True)
+
+
+def array_from(args: argparse.Namespace) -> ArrayDefinition:
+    return load_array(args.array)
+
+
+def calibration_from(args: argparse.Namespace, array: ArrayDefinition) -> Calibration | None:
+    path = getattr(args, "calibration", None)
+    return None if path is None else load_calibration(path, array)
+
+
+def add_calibration_option(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--calibration", metavar="FILE", default=None,
+                        help="calibration file (default: calibrate on the emulated outdoor scene first)")
+
+
+def positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"'{text}' is not a whole number") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{value} must be at least 1")
+    return value

@@ -1,0 +1,109 @@
+"""``polo eval far`` and ``polo eval near``: localization accuracy on the emulator against its ground truth."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+
+from polo import plots
+from polo.cli.common import (
+    add_calibration_option,
+    array_from,
+    calibration_from,
+    emit_json,
+    positive_int,
+    progress,
+)
+from polo.cli.main import CommandTree, add_array_option
+from polo.evaluation import (
+    EvaluationSetup,
+    angular_noise,
+    channel_meter,
+    evaluate_far,
+    evaluate_near,
+    prepare,
+    signal_meter,
+)
+from polo.localize.ssde import MODES
+
+
+def _common(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--scene", default="room", help="emulated scene: room, corridor, outdoor, nlos")
+    parser.add_argument("--points", type=positive_int, default=100, help="number of objects")
+    parser.add_argument("--seed", type=int, default=0, help="seed of object placement, scene and noise")
+    parser.add_argument("--packets", type=positive_int, default=8, help="packets averaged by TCE per fix")
+    parser.add_argument("--signal", action="store_true", help="measure through the IQ signal chain")
+    parser.add_argument("--plot", metavar="DIR", default=None, help="write the paper's figures as PNG here")
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    add_array_option(parser)
+    add_calibration_option(parser)
+
+
+def register(tree: CommandTree) -> None:
+    far = tree.eval.add_parser("far", help="far-range directions: SSDE vs ArrayTrack")
+    _common(far)
+    far.add_argument("--mode", choices=MODES, default="equivalent", help="SSDE array model for the top-level keys")
+    far.set_defaults(handler=run_far)
+    near = tree.eval.add_parser("near", help="near-range positions: NRP vs RFly, and the near/far decision")
+    _common(near)
+    near.set_defaults(handler=run_near)
+
+
+def _setup(args: argparse.Namespace) -> EvaluationSetup:
+    array = array_from(args)
+    meter = signal_meter if args.signal else channel_meter
+    return prepare(array, args.scene, args.seed, meter_factory=meter, calibration=calibration_from(args, array),
+                   progress=progress)
+
+
+def _print_table(report: dict, keys: list[str]) -> None:
+    for k in keys:
+        print(f"{k:>28}: {report[k]:.4g}" if isinstance(report[k], float) else f"{k:>28}: {report[k]}")
+
+
+def run_far(args: argparse.Namespace) -> int:
+    setup = _setup(args)
+    result = evaluate_far(setup, args.points, args.seed, packets=args.packets, mode=args.mode, progress=progress)
+    report = dict(result.report)
+    report.update(angular_noise(setup, args.seed, packets=args.packets, mode=args.mode))
+    report["signal_chain"] = bool(args.signal)
+    if args.plot:
+        out = Path(args.plot)
+        out.mkdir(parents=True, exist_ok=True)
+        plots.error_cdf(out / "far_error_cdf.png",
+                        {"SSDE": result.errors_deg[args.mode], "ArrayTrack": result.errors_deg["arraytrack"]},
+                        "angular error (deg)", f"far range, {setup.scene.name}")
+        plots.music_spectrum(out / "music_spectrum.png", result.example, float(result.truth_rad[0]))
+        from polo.localize.equivalent_array import EquivalentArray
+
+        eq = EquivalentArray.fit(setup.calibration.cim_far, setup.array.wavelength_m, setup.array.spacing_m)
+        plots.equivalent_spacing(out / "equivalent_spacing.png", eq)
+    if args.json:
+        emit_json(report)
+    else:
+        _print_table(report, ["n", "scene", "mean_error_deg", "p90_error_deg", "max_error_deg",
+                              "arraytrack_mean_error_deg", "arraytrack_max_error_deg", "angular_noise_deg",
+                              "angular_crb_deg"])
+    return 0
+
+
+def run_near(args: argparse.Namespace) -> int:
+    setup = _setup(args)
+    result = evaluate_near(setup, args.points, args.seed, packets=args.packets, progress=progress)
+    report = dict(result.report)
+    report["signal_chain"] = bool(args.signal)
+    if args.plot:
+        out = Path(args.plot)
+        out.mkdir(parents=True, exist_ok=True)
+        plots.error_cdf(out / "near_error_cdf.png",
+                        {"NRP": 100 * result.errors_m["nrp"], "RFly": 100 * result.errors_m["rfly"]},
+                        "location error (cm)", f"near range, {setup.scene.name}")
+        plots.similarity_map(out / "similarity_map.png", setup.calibration, result.example,
+                             np.asarray(result.truth_m[0]))
+    if args.json:
+        emit_json(report)
+    else:
+        _print_table(report, ["n", "scene", "mean_error_m", "p90_error_m", "rfly_mean_error_m", "near_far_accuracy"])
+    return 0

@@ -1,0 +1,79 @@
+"""POLO's localizers on the physical emulator, calibrated outdoors through the channel-level TCE model.
+
+Accuracy is checked against positions the localizers never see; bounds are loose enough to hold for any seed
+and tight enough to fail if CCC, CIM, SSDE or NRP break.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from polo.array import load_array
+from polo.calibration.procedure import far_position_m, near_position_m
+from polo.errors import CalibrationError, EstimationError
+from polo.evaluation import EvaluationSetup, evaluate_far, evaluate_near, prepare
+from polo.localize.arraytrack import ArrayTrack
+from polo.localize.locator import Locator
+from polo.localize.ssde import Ssde
+from polo.sdr.snapshot import ChannelSnapshot
+
+ARRAY = load_array()
+
+
+@pytest.fixture(scope="module")
+def outdoor() -> EvaluationSetup:
+    return prepare(ARRAY, "outdoor", 11)
+
+
+def test_ssde_beats_arraytrack_across_directions_at_6m(outdoor: EvaluationSetup) -> None:
+    """POLO Fig. 21: directions -70..70 deg at 6 m; the coupling model must matter."""
+    cal = outdoor.calibration
+    theta = np.deg2rad(np.arange(-70.0, 70.1, 5.0))
+    snaps = outdoor.meter.snapshots(far_position_m(theta, 6.0), 8, np.random.default_rng(5))
+    ssde, at = Ssde(ARRAY, cal.ccc, cal.cim_far), ArrayTrack(ARRAY, cal.ccc)
+    e_ssde = np.abs(np.rad2deg([ssde.estimate(s).theta_rad for s in snaps] - theta))
+    e_at = np.abs(np.rad2deg([at.estimate(s).theta_rad for s in snaps] - theta))
+    assert np.mean(e_ssde) < 1.0
+    assert np.max(e_ssde) * 3 <= np.max(e_at)
+
+
+def test_nrp_outdoors_is_subcentimetre_on_average(outdoor: EvaluationSetup) -> None:
+    result = evaluate_near(outdoor, 30, 3)
+    assert result.report["mean_error_m"] < 0.01
+    assert result.report["mean_error_m"] < 0.5 * result.report["rfly_mean_error_m"]
+    assert result.report["near_far_accuracy"] >= 0.95
+
+
+def test_far_evaluation_reports_the_documented_keys(outdoor: EvaluationSetup) -> None:
+    report = evaluate_far(outdoor, 12, 4).report
+    for key in ("n", "mean_error_deg", "p90_error_deg", "max_error_deg", "arraytrack_mean_error_deg",
+                "arraytrack_max_error_deg"):
+        assert key in report
+    assert report["n"] == 12
+    assert report["mean_error_deg"] <= report["max_error_deg"]
+
+
+def test_locator_decides_near_and_far(outdoor: EvaluationSetup) -> None:
+    locator = Locator(ARRAY, outdoor.calibration)
+    positions = np.vstack([far_position_m(np.deg2rad([20.0]), 4.5), near_position_m(np.array([0.6]), np.array([0.1]))])
+    far_snap, near_snap = outdoor.meter.snapshots(positions, 8, np.random.default_rng(2))
+    far_fix, near_fix = locator.locate(far_snap), locator.locate(near_snap)
+    assert not far_fix.near and far_fix.direction is not None and abs(far_fix.direction.theta_deg - 20.0) < 1.0
+    assert near_fix.near and near_fix.location is not None
+    assert np.hypot(near_fix.location.x_m - 0.6, near_fix.location.y_m - 0.1) < 0.02
+
+
+def test_bad_snapshots_are_refused(outdoor: EvaluationSetup) -> None:
+    cal = outdoor.calibration
+    ssde = Ssde(ARRAY, cal.ccc, cal.cim_far)
+    n = ARRAY.count
+    with pytest.raises(EstimationError, match="NaN"):
+        ssde.estimate(ChannelSnapshot("e", np.full(n, np.nan + 0j), 0.0, 8, np.ones(n)))
+    with pytest.raises(EstimationError, match="elements"):
+        ssde.estimate(ChannelSnapshot("e", np.ones(n - 1, complex), 0.0, 8, np.ones(n - 1)))
+
+
+def test_locator_refuses_calibration_of_another_array(outdoor: EvaluationSetup) -> None:
+    with pytest.raises(CalibrationError, match="made for array"):
+        Locator(load_array("strong-coupling"), outdoor.calibration)

@@ -1,0 +1,145 @@
+"""``polo decode RECORDING``: what a SigMF recording holds (reader commands and tag replies)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from fractions import Fraction
+from typing import Any
+
+import numpy as np
+
+from polo.errors import PoloError
+from polo.sdr.gen2.commands import Query
+from polo.sdr.gen2.pie import ReaderFrame, decode_commands
+from polo.sdr.gen2.tag_encoding import ReplyFormat
+from polo.sdr.packets import DetectorConfig, Reply, find_replies
+from polo.sdr.sources import SigmfSource
+
+
+class DecodeError(PoloError):
+    """The recording cannot be decoded as asked."""
+
+
+def _resample(x: np.ndarray, rate_hz: float, target_hz: float) -> np.ndarray:
+    from scipy.signal import resample_poly  # noqa: PLC0415 - only when resampling
+
+    ratio = Fraction(target_hz / rate_hz).limit_denominator(1000)
+    if abs(float(ratio) * rate_hz - target_hz) > 1e-6 * target_hz:
+        raise DecodeError(f"cannot resample {rate_hz:g} to {target_hz:g} S/s by a small rational factor")
+    return resample_poly(x, ratio.numerator, ratio.denominator).astype(np.complex64)
+
+
+def _command_json(f: ReaderFrame, fs: float) -> dict[str, Any]:
+    out: dict[str, Any] = {
+        "type": f.name,
+        "start": int(round(f.start_sample)),
+        "end": int(round(f.end_sample)),
+        "bits": "".join(map(str, f.bits.tolist())),
+        "tari_us": round(f.tari_s * 1e6, 3),
+        "rtcal_us": round(f.rtcal_s * 1e6, 3),
+    }
+    cmd = f.command
+    if isinstance(cmd, Query):
+        out.update(
+            dr="64/3" if cmd.dr_bit else 8, m=cmd.m, trext=cmd.trext, sel=cmd.sel, session=cmd.session,
+            target="B" if cmd.target else "A", q=cmd.q, crc_ok=f.crc_ok,
+            trcal_us=round((f.trcal_s or 0.0) * 1e6, 3), blf_hz=round(f.blf_hz or 0.0, 1),
+        )
+    elif cmd is not None:
+        out.update({k: v for k, v in vars(cmd).items()})
+    return out
+
+
+def _reply_json(r: Reply, frames: list[ReaderFrame], fs: float) -> dict[str, Any]:
+    before = [f for f in frames if f.end_sample <= r.start_exact]
+    out: dict[str, Any] = {
+        "kind": r.kind,
+        "start": r.start_sample,
+        "hex": r.hex,
+        "crc_ok": r.crc_ok,
+        "blf_hz": round(r.blf_hz, 1),
+        "quality": round(r.quality, 4),
+        "demodulators_agree": r.agree,
+        "t1_us": round((r.start_exact - before[-1].end_sample) / fs * 1e6, 2) if before else None,
+    }
+    if r.epc_hex is not None:
+        out["epc"] = r.epc_hex
+    return out
+
+
+def decode_recording(
+    path: str, *, resample_hz: float | None = None, blf_hz: float | None = None, m: int | None = None,
+    trext: bool | None = None,
+) -> dict[str, Any]:
+    """Decode a recording: the JSON-ready summary of ``polo decode``."""
+    source = SigmfSource(path)
+    fs = source.sample_rate_hz
+    x = source.read_all()
+    if x.size == 0:
+        raise DecodeError(f"{path} holds no samples: record again")
+    if resample_hz is not None and resample_hz != fs:
+        x = _resample(x, fs, resample_hz)
+        fs = resample_hz
+    frames = decode_commands(np.abs(x), sample_rate_hz=fs)
+    query = next((f for f in frames if isinstance(f.command, Query) and f.crc_ok), None)
+    if query is not None and isinstance(query.command, Query):
+        fmt = ReplyFormat(
+            blf_hz=blf_hz or float(query.blf_hz or 0.0),
+            m=m or query.command.m,
+            trext=query.command.trext if trext is None else trext,
+        )
+    elif blf_hz is not None:
+        fmt = ReplyFormat(blf_hz=blf_hz, m=m or 1, trext=bool(trext))
+    else:
+        raise DecodeError("no Query with a good CRC-5 in the recording: pass --blf-hz and --m for the tag replies")
+    # Minimal front end for recordings: the carrier is the median level; reader commands are blanked.
+    baseband = x - complex(np.median(x.real), np.median(x.imag))
+    blank = np.zeros(x.size, dtype=bool)
+    for f in frames:
+        guard = int(2 * f.tari_s * fs)
+        blank[max(int(f.start_sample) - guard, 0) : int(f.end_sample) + guard] = True
+    replies = find_replies(
+        baseband, sample_rate_hz=fs, fmt=fmt, blank=blank, config=DetectorConfig(demodulator="both")
+    )
+    return {
+        "recording": str(source.meta_path),
+        "sample_rate_hz": fs,
+        "samples": int(x.size),
+        "problems": source.problems,
+        "reply_format": {"blf_hz": round(fmt.blf_hz, 1), "m": fmt.m, "trext": fmt.trext, "name": fmt.name},
+        "commands": [_command_json(f, fs) for f in frames],
+        "replies": [_reply_json(r, frames, fs) for r in replies],
+    }
+
+
+def _run(args: argparse.Namespace) -> int:
+    result = decode_recording(
+        args.recording, resample_hz=args.resample_hz, blf_hz=args.blf_hz, m=args.m,
+        trext=True if args.trext else None,
+    )
+    if args.json:
+        print(json.dumps(result))
+        return 0
+    print(f"{result['recording']}: {result['samples']} samples at {result['sample_rate_hz']:g} S/s")
+    for problem in result["problems"]:
+        print(f"  warning: {problem}")
+    events = [(c["start"], "cmd", c) for c in result["commands"]] + [(r["start"], "rep", r) for r in result["replies"]]
+    for start, what, item in sorted(events, key=lambda e: e[0]):
+        if what == "cmd":
+            fields = {k: item[k] for k in ("dr", "m", "trext", "q", "crc_ok") if k in item}
+            print(f"  {start:>10}  {item['type']:<12} {fields}")
+        else:
+            print(f"  {start:>10}  {item['kind']:<12} {item['hex']} crc_ok={item['crc_ok']} t1_us={item['t1_us']}")
+    return 0
+
+
+def register(tree: Any) -> None:
+    parser = tree.top.add_parser("decode", help="list the reader commands and tag replies in a SigMF recording")
+    parser.add_argument("recording", help="SigMF recording (.sigmf-meta or .sigmf-data or base name)")
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    parser.add_argument("--resample-hz", type=float, default=None, help="decode after resampling to this rate")
+    parser.add_argument("--blf-hz", type=float, default=None, help="tag BLF when the recording has no Query")
+    parser.add_argument("--m", type=int, choices=(1, 2, 4, 8), default=None, help="tag encoding (1 = FM0)")
+    parser.add_argument("--trext", action="store_true", help="tag replies carry the pilot tone")
+    parser.set_defaults(handler=_run)

@@ -11,15 +11,18 @@ demo: bootstrap
 	$(VENV)/bin/polo demo
 
 lint: bootstrap
-	$(VENV)/bin/ruff check host sdr calibration hw tests
+	$(VENV)/bin/ruff check host sdr calibration hw firmware tests
 
 typecheck: bootstrap
-	$(VENV)/bin/mypy host sdr calibration hw
+	$(VENV)/bin/mypy host sdr calibration hw firmware
 
 pytest: bootstrap
 	$(PY) -m pytest -q
 
 test: lint typecheck pytest
+
+firmware: bootstrap
+	$(PY) -m polo.firmware.build
 
 clean:
 	rm -rf $(VENV) build dist *.egg-info .pytest_cache .mypy_cache .ruff_cache

@@ -24,8 +24,9 @@ from polo.calibration.model import (
     CimFar,
     CimNear,
 )
+from polo.errors import CalibrationError
 from polo.localize.nearfar import choose_rule
-from polo.localize.nrp import Nrp, to_world
+from polo.localize.nrp import Nrp, NrpConfig, to_world
 from polo.sdr.snapshot import ChannelSnapshot
 
 
@@ -40,11 +41,13 @@ class SnapshotMeter(Protocol):
 class CalibrationPlan:
     """Where the operator puts the tag. Defaults follow POLO III-C and III-D2 (Fig. 9, Fig. 11)."""
 
-    ccc_distance_m: float = 4.0
+    # 3 m: the farthest distance at which the reader's 66-degree panel still powers the tag out to +-75 deg
+    # (at 3.5 m the emulated tag stops answering beyond about +-71 deg).
+    ccc_distance_m: float = 3.0
     far_theta_min_deg: float = -75.0
     far_theta_max_deg: float = 75.0
     far_theta_step_deg: float = 1.0
-    far_distance_m: float = 4.0
+    far_distance_m: float = 3.0
     near_x_max_m: float = 1.0
     near_y_half_m: float = 0.5
     near_step_m: float = 0.05
@@ -52,7 +55,9 @@ class CalibrationPlan:
     # overlaps the elements' near fields and it becomes one more element of the array.
     near_min_x_m: float = 0.10
     packets: int = 200  # a one-time measurement: 1.3 s per placement at 150 reads/s
-    near_far_training_points: int = 40
+    near_far_training_points: int = 80
+    # The near/far rule judges operating snapshots, so it is trained on snapshots of the same quality.
+    near_far_training_packets: int = 8
 
     def far_theta_rad(self) -> np.ndarray:
         n = int(round((self.far_theta_max_deg - self.far_theta_min_deg) / self.far_theta_step_deg)) + 1
@@ -111,8 +116,18 @@ def run_calibration(
     """Measure the CCC reference, CIM far and near models and the near/far rule, in that order."""
     say = progress or (lambda _msg: None)
 
-    def measure(positions: np.ndarray) -> np.ndarray:
-        snaps = meter.snapshots(positions.reshape(-1, 3), plan.packets, rng)
+    def measure(positions: np.ndarray, *, skip_silent: bool = False, packets: int = plan.packets) -> np.ndarray:
+        pts = positions.reshape(-1, 3)
+        snaps = meter.snapshots(pts, packets, rng)
+        silent = [p for p, s in zip(pts, snaps, strict=True) if not s.valid]
+        if skip_silent:
+            return np.stack([s.h for s in snaps if s.valid])
+        if silent:
+            where = ", ".join(f"({p[0]:+.2f}, {p[1]:.2f}) m" for p in silent[:3])
+            raise CalibrationError(
+                f"the tag did not answer at {len(silent)} of {len(snaps)} calibration placements (e.g. {where}); "
+                "bring it closer to the reader or raise the reader's power, then calibrate again"
+            )
         return np.stack([s.h for s in snaps])
 
     say("CCC: tag at 0 deg, far")
@@ -132,11 +147,14 @@ def run_calibration(
     cim_near = CimNear(xs, ys, h_near, valid)
 
     say(f"near/far rule: {plan.near_far_training_points} near and far training placements")
-    nrp = Nrp(array, ccc, cim_near)
+    nrp = Nrp(array, ccc, cim_near, NrpConfig(cancel_paths=0))
     near_pts = sample_near_points(rng, plan.near_far_training_points)
     far_theta, far_dist = sample_far_points(rng, plan.near_far_training_points)
-    h_train_near = ccc.apply(measure(near_position_m(near_pts[:, 0], near_pts[:, 1])))
-    h_train_far = ccc.apply(measure(far_position_m(far_theta, far_dist)))
+    # Training placements are random; one the reader cannot power simply gives no reads and is left out.
+    packets = plan.near_far_training_packets
+    h_train_near = ccc.apply(measure(near_position_m(near_pts[:, 0], near_pts[:, 1]), skip_silent=True,
+                                     packets=packets))
+    h_train_far = ccc.apply(measure(far_position_m(far_theta, far_dist), skip_silent=True, packets=packets))
     rule = choose_rule([nrp.similarity(h) for h in h_train_near], [nrp.similarity(h) for h in h_train_far])
 
     metadata = CalibrationMetadata(

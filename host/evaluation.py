@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -26,7 +27,7 @@ from polo.errors import PoloError
 from polo.localize.arraytrack import ArrayTrack
 from polo.localize.crb import direction_crb_rad
 from polo.localize.doa import DirectionFix, SsdeConfig, calibrated_noise_power
-from polo.localize.nrp import LocationFix, Nrp
+from polo.localize.nrp import LocationFix, Nrp, NrpConfig
 from polo.localize.rfly import RFly
 from polo.localize.ssde import MODES, Ssde
 from polo.sdr.emulator.physics import ArrayPhysics
@@ -111,6 +112,39 @@ def place_near_objects(scene: Scene, rng: np.random.Generator, count: int) -> np
     raise PoloError(f"scene '{scene.name}' has no room for near-range objects")
 
 
+def measure_answering(setup: EvaluationSetup, place: Callable[[int], Any], to_positions: Callable[[Any], np.ndarray],
+                      count: int, packets: int, rng: np.random.Generator) -> tuple[Any, list[ChannelSnapshot], int]:
+    """Place and measure objects until ``count`` of them answered the reader.
+
+    A tag the reader cannot power sends nothing (the snapshot is invalid); a user would simply see no reads, so
+    such placements are replaced and counted, never scored. Returns the placements that answered (in the form
+    ``place`` gives them), their snapshots and how many did not answer.
+    """
+    kept: list[Any] = []
+    snaps: list[ChannelSnapshot] = []
+    silent = 0
+    for _ in range(100):
+        batch = place(count - len(snaps))
+        got = setup.meter.snapshots(to_positions(batch).reshape(-1, 3), packets, rng)
+        ok = np.array([s.valid for s in got])
+        silent += int(np.count_nonzero(~ok))
+        kept.append(_take(batch, ok))
+        snaps.extend(s for s, good in zip(got, ok, strict=True) if good)
+        if len(snaps) >= count:
+            return _concat(kept), snaps, silent
+    raise PoloError(f"tags in scene '{setup.scene.name}' hardly ever answer; check the reader configuration")
+
+
+def _take(batch: Any, mask: np.ndarray) -> Any:
+    return tuple(b[mask] for b in batch) if isinstance(batch, tuple) else batch[mask]
+
+
+def _concat(parts: list[Any]) -> Any:
+    if isinstance(parts[0], tuple):
+        return tuple(np.concatenate([p[i] for p in parts]) for i in range(len(parts[0])))
+    return np.concatenate(parts)
+
+
 def angle_error_deg(estimate_rad: np.ndarray, truth_rad: np.ndarray) -> np.ndarray:
     return np.abs(np.rad2deg(np.asarray(estimate_rad) - np.asarray(truth_rad)))
 
@@ -135,13 +169,14 @@ def evaluate_far(setup: EvaluationSetup, points: int, seed: int, *, packets: int
                  progress: Progress | None = None) -> FarResult:
     """SSDE (both modes) and ArrayTrack on the same snapshots of far objects."""
     rng = np.random.default_rng([seed, 2])
-    theta, dist = place_far_objects(setup.scene, rng, points)
     cal = setup.calibration
     estimators = {m: Ssde(setup.array, cal.ccc, cal.cim_far, SsdeConfig(mode=m)) for m in MODES}
     arraytrack = ArrayTrack(setup.array, cal.ccc)
     if progress:
         progress(f"far: measuring {points} objects in '{setup.scene.name}' with {packets} packets")
-    snaps = setup.meter.snapshots(far_position_m(theta, dist), packets, rng)
+    (theta, dist), snaps, silent = measure_answering(
+        setup, lambda n: place_far_objects(setup.scene, rng, n), lambda p: far_position_m(*p), points, packets, rng
+    )
     fixes: dict[str, list[DirectionFix]] = {m: [] for m in (*MODES, "arraytrack")}
     for snap in snaps:
         for m, est in estimators.items():
@@ -149,7 +184,7 @@ def evaluate_far(setup: EvaluationSetup, points: int, seed: int, *, packets: int
         fixes["arraytrack"].append(arraytrack.estimate(snap))
     errors = {m: angle_error_deg(np.array([f.theta_rad for f in fx]), theta) for m, fx in fixes.items()}
     report: dict = {"n": int(points), "scene": setup.scene.name, "array": setup.array.name, "packets": packets,
-                    "seed": seed, "mode": mode}
+                    "seed": seed, "mode": mode, "unanswered": silent}
     report.update(summary(errors[mode], "", "deg"))
     at = summary(errors["arraytrack"], "arraytrack_", "deg")
     report.update({k: v for k, v in at.items() if "p90" not in k})
@@ -201,27 +236,79 @@ def evaluate_near(setup: EvaluationSetup, points: int, seed: int, *, packets: in
     """NRP and RFly on near objects, and the near/far decision over near and far objects mixed."""
     rng = np.random.default_rng([seed, 4])
     cal = setup.calibration
-    nrp = Nrp(setup.array, cal.ccc, cal.cim_near)
+    nrp = Nrp.from_calibration(setup.array, cal)
+    nrp_paper = Nrp(setup.array, cal.ccc, cal.cim_near, NrpConfig(interpolate_coupling=False, cancel_paths=0))
     rfly = RFly(setup.array, cal.ccc, cal.cim_near)
-    pts = place_near_objects(setup.scene, rng, points)
     if progress:
         progress(f"near: measuring {points} objects in '{setup.scene.name}' with {packets} packets")
-    snaps = setup.meter.snapshots(near_position_m(pts[:, 0], pts[:, 1]), packets, rng)
-    fixes = {"nrp": [nrp.estimate(s) for s in snaps], "rfly": [rfly.estimate(s) for s in snaps]}
+    pts, snaps, silent = measure_answering(
+        setup, lambda n: place_near_objects(setup.scene, rng, n), lambda p: near_position_m(p[:, 0], p[:, 1]),
+        points, packets, rng,
+    )
+    fixes = {"nrp": [nrp.estimate(s) for s in snaps], "rfly": [rfly.estimate(s) for s in snaps],
+             "nrp_paper": [nrp_paper.estimate(s) for s in snaps]}
     errors = {k: np.array([np.hypot(f.x_m - p[0], f.y_m - p[1]) for f, p in zip(v, pts, strict=True)])
               for k, v in fixes.items()}
-    theta, dist = place_far_objects(setup.scene, rng, points)
-    far_snaps = setup.meter.snapshots(far_position_m(theta, dist), packets, rng)
+    _, far_snaps, far_silent = measure_answering(
+        setup, lambda n: place_far_objects(setup.scene, rng, n), lambda p: far_position_m(*p), points, packets, rng
+    )
 
     def decide(s: ChannelSnapshot) -> bool:
         return cal.near_far.is_near(nrp.similarity(cal.ccc.apply(s.h)))
 
     correct = [decide(s) for s in snaps] + [not decide(s) for s in far_snaps]
     report: dict = {"n": int(points), "scene": setup.scene.name, "array": setup.array.name, "packets": packets,
-                    "seed": seed}
+                    "seed": seed, "unanswered": silent + far_silent}
     report.update(summary(errors["nrp"], "", "m"))
     report.update({k: v for k, v in summary(errors["rfly"], "rfly_", "m").items() if "p90" not in k})
+    report.update(summary(errors["nrp_paper"], "nrp_paper_", "m"))
     report["near_far_accuracy"] = float(np.mean(correct))
     report["near_far_n"] = len(correct)
     report["near_far_rule"] = {"gamma_level": cal.near_far.gamma_level, "count_threshold": cal.near_far.count_threshold}
     return NearResult(report, pts, errors, fixes["nrp"][0])
+
+
+def evaluate_los(setup: EvaluationSetup, trials: int, seed: int, *, steps: int = 6, step_m: float = 0.12,
+                 packets: int = 8, tolerance_deg: float = 3.0, progress: Progress | None = None) -> dict:
+    """LOS recognition (POLO III-E3) on robot runs towards far objects.
+
+    In each trial the robot takes ``steps`` fixes, advancing ``step_m`` along its current strongest direction
+    between them, then names the LOS path. A trial succeeds when the named bearing is within ``tolerance_deg``
+    of the true one from the last position; the strongest path of the last fix is the baseline.
+    """
+    from polo.localize.losnlos import recognise_los
+    from polo.sdr.emulator.robot import scene_seen_from
+
+    rng = np.random.default_rng([seed, 5])
+    cal = setup.calibration
+    ssde = Ssde(setup.array, cal.ccc, cal.cim_far)
+    theta, dist = place_far_objects(setup.scene, rng, trials)
+    objects = far_position_m(theta, dist)
+    if progress:
+        progress(f"los: {trials} robot runs of {steps} fixes in '{setup.scene.name}'")
+    los_ok, strongest_ok = [], []
+    silent = 0
+    for obj in objects:
+        robot = np.zeros(2)
+        fixes: list[DirectionFix] = []
+        for _ in range(steps):
+            meter = channel_meter(setup.physics, scene_seen_from(setup.scene, robot))
+            snap = meter.snapshot(obj - np.r_[robot, 0.0], packets, rng)
+            if not snap.valid:
+                break
+            fix = ssde.estimate(snap)
+            fixes.append(fix)
+            robot = robot + step_m * np.array([np.sin(fix.theta_rad), np.cos(fix.theta_rad)])
+        if len(fixes) < steps:
+            silent += 1
+            continue
+        robot = robot - step_m * np.array([np.sin(fixes[-1].theta_rad), np.cos(fixes[-1].theta_rad)])
+        truth = np.arctan2(obj[0] - robot[0], obj[1] - robot[1])
+        decision = recognise_los(fixes)
+        los_ok.append(angle_error_deg(decision.los_bearing_rad, truth) < tolerance_deg)
+        strongest_ok.append(angle_error_deg(fixes[-1].theta_rad, truth) < tolerance_deg)
+    if not los_ok:
+        raise PoloError(f"no robot run in scene '{setup.scene.name}' kept the tag answering; try another seed")
+    return {"n": len(los_ok), "unanswered": silent, "scene": setup.scene.name, "array": setup.array.name,
+            "seed": seed, "steps": steps, "step_m": step_m, "tolerance_deg": tolerance_deg, "los_accuracy": float(np.mean(los_ok)),
+            "strongest_path_accuracy": float(np.mean(strongest_ok))}

@@ -1,11 +1,11 @@
 #!/usr/bin/env bash
 # Sets up a fresh Debian machine for POLO: the Debian packages the project needs (UHD's Python API,
-# the MSP430 device headers and mspdebug), then a virtual environment in .venv made from Debian's own
+# the MSP430 device headers and mspdebug, gcc for the firmware core's host build), then a virtual environment in .venv made from Debian's own
 # Python with system site-packages, so that `import uhd` from python3-uhd works inside it.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-debs=(python3-venv python3-dev python3-uhd msp430mcu mspdebug)
+debs=(python3-venv python3-dev gcc python3-uhd msp430mcu mspdebug)
 missing=()
 for p in "${debs[@]}"; do
     dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")

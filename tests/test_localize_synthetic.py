@@ -11,7 +11,7 @@ from polo.errors import EstimationError
 from polo.localize.arraytrack import ArrayTrack
 from polo.localize.doa import SsdeConfig
 from polo.localize.music import count_paths, minimum_subarrays, smoothed_covariance
-from polo.localize.nrp import Nrp
+from polo.localize.nrp import Nrp, NrpConfig
 from polo.localize.rfly import RFly
 from polo.localize.ssde import Ssde
 from polo.sdr.snapshot import ChannelSnapshot
@@ -85,5 +85,6 @@ def ideal_near_model() -> CimNear:
 def test_nrp_and_rfly_locate_exactly_without_coupling(xy: tuple[float, float]) -> None:
     h = ARRAY.ideal_channel(np.array([xy[1], xy[0]]))
     model = ideal_near_model()
-    for fix in (Nrp(ARRAY, CCC, model).estimate(snapshot(h)), RFly(ARRAY, CCC, model).estimate(snapshot(h))):
+    nrp = Nrp(ARRAY, CCC, model, NrpConfig(cancel_paths=0))
+    for fix in (nrp.estimate(snapshot(h)), RFly(ARRAY, CCC, model).estimate(snapshot(h))):
         assert np.hypot(fix.x_m - xy[0], fix.y_m - xy[1]) < 2e-3

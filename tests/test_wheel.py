@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 import sysconfig
@@ -12,10 +13,23 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
+def source_copy(dest: Path) -> Path:
+    """The checkout's files as git sees them, so no stale build folder can leak into the wheel."""
+    names = subprocess.check_output(["git", "ls-files", "--cached", "--others", "--exclude-standard"], cwd=ROOT,
+                                    text=True).splitlines()
+    for name in names:
+        src = ROOT / name
+        if src.is_file():
+            (dest / name).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(src, dest / name)
+    return dest
+
+
 def test_wheel_installs_and_runs(tmp_path: Path) -> None:
     dist = tmp_path / "dist"
+    src = source_copy(tmp_path / "src")
     subprocess.run(
-        [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w", str(dist), str(ROOT)],
+        [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w", str(dist), str(src)],
         check=True, timeout=300,
     )
     wheel = next(dist.glob("polo_locator-*.whl"))
@@ -33,6 +47,8 @@ def test_wheel_installs_and_runs(tmp_path: Path) -> None:
         "import json, polo, polo.sdr, polo.calibration, polo.hw\n"
         "from polo.array import load_array\n"
         "a = load_array(); b = load_array('strong-coupling')\n"
+        "from polo.sdr.emulator.board import FirmwareCore\n"
+        "FirmwareCore()\n"
         "print(json.dumps({'file': polo.__file__, 'n': a.count, 'strong': b.name}))\n"
     )
     out = subprocess.run([str(python), "-c", probe], cwd=tmp_path, capture_output=True, text=True, timeout=120)

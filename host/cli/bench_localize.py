@@ -51,7 +51,7 @@ def run(args: argparse.Namespace) -> int:
         ssde = Ssde(array, cal.ccc, cal.cim_far, SsdeConfig(mode=mode))
         key = "ssde_ms" if mode == "equivalent" else f"ssde_{mode}_ms"
         report[key] = _median_ms(ssde.estimate, far_snaps * reps)
-    nrp = Nrp(array, cal.ccc, cal.cim_near)
+    nrp = Nrp.from_calibration(array, cal)
     report["nrp_ms"] = _median_ms(nrp.estimate, near_snaps * reps)
     if args.json:
         emit_json(report)

@@ -1,7 +1,7 @@
 """``polo board ...``: bring-up commands over the serial link; ``polo bench link``: round trips.
 
-``--port`` takes a device (``/dev/ttyACM0``, ``COM5``) or a pyserial URL; ``emulated`` runs the
-emulated board (the firmware core on a pseudo-terminal) for a dry run.
+``--port`` (default ``$POLO_PORT``) takes a device (``/dev/ttyACM0``, ``COM5``) or a pyserial URL;
+``emulated`` runs the emulated board (the firmware core on a pseudo-terminal) for a dry run.
 """
 
 from __future__ import annotations
@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import os
 import statistics
 import time
 from collections.abc import Callable, Iterator
@@ -148,7 +149,9 @@ def register(tree: CommandTree) -> None:
 
     def add(name: str, help_text: str, handler: object) -> argparse.ArgumentParser:
         p = sub.add_parser(name, help=help_text)
-        p.add_argument("--port", required=True, help=f"serial port or pyserial URL ('{EMULATED}' for the emulated board)")
+        default = os.environ.get("POLO_PORT")
+        p.add_argument("--port", required=default is None, default=default,
+                       help=f"serial port or pyserial URL ('{EMULATED}' for the emulated board; default $POLO_PORT)")
         p.set_defaults(handler=handler)
         return p
 

@@ -39,9 +39,12 @@ def run(args: argparse.Namespace) -> int:
     snaps = setup.meter.snapshots(positions, 8, rng)
     print(f"{'object':>8} {'truth':>30} {'fix':>34} {'error':>10}")
     for k, (pos, snap) in enumerate(zip(positions, snaps, strict=True)):
-        fix = locator.locate(snap)
         truth_theta = np.rad2deg(np.arctan2(pos[0], pos[1]))
         truth = f"{truth_theta:+6.1f} deg at {np.hypot(pos[0], pos[1]):.2f} m (x {pos[1]:.2f}, y {pos[0]:+.2f})"
+        if not snap.valid:
+            print(f"{k + 1:>8} {truth:>30}   no reply: the reader does not power this tag ({', '.join(snap.flags)})")
+            continue
+        fix = locator.locate(snap)
         if fix.location is not None:
             loc = fix.location
             err = np.hypot(loc.x_m - pos[1], loc.y_m - pos[0])

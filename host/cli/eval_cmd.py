@@ -22,6 +22,7 @@ from polo.evaluation import (
     angular_noise,
     channel_meter,
     evaluate_far,
+    evaluate_los,
     evaluate_near,
     prepare,
     signal_meter,
@@ -49,6 +50,11 @@ def register(tree: CommandTree) -> None:
     near = tree.eval.add_parser("near", help="near-range positions: NRP vs RFly, and the near/far decision")
     _common(near)
     near.set_defaults(handler=run_near)
+    los = tree.eval.add_parser("los", help="LOS/NLOS recognition on robot runs towards far objects")
+    _common(los)
+    los.add_argument("--steps", type=positive_int, default=6, help="fixes per run")
+    los.add_argument("--step-m", type=float, default=0.12, help="robot advance between fixes (m)")
+    los.set_defaults(handler=run_los)
 
 
 def _setup(args: argparse.Namespace) -> EvaluationSetup:
@@ -106,4 +112,15 @@ def run_near(args: argparse.Namespace) -> int:
         emit_json(report)
     else:
         _print_table(report, ["n", "scene", "mean_error_m", "p90_error_m", "rfly_mean_error_m", "near_far_accuracy"])
+    return 0
+
+
+def run_los(args: argparse.Namespace) -> int:
+    setup = _setup(args)
+    report = evaluate_los(setup, args.points, args.seed, steps=args.steps, step_m=args.step_m, packets=args.packets,
+                          progress=progress)
+    if args.json:
+        emit_json(report)
+    else:
+        _print_table(report, ["n", "scene", "los_accuracy", "strongest_path_accuracy"])
     return 0

@@ -20,6 +20,8 @@ from polo.link.frame import Reply, decode_reply, encode_request
 MAX_FRAME_BYTES = c.MAX_DECODED + 2  # COBS overhead + delimiter
 DEFAULT_TIMEOUT_S = 2 * MAX_FRAME_BYTES * c.BYTE_TIME_US * 1e-6 + 0.15
 RETRYABLE = {c.ErrorCode.BAD_FRAME, c.ErrorCode.BAD_CRC, c.ErrorCode.BUSY}
+# `busy`: a configuration waits for the frame boundary; the longest frame is (N + 2) slots of 4 ms.
+BUSY_WAIT_S = (c.MAX_ELEMENTS + 2) * c.SLOT_US_MAX * 1e-6
 ADVICE = {
     c.ErrorCode.BAD_VERSION: "the firmware speaks another protocol version: reflash it with `polo flash`",
     c.ErrorCode.UNKNOWN_COMMAND: "the firmware does not know this command: reflash it with `polo flash`",
@@ -69,7 +71,11 @@ class BoardLink:
         self._desired = _Desired()
         self._serial: serial.SerialBase | None = None
         self._open_port()
-        self.info = self._handshake()
+        try:
+            self.info = self._handshake()
+        except BaseException:
+            self.close()
+            raise
 
     def __enter__(self) -> BoardLink:
         return self
@@ -170,13 +176,13 @@ class BoardLink:
     def _restore(self) -> None:
         desired = self._desired
         if desired.config is not None:
-            self._transact(c.Command.CONFIGURE, desired.config.to_bytes())
+            self._transact(c.Command.CONFIGURE, desired.config.to_bytes(), reconnect=False)
         if desired.mode == c.Mode.RUNNING:
-            self._transact(c.Command.START)
+            self._transact(c.Command.START, reconnect=False)
         elif desired.mode == c.Mode.HOLDING:
-            self._transact(c.Command.HOLD, bytes([desired.held_state]))
+            self._transact(c.Command.HOLD, bytes([desired.held_state]), reconnect=False)
         elif desired.mode == c.Mode.STOPPED:
-            self._transact(c.Command.STOP)
+            self._transact(c.Command.STOP, reconnect=False)
 
     def _reconnect(self) -> None:
         """Reopen the port (a USB re-enumeration after a reset) and handshake again, within reconnect_s."""
@@ -233,7 +239,7 @@ class BoardLink:
                 garbage += 1
                 continue
             if code in RETRYABLE:
-                time.sleep(0.002 if code != c.ErrorCode.BUSY else 0.01)
+                time.sleep(BUSY_WAIT_S if code == c.ErrorCode.BUSY else 0.002)
                 continue
             raise BoardCommandError(command, code)
         if garbage:

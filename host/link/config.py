@@ -54,10 +54,10 @@ class SlotConfig:
             raise SlotConfigError(f"element count {self.count} outside {c.COUNT_MIN}..{c.MAX_ELEMENTS} (board maximum)")
         if not c.SLOT_US_MIN <= self.slot_us <= c.SLOT_US_MAX:
             raise SlotConfigError(f"slot {self.slot_us} us outside {c.SLOT_US_MIN}..{c.SLOT_US_MAX} us")
-        if not 0 <= self.guard_us <= min(c.GUARD_US_MAX, self.slot_us - c.GUARD_MARGIN_US):
+        top = min(c.GUARD_US_MAX, self.slot_us - c.GUARD_MARGIN_US)
+        if self.guard_us != 0 and not c.GUARD_US_MIN <= self.guard_us <= top:
             raise SlotConfigError(
-                f"guard {self.guard_us} us must be 0..{min(c.GUARD_US_MAX, self.slot_us - c.GUARD_MARGIN_US)} us"
-                f" for {self.slot_us} us slots"
+                f"guard {self.guard_us} us must be 0 or {c.GUARD_US_MIN}..{top} us for {self.slot_us} us slots"
             )
         if sorted(self.element_order) != list(range(1, self.count + 1)):
             raise SlotConfigError(f"element order {self.element_order} must be a permutation of 1..{self.count}")

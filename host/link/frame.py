@@ -75,9 +75,9 @@ def decode_reply(encoded: bytes) -> Reply:
     try:
         raw = cobs_decode(encoded)
     except ValueError:
-        raise DeviceError("the board sent a malformed frame (COBS): is this our firmware at 9600 baud?")
-    if len(raw) < 6 or crc16(raw) != 0:
+        raise DeviceError("the board sent a malformed frame (COBS): is this our firmware at 9600 baud?") from None
+    if len(raw) < 5 or crc16(raw) != 0:
         raise DeviceError("the board sent a frame with a bad CRC: check the cable and the baud rate (9600)")
-    if not raw[2] & c.REPLY_FLAG:
+    if not raw[2] & c.REPLY_FLAG or len(raw) < 6:
         raise DeviceError("the board sent a request, not a reply: is this our firmware?")
     return Reply(version=raw[0], seq=raw[1], command=raw[2] & ~c.REPLY_FLAG & 0xFF, status=raw[3], payload=raw[4:-2])

@@ -36,7 +36,7 @@ class Locator:
         self.array = array
         self.calibration = calibration
         self.ssde = Ssde(array, calibration.ccc, calibration.cim_far, ssde)
-        self.nrp = Nrp(array, calibration.ccc, calibration.cim_near, nrp)
+        self.nrp = Nrp.from_calibration(array, calibration, nrp)
 
     def is_near(self, snapshot: ChannelSnapshot) -> bool:
         """POLO III-G on the snapshot's similarity map."""

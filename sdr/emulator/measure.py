@@ -1,0 +1,197 @@
+"""Channel-level TCE: what the receiver would deliver for one object tag (POLO eq. 6-8).
+
+In each packet the board cycles the N + 1 states (t_0 all shorted, t_i element i open) in slots of
+``slot_us``; per slot the receiver estimates the tag's modulated channel h_hat(t) from the samples after
+the switching guard, and ĥ_i = mean over packets of [h_hat(t_i) - h_hat(t_0)] (eq. 7), so the background
+change h_o(t_i) - h_o(t_0) and the white noise are both in it.
+
+SNR (``snr_db``): the per-sample SNR |h(t_0)|^2 / sigma_w^2 of the tag's modulated backscatter at the
+receiver (complex baseband at ``sample_rate_hz``), for a tag at the reference point 1 m in front of the
+array, (0, 1, 0), in free space; elsewhere the signal follows the physics (forward link from the reader
+to the tag through the scene, return link through the scene and the array), the noise stays.
+Link budget at the reference point, 922 MHz (lambda = 0.325 m):
+
+  reader EIRP                          +35.1 dBm  (2 W ERP, the 920-925 MHz limit; R420 30 dBm + 9 dBi - cable)
+  forward free-space loss, 1.19 m      -33.2 dB   (reader antenna at (0, -0.15, 0.30); 20 log10(4 pi r/lambda))
+  tag antenna gain                      +2.0 dBi  (dipole-class inlay, ALN-9610)
+  power at the chip                     +3.9 dBm  (``chip_power_ref_dbm``; the Higgs-3 reads down to -18 dBm)
+  modulation, |dGamma|^2 / 4 at 0.8     -7.9 dB,  re-radiated with +2.0 dBi
+  modulated backscatter EIRP            -2.0 dBm
+  return free-space loss, 1.10 m       -32.6 dB,  receiver antenna +2.0 dBi
+  tag signal at the USRP               -32.6 dBm
+
+  noise floor: the reader's CW reaches the USRP antenna at about -5 dBm (35 dBm EIRP over 0.35 m,
+  panel front-to-back ~20 dB, +2 dBi). Its phase noise (reader synthesiser and USRP LO, ~-120 dBc/Hz
+  at the backscatter offsets) multiplies carrier and backscatter alike, and the receiver removes it
+  with the carrier phase it tracks in every slot (`polo.sdr.tce`; the carrier is ~28 dB above the
+  reference tag and ~70 dB above the noise, so its phase is known to a fraction of a milliradian).
+  What stays, relative to the carrier:
+    ADC: 14-bit N210 (ADS62P44, 73 dBFS SNR over 50 MHz), carrier 10 dB below full scale: -140 dBc/Hz
+    the reader's transmit AM / wideband noise floor (an assumption for a COTS reader):   -145 dBc/Hz
+    kT + NF (-174 + 8 dBm/Hz) against a -5 dBm carrier:                               -161 dBc/Hz
+  total -138.8 dBc/Hz, N0 = -143.8 dBm/Hz; per sample at 4 MS/s sigma_w^2 = N0 + 66 dB = -77.8 dBm.
+  The floor is set by the self-jamming carrier and the ADC's dynamic range, not by kT.
+
+  per-sample SNR at the reference point: -32.6 - (-77.8) = 45.2 dB; the carrier is -5 - (-32.6) =
+  27.6 dB above the reference tag (``cw_over_reference_tag_db``, for the signal-level emulator).
+
+The forward link carries the reader panel's pattern (3GPP TR 38.901 parabolic model, 66 deg half-power
+beamwidth, typical of 9 dBi RFID panels). A tag whose chip gets less than ``tag_sensitivity_dbm`` (the
+reference budget scaled by the scene's forward field) would not reply on hardware: its snapshot is
+flagged "unpowered"; with ``drop_unpowered`` its channels are NaN and it is flagged "no-reply", "invalid".
+
+The slot and packet numbers: 50 us slots (POLO section III-B); a 5 us guard drops the switching
+transient (BF1101WR switches in nanoseconds; the USRP's decimation filters ring for about 10 samples at
+4 MS/s, plus a few us of slot-clock misalignment); one EPC reply (PC + EPC-96 + CRC, Miller-4 at 250 kHz
+BLF with pilot) lasts about 2.4 ms, i.e. 4 TCE rounds of 12 slots; a reader delivers 100-200 packets/s
+(POLO section V-B), 150 here, which sets how far the background drifts between packets.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from polo.errors import PoloError
+from polo.sdr.emulator.physics import ArrayPhysics
+from polo.sdr.emulator.scene import Pattern, Scene
+from polo.sdr.snapshot import ChannelSnapshot
+
+REFERENCE_POSITION_M = (0.0, 1.0, 0.0)
+
+
+@dataclass(frozen=True)
+class MeasurementConfig:
+    """Receiver and protocol numbers of channel-level TCE; see the module docstring for each source."""
+
+    snr_db: float = 45.2                 # per-sample SNR of the tag at the reference point (budget above)
+    cw_at_receiver_dbm: float = -5.0     # reader carrier leaking into the USRP antenna (budget above)
+    reference_tag_dbm: float = -32.6     # modulated tag signal at the USRP from the reference point
+    sample_rate_hz: float = 4e6          # POLO section IV-A2, USRP N210 at 4 MS/s
+    slot_us: float = 50.0                # POLO section III-B
+    guard_us: float = 5.0                # switching transient dropped at each slot start
+    packet_duration_us: float = 2400.0   # one EPC reply, Miller-4 at 250 kHz
+    read_rate_hz: float = 150.0          # packets per second from a COTS reader
+    reader_position_m: tuple[float, float, float] = (0.0, -0.15, 0.30)  # reader antenna above the support
+    reader_boresight: tuple[float, float, float] = (0.0, 1.0, 0.0)      # it looks where the array looks
+    reader_beamwidth_deg: float = 66.0   # half-power beamwidth of a 9 dBi RFID panel (60-70 deg typical)
+    reader_front_to_back_db: float = 20.0
+    chip_power_ref_dbm: float = 3.9      # power at the tag chip at the reference point (budget above)
+    tag_sensitivity_dbm: float = -18.0   # Alien Higgs-3 read sensitivity
+    drop_unpowered: bool = True          # a tag below it gives NaN + "invalid", as on hardware
+    noise: bool = True                   # white receiver noise on/off
+    drift: bool = True                   # the scene's walking people on/off
+
+    @property
+    def cw_over_reference_tag_db(self) -> float:
+        """How far the reader's carrier stands above the reference tag's signal at the receiver."""
+        return self.cw_at_receiver_dbm - self.reference_tag_dbm
+
+    def samples_per_state(self, elements: int) -> float:
+        """Samples averaged into h_hat(t) of one state within one packet."""
+        rounds = self.packet_duration_us / (self.slot_us * (elements + 1))
+        return rounds * (self.slot_us - self.guard_us) * 1e-6 * self.sample_rate_hz
+
+
+class ChannelLevelTce:
+    """TCE estimates for object tags in one scene, with noise and background drift."""
+
+    def __init__(self, physics: ArrayPhysics, scene: Scene, config: MeasurementConfig = MeasurementConfig()) -> None:
+        self.physics = physics
+        self.scene = scene if config.drift else scene.without_drift()
+        self.config = config
+        n = physics.array.count
+        self.states = np.vstack([np.zeros(n, dtype=bool), np.eye(n, dtype=bool)])
+        ref_scene = Scene("reference")       # the SNR is defined in free space, whatever the scene
+        ref_pos = np.array([REFERENCE_POSITION_M])
+        self._illumination_ref = abs(self._illumination(ref_pos, ref_scene)[0])
+        ref = self._illumination_ref * abs(physics.received(ref_pos[0], ref_scene, self.states[:1])[0])
+        self.sigma_w = ref * 10.0 ** (-config.snr_db / 20.0) if config.noise else 0.0
+
+    def chip_power_dbm(self, tag_positions_m: np.ndarray) -> np.ndarray:
+        """Reader power reaching each tag's chip (B,), from the reference budget and the scene's field."""
+        pos = _as_points(tag_positions_m)
+        return self.config.chip_power_ref_dbm + 20.0 * np.log10(
+            np.abs(self._illumination(pos, self.scene)) / self._illumination_ref)
+
+    def _illumination(self, tag_positions_m: np.ndarray, scene: Scene) -> np.ndarray:
+        """Reader field at each tag (B,), with the reader antenna's pattern: the tag's amplitude scales with it.
+
+        Computed from the tags towards the reader (reciprocity), so that the panel's gain applies to
+        the direction each path leaves the reader in.
+        """
+        cfg = self.config
+        pattern = panel_pattern(np.asarray(cfg.reader_boresight, dtype=float), cfg.reader_beamwidth_deg,
+                                cfg.reader_front_to_back_db)
+        return scene.field(tag_positions_m, np.array([cfg.reader_position_m]), self.physics.array.wavenumber_rad_m,
+                           self.physics.array.frequency_hz, observer_pattern=pattern)[:, 0]
+
+    def slot_offsets_s(self) -> np.ndarray:
+        """Mid-slot times (N+1,) of the middle TCE round, from the packet's start."""
+        cfg = self.config
+        n1 = self.states.shape[0]
+        rounds = cfg.packet_duration_us / (cfg.slot_us * n1)
+        mid_round_s = np.floor(rounds / 2) * n1 * cfg.slot_us * 1e-6
+        return mid_round_s + (np.arange(n1) + 0.5) * cfg.slot_us * 1e-6
+
+    def snapshots(self, tag_positions_m: np.ndarray, packets: int, rng: np.random.Generator,
+                  time_s: float = 0.0, epc: str = "E200-0000-0000-0000-0000-0001") -> list[ChannelSnapshot]:
+        """One snapshot per position (B, 3); snapshot b starts at time_s + b * packets / read_rate."""
+        if packets < 1:
+            raise PoloError(f"packets must be >= 1, got {packets}")
+        pos = _as_points(tag_positions_m)
+        b = pos.shape[0]
+        n1 = self.states.shape[0]
+        starts = time_s + np.arange(b) * packets / self.config.read_rate_hz
+        packet_times = starts[:, None] + np.arange(packets)[None, :] / self.config.read_rate_hz
+        amp = self._illumination(pos, self.scene)                                    # (B,)
+        h_t = amp[:, None, None] * self.physics.received_rounds(
+            pos, self.scene, self.states, packet_times, self.slot_offsets_s())       # (B, P, N+1)
+        m = self.config.samples_per_state(n1 - 1)
+        if self.sigma_w > 0:
+            std = self.sigma_w / np.sqrt(m)
+            h_t = h_t + std * np.sqrt(0.5) * (rng.standard_normal(h_t.shape) + 1j * rng.standard_normal(h_t.shape))
+        per_packet = h_t[:, :, 1:] - h_t[:, :, :1]                                  # (B, P, N), eq. 7
+        h = per_packet.mean(axis=1)
+        white = np.full(h.shape, np.sqrt(2.0) * self.sigma_w / np.sqrt(m * packets))
+        if packets >= 2:
+            scatter = np.sqrt(np.sum(np.abs(per_packet - h[:, None, :]) ** 2, axis=1) / (packets - 1) / packets)
+        else:
+            scatter = white
+        unpowered = 20.0 * np.log10(np.abs(amp) / self._illumination_ref) + self.config.chip_power_ref_dbm \
+            < self.config.tag_sensitivity_dbm
+        flags: tuple[str, ...] = ("unpowered",)
+        if self.config.drop_unpowered:
+            h[unpowered] = np.nan
+            scatter[unpowered] = np.nan
+            flags = ("unpowered", "no-reply", "invalid")
+        return [ChannelSnapshot(epc=epc, h=h[i], time_s=float(starts[i]), packets=packets, noise_std=scatter[i],
+                                flags=flags if unpowered[i] else ())
+                for i in range(b)]
+
+    def snapshot(self, tag_position_m: np.ndarray, packets: int, rng: np.random.Generator,
+                 time_s: float = 0.0, epc: str = "E200-0000-0000-0000-0000-0001") -> ChannelSnapshot:
+        """What TCE delivers for one tag at ``tag_position_m`` (3,) from ``packets`` packets."""
+        return self.snapshots(np.asarray(tag_position_m)[None, :], packets, rng, time_s, epc)[0]
+
+
+def panel_pattern(boresight: np.ndarray, beamwidth_deg: float, front_to_back_db: float) -> Pattern:
+    """Field gain of a panel antenna, 1 on boresight, from the parabolic-in-dB model of 3GPP TR 38.901
+    (Table 7.3-1): A(psi) = -min(12 (psi / HPBW)^2, front-to-back) dB, psi the angle off boresight."""
+    axis = boresight / np.linalg.norm(boresight)
+
+    def gain(directions: np.ndarray) -> np.ndarray:
+        psi_deg = np.degrees(np.arccos(np.clip(directions @ axis, -1.0, 1.0)))
+        loss_db = np.minimum(12.0 * (psi_deg / beamwidth_deg) ** 2, front_to_back_db)
+        return 10.0 ** (-loss_db / 20.0)
+
+    return gain
+
+
+def _as_points(points_m: np.ndarray) -> np.ndarray:
+    """(B, 3) from (3,), (B, 2) (z = 0) or (B, 3) positions."""
+    pos = np.atleast_2d(np.asarray(points_m, dtype=float))
+    if pos.shape[-1] == 2:
+        pos = np.column_stack([pos, np.zeros(len(pos))])
+    return pos

@@ -149,6 +149,11 @@ def angle_error_deg(estimate_rad: np.ndarray, truth_rad: np.ndarray) -> np.ndarr
     return np.abs(np.rad2deg(np.asarray(estimate_rad) - np.asarray(truth_rad)))
 
 
+def _report_head(setup: EvaluationSetup, n: int, seed: int, **fields: Any) -> dict:
+    """The keys every evaluation report starts with."""
+    return {"n": int(n), "scene": setup.scene.name, "array": setup.array.name, "seed": seed, **fields}
+
+
 def summary(errors: np.ndarray, prefix: str, unit: str) -> dict[str, float]:
     return {
         f"{prefix}mean_error_{unit}": float(np.mean(errors)),
@@ -183,8 +188,7 @@ def evaluate_far(setup: EvaluationSetup, points: int, seed: int, *, packets: int
             fixes[m].append(est.estimate(snap))
         fixes["arraytrack"].append(arraytrack.estimate(snap))
     errors = {m: angle_error_deg(np.array([f.theta_rad for f in fx]), theta) for m, fx in fixes.items()}
-    report: dict = {"n": int(points), "scene": setup.scene.name, "array": setup.array.name, "packets": packets,
-                    "seed": seed, "mode": mode, "unanswered": silent}
+    report = _report_head(setup, points, seed, packets=packets, mode=mode, unanswered=silent)
     report.update(summary(errors[mode], "", "deg"))
     at = summary(errors["arraytrack"], "arraytrack_", "deg")
     report.update({k: v for k, v in at.items() if "p90" not in k})
@@ -257,8 +261,7 @@ def evaluate_near(setup: EvaluationSetup, points: int, seed: int, *, packets: in
         return cal.near_far.is_near(nrp.similarity(cal.ccc.apply(s.h)))
 
     correct = [decide(s) for s in snaps] + [not decide(s) for s in far_snaps]
-    report: dict = {"n": int(points), "scene": setup.scene.name, "array": setup.array.name, "packets": packets,
-                    "seed": seed, "unanswered": silent + far_silent}
+    report = _report_head(setup, points, seed, packets=packets, unanswered=silent + far_silent)
     report.update(summary(errors["nrp"], "", "m"))
     report.update({k: v for k, v in summary(errors["rfly"], "rfly_", "m").items() if "p90" not in k})
     report.update(summary(errors["nrp_paper"], "nrp_paper_", "m"))
@@ -292,23 +295,23 @@ def evaluate_los(setup: EvaluationSetup, trials: int, seed: int, *, steps: int =
         robot = np.zeros(2)
         fixes: list[DirectionFix] = []
         for _ in range(steps):
+            if fixes:
+                robot = robot + step_m * np.array([np.sin(fixes[-1].theta_rad), np.cos(fixes[-1].theta_rad)])
             meter = channel_meter(setup.physics, scene_seen_from(setup.scene, robot))
             snap = meter.snapshot(obj - np.r_[robot, 0.0], packets, rng)
             if not snap.valid:
                 break
-            fix = ssde.estimate(snap)
-            fixes.append(fix)
-            robot = robot + step_m * np.array([np.sin(fix.theta_rad), np.cos(fix.theta_rad)])
+            fixes.append(ssde.estimate(snap))
         if len(fixes) < steps:
             silent += 1
             continue
-        robot = robot - step_m * np.array([np.sin(fixes[-1].theta_rad), np.cos(fixes[-1].theta_rad)])
         truth = np.arctan2(obj[0] - robot[0], obj[1] - robot[1])
         decision = recognise_los(fixes)
         los_ok.append(angle_error_deg(decision.los_bearing_rad, truth) < tolerance_deg)
         strongest_ok.append(angle_error_deg(fixes[-1].theta_rad, truth) < tolerance_deg)
     if not los_ok:
         raise PoloError(f"no robot run in scene '{setup.scene.name}' kept the tag answering; try another seed")
-    return {"n": len(los_ok), "unanswered": silent, "scene": setup.scene.name, "array": setup.array.name,
-            "seed": seed, "steps": steps, "step_m": step_m, "tolerance_deg": tolerance_deg, "los_accuracy": float(np.mean(los_ok)),
-            "strongest_path_accuracy": float(np.mean(strongest_ok))}
+    report = _report_head(setup, len(los_ok), seed, packets=packets, unanswered=silent, steps=steps, step_m=step_m,
+                          tolerance_deg=tolerance_deg)
+    report.update(los_accuracy=float(np.mean(los_ok)), strongest_path_accuracy=float(np.mean(strongest_ok)))
+    return report

@@ -21,6 +21,13 @@ def _pyplot():
     return plt
 
 
+def _save(fig, path: Path) -> Path:
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    _pyplot().close(fig)
+    return path
+
+
 def _cdf(ax, errors: np.ndarray, label: str) -> None:
     x = np.sort(errors)
     ax.step(x, np.arange(1, x.size + 1) / x.size, where="post", label=label)
@@ -37,10 +44,7 @@ def error_cdf(path: Path, curves: dict[str, np.ndarray], xlabel: str, title: str
     ax.set_title(title)
     ax.grid(alpha=0.3)
     ax.legend()
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def music_spectrum(path: Path, fix: DirectionFix, truth_rad: float) -> Path:
@@ -53,10 +57,7 @@ def music_spectrum(path: Path, fix: DirectionFix, truth_rad: float) -> Path:
     ax.set_xlabel("direction (deg)")
     ax.set_ylabel("MUSIC spectrum (dB)")
     ax.legend()
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def similarity_map(path: Path, calibration: Calibration, fix: LocationFix, truth_m: np.ndarray) -> Path:
@@ -71,10 +72,7 @@ def similarity_map(path: Path, calibration: Calibration, fix: LocationFix, truth
     ax.set_ylabel("x (m, away from the array)")
     fig.colorbar(mesh, ax=ax, label="Gamma")
     ax.legend(loc="lower right")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def equivalent_spacing(path: Path, equivalent: EquivalentArray) -> Path:
@@ -87,7 +85,4 @@ def equivalent_spacing(path: Path, equivalent: EquivalentArray) -> Path:
     ax.set_ylabel("d_v (cm)")
     ax.grid(alpha=0.3)
     ax.legend()
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save(fig, path)

@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 
 from polo.errors import PoloError
+from polo.sdr.gen2.chips import fast_len
 from polo.sdr.gen2.commands import Query
 from polo.sdr.gen2.pie import ReaderFrame, decode_commands
 from polo.sdr.gen2.tag_encoding import ReplyFormat
@@ -28,6 +29,24 @@ def _resample(x: np.ndarray, rate_hz: float, target_hz: float) -> np.ndarray:
     if abs(float(ratio) * rate_hz - target_hz) > 1e-6 * target_hz:
         raise DecodeError(f"cannot resample {rate_hz:g} to {target_hz:g} S/s by a small rational factor")
     return resample_poly(x, ratio.numerator, ratio.denominator).astype(np.complex64)
+
+
+def carrier_offset_hz(x: np.ndarray, sample_rate_hz: float, max_offset_hz: float = 100e3) -> float:
+    """Frequency of the reader's carrier in a recording: the strongest line within +/- ``max_offset_hz``.
+
+    The carrier is tens of dB above everything else, so an FFT peak with parabolic interpolation is
+    enough (to a few hertz over the first second, far below what would rotate a reply).
+    """
+    seg = x[: min(x.size, int(sample_rate_hz))]
+    n_fft = fast_len(4 * seg.size)
+    mag = np.abs(np.fft.fft(seg, n_fft))
+    freqs = np.fft.fftfreq(n_fft, 1.0 / sample_rate_hz)
+    band = np.flatnonzero(np.abs(freqs) <= max_offset_hz)
+    k = int(band[np.argmax(mag[band])])
+    a, b, c = np.log(mag[[k - 1, k, (k + 1) % n_fft]] + 1e-30)
+    denom = a - 2 * b + c
+    delta = 0.5 * (a - c) / denom if denom < 0 else 0.0
+    return float(freqs[k] + delta * sample_rate_hz / n_fft)
 
 
 def _command_json(f: ReaderFrame, fs: float) -> dict[str, Any]:
@@ -93,8 +112,11 @@ def decode_recording(
         fmt = ReplyFormat(blf_hz=blf_hz, m=m or 1, trext=bool(trext))
     else:
         raise DecodeError("no Query with a good CRC-5 in the recording: pass --blf-hz and --m for the tag replies")
-    # Minimal front end for recordings: the carrier is the median level; reader commands are blanked.
-    baseband = x - complex(np.median(x.real), np.median(x.imag))
+    # Minimal front end for recordings: the carrier's frequency offset undone (the reader and the radio
+    # need not share a clock), its level removed (median); the reader's commands are blanked.
+    cfo_hz = carrier_offset_hz(x, fs)
+    rotated = x * np.exp(-2j * np.pi * cfo_hz / fs * np.arange(x.size))
+    baseband = rotated - complex(np.median(rotated.real), np.median(rotated.imag))
     blank = np.zeros(x.size, dtype=bool)
     for f in frames:
         guard = int(2 * f.tari_s * fs)
@@ -106,6 +128,7 @@ def decode_recording(
         "recording": str(source.meta_path),
         "sample_rate_hz": fs,
         "samples": int(x.size),
+        "carrier_offset_hz": round(cfo_hz, 1),
         "problems": source.problems,
         "reply_format": {"blf_hz": round(fmt.blf_hz, 1), "m": fmt.m, "trext": fmt.trext, "name": fmt.name},
         "commands": [_command_json(f, fs) for f in frames],
@@ -134,7 +157,75 @@ def _run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _bench_stream(fs: float, fmt: ReplyFormat, reads_per_s: float, seconds: float, snr_db: float,
+                  rng: np.random.Generator) -> tuple[np.ndarray, int]:
+    """A reader's inventory as the decoder sees it: RN16 then EPC reply per read, noise at ``snr_db``
+    per sample (tag modulation power over noise power), a 5 % amplitude step every 50 us slot."""
+    from polo.sdr.gen2.crc import crc16, hex_to_bits, int_to_bits  # noqa: PLC0415
+    from polo.sdr.gen2.tag_encoding import reply_waveform  # noqa: PLC0415
+
+    n = int(seconds * fs)
+    s = np.zeros(n)
+    period = int(fs / reads_per_s)
+    reads = 0
+    for k, at in enumerate(range(int(200e-6 * fs), n - period, period)):
+        epc = hex_to_bits(f"E2801160600002084F2B{k % 65536:04X}")
+        body = np.concatenate([int_to_bits(6 << 11, 16), epc])
+        epc_bits = np.concatenate([body, int_to_bits(crc16(body), 16)])
+        blf = fmt.blf_hz * (1 + rng.uniform(-0.04, 0.04))
+        rn16 = reply_waveform(rng.integers(0, 2, 16), blf_hz=blf, m=fmt.m, trext=fmt.trext, sample_rate_hz=fs)
+        reply = reply_waveform(epc_bits, blf_hz=blf, m=fmt.m, trext=fmt.trext, sample_rate_hz=fs)
+        s[at : at + rn16.size] = rn16
+        at2 = at + rn16.size + int(300e-6 * fs)
+        s[at2 : at2 + reply.size] = reply
+        reads += 1
+    slot = max(int(50e-6 * fs), 1)
+    steps = np.repeat(1 + 0.05 * rng.standard_normal(n // slot + 1), slot)[:n]
+    sigma = 10 ** (-snr_db / 20) * np.sqrt(0.5)
+    x = s * steps * (0.6 - 0.8j) + sigma * (rng.standard_normal(n) + 1j * rng.standard_normal(n))
+    return x.astype(np.complex64), reads
+
+
+def _bench(args: argparse.Namespace) -> int:
+    import time  # noqa: PLC0415
+
+    fmt = ReplyFormat(blf_hz=args.blf_hz, m=args.m, trext=False)
+    fs = args.sample_rate_hz
+    x, reads = _bench_stream(fs, fmt, args.reads_per_s, args.seconds, args.snr_db, np.random.default_rng(args.seed))
+    best = float("inf")
+    replies: list[Reply] = []
+    for _ in range(args.repeat):
+        t0 = time.process_time()
+        replies = find_replies(x, sample_rate_hz=fs, fmt=fmt, kinds=("EPC",) if args.epc_only else ("RN16", "EPC"))
+        best = min(best, time.process_time() - t0)
+    good = sum(1 for r in replies if r.kind == "EPC" and r.crc_ok)
+    out = {
+        "msps": round(x.size / best / 1e6, 3),
+        "seconds_per_signal_second": round(best / args.seconds, 4),
+        "sample_rate_hz": fs,
+        "reads": reads,
+        "epc_decoded": good,
+        "decode_success": round(good / max(reads, 1), 4),
+        "replies": len(replies),
+    }
+    print(json.dumps(out) if args.json else "\n".join(f"{k}: {v}" for k, v in out.items()))
+    return 0
+
+
 def register(tree: Any) -> None:
+    bench = tree.bench.add_parser("decode", help="tag-reply decoder throughput on a dense synthetic inventory")
+    bench.add_argument("--json", action="store_true", help="print one JSON object")
+    bench.add_argument("--sample-rate-hz", type=float, default=2e6, help="decoder input rate (after decimation)")
+    bench.add_argument("--blf-hz", type=float, default=250e3)
+    bench.add_argument("--m", type=int, choices=(1, 2, 4, 8), default=4)
+    bench.add_argument("--reads-per-s", type=float, default=150.0, help="RN16 + EPC reply pairs per second")
+    bench.add_argument("--seconds", type=float, default=1.0)
+    bench.add_argument("--snr-db", type=float, default=3.0, help="per-sample modulation SNR")
+    bench.add_argument("--epc-only", action="store_true", help="decode EPC replies only (as the receiver does)")
+    bench.add_argument("--repeat", type=int, default=3, help="best of this many runs")
+    bench.add_argument("--seed", type=int, default=0)
+    bench.set_defaults(handler=_bench)
+
     parser = tree.top.add_parser("decode", help="list the reader commands and tag replies in a SigMF recording")
     parser.add_argument("recording", help="SigMF recording (.sigmf-meta or .sigmf-data or base name)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")

@@ -85,8 +85,9 @@ def recognise_los(fixes: list[DirectionFix], headings_rad: np.ndarray | None = N
                 t.append(np.nan)
                 r.append(-1)
     tracks = tuple(PathTrack(np.array(t), np.array(r)) for t, r in zip(bearings, ranks, strict=True))
-    eligible = [i for i, t in enumerate(tracks) if t.seen >= max(2, int(np.ceil(min_share * len(fixes))))]
-    if not eligible:
-        raise EstimationError("no path was seen at enough positions; move the robot less between fixes")
+    # Among the paths seen at most positions the steadiest is LOS; when estimates jump so much that no path
+    # persists that long, the most persistent ones are compared instead.
+    need = min(max(2, int(np.ceil(min_share * len(fixes)))), max(t.seen for t in tracks))
+    eligible = [i for i, t in enumerate(tracks) if t.seen >= need]
     los = min(eligible, key=lambda i: tracks[i].spread_rad)
     return LosDecision(tracks, los)

@@ -74,6 +74,17 @@ def unit_phasors(h: np.ndarray) -> np.ndarray:
     return np.where(mag > 0, h / np.where(mag > 0, mag, 1.0), 1.0)
 
 
+def grid_peak(spectrum: np.ndarray, gx: np.ndarray, gy: np.ndarray, step_m: float) -> tuple[float, float, float]:
+    """Maximum of a spectrum sampled on a square meshgrid, refined by a parabola along each axis."""
+    i, j = np.unravel_index(int(np.argmax(spectrum)), spectrum.shape)
+    x_hat, y_hat = float(gx[i, j]), float(gy[i, j])
+    if 0 < i < spectrum.shape[0] - 1:
+        x_hat += step_m * float(parabolic_offset(spectrum[i - 1, j], spectrum[i, j], spectrum[i + 1, j]))
+    if 0 < j < spectrum.shape[1] - 1:
+        y_hat += step_m * float(parabolic_offset(spectrum[i, j - 1], spectrum[i, j], spectrum[i, j + 1]))
+    return x_hat, y_hat, float(spectrum[i, j])
+
+
 def to_world(x_m: np.ndarray, y_m: np.ndarray) -> np.ndarray:
     """Paper near-range frame (x away, y along) to world (x along, y broadside), shape (..., 2)."""
     return np.stack([np.asarray(y_m), np.asarray(x_m)], axis=-1)
@@ -141,14 +152,7 @@ class Nrp:
         offsets = np.arange(-half_m, half_m + 0.5 * step_m, step_m)
         gx, gy = np.meshgrid(x0 + offsets, y0 + offsets, indexing="ij")
         ideal = self.array.ideal_channel(to_world(gx, gy))
-        spectrum = np.abs(ideal.conj() @ corrected) / self.array.count
-        i, j = np.unravel_index(int(np.argmax(spectrum)), spectrum.shape)
-        x_hat, y_hat = float(gx[i, j]), float(gy[i, j])
-        if 0 < i < spectrum.shape[0] - 1:
-            x_hat += step_m * float(parabolic_offset(spectrum[i - 1, j], spectrum[i, j], spectrum[i + 1, j]))
-        if 0 < j < spectrum.shape[1] - 1:
-            y_hat += step_m * float(parabolic_offset(spectrum[i, j - 1], spectrum[i, j], spectrum[i, j + 1]))
-        return x_hat, y_hat, float(spectrum[i, j])
+        return grid_peak(np.abs(ideal.conj() @ corrected) / self.array.count, gx, gy, step_m)
 
     def estimate_calibrated(self, hc: np.ndarray) -> LocationFix:
         """Eq. (19)-(23) on one calibrated channel vector: the search runs coarse, then fine around the peak."""

@@ -7,8 +7,7 @@ import numpy as np
 
 from polo.array import ArrayDefinition
 from polo.calibration.model import CccReference, CimNear
-from polo.localize.music import parabolic_offset
-from polo.localize.nrp import LocationFix, to_world, unit_phasors
+from polo.localize.nrp import LocationFix, grid_peak, to_world, unit_phasors
 from polo.sdr.snapshot import ChannelSnapshot
 
 COARSE_STEP_M = 0.01
@@ -39,10 +38,5 @@ class RFly:
         off = np.arange(-FINE_HALF_WIDTH_M, FINE_HALF_WIDTH_M + 0.5 * FINE_STEP_M, FINE_STEP_M)
         fx, fy = np.meshgrid(self.gx[i, j] + off, self.gy[i, j] + off, indexing="ij")
         fine = self._hologram(z, self.array.ideal_channel(to_world(fx, fy)).conj())
-        a, b = np.unravel_index(int(np.argmax(fine)), fine.shape)
-        x_hat, y_hat = float(fx[a, b]), float(fy[a, b])
-        if 0 < a < fine.shape[0] - 1:
-            x_hat += FINE_STEP_M * float(parabolic_offset(fine[a - 1, b], fine[a, b], fine[a + 1, b]))
-        if 0 < b < fine.shape[1] - 1:
-            y_hat += FINE_STEP_M * float(parabolic_offset(fine[a, b - 1], fine[a, b], fine[a, b + 1]))
-        return LocationFix(x_hat, y_hat, (float(self.gx[i, j]), float(self.gy[i, j])), float(fine[a, b]), coarse)
+        x_hat, y_hat, peak = grid_peak(fine, fx, fy, FINE_STEP_M)
+        return LocationFix(x_hat, y_hat, (float(self.gx[i, j]), float(self.gy[i, j])), peak, coarse)

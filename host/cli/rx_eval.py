@@ -1,0 +1,139 @@
+"""``polo eval tce`` (TCE noise through the signal chain) and ``polo bench rx`` (receiver throughput)."""
+
+from __future__ import annotations
+
+import argparse
+import time
+from typing import Any
+
+import numpy as np
+
+from polo.cli.common import array_from, emit_json, positive_int, progress
+from polo.cli.main import CommandTree, add_array_option
+
+
+def register(tree: CommandTree) -> None:
+    ev = tree.eval.add_parser("tce", help="TCE phase and angular noise, decode success, via the signal chain")
+    ev.add_argument("--packets", type=positive_int, default=8, help="EPC replies averaged per estimate")
+    ev.add_argument("--scene", default="outdoor", help="emulated scene")
+    ev.add_argument("--seed", type=int, default=0, help="seed of scene and noise")
+    ev.add_argument("--repeats", type=positive_int, default=10, help="estimates per direction")
+    ev.add_argument("--distance-m", type=float, default=4.0, help="object tag distance")
+    ev.add_argument("--directions-deg", default="-50,-25,0,25,50", help="comma-separated directions")
+    ev.add_argument("--json", action="store_true", help="print one JSON object")
+    add_array_option(ev)
+    ev.set_defaults(handler=run_eval_tce)
+    b = tree.bench.add_parser("rx", help="receiver throughput (front end, decoding, TCE) on one core")
+    b.add_argument("--seconds", type=float, default=1.0, help="length of the emulated capture")
+    b.add_argument("--seed", type=int, default=0)
+    b.add_argument("--json", action="store_true", help="print one JSON object")
+    add_array_option(b)
+    b.set_defaults(handler=run_bench_rx)
+
+
+def _directions(text: str) -> list[float]:
+    from polo.errors import PoloError
+
+    try:
+        return [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise PoloError(f"--directions-deg '{text}' must be comma-separated numbers in degrees") from None
+
+
+def phase_noise_rad(h: np.ndarray) -> float:
+    """RMS over elements of the std of each element's phase over repeated estimates (R, N)."""
+    mean = h.mean(axis=0)
+    return float(np.sqrt(np.mean(np.angle(h * np.conj(mean)) ** 2)))
+
+
+def run_eval_tce(args: argparse.Namespace) -> int:
+    from polo.calibration.procedure import far_position_m
+    from polo.evaluation import UNIT_SEED, prepare
+    from polo.localize.ssde import Ssde
+    from polo.sdr.emulator.physics import ArrayPhysics
+    from polo.sdr.emulator.scene import make_scene
+    from polo.sdr.emulator.signal_chain import SignalChainTce
+
+    array = array_from(args)
+    directions = _directions(args.directions_deg)
+    physics = ArrayPhysics.build(array, seed=UNIT_SEED)
+    chain = SignalChainTce(physics, make_scene(args.scene, seed=args.seed))
+    rng = np.random.default_rng([args.seed, 7])
+    progress("calibrating (channel-level, outdoor) for the SSDE of the angular noise")
+    setup = prepare(array, "outdoor", args.seed, progress=progress)
+    ssde = Ssde(array, setup.calibration.ccc, setup.calibration.cim_far)
+    phase, angle, stds = [], [], []
+    sent = decoded = invalid = 0
+    for theta_deg in directions:
+        progress(f"{args.repeats} estimates at {theta_deg:+g} deg, {args.distance_m:g} m")
+        pos = far_position_m(np.deg2rad([theta_deg]), args.distance_m)[0]
+        snaps = []
+        for _ in range(args.repeats):
+            snaps.append(chain.snapshot(pos, args.packets, rng))
+            st = chain.last_result.status if chain.last_result else None
+            sent += chain.last_sent
+            decoded += (st.epc_replies - st.crc_failures) if st else 0
+        good = [s for s in snaps if s.valid]
+        invalid += len(snaps) - len(good)
+        if len(good) >= 2:
+            h = np.stack([s.h for s in good])
+            phase.append(phase_noise_rad(h))
+            est = np.array([ssde.estimate(s).theta_rad for s in good])
+            angle.append(np.std(est))
+            stds.append(float(np.mean([np.mean(s.noise_std / np.abs(s.h)) for s in good])))
+    report: dict[str, Any] = {
+        "phase_noise_rad": float(np.sqrt(np.mean(np.square(phase)))) if phase else None,
+        "angular_noise_deg": float(np.rad2deg(np.sqrt(np.mean(np.square(angle))))) if angle else None,
+        "decode_success": decoded / sent if sent else 0.0,
+        "n": len(directions) * args.repeats,
+        "invalid": invalid,
+        "packets": args.packets,
+        "scene": args.scene,
+        "distance_m": args.distance_m,
+        "directions_deg": directions,
+        "predicted_phase_noise_rad": float(np.mean(stds) / np.sqrt(2)) if stds else None,
+    }
+    if args.json:
+        emit_json(report)
+    else:
+        for k, v in report.items():
+            print(f"{k:>26}: {v}")
+    return 0
+
+
+def run_bench_rx(args: argparse.Namespace) -> int:
+    from polo.evaluation import UNIT_SEED
+    from polo.sdr.emulator.physics import ArrayPhysics
+    from polo.sdr.emulator.reader import TagSpec
+    from polo.sdr.emulator.scene import make_scene
+    from polo.sdr.emulator.signal_chain import DEFAULT_EPC, SignalChainTce
+    from polo.sdr.receiver import Receiver
+
+    array = array_from(args)
+    chain = SignalChainTce(ArrayPhysics.build(array, seed=UNIT_SEED), make_scene("room", seed=args.seed))
+    tag = TagSpec(DEFAULT_EPC, (1.0, 2.8, 0.0), chain.config.tag_blf_error)
+    progress(f"rendering {args.seconds:g} s of emulated IQ (not timed)")
+    samples = chain.capture((tag,), args.seconds, np.random.default_rng(args.seed))
+    rx = Receiver(chain.receiver_config)
+    progress("timing the receiver")
+    t0 = time.process_time()
+    w0 = time.perf_counter()
+    result = rx.process(samples)
+    cpu_s = time.process_time() - t0
+    wall_s = time.perf_counter() - w0
+    msps = samples.size / wall_s / 1e6
+    report = {
+        "msps": msps,
+        "realtime_factor": msps / (chain.config.signal.sample_rate_hz / 1e6),
+        "samples": int(samples.size),
+        "wall_s": wall_s,
+        "cpu_s": cpu_s,
+        "snapshots": len(result.snapshots),
+        "used_replies": result.status.used_replies,
+    }
+    if args.json:
+        emit_json(report)
+    else:
+        for k, v in report.items():
+            print(f"{k:>16}: {v}")
+    return 0

@@ -84,3 +84,21 @@ def test_bad_snapshots_are_refused(outdoor: EvaluationSetup) -> None:
 def test_locator_refuses_calibration_of_another_array(outdoor: EvaluationSetup) -> None:
     with pytest.raises(CalibrationError, match="made for array"):
         Locator(load_array("strong-coupling"), outdoor.calibration)
+
+
+def test_too_few_subarrays_for_the_elements_is_refused(outdoor: EvaluationSetup) -> None:
+    cal = outdoor.calibration
+    with pytest.raises(EstimationError, match="rank-deficient"):
+        Ssde(ARRAY, cal.ccc, cal.cim_far, SsdeConfig(subarrays=3))
+
+
+def test_objects_outside_the_models_are_flagged(outdoor: EvaluationSetup) -> None:
+    """A far object pushed through NRP, or a direction beyond the calibrated +-75 deg, is never a silent fix."""
+    cal = outdoor.calibration
+    locator = Locator(ARRAY, cal)
+    far_snap = outdoor.meter.snapshot(far_position_m(np.deg2rad([10.0]), 3.0)[0], 8, np.random.default_rng(1))
+    fix = locator.nrp.estimate(far_snap)
+    assert {"low_confidence", "outside_near_model"} & set(fix.flags)
+    beyond = cal.ccc.h0 * locator.ssde.equivalent.steering(np.deg2rad([84.0]), ARRAY.count)[0]
+    d = locator.ssde.estimate(ChannelSnapshot("e", beyond, 0.0, 8, np.full(ARRAY.count, 1e-6)))
+    assert abs(d.theta_deg - 84.0) < 1.0 and "outside_calibrated_range" in d.flags

@@ -110,6 +110,10 @@ def decode_recording(
         )
     elif blf_hz is not None:
         fmt = ReplyFormat(blf_hz=blf_hz, m=m or 1, trext=bool(trext))
+    elif isinstance(recorded := source.metadata.get("polo:reply_format"), dict) and "blf_hz" in recorded:
+        fmt = ReplyFormat(
+            blf_hz=float(recorded["blf_hz"]), m=int(recorded.get("m", 1)), trext=bool(recorded.get("trext", False))
+        )
     else:
         raise DecodeError("no Query with a good CRC-5 in the recording: pass --blf-hz and --m for the tag replies")
     # Minimal front end for recordings: the carrier's frequency offset undone (the reader and the radio

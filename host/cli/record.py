@@ -83,7 +83,7 @@ def receiver_config_from(meta: dict[str, Any], rate_hz: float, array: ArrayDefin
         order = tuple(int(v) for v in sw.get("order", ()))
         plan = SlotPlan(elements=count, slot_us=float(sw.get("slot_us", 50.0)),
                         order=() if order == tuple(range(1, count + 1)) else order,
-                        marker=bool(sw.get("marker", True)))
+                        marker=None if sw.get("marker", True) is None else bool(sw.get("marker", True)))
         fmt = ReplyFormat(blf_hz=float(rf.get("blf_hz", 250e3)), m=int(rf.get("m", 4)),
                           trext=bool(rf.get("trext", False)))
     except (TypeError, ValueError) as exc:

@@ -28,9 +28,17 @@ from polo.sdr.snapshot import ChannelSnapshot
 # Marchenko-Pastur upper edge for an m x m sample covariance of K = m noise vectors: (1 + sqrt(m/K))^2.
 # Relative misfit assumed for an array model nobody measured (the nominal array of a baseline).
 DEFAULT_MODEL_ERROR = 1e-3
-_REFINE_HALF_WIDTH_DEG = 1.0
 _REFINE_STEP_DEG = 0.02
-_REFINE_PASSES = 2
+_REFINE_COARSE_STRIDE = 10  # the global search runs on every 10th table entry (0.2 deg)
+# Measured on 60 objects (seed 7): 4 global passes against 2 passes within +-1 deg of the MUSIC peaks take the
+# corridor from 5.1 to 2.3 deg mean error and the room from 1.9 to 1.7; outdoors 0.33 -> 0.5 deg.
+_REFINE_PASSES = 4
+# Residual-energy drop, in units of the per-element noise power, that a path must explain to be kept.
+_PATH_SIGNIFICANCE = 10.0
+# Paths closer than this are one path to an 11-element aperture (beamwidth about 20 deg): fitting both makes
+# the least-squares problem ill-conditioned and pulls the stronger one off (the floor bounce outdoors).
+_MIN_SEPARATION_RAD = np.deg2rad(3.0)
+_EDGE_MARGIN_DEG = 0.5
 
 
 @dataclass(frozen=True)
@@ -40,8 +48,10 @@ class SsdeConfig:
     mode: str = "equivalent"
     subarrays: int | None = None
     grid_step_deg: float = 0.1
-    search_min_deg: float = -90.0
-    search_max_deg: float = 90.0
+    # The calibrated span (CIM far, POLO III-D2): beyond it the array model is extrapolated, and a path put
+    # there only soaks up model error (measured: spurious endfire paths biasing 2-3 m objects by 2 deg).
+    search_min_deg: float = -75.0
+    search_max_deg: float = 75.0
     max_paths: int | None = None
     refine: bool = True
 
@@ -85,43 +95,77 @@ class ManifoldTable:
         return cls(theta, fn(theta))
 
 
-def refine_paths(h: np.ndarray, theta0_rad: np.ndarray, table: ManifoldTable) -> tuple[np.ndarray, np.ndarray]:
-    """Deterministic ML refinement of several path directions by alternating projection.
+def _ap_score(b: np.ndarray, r: np.ndarray, q: np.ndarray | None) -> np.ndarray:
+    """|b_perp^H r|^2 / |b_perp|^2 for candidate vectors b (G, N), with the columns of q projected out."""
+    if q is not None:
+        b = b - (b @ q.conj()) @ q.T
+    return np.abs(b.conj() @ r) ** 2 / np.maximum(np.einsum("gn,gn->g", b, b.conj()).real, 1e-30)
 
-    Minimises ||h - A(theta) s||^2 over the directions near ``theta0_rad``, one path at a time with the
-    others fixed, on the tabulated manifold; then least-squares path amplitudes. Returns (theta, s).
+
+def refine_paths(h: np.ndarray, theta0_rad: np.ndarray, table: ManifoldTable,
+                 noise_power: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """Deterministic ML estimate of several path directions by alternating projection (RELAX-style).
+
+    Minimises ||h - A(theta) s||^2 one path at a time with the others fixed, starting from the MUSIC peaks
+    ``theta0_rad``. Each step searches the whole tabulated manifold coarsely and then finely around the best
+    point, so a path MUSIC misplaced (too many coherent paths for the smoothed subarrays) can still move to
+    where the full aperture puts it (Li & Stoica, RELAX, IEEE T-SP 1996). A path whose own contribution to
+    the fit (the drop in residual energy it alone explains) is below ``_PATH_SIGNIFICANCE`` times the noise
+    power is noise being fitted: the weakest such path is dropped and the others re-estimated.
+    Returns (theta, LS amplitudes s).
     """
+    theta, idx = _alternating_projection(h, theta0_rad, table)
+    while theta.size > 1 and noise_power > 0:
+        a = table.vectors[idx].T
+        full = _residual_energy(h, a)
+        unique = np.array([_residual_energy(h, np.delete(a, p, axis=1)) - full for p in range(theta.size)])
+        weakest = int(np.argmin(unique))
+        if unique[weakest] >= _PATH_SIGNIFICANCE * noise_power:
+            break
+        theta, idx = _alternating_projection(h, np.delete(theta, weakest), table)
+    s, *_ = np.linalg.lstsq(table.vectors[idx].T, h, rcond=None)
+    return theta, s
+
+
+def _residual_energy(h: np.ndarray, a: np.ndarray) -> float:
+    s, *_ = np.linalg.lstsq(a, h, rcond=None)
+    return float(np.sum(np.abs(h - a @ s) ** 2))
+
+
+def _alternating_projection(h: np.ndarray, theta0_rad: np.ndarray, table: ManifoldTable) -> tuple[
+    np.ndarray, np.ndarray
+]:
+    """The RELAX iterations of :func:`refine_paths`; returns the directions and their table indices."""
     step = table.theta_rad[1] - table.theta_rad[0]
-    half = int(round(np.deg2rad(_REFINE_HALF_WIDTH_DEG) / step))
+    coarse = table.vectors[::_REFINE_COARSE_STRIDE]
+    coarse_theta = table.theta_rad[::_REFINE_COARSE_STRIDE]
     idx = np.clip(np.searchsorted(table.theta_rad, theta0_rad), 0, table.theta_rad.size - 1)
     theta = table.theta_rad[idx].astype(float)
     m = theta.size
     for _ in range(_REFINE_PASSES):
         for p in range(m):
             others = np.delete(np.arange(m), p)
+            q = np.linalg.qr(table.vectors[idx[others]].T)[0] if others.size else None
+            r = h if q is None else h - q @ (q.conj().T @ h)
+            coarse_score = _ap_score(coarse, r, q)
             if others.size:
-                q, _r = np.linalg.qr(table.vectors[idx[others]].T)
-                r = h - q @ (q.conj().T @ h)
-            else:
-                q, r = None, h
-            lo = max(idx[p] - half, 0)
-            hi = min(idx[p] + half + 1, table.theta_rad.size)
-            b = table.vectors[lo:hi]
-            if q is not None:
-                b = b - (b @ q.conj()) @ q.T
-            score = np.abs(b.conj() @ r) ** 2 / np.maximum(np.einsum("gn,gn->g", b, b.conj()).real, 1e-30)
+                near_other = np.abs(coarse_theta[:, None] - theta[others][None, :]) < _MIN_SEPARATION_RAD
+                coarse_score[np.any(near_other, axis=1)] = -1.0
+            centre = int(np.argmax(coarse_score)) * _REFINE_COARSE_STRIDE
+            lo = max(centre - _REFINE_COARSE_STRIDE, 0)
+            hi = min(centre + _REFINE_COARSE_STRIDE + 1, table.theta_rad.size)
+            score = _ap_score(table.vectors[lo:hi], r, q)
             best = int(np.argmax(score))
             idx[p] = lo + best
             theta[p] = table.theta_rad[idx[p]]
             if 0 < best < score.size - 1:
                 theta[p] += step * float(parabolic_offset(score[best - 1], score[best], score[best + 1]))
-    a = table.vectors[idx].T
-    s, *_ = np.linalg.lstsq(a, h, rcond=None)
-    return theta, s
+    return theta, idx
 
 
 def finish_fix(h: np.ndarray, theta0_rad: np.ndarray, table: ManifoldTable, config: SsdeConfig,
-               grid_theta_rad: np.ndarray, spectrum: np.ndarray, eigenvalues: np.ndarray) -> DirectionFix:
+               grid_theta_rad: np.ndarray, spectrum: np.ndarray, eigenvalues: np.ndarray,
+               noise_power: float = 0.0) -> DirectionFix:
     """Refine the MUSIC directions, rank the paths and package the fix.
 
     Paths are ranked by their beamformer power |a^H h|^2 / |a|^2 on the full aperture, not by least-squares
@@ -129,7 +173,7 @@ def finish_fix(h: np.ndarray, theta0_rad: np.ndarray, table: ManifoldTable, conf
     both large opposite amplitudes, while their beam power stays small.
     """
     if config.refine:
-        theta, amp = refine_paths(h, theta0_rad, table)
+        theta, amp = refine_paths(h, theta0_rad, table, noise_power)
     else:
         idx = np.clip(np.searchsorted(table.theta_rad, theta0_rad), 0, table.theta_rad.size - 1)
         theta = theta0_rad
@@ -140,7 +184,9 @@ def finish_fix(h: np.ndarray, theta0_rad: np.ndarray, table: ManifoldTable, conf
     order = np.argsort(beam_power)[::-1]
     theta, amp = theta[order], amp[order]
     flags: list[str] = []
-    if abs(theta[0]) > np.deg2rad(75.0):
+    # A strongest path on the edge of the searched range may really lie beyond it, outside the calibration.
+    edge = np.deg2rad(min(abs(config.search_min_deg), abs(config.search_max_deg)) - _EDGE_MARGIN_DEG)
+    if abs(theta[0]) >= edge:
         flags.append("outside_calibrated_range")
     return DirectionFix(
         theta_rad=float(theta[0]),
@@ -202,4 +248,4 @@ class SmoothedMusic:
         theta = self.grid_theta_rad[peaks] + step * parabolic_offset(
             spectrum[inner - 1], spectrum[inner], spectrum[inner + 1]
         ) * (peaks == inner)
-        return finish_fix(h, theta, self.table, self.config, self.grid_theta_rad, spectrum, eig)
+        return finish_fix(h, theta, self.table, self.config, self.grid_theta_rad, spectrum, eig, noise_power or 0.0)

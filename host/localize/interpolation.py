@@ -149,4 +149,5 @@ class InterpolatedMusic:
         candidates.sort(key=lambda c: -c[1])
         max_paths = self.m - 1 if self.config.max_paths is None else self.config.max_paths
         theta0 = np.array([c[0] for c in candidates[:max_paths]])
-        return finish_fix(h, theta0, self.table, self.config, self.grid_theta_rad, spectrum, np.concatenate(all_eig))
+        return finish_fix(h, theta0, self.table, self.config, self.grid_theta_rad, spectrum, np.concatenate(all_eig),
+                          noise_power or 0.0)

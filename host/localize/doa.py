@@ -29,9 +29,12 @@ from polo.sdr.snapshot import ChannelSnapshot
 # Relative misfit assumed for an array model nobody measured (the nominal array of a baseline).
 DEFAULT_MODEL_ERROR = 1e-3
 _REFINE_STEP_DEG = 0.02
-_REFINE_COARSE_STRIDE = 10  # the global search runs on every 10th table entry (0.2 deg)
-# Measured on 60 objects (seed 7): 4 global passes against 2 passes within +-1 deg of the MUSIC peaks take the
-# corridor from 5.1 to 2.3 deg mean error and the room from 1.9 to 1.7; outdoors 0.33 -> 0.5 deg.
+_REFINE_COARSE_STRIDE = 10  # each search runs first on every 10th table entry (0.2 deg), then finely
+# How far a path may move from its MUSIC peak. Measured on `polo eval far --seed 1` sets (100 objects):
+# +-1 deg, 2 passes: room 2.17, corridor 4.14, outdoor 0.43 deg mean, angular noise 0.25 deg;
+# +-5 deg, 4 passes: room 2.17, corridor 3.60, outdoor 0.45, noise 0.26; unbounded, 4 passes: room 2.41,
+# corridor 3.49, outdoor 0.49, noise 0.47 (paths then wander into the noise).
+_REFINE_HALF_WIDTH_RAD = np.deg2rad(5.0)
 _REFINE_PASSES = 4
 # Residual-energy drop, in units of the per-element noise power, that a path must explain to be kept.
 _PATH_SIGNIFICANCE = 10.0
@@ -107,9 +110,10 @@ def refine_paths(h: np.ndarray, theta0_rad: np.ndarray, table: ManifoldTable,
     """Deterministic ML estimate of several path directions by alternating projection (RELAX-style).
 
     Minimises ||h - A(theta) s||^2 one path at a time with the others fixed, starting from the MUSIC peaks
-    ``theta0_rad``. Each step searches the whole tabulated manifold coarsely and then finely around the best
-    point, so a path MUSIC misplaced (too many coherent paths for the smoothed subarrays) can still move to
-    where the full aperture puts it (Li & Stoica, RELAX, IEEE T-SP 1996). A path whose own contribution to
+    ``theta0_rad`` (Li & Stoica, RELAX, IEEE T-SP 1996). Each step searches the tabulated manifold within
+    ``_REFINE_HALF_WIDTH_RAD`` of the path's current direction, coarsely and then finely, so a path that MUSIC
+    misplaced (more coherent paths than the smoothed subarrays resolve) can move to where the full aperture
+    puts it. A path whose own contribution to
     the fit (the drop in residual energy it alone explains) is below ``_PATH_SIGNIFICANCE`` times the noise
     power is noise being fitted: the weakest such path is dropped and the others re-estimated.
     Returns (theta, LS amplitudes s).
@@ -148,6 +152,7 @@ def _alternating_projection(h: np.ndarray, theta0_rad: np.ndarray, table: Manifo
             q = np.linalg.qr(table.vectors[idx[others]].T)[0] if others.size else None
             r = h if q is None else h - q @ (q.conj().T @ h)
             coarse_score = _ap_score(coarse, r, q)
+            coarse_score[np.abs(coarse_theta - theta[p]) > _REFINE_HALF_WIDTH_RAD] = -1.0
             if others.size:
                 near_other = np.abs(coarse_theta[:, None] - theta[others][None, :]) < _MIN_SEPARATION_RAD
                 coarse_score[np.any(near_other, axis=1)] = -1.0
@@ -184,9 +189,9 @@ def finish_fix(h: np.ndarray, theta0_rad: np.ndarray, table: ManifoldTable, conf
     order = np.argsort(beam_power)[::-1]
     theta, amp = theta[order], amp[order]
     flags: list[str] = []
-    # A strongest path on the edge of the searched range may really lie beyond it, outside the calibration.
+    # A path on the edge of the searched range, or a spectrum peaking at an end, may lie beyond the calibration.
     edge = np.deg2rad(min(abs(config.search_min_deg), abs(config.search_max_deg)) - _EDGE_MARGIN_DEG)
-    if abs(theta[0]) >= edge:
+    if abs(theta[0]) >= edge or int(np.argmax(spectrum)) in (0, spectrum.size - 1):
         flags.append("outside_calibrated_range")
     return DirectionFix(
         theta_rad=float(theta[0]),

@@ -79,7 +79,11 @@ def prepare(
         raise PoloError(f"unknown scene '{scene_name}'; choose one of {', '.join(SCENE_NAMES)}")
     physics = ArrayPhysics.build(array, seed=UNIT_SEED)
     if calibration is None:
-        outdoor = meter_factory(physics, make_scene("outdoor", seed=seed))
+        # Calibrated at channel level even for signal-chain evaluations: through the IQ chain the ~700
+        # placements at 200 packets take about 20 minutes, and both chains deliver snapshots on the same scale
+        # (measured: room far error 2.02 deg through the signal chain with this calibration, 1.90 at channel
+        # level). The operator procedure through the full chain belongs to the calibration issue.
+        outdoor = channel_meter(physics, make_scene("outdoor", seed=seed))
         calibration = run_calibration(array, outdoor, np.random.default_rng([seed, 1]), progress=progress)
     scene = make_scene(scene_name, seed=seed)
     return EvaluationSetup(array, physics, scene, meter_factory(physics, scene), calibration)

@@ -22,7 +22,7 @@ def test_noiseless_snapshot_is_the_eq7_difference(physics):
     tce = ChannelLevelTce(physics, scene, MeasurementConfig(noise=False, drift=False))
     snap = tce.snapshot(POSITIONS_M[1], 3, np.random.default_rng(0))
     r = physics.received(POSITIONS_M[1], scene, tce.states)
-    amp = tce._illumination(POSITIONS_M[1:2], scene)[0]
+    amp = tce.illumination(POSITIONS_M[1:2], scene)[0]
     assert np.allclose(snap.h, amp * (r[1:] - r[0]), rtol=1e-9)
     assert snap.h.shape == (11,) and snap.noise_std.shape == (11,) and snap.packets == 3
     assert np.allclose(snap.noise_std, 0.0)
@@ -59,7 +59,7 @@ def test_tag_signal_falls_with_the_two_way_path(physics):
     scene = make_scene("outdoor").without_multipath()
     tce = ChannelLevelTce(physics, scene, MeasurementConfig(noise=False, drift=False))
     near, far = np.array([[0.0, 2.0, 0.0]]), np.array([[0.0, 4.0, 0.0]])
-    level = [abs(tce._illumination(p, scene)[0] * physics.received(p[0], scene, tce.states[:1])[0])
+    level = [abs(tce.illumination(p, scene)[0] * physics.received(p[0], scene, tce.states[:1])[0])
              for p in (near, far)]
     assert level[0] / level[1] == pytest.approx(4.0, rel=0.15)
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from dataclasses import replace
 from fractions import Fraction
 from typing import Any
 
@@ -14,7 +15,7 @@ from polo.sdr.gen2.chips import fast_len
 from polo.sdr.gen2.commands import Query
 from polo.sdr.gen2.pie import ReaderFrame, decode_commands
 from polo.sdr.gen2.tag_encoding import ReplyFormat
-from polo.sdr.packets import DetectorConfig, Reply, find_replies
+from polo.sdr.packets import DetectorConfig, Reply, find_replies, max_reply_samples
 from polo.sdr.sources import SigmfSource
 
 
@@ -87,51 +88,91 @@ def _reply_json(r: Reply, frames: list[ReaderFrame], fs: float) -> dict[str, Any
     return out
 
 
-def decode_recording(
-    path: str, *, resample_hz: float | None = None, blf_hz: float | None = None, m: int | None = None,
-    trext: bool | None = None,
-) -> dict[str, Any]:
-    """Decode a recording: the JSON-ready summary of ``polo decode``."""
-    source = SigmfSource(path)
-    fs = source.sample_rate_hz
-    x = source.read_all()
-    if x.size == 0:
-        raise DecodeError(f"{path} holds no samples: record again")
-    if resample_hz is not None and resample_hz != fs:
-        x = _resample(x, fs, resample_hz)
-        fs = resample_hz
-    frames = decode_commands(np.abs(x), sample_rate_hz=fs)
+CHUNK_SAMPLES = 1 << 22
+
+
+def _reply_format(frames: list[ReaderFrame], source: SigmfSource, blf_hz: float | None, m: int | None,
+                  trext: bool | None) -> ReplyFormat:
+    """The tags' reply format: from the first good Query, else the options, else the recording's metadata."""
     query = next((f for f in frames if isinstance(f.command, Query) and f.crc_ok), None)
     if query is not None and isinstance(query.command, Query):
-        fmt = ReplyFormat(
+        return ReplyFormat(
             blf_hz=blf_hz or float(query.blf_hz or 0.0),
             m=m or query.command.m,
             trext=query.command.trext if trext is None else trext,
         )
-    elif blf_hz is not None:
-        fmt = ReplyFormat(blf_hz=blf_hz, m=m or 1, trext=bool(trext))
-    elif isinstance(recorded := source.metadata.get("polo:reply_format"), dict) and "blf_hz" in recorded:
-        fmt = ReplyFormat(
+    if blf_hz is not None:
+        return ReplyFormat(blf_hz=blf_hz, m=m or 1, trext=bool(trext))
+    recorded = source.metadata.get("polo:reply_format")
+    if isinstance(recorded, dict) and "blf_hz" in recorded:
+        return ReplyFormat(
             blf_hz=float(recorded["blf_hz"]), m=int(recorded.get("m", 1)), trext=bool(recorded.get("trext", False))
         )
-    else:
-        raise DecodeError("no Query with a good CRC-5 in the recording: pass --blf-hz and --m for the tag replies")
+    raise DecodeError("no Query with a good CRC-5 in the recording: pass --blf-hz and --m for the tag replies")
+
+
+def decode_recording(
+    path: str, *, resample_hz: float | None = None, blf_hz: float | None = None, m: int | None = None,
+    trext: bool | None = None, chunk_samples: int = CHUNK_SAMPLES,
+) -> dict[str, Any]:
+    """Decode a recording: the JSON-ready summary of ``polo decode``.
+
+    Long recordings go in chunks of ``chunk_samples`` that overlap by the longest reply, so memory stays
+    bounded; a command or reply found in two chunks is reported once. Resampling reads the whole file.
+    """
+    source = SigmfSource(path)
+    fs = source.sample_rate_hz
+    if source.sample_count == 0:
+        raise DecodeError(f"{path} holds no samples: record again")
+    whole = None
+    if resample_hz is not None and resample_hz != fs:
+        whole = _resample(source.read_all(), fs, resample_hz)
+        fs = resample_hz
+    total = source.sample_count if whole is None else whole.size
+
+    def samples(a: int, b: int) -> np.ndarray:
+        return source.samples(a, b) if whole is None else whole[a:b]
+
+    head = samples(0, min(chunk_samples, total))
+    fmt = _reply_format(decode_commands(np.abs(head), sample_rate_hz=fs), source, blf_hz, m, trext)
     # Minimal front end for recordings: the carrier's frequency offset undone (the reader and the radio
     # need not share a clock), its level removed (median); the reader's commands are blanked.
-    cfo_hz = carrier_offset_hz(x, fs)
-    rotated = x * np.exp(-2j * np.pi * cfo_hz / fs * np.arange(x.size))
-    baseband = rotated - complex(np.median(rotated.real), np.median(rotated.imag))
-    blank = np.zeros(x.size, dtype=bool)
-    for f in frames:
-        guard = int(2 * f.tari_s * fs)
-        blank[max(int(f.start_sample) - guard, 0) : int(f.end_sample) + guard] = True
-    replies = find_replies(
-        baseband, sample_rate_hz=fs, fmt=fmt, blank=blank, config=DetectorConfig(demodulator="both")
-    )
+    cfo_hz = carrier_offset_hz(head, fs)
+    overlap = max_reply_samples(fmt, fs) + int(5e-3 * fs)
+    frames: list[ReaderFrame] = []
+    replies: list[Reply] = []
+    for a in range(0, total, chunk_samples):
+        x = samples(a, min(a + chunk_samples + overlap, total))
+        local = decode_commands(np.abs(x), sample_rate_hz=fs)
+        rotated = x * np.exp(-2j * np.pi * cfo_hz / fs * (a + np.arange(x.size)))
+        baseband = rotated - complex(np.median(rotated.real), np.median(rotated.imag))
+        blank = np.zeros(x.size, dtype=bool)
+        # This chunk's commands, and those kept from the previous one that reach into it (a chunk can
+        # start inside a command, whose fragment alone does not decode).
+        shifted = [(f.start_sample, f.end_sample, f.tari_s) for f in local]
+        shifted += [(f.start_sample - a, f.end_sample - a, f.tari_s) for f in frames if f.end_sample > a]
+        for lo, hi, tari_s in shifted:
+            guard = int(2 * tari_s * fs)
+            blank[max(int(lo) - guard, 0) : max(int(hi) + guard, 0)] = True
+        found = find_replies(
+            baseband, sample_rate_hz=fs, fmt=fmt, blank=blank, config=DetectorConfig(demodulator="both")
+        )
+        # Keep what starts in this chunk's own part and after everything already kept (an overlap's
+        # fragment of a command or reply seen whole before is dropped).
+        last = a + chunk_samples if a + chunk_samples < total else total + 1
+        for f in local:
+            frame = replace(f, start_sample=f.start_sample + a, end_sample=f.end_sample + a)
+            if frame.start_sample < last and (not frames or frame.start_sample > frames[-1].end_sample):
+                frames.append(frame)
+        for r in found:
+            reply = replace(r, start_sample=r.start_sample + a, start_exact=r.start_exact + a)
+            kept_end = replies[-1].start_sample + replies[-1].n_samples if replies else -1
+            if reply.start_sample < last and reply.start_sample >= kept_end:
+                replies.append(reply)
     return {
         "recording": str(source.meta_path),
         "sample_rate_hz": fs,
-        "samples": int(x.size),
+        "samples": int(total),
         "carrier_offset_hz": round(cfo_hz, 1),
         "problems": source.problems,
         "reply_format": {"blf_hz": round(fmt.blf_hz, 1), "m": fmt.m, "trext": fmt.trext, "name": fmt.name},

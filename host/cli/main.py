@@ -71,6 +71,10 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("polo: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:
+        # The reader of our stdout went away (`polo decode ... | head`): not an error of ours.
+        sys.stderr.close()
+        return 0
     return int(code or 0)
 
 

@@ -105,7 +105,7 @@ class ChannelLevelTce:
         self.states = np.vstack([np.zeros(n, dtype=bool), np.eye(n, dtype=bool)])
         ref_scene = Scene("reference")       # the SNR is defined in free space, whatever the scene
         ref_pos = np.array([REFERENCE_POSITION_M])
-        self._illumination_ref = abs(self._illumination(ref_pos, ref_scene)[0])
+        self._illumination_ref = abs(self.illumination(ref_pos, ref_scene)[0])
         ref = self._illumination_ref * abs(physics.received(ref_pos[0], ref_scene, self.states[:1])[0])
         self.sigma_w = ref * 10.0 ** (-config.snr_db / 20.0) if config.noise else 0.0
 
@@ -113,9 +113,9 @@ class ChannelLevelTce:
         """Reader power reaching each tag's chip (B,), from the reference budget and the scene's field."""
         pos = _as_points(tag_positions_m)
         return self.config.chip_power_ref_dbm + 20.0 * np.log10(
-            np.abs(self._illumination(pos, self.scene)) / self._illumination_ref)
+            np.abs(self.illumination(pos, self.scene)) / self._illumination_ref)
 
-    def _illumination(self, tag_positions_m: np.ndarray, scene: Scene) -> np.ndarray:
+    def illumination(self, tag_positions_m: np.ndarray, scene: Scene) -> np.ndarray:
         """Reader field at each tag (B,), with the reader antenna's pattern: the tag's amplitude scales with it.
 
         Computed from the tags towards the reader (reciprocity), so that the panel's gain applies to
@@ -145,7 +145,7 @@ class ChannelLevelTce:
         n1 = self.states.shape[0]
         starts = time_s + np.arange(b) * packets / self.config.read_rate_hz
         packet_times = starts[:, None] + np.arange(packets)[None, :] / self.config.read_rate_hz
-        amp = self._illumination(pos, self.scene)                                    # (B,)
+        amp = self.illumination(pos, self.scene)                                    # (B,)
         h_t = amp[:, None, None] * self.physics.received_rounds(
             pos, self.scene, self.states, packet_times, self.slot_offsets_s())       # (B, P, N+1)
         m = self.config.samples_per_state(n1 - 1)

@@ -1,0 +1,161 @@
+"""Emulated USRP front end: the impairments of a real receiver, and the chunked source the pipeline reads.
+
+Defaults, with their reasoning (each can be switched off with :meth:`UsrpImpairments.ideal`):
+
+- ``cfo_hz`` 3.7 kHz: reader and USRP are unlocked; a reader crystal within +-10 ppm and an N210 TCXO within
+  +-2.5 ppm give up to about +-11 kHz at 922 MHz; a few kHz is typical.
+- ``channel_offset_hz`` 0: the reader's channel relative to the USRP's centre frequency (hopping readers
+  land on any 500 kHz channel of the band).
+- ``linewidth_hz`` 0.002 Hz: Wiener phase noise, the slow common wander of reader synthesiser and USRP LO
+  (a few mrad per ms); its skirt at the backscatter offsets stays below the white floor of the budget
+  (-140 dBc/Hz at 250 kHz). Common to carrier and tag: the receiver tracks it per slot.
+- ``noise_dbc``: complex noise power per sample relative to the carrier; the signal chain sets it from the
+  budget of `polo.sdr.emulator.measure` (-(snr_db + cw_over_reference_tag_db) = -72.8 dBc by default).
+- ``dc_dbc`` -40 dBc, IQ imbalance 0.2 dB / 1 degree: a calibrated UHD daughterboard's residuals.
+- ``full_scale_dbc`` 10 dB: the gain puts the carrier 10 dB below the ADC's full scale (sc16 quantisation).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from polo.errors import PoloError
+
+if TYPE_CHECKING:
+    from polo.sdr.sources import Chunk
+
+
+@dataclass(frozen=True)
+class UsrpImpairments:
+    cfo_hz: float = 3.7e3
+    channel_offset_hz: float = 0.0
+    linewidth_hz: float = 0.002
+    noise_dbc: float = -72.8
+    dc_dbc: float = -40.0
+    iq_gain_db: float = 0.2
+    iq_phase_deg: float = 1.0
+    full_scale_dbc: float = 10.0
+    quantise: bool = True
+
+    @classmethod
+    def ideal(cls) -> UsrpImpairments:
+        return cls(cfo_hz=0.0, linewidth_hz=0.0, noise_dbc=-300.0, dc_dbc=-300.0, iq_gain_db=0.0, iq_phase_deg=0.0,
+                   quantise=False)
+
+    def with_(self, **changes: float | bool) -> UsrpImpairments:
+        return replace(self, **changes)  # type: ignore[arg-type]
+
+
+def apply_impairments(
+    clean: np.ndarray,
+    imp: UsrpImpairments,
+    rng: np.random.Generator,
+    *,
+    sample_rate_hz: float,
+    carrier_power: float | None = None,
+) -> np.ndarray:
+    """The samples the USRP delivers (complex64, sc16-quantised to [-1, 1)) for a clean baseband.
+
+    ``carrier_power``: reference for the dBc figures (default: the mean power of ``clean``).
+    """
+    n = clean.size
+    p_ref = float(np.mean(np.abs(clean) ** 2)) if carrier_power is None else carrier_power
+    if p_ref <= 0:
+        raise PoloError("the emulated capture holds no carrier: place a reader in the scene")
+    t = np.arange(n) / sample_rate_hz
+    phase = 2 * np.pi * (imp.cfo_hz + imp.channel_offset_hz) * t
+    if imp.linewidth_hz > 0:
+        steps = rng.standard_normal(n) * np.sqrt(2 * np.pi * imp.linewidth_hz / sample_rate_hz)
+        phase = phase + np.cumsum(steps) + rng.uniform(0, 2 * np.pi)
+    y = clean * np.exp(1j * phase)
+    amp = np.sqrt(p_ref)
+    y = y + amp * 10 ** (imp.dc_dbc / 20) * np.exp(1j * 0.7)
+    g = 10 ** (imp.iq_gain_db / 20)
+    phi = np.deg2rad(imp.iq_phase_deg)
+    # Receiver IQ imbalance: the Q branch has gain g and a phase error phi.
+    y = y.real + 1j * g * (np.sin(phi) * y.real + np.cos(phi) * y.imag)
+    sigma = amp * 10 ** (imp.noise_dbc / 20) / np.sqrt(2)
+    y = y + sigma * (rng.standard_normal(n) + 1j * rng.standard_normal(n))
+    if not imp.quantise:
+        return y.astype(np.complex64)
+    scale = 32767.0 * 10 ** (-imp.full_scale_dbc / 20) / amp
+    iq = np.clip(np.round(np.stack([y.real, y.imag], axis=-1) * scale), -32768, 32767).astype(np.int16)
+    return (iq.astype(np.float32) / 32768.0).view(np.complex64)[..., 0]
+
+
+@dataclass(frozen=True)
+class StreamFaults:
+    """Injected streaming faults: overflows (``drop`` samples lost before the chunk at each listed sample),
+    a late start (the first ``late_start`` samples never delivered) and timeouts (empty reads, in chunk
+    numbers)."""
+
+    overflow_at: tuple[int, ...] = ()
+    drop: int = 1000
+    late_start: int = 0
+    timeouts_at_chunk: tuple[int, ...] = ()
+
+
+class EmulatedSource:
+    """An emulated USRP stream over pre-rendered samples: the `polo.sdr.sources.SampleSource` protocol.
+
+    ``read(n)`` delivers at most ``min(n, chunk_samples)`` samples like UHD's ``recv()`` (one packet's
+    worth), with the injected faults of ``faults``: at an overflow the source skips ``drop`` samples and
+    flags the next chunk; a late start begins the stream at sample ``late_start``; listed reads time out.
+    """
+
+    def __init__(
+        self,
+        samples: np.ndarray,
+        *,
+        sample_rate_hz: float,
+        center_freq_hz: float,
+        faults: StreamFaults = StreamFaults(),
+        chunk_samples: int = 2040,
+        metadata: dict[str, object] | None = None,
+    ) -> None:
+        self._x = np.asarray(samples, dtype=np.complex64)
+        self._fs = float(sample_rate_hz)
+        self._fc = float(center_freq_hz)
+        self._faults = faults
+        self._chunk = int(chunk_samples)
+        self._pos = int(faults.late_start)
+        self._reads = 0
+        self._pending_overflow = False
+        self._overflows = sorted(o for o in faults.overflow_at if o >= self._pos)
+        self._meta = dict(metadata or {})
+
+    @property
+    def sample_rate_hz(self) -> float:
+        return self._fs
+
+    @property
+    def center_freq_hz(self) -> float:
+        return self._fc
+
+    @property
+    def metadata(self) -> dict[str, object]:
+        return {"source": "emulator", **self._meta}
+
+    def read(self, n: int) -> Chunk:
+        from polo.sdr.sources import Chunk
+
+        self._reads += 1
+        if self._reads - 1 in self._faults.timeouts_at_chunk:
+            return Chunk(np.zeros(0, np.complex64), self._pos, timeout=True)
+        while self._overflows and self._overflows[0] <= self._pos:
+            self._overflows.pop(0)
+            self._pos += self._faults.drop
+            self._pending_overflow = True
+        if self._pos >= self._x.size:
+            return Chunk(np.zeros(0, np.complex64), self._pos, end_of_stream=True)
+        end = min(self._pos + min(n, self._chunk), self._x.size)
+        if self._overflows and self._overflows[0] < end:
+            end = self._overflows[0]
+        chunk = Chunk(self._x[self._pos : end].copy(), self._pos, overflow_before=self._pending_overflow,
+                      dropped=self._faults.drop if self._pending_overflow else 0)
+        self._pending_overflow = False
+        self._pos = end
+        return chunk

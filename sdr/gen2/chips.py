@@ -1,0 +1,79 @@
+"""Shared signal helpers of the tag-reply demodulators: high-pass, projection, chip integration.
+
+Time is in samples of the window: sample n is the value at time n (as :func:`reply_waveform` samples
+it), so for integration it stands for the interval [n - 0.5, n + 0.5).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def fast_len(n: int) -> int:
+    """Smallest 2^a 3^b 5^c >= n: an FFT length numpy's pocketfft handles fast."""
+    best = 1 << max(int(n - 1).bit_length(), 0)
+    p5 = 1
+    while p5 < best:
+        p35 = p5
+        while p35 < best:
+            p = p35
+            while p < n:
+                p *= 2
+            best = min(best, p)
+            p35 *= 3
+        p5 *= 5
+    return best
+
+
+def moving_sum(x: np.ndarray, width: int) -> np.ndarray:
+    """Sum over the ``width`` samples ending at each index (shorter at the start), via one cumsum."""
+    width = max(int(width), 1)
+    c = np.cumsum(x, axis=0)
+    out = c.copy()
+    out[width:] = c[width:] - c[:-width]
+    return out
+
+
+def highpass(x: np.ndarray, width: int) -> np.ndarray:
+    """``x`` minus its centred moving mean over ``width`` samples: removes residual CW and slot steps.
+
+    A Miller symbol has zero mean, and FM0 a bounded running sum, so a window of one (Miller) or a few
+    (FM0) symbols removes level steps while keeping the modulation.
+    """
+    width = max(int(width), 1)
+    if x.size <= width:
+        return x - x.mean()
+    pad = width // 2
+    padded = np.concatenate([np.repeat(x[:1], pad), x, np.repeat(x[-1:], width - pad)])
+    c = np.concatenate([np.zeros(1, dtype=padded.dtype), np.cumsum(padded)])
+    mean = (c[width:] - c[:-width])[: x.size] / width
+    return x - mean
+
+
+def project_real(x: np.ndarray, lag: int = 0) -> tuple[np.ndarray, complex]:
+    """Project complex samples on their principal axis: (real signal, unit complex axis).
+
+    The tag's modulation is a complex constant times a real +/-1 waveform, so the principal axis of the
+    (I, Q) scatter is the constant's direction; the sign stays arbitrary (both codes are differential).
+    With ``lag`` > 0 the axis comes from the differences x[n] - x[n - lag] (lag about a chip), which keep
+    the modulation but not slow transients of the carrier after a reader command.
+    """
+    z = np.asarray(x, dtype=np.complex128)
+    d = z[lag:] - z[:-lag] if 0 < lag < z.size else z
+    # Second moment E[z^2] = |c|^2 e^{2j arg c}: its half angle is the axis (noise averages out).
+    m2 = np.mean(d * d) if d.size else 0.0
+    axis = complex(np.exp(-0.5j * np.angle(m2))) if m2 != 0 else 1.0 + 0.0j
+    return (z * axis).real, axis.conjugate()
+
+
+def half_symbol_sums(chips: np.ndarray, m: int) -> np.ndarray:
+    """Per half symbol, the chip integrals correlated with the subcarrier: shape (n_symbols, 2).
+
+    For FM0 (m = 1) a half symbol is one chip; for Miller-M it is M chips of subcarrier +1, -1, ...
+    """
+    per_half = max(m, 1)
+    n_halves = chips.shape[-1] // per_half
+    sub = np.tile(np.array([1.0, -1.0]), per_half // 2) if per_half > 1 else np.ones(1)
+    halves = (chips[..., : n_halves * per_half].reshape(*chips.shape[:-1], n_halves, per_half) * sub).sum(-1)
+    n_sym = n_halves // 2
+    return halves[..., : 2 * n_sym].reshape(*chips.shape[:-1], n_sym, 2)

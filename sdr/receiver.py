@@ -1,0 +1,311 @@
+"""The receiver pipeline: source -> front end -> slot alignment -> reply decoding -> TCE -> snapshots.
+
+Samples are processed in blocks (contiguous runs of the stream). A block ends at ``block_samples``, at an
+overflow or a gap in the sample count (samples were dropped: the slot grid and the carrier phase must be
+found again), or at the end of the stream. Consecutive blocks of one contiguous run overlap by the longest
+reply, so a reply cut by a block edge is decoded whole in the next block; a reply cut by an overflow is lost
+and counted. Every block gets its own carrier, slot grid and state labels, so the pipeline re-aligns after
+every fault. Problems never become NaNs: they are counted in :class:`ReceiverStatus` and listed in
+``problems`` (and in the snapshots' flags where they touch a snapshot).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from polo.sdr.frontend import FrontEnd, FrontEndConfig, NoCarrierError, rotator
+from polo.sdr.gen2.tag_encoding import ReplyFormat, reply_waveform
+from polo.sdr.packets import Reply, find_replies, max_reply_samples
+from polo.sdr.slots import (
+    NoSwitchingError,
+    SlotAlignment,
+    SlotPlan,
+    align_slots,
+    carrier_model,
+    reader_activity,
+)
+from polo.sdr.snapshot import ChannelSnapshot
+from polo.sdr.sources.base import SampleSource
+from polo.sdr.tce import TceAccumulator, fit_slots
+
+Decoder = Callable[..., list[Reply]]
+
+
+@dataclass(frozen=True)
+class ReceiverConfig:
+    """Receiver settings. ``epc``: keep replies of this tag only (hex; None: every tag, one stream each).
+    ``packets``: EPC replies averaged into one snapshot (8: POLO section V-B). ``max_pie_symbol_s``: the
+    longest gap between a reader command's low pulses (TRcal is at most 3 RTcal = 225 us at Tari 25 us;
+    110 us covers Tari up to 12.5 us)."""
+
+    sample_rate_hz: float = 4e6
+    frontend: FrontEndConfig = FrontEndConfig.for_reply(4e6, 250e3)
+    plan: SlotPlan = SlotPlan()
+    reply: ReplyFormat = ReplyFormat(blf_hz=250e3, m=4, trext=False)
+    epc: str | None = None
+    packets: int = 8
+    block_samples: int = 1 << 20
+    max_timeouts: int = 20
+    max_pie_symbol_s: float = 110e-6
+
+
+@dataclass
+class ReceiverStatus:
+    """What the receiver saw; ``problems`` holds one line per kind of fault (each says what to check)."""
+
+    samples: int = 0
+    blocks: int = 0
+    overflows: int = 0
+    timeouts: int = 0
+    no_carrier_blocks: int = 0
+    no_switching_blocks: int = 0
+    rn16: int = 0
+    epc_replies: int = 0
+    crc_failures: int = 0
+    other_epcs: int = 0
+    used_replies: int = 0
+    carrier_hz: float | None = None
+    slot_period_samples: float | None = None
+    problems: list[str] = field(default_factory=list)
+
+    def problem(self, text: str) -> None:
+        if text not in self.problems:
+            self.problems.append(text)
+
+    @property
+    def decode_success(self) -> float:
+        """Share of EPC replies decoded with a good CRC (0 when none was seen)."""
+        return (self.epc_replies - self.crc_failures) / self.epc_replies if self.epc_replies else 0.0
+
+    def as_dict(self) -> dict[str, object]:
+        d = dict(self.__dict__)
+        d["decode_success"] = self.decode_success
+        return d
+
+
+@dataclass(frozen=True)
+class ReceiverResult:
+    snapshots: tuple[ChannelSnapshot, ...]
+    status: ReceiverStatus
+    replies: tuple[Reply, ...] = ()
+
+
+class Receiver:
+    """One receiver for one capture (holds the per-tag accumulators between blocks)."""
+
+    def __init__(self, config: ReceiverConfig = ReceiverConfig(), decoder: Decoder = find_replies) -> None:
+        if config.frontend.sample_rate_hz != config.sample_rate_hz:
+            raise ValueError("frontend.sample_rate_hz must equal sample_rate_hz (use FrontEndConfig.for_reply)")
+        self.config = config
+        self.frontend = FrontEnd(config.frontend)
+        self.decoder = decoder
+        self.status = ReceiverStatus()
+        self._acc: dict[str, TceAccumulator] = {}
+        self._snapshots: list[ChannelSnapshot] = []
+        self._replies: list[Reply] = []
+        self.overlap = max_reply_samples(config.reply, config.sample_rate_hz)
+        self._carrier_level = 0.0
+        # The channel filter spreads a slot's step over its half length before the edge, too.
+        self.tail_samples = -(-(self.frontend.taps.size // 2) // config.frontend.decimation) + 1
+
+    # -- streaming ------------------------------------------------------------------------------------------
+    def run(self, source: SampleSource, max_samples: int | None = None, keep_replies: bool = False) -> ReceiverResult:
+        """Read ``source`` (a SampleSource) to its end or ``max_samples`` and process everything."""
+        cfg = self.config
+        buf: list[np.ndarray] = []
+        buf_start = 0
+        buf_len = 0
+        expected: int | None = None
+        timeouts = 0
+        read = source.read
+        while max_samples is None or self.status.samples < max_samples:
+            chunk = read(min(65536, cfg.block_samples))
+            if chunk.timeout:
+                self.status.timeouts += 1
+                timeouts += 1
+                if timeouts > cfg.max_timeouts:
+                    self.status.problem("the radio stopped delivering samples (timeouts): check the USRP link")
+                    break
+                continue
+            timeouts = 0
+            n = int(chunk.samples.size)
+            if n == 0:
+                break
+            gap = expected is not None and chunk.start_sample != expected
+            if chunk.overflow_before or gap:
+                self.status.overflows += 1
+                self.status.problem("samples were dropped (overflow): affected packets discarded, re-aligned")
+                if buf_len:
+                    self._block(np.concatenate(buf), buf_start, final=True)
+                buf, buf_len = [], 0
+            if buf_len == 0:
+                buf_start = int(chunk.start_sample)
+            buf.append(np.asarray(chunk.samples, dtype=np.complex64))
+            buf_len += n
+            expected = int(chunk.start_sample) + n
+            self.status.samples += n
+            if chunk.end_of_stream:
+                break
+            if buf_len >= cfg.block_samples + self.overlap:
+                block = np.concatenate(buf)
+                self._block(block, buf_start, final=False)
+                keep = block[-self.overlap :]
+                buf, buf_len, buf_start = [keep], keep.size, buf_start + block.size - keep.size
+        if buf_len:
+            self._block(np.concatenate(buf), buf_start, final=True)
+        return self.finish(keep_replies)
+
+    def process(self, samples: np.ndarray, start_sample: int = 0) -> ReceiverResult:
+        """Process one contiguous array of samples (no faults) and finish."""
+        self.status.samples += samples.size
+        step = self.config.block_samples
+        pos = 0
+        while samples.size - pos > step + self.overlap:
+            self._block(samples[pos : pos + step + self.overlap], start_sample + pos, final=False)
+            pos += step
+        self._block(samples[pos:], start_sample + pos, final=True)
+        return self.finish()
+
+    def finish(self, keep_replies: bool = False) -> ReceiverResult:
+        st = self.status
+        if st.blocks and st.no_carrier_blocks == st.blocks:
+            st.problem("no reader carrier in the captured band: check the reader is on and the centre frequency")
+        elif st.no_carrier_blocks:
+            st.problem("the reader's carrier was missing in part of the capture (reader stopped?)")
+        if st.blocks and st.no_switching_blocks == st.blocks - st.no_carrier_blocks and st.no_switching_blocks:
+            st.problem("no slot switching in the capture: check the board is started")
+        if st.used_replies == 0 and st.blocks > st.no_carrier_blocks + st.no_switching_blocks:
+            want = f" from EPC {self.config.epc}" if self.config.epc else ""
+            st.problem(f"no tag replies{want} decoded: check the tag is in range and the EPC")
+        return ReceiverResult(tuple(self._snapshots), st, tuple(self._replies) if keep_replies else ())
+
+    def pending(self) -> list[ChannelSnapshot]:
+        """Snapshots from the packets of incomplete groups (flagged "partial"), one per tag."""
+        return [acc.snapshot(("partial",)) for acc in self._acc.values() if acc.packets]
+
+    # -- one block ------------------------------------------------------------------------------------------
+    def _block(self, samples: np.ndarray, start_sample: int, final: bool) -> None:
+        cfg = self.config
+        self.status.blocks += 1
+        try:
+            carrier = self.frontend.estimate_carrier(samples)
+        except NoCarrierError:
+            self.status.no_carrier_blocks += 1
+            return
+        level = float(np.mean(np.abs(samples[:: 97]) ** 2))
+        self._carrier_level = max(self._carrier_level, level)
+        if level < 0.01 * self._carrier_level:
+            # 20 dB below what this capture's carrier reached: the reader stopped (what is left is DC).
+            self.status.no_carrier_blocks += 1
+            return
+        self.status.carrier_hz = carrier.freq_hz
+        y = self.frontend.process(samples, start_sample, carrier)
+        fs_out = cfg.frontend.output_rate_hz
+        busy = reader_activity(y, max_gap=int(cfg.max_pie_symbol_s * fs_out), margin=2 * self.tail_samples)
+        try:
+            al = align_slots(y, cfg.plan, fs_out, busy, tail_samples=self.tail_samples)
+        except NoSwitchingError:
+            if not busy.any():
+                # A steady tone with neither reader commands nor switching: the receiver's own DC offset
+                # (or a stray carrier), not a reader.
+                self.status.no_carrier_blocks += 1
+            else:
+                self.status.no_switching_blocks += 1
+            return
+        omega = 2 * np.pi * carrier.freq_hz / cfg.frontend.output_rate_hz
+        if abs(carrier.freq_hz) * y.size / cfg.frontend.output_rate_hz >= 20:
+            y = y - dc_and_image(y, carrier_model(al, y, self.tail_samples + 2), ~busy, omega, al)
+            al = align_slots(y, cfg.plan, fs_out, busy, tail_samples=self.tail_samples,
+                             grid=(al.period_samples, al.first_start))
+        self.status.slot_period_samples = al.period_samples
+        for flag in al.flags:
+            self.status.problem(f"slot alignment: {flag} (enable the firmware's frame marker)")
+        x, blank = decoder_baseband(y, al, busy, self.tail_samples + 2)
+        limit = y.size if final else y.size - self.overlap // cfg.frontend.decimation
+        for reply in self.decoder(x, sample_rate_hz=fs_out, fmt=cfg.reply, blank=blank):
+            if reply.start_sample >= limit:
+                continue
+            self._reply(reply, y, al, start_sample)
+
+    def _reply(self, reply: Reply, y: np.ndarray, al: SlotAlignment, block_start: int) -> None:
+        cfg = self.config
+        st = self.status
+        if reply.kind == "RN16":
+            st.rn16 += 1
+            return
+        st.epc_replies += 1
+        if not reply.crc_ok or reply.epc_hex is None:
+            st.crc_failures += 1
+            return
+        if cfg.epc is not None and reply.epc_hex != cfg.epc.upper():
+            st.other_epcs += 1
+            return
+        # Re-encode at the input rate and pass through the front end's own filter and decimation.
+        d = cfg.frontend.decimation
+        fs = cfg.sample_rate_hz
+        w_in = reply_waveform(reply.bits, blf_hz=reply.blf_hz, m=reply.fmt.m, trext=reply.fmt.trext,
+                              sample_rate_hz=fs, time_offset_s=(reply.start_sample - reply.start_exact) * d / fs)
+        w = self.frontend.filter_waveform(w_in[: reply.n_samples * d])
+        fits = fit_slots(y, w, reply.start_sample, al, sample_rate_hz=cfg.frontend.output_rate_hz)
+        if fits.n == 0:
+            return
+        fits = type(fits)(fits.state, fits.b, fits.var, fits.time_s + block_start / fs)
+        st.used_replies += 1
+        self._replies.append(reply)
+        acc = self._acc.get(reply.epc_hex)
+        if acc is None:
+            acc = self._acc[reply.epc_hex] = TceAccumulator(cfg.plan.elements, reply.epc_hex)
+        acc.add(fits)
+        if acc.packets >= cfg.packets:
+            self._snapshots.append(acc.snapshot())
+            del self._acc[reply.epc_hex]
+
+
+def dc_and_image(y: np.ndarray, model: np.ndarray, use: np.ndarray, omega: float,
+                 al: SlotAlignment) -> np.ndarray:
+    """The receiver's residual DC offset and IQ image, fitted jointly against the carrier model.
+
+    After mixing, the DC offset is a tone at -f (``omega`` rad per sample) and the IQ image of the carrier is
+    conj(carrier) at -2f. Their first estimates (block means, moments) are biased by the carrier's own
+    modulation sidebands at those offsets; here they are least-squares fitted to ``y - model`` with the
+    modulated carrier model as the image's regressor, which removes that bias.
+    """
+    rot = rotator(y.size, -omega)
+    # The slot levels already absorbed each slot's mean of these terms: fit what they left, on every
+    # fourth sample (two coefficients from a block of samples: plenty).
+    sub = np.arange(0, y.size, 4)
+    g = np.stack([rot[sub], np.conj(model[sub]) * rot[sub] ** 2]).astype(np.complex128)
+    slot = np.clip(al.slot_of(sub), 0, al.n_slots - 1)
+    u = use[sub].astype(float)
+    cnt = np.maximum(np.bincount(slot, weights=u, minlength=al.n_slots), 1)
+    for i in range(2):
+        gw = g[i] * u
+        mean = (np.bincount(slot, weights=gw.real, minlength=al.n_slots)
+                + 1j * np.bincount(slot, weights=gw.imag, minlength=al.n_slots)) / cnt
+        g[i] -= mean[slot]
+    keep = u > 0
+    r = (y[sub] - model[sub])[keep]
+    gu = g[:, keep]
+    coef = np.linalg.solve(gu.conj() @ gu.T, gu.conj() @ r).astype(np.complex64)
+    return coef[0] * rot + coef[1] * (np.conj(model) * (rot * rot))
+
+
+def decoder_baseband(y: np.ndarray, al: SlotAlignment, busy: np.ndarray, span: int) -> tuple[np.ndarray,
+                                                                                           np.ndarray]:
+    """The decoder's input: the modelled carrier (slot levels and their transients) removed and each slot's
+    common phase undone; reader commands and samples outside the slot grid blanked (``blank`` True)."""
+    lengths = np.diff(al.starts)
+    a = int(al.starts[0])
+    b = min(a + int(lengths.sum()), y.size)
+    phase = np.ones(y.size, dtype=np.complex64)
+    phase[a:b] = np.repeat(np.conj(al.carrier_phase), lengths)[: b - a]
+    x = (y - carrier_model(al, y, span)) * phase
+    blank = busy.copy()
+    blank[a:b] |= np.repeat(~al.valid, lengths)[: b - a]
+    blank[:a] = True
+    blank[b:] = True
+    x[blank] = 0
+    return x.astype(np.complex64), blank

@@ -1,0 +1,383 @@
+"""Slot alignment from the stream itself: the switching steps the unmodulated carrier level.
+
+Every slot boundary is a step of the carrier level (opening one element changes the reader's CW reflected by
+the array), so the edge energy ``|mean(right window) - mean(left window)|^2`` is a pulse train at the slot rate.
+Its zoom spectrum gives the slot period (the MCU clock's ppm error) and phase; the edge positions, fitted by
+weighted least squares against the slot number, refine both. The per-slot settled carrier levels, folded
+over the frame, label the slots: with a frame marker (a state the frame repeats, e.g. a double t_0 slot) the
+cyclic shift is the one under which the repeated slots agree; without one the base state t_0 is taken as the
+level closest to all others, which is a guess: the alignment is flagged "frame-unmarked".
+With the firmware's frame marker (every element open) the shift is the one under which the marker's step
+from t_0 equals the sum of the single-element steps (superposition of one-element load changes, exact to
+first order in the coupling; measured on the default array: mismatch 0.13-0.22 of the step for the right
+shift against more than 3.7 for every wrong one).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from functools import lru_cache
+
+import numpy as np
+from scipy import signal
+
+from polo.errors import PoloError
+
+
+class NoSwitchingError(PoloError):
+    """The capture shows no slot switching."""
+
+
+@dataclass(frozen=True)
+class SlotPlan:
+    """What the receiver knows of the board's configuration (the switch configuration the host set).
+
+    The firmware's frame: slot 0 = t_0 (all shorted), then element ``order[k]`` open alone, then, with
+    ``marker``, one slot with every element open (state ``elements + 1``); ``marker=None``: find out from the
+    stream (the frame length whose folded levels scatter least). ``order`` empty means 1..N.
+    ``clock_tolerance``: relative slot-clock error searched. ``guard_us``: switching transient dropped at the
+    start of every slot (receiver side; the firmware's own guard option is not used by this receiver): the
+    switch settles within about 1 us and the channel filter's half length adds 4 us, as measure.py's 5 us.
+    """
+
+    elements: int = 11
+    slot_us: float = 50.0
+    order: tuple[int, ...] = ()
+    marker: bool | None = True
+    clock_tolerance: float = 0.03
+    guard_us: float = 5.0
+
+    @property
+    def marker_state(self) -> int:
+        return self.elements + 1
+
+    @property
+    def frame(self) -> tuple[int, ...]:
+        order = self.order or tuple(range(1, self.elements + 1))
+        return (0, *order) + ((self.marker_state,) if self.marker else ())
+
+
+@dataclass(frozen=True)
+class SlotAlignment:
+    """Slots found in one contiguous block of samples.
+
+    Slot k starts at sample ``starts[k]`` (integer, rounded) and ends at ``starts[k + 1]``; ``state[k]`` is
+    its TCE state, ``valid[k]`` is False for slots that leave the block or that the reader's commands cover
+    for more than three quarters.
+    ``levels[k]`` is the settled carrier level (``guard_samples`` after the start and ``tail_samples`` before
+    the end excluded: the channel filter smears each step over its length on both sides),
+    ``carrier_phase[k]`` the unit phasor of the carrier's deviation from that state's mean level: the common
+    phase (residual CFO, phase noise) of everything received in that slot.
+    """
+
+    period_samples: float
+    first_start: float
+    starts: np.ndarray
+    state: np.ndarray
+    valid: np.ndarray
+    levels: np.ndarray
+    carrier_phase: np.ndarray
+    state_levels: np.ndarray
+    guard_samples: int
+    tail_samples: int = 0
+    flags: tuple[str, ...] = field(default=())
+
+    @property
+    def n_slots(self) -> int:
+        return int(self.state.size)
+
+    def slot_of(self, samples: np.ndarray) -> np.ndarray:
+        """Slot index of each sample index (-1 before the first slot)."""
+        return np.searchsorted(self.starts, samples, side="right") - 1
+
+
+def carrier_model(al: SlotAlignment, y: np.ndarray, span: int, phases: int = 16) -> np.ndarray:
+    """The carrier's per-slot levels with their measured switching transients (complex, like ``y``).
+
+    The transient of every step (switch settling, the channel filter's smear on both sides) has one shape
+    scaled by the step, so it is learnt from the block itself: the least-squares mean of
+    (y - piecewise levels) / step over all clean boundaries, per sample offset within ``span`` of the edge
+    and per 1/16-sample phase of the fractional boundary. Subtracting the model leaves the tag's signal.
+    """
+    n = y.size
+    lengths = np.diff(al.starts)
+    a = int(al.starts[0])
+    b = min(a + int(lengths.sum()), n)
+    model = np.empty(n, dtype=np.complex64)
+    model[a:b] = np.repeat(al.levels.astype(np.complex64), lengths)[: b - a]
+    model[:a] = al.levels[0]
+    model[b:] = al.levels[-1]
+    if al.levels.size < 3:
+        return model
+    delta = np.diff(al.levels)
+    exact = al.first_start + np.arange(1, al.levels.size) * al.period_samples
+    hard = al.starts[1:-1]
+    frac = np.clip(((exact - hard + 0.5) * phases).astype(np.int64), 0, phases - 1)
+    j = hard[:, None] + np.arange(-span, span + 1)[None, :]
+    inside = np.all((j >= 0) & (j < n), axis=1)
+    both = al.valid[:-1] & al.valid[1:] & inside
+    jj = np.clip(j, 0, n - 1)
+    resid = (y[jj] - model[jj]) / np.where(np.abs(delta) > 0, delta, 1)[:, None]
+    wgt = np.abs(delta) ** 2 * both
+    shape = np.zeros((phases, 2 * span + 1), dtype=np.complex128)
+    for p in range(phases):
+        sel = frac == p
+        total = wgt[sel].sum()
+        if total > 0:
+            shape[p] = (wgt[sel, None] * resid[sel]).sum(axis=0) / total
+    corr = delta[:, None] * shape[frac]
+    ok = inside
+    np.add.at(model, j[ok].ravel(), corr[ok].ravel().astype(np.complex64))
+    return model
+
+
+def _window_means(x: np.ndarray, width: int) -> np.ndarray:
+    """Mean of x[n : n + width] for every n with a full window (length x.size - width + 1)."""
+    c = np.concatenate([[0], np.cumsum(x, dtype=np.complex128)])
+    return (c[width:] - c[:-width]) / width
+
+
+def edge_energy(x: np.ndarray, width: int) -> np.ndarray:
+    """|mean(x[n:n+w]) - mean(x[n-w:n])|^2 at every n (zero where a window leaves the block)."""
+    m = _window_means(x, width)
+    e = np.zeros(x.size)
+    e[width : x.size - width + 1] = np.abs(m[width:] - m[: m.size - width]) ** 2
+    return e
+
+
+def reader_activity(x: np.ndarray, max_gap: int, margin: int = 8) -> np.ndarray:
+    """True over the reader's commands: from the first to the last PIE low pulse of each command.
+
+    Low pulses closer than ``max_gap`` samples (the longest PIE symbol, TRcal) belong to one command; the
+    mask stops ``margin`` samples after a command's last rising edge, so the tag's reply (T1 later) is kept.
+    """
+    mag = np.abs(x)
+    low = np.flatnonzero(mag < 0.5 * float(np.median(mag)))  # PIE depth is 80-100 %
+    mask = np.zeros(x.size, dtype=bool)
+    if low.size == 0:
+        return mask
+    breaks = np.flatnonzero(np.diff(low) > max_gap)
+    first = np.clip(low[np.concatenate([[0], breaks + 1])] - margin, 0, x.size)
+    last = np.clip(low[np.concatenate([breaks, [low.size - 1]])] + margin + 1, 0, x.size)
+    edges = np.zeros(x.size + 1, dtype=np.int64)
+    np.add.at(edges, first, 1)
+    np.add.at(edges, last, -1)
+    return np.cumsum(edges[:-1]) > 0
+
+
+def _dilate(mask: np.ndarray, radius: int) -> np.ndarray:
+    c = np.concatenate([[0], np.cumsum(mask, dtype=np.int64)])
+    idx = np.arange(mask.size)
+    return (c[np.clip(idx + radius + 1, 0, mask.size)] - c[np.clip(idx - radius, 0, mask.size)]) > 0
+
+
+def align_slots(x: np.ndarray, plan: SlotPlan, sample_rate_hz: float, busy: np.ndarray,
+                tail_samples: int = 0, grid: tuple[float, float] | None = None) -> SlotAlignment:
+    """Find slot boundaries and states in a block of front-end output ``x`` (carrier at 0 Hz).
+
+    ``busy`` marks samples to ignore (reader commands). ``grid`` = (period, first start) skips the timing
+    search (re-levelling after a correction of ``x``). Raises :class:`NoSwitchingError` when the block holds
+    no slot structure.
+    """
+    nominal = plan.slot_us * 1e-6 * sample_rate_hz
+    frame = plan.frame
+    n_frame = len(frame)
+    if x.size < 4 * n_frame * nominal:
+        raise NoSwitchingError(f"block of {x.size} samples is shorter than 4 TCE frames: capture longer")
+    if grid is None:
+        period, first = _slot_grid(x, busy, nominal, plan.clock_tolerance)
+    else:
+        period, first = grid
+    guard = int(np.ceil(plan.guard_us * 1e-6 * sample_rate_hz))
+    k0 = int(np.ceil(-first / period))
+    n_slots = int(np.floor((x.size - first) / period)) - k0
+    k = k0 + np.arange(n_slots + 1)
+    starts = np.round(first + k * period).astype(np.int64)
+    # Levels from the settled samples the reader's commands leave free; the frame statistics use only
+    # slots with no command at all.
+    free = ~busy
+    c = np.concatenate([[0], np.cumsum(np.where(free, x, 0), dtype=np.complex128)])
+    cf = np.concatenate([[0], np.cumsum(free, dtype=np.int64)])
+    a = np.clip(starts[:-1] + guard, 0, x.size)
+    b = np.clip(starts[1:] - tail_samples, 0, x.size)
+    n_free = cf[b] - cf[a]
+    levels = (c[b] - c[a]) / np.maximum(n_free, 1)
+    inside = (starts[:-1] >= 0) & (starts[1:] <= x.size) & (b - a > guard)
+    clean = inside & (n_free == b - a)
+    valid = inside & (n_free >= 0.25 * (b - a))
+    if plan.marker is None:
+        plan = replace(plan, marker=_has_marker(levels, clean, k[:-1], plan.elements))
+        frame = plan.frame
+        n_frame = len(frame)
+    position = np.mod(k[:-1], n_frame)
+    common = _frame_average(levels, clean, n_frame)
+    folded, noise = _fold(levels * np.conj(common), clean, position, n_frame)
+    shift, flags = _frame_shift(folded, frame, plan)
+    _check_switching(folded, noise)
+    state = np.asarray(frame)[np.mod(position + shift, n_frame)]
+    n_states = plan.elements + 2
+    state_levels = np.zeros(n_states, dtype=np.complex128)
+    for s in range(n_states):
+        sel = np.asarray(frame)[np.mod(np.arange(n_frame) + shift, n_frame)] == s
+        state_levels[s] = folded[sel].mean() if np.any(sel) else np.nan
+    if not np.all(np.isfinite(state_levels[: plan.elements + 1])):
+        raise NoSwitchingError(f"the frame {frame} does not visit every TCE state 0..{plan.elements}")
+    # Slots the reader's commands mostly cover: the state's level times the carrier's common factor, the
+    # state-free ratio level / state level averaged over the clean slots of the surrounding frame.
+    ratio = levels / state_levels[state]
+    w = clean.astype(float)
+    cr = np.concatenate([[0], np.cumsum(ratio * w)])
+    cw = np.concatenate([[0], np.cumsum(w)])
+    lo = np.clip(np.arange(levels.size) - n_frame // 2, 0, max(levels.size - n_frame, 0))
+    hi = np.minimum(lo + n_frame, levels.size)
+    local = (cr[hi] - cr[lo]) / np.maximum(cw[hi] - cw[lo], 1)
+    mostly_free = inside & (n_free >= 0.5 * (b - a))
+    levels = np.where(mostly_free, levels, state_levels[state] * local)
+    ratio = levels / state_levels[state]
+    phase = np.where(valid, ratio / np.maximum(np.abs(ratio), 1e-30), 1.0)
+    return SlotAlignment(
+        period_samples=period,
+        first_start=first + k0 * period,
+        starts=starts,
+        state=state,
+        valid=valid,
+        levels=levels,
+        carrier_phase=phase.astype(np.complex64),
+        state_levels=state_levels,
+        guard_samples=guard,
+        tail_samples=int(tail_samples),
+        flags=flags,
+    )
+
+
+def _slot_grid(x: np.ndarray, busy: np.ndarray, nominal: float, tolerance: float) -> tuple[float, float]:
+    """(period, first boundary) in samples of ``x``. The edges are found on block means of 4 samples when a
+    slot spans at least 64 samples (a quarter of the work; the centroid fit keeps sub-sample precision)."""
+    dec = 4 if nominal >= 64 else 1
+    n = (x.size // dec) * dec
+    xd = x[:n].reshape(-1, dec).mean(axis=1) if dec > 1 else x
+    bd = busy[:n].reshape(-1, dec).any(axis=1) if dec > 1 else busy
+    width = max(4, int(nominal / dec // 8))
+    e = edge_energy(xd, width)
+    e[_dilate(bd, width + 2)] = 0.0
+    period, first = _periodicity(e, nominal / dec, tolerance)
+    period, first = _refine_edges(e, period, first, width)
+    # Block d covers samples d*dec .. d*dec + dec - 1: a boundary between blocks d-1 and d is at d*dec - 0.5.
+    return period * dec, first * dec - 0.5 * (dec > 1)
+
+
+@lru_cache(maxsize=8)
+def _zoom(n: int, lo: float, hi: float, m: int) -> signal.ZoomFFT:
+    return signal.ZoomFFT(n, [lo, hi], m=m, fs=1.0, endpoint=True)
+
+
+def _periodicity(e: np.ndarray, nominal: float, tolerance: float) -> tuple[float, float]:
+    """Slot period and the first boundary from the zoom spectrum of the edge pulse train."""
+    dec = 4
+    n = (e.size // dec) * dec
+    ed = e[:n].reshape(-1, dec).sum(axis=1)
+    ed = ed - ed.mean()
+    f0 = dec / nominal
+    lo, hi = f0 / (1 + tolerance), f0 / (1 - tolerance)
+    m = 2048
+    spec = _zoom(ed.size, lo, hi, m)(ed)
+    mag = np.abs(spec)
+    j = int(np.argmax(mag))
+    if mag[j] < 6.0 * float(np.median(mag)):
+        raise NoSwitchingError(
+            "no slot switching in the capture: check the board is started and its switches are wired"
+        )
+    freqs = np.linspace(lo, hi, m)
+    f = freqs[j]
+    # zoom_fft's sum runs from index 0 of ed, whose sample d covers e[d*dec : d*dec+dec] (centre + 1.5).
+    first = np.mod(-np.angle(spec[j]) / (2 * np.pi * f), 1.0 / f) * dec + (dec - 1) / 2
+    return float(dec / f), float(first)
+
+
+def _refine_edges(e: np.ndarray, period: float, first: float, width: int) -> tuple[float, float]:
+    """Weighted LS fit of measured edge centroids against the slot number (two passes)."""
+    offsets = np.arange(-width, width + 1)
+    for _ in range(2):
+        k = np.arange(int(np.ceil((width - first) / period)), int((e.size - width - 1 - first) // period))
+        centre = np.round(first + k * period).astype(np.int64)
+        win = e[centre[:, None] + offsets[None, :]]
+        mid = e[np.clip(np.round(centre + period / 2).astype(np.int64), 0, e.size - 1)]
+        floor = float(np.median(mid)) * win.shape[1]
+        strength = win.sum(axis=1)
+        weight = np.clip(strength - floor, 0, None)
+        if np.count_nonzero(weight) < 3:
+            raise NoSwitchingError("too few slot edges in the capture: check the board is switching")
+        measured = centre + (win * offsets).sum(axis=1) / np.maximum(strength, 1e-300)
+        sw = np.sqrt(weight)
+        design = np.stack([np.ones_like(k, dtype=float), k.astype(float)], axis=1) * sw[:, None]
+        coef = np.linalg.lstsq(design, measured * sw, rcond=None)[0]
+        first, period = float(coef[0]), float(coef[1])
+    return period, first
+
+
+def _has_marker(levels: np.ndarray, clean: np.ndarray, k: np.ndarray, elements: int) -> bool:
+    """Whether the frame has the marker slot: the frame length (N + 2 or N + 1) whose fold scatters least."""
+    noise = []
+    for n_frame in (elements + 2, elements + 1):
+        common = _frame_average(levels, clean, n_frame)
+        try:
+            noise.append(_fold(levels * np.conj(common), clean, np.mod(k, n_frame), n_frame)[1])
+        except NoSwitchingError:
+            noise.append(np.inf)
+    return bool(noise[0] <= noise[1])
+
+
+def _frame_average(levels: np.ndarray, valid: np.ndarray, n_frame: int) -> np.ndarray:
+    """Unit phasor of the mean level over the frame centred on each slot: every state once, so it follows the
+    carrier's common phase (residual CFO, phase noise, drift) and not the switching."""
+    w = valid.astype(float)
+    c = np.concatenate([[0], np.cumsum(levels * w)])
+    cw = np.concatenate([[0], np.cumsum(w)])
+    lo = np.clip(np.arange(levels.size) - n_frame // 2, 0, levels.size - n_frame)
+    lo = np.clip(lo, 0, None)
+    hi = np.minimum(lo + n_frame, levels.size)
+    mean = (c[hi] - c[lo]) / np.maximum(cw[hi] - cw[lo], 1)
+    return mean / np.maximum(np.abs(mean), 1e-300)
+
+
+def _fold(levels: np.ndarray, valid: np.ndarray, position: np.ndarray, n_frame: int) -> tuple[np.ndarray, float]:
+    """Mean level per frame position, and the standard error of those means."""
+    w = valid.astype(float)
+    cnt = np.bincount(position, weights=w, minlength=n_frame)
+    if np.any(cnt == 0):
+        raise NoSwitchingError("no clean carrier in some slot positions: capture longer or check the reader")
+    mean = (
+        np.bincount(position, weights=w * levels.real, minlength=n_frame)
+        + 1j * np.bincount(position, weights=w * levels.imag, minlength=n_frame)
+    ) / cnt
+    resid = np.abs(levels - mean[position]) ** 2 * w
+    var = np.bincount(position, weights=resid, minlength=n_frame) / np.maximum(cnt - 1, 1)
+    return mean, float(np.sqrt(np.max(var / cnt)))
+
+
+def _frame_shift(folded: np.ndarray, frame: tuple[int, ...], plan: SlotPlan) -> tuple[int, tuple[str, ...]]:
+    """The cyclic shift r such that frame position p holds state ``frame[(p + r) % F]``."""
+    n = len(frame)
+    states = np.asarray(frame)
+    if plan.marker:
+        cost = np.empty(n)
+        for r in range(n):
+            by_state = np.empty(plan.elements + 2, dtype=complex)
+            by_state[states[np.mod(np.arange(n) + r, n)]] = folded
+            single = by_state[1 : plan.elements + 1] - by_state[0]
+            marker_step = by_state[plan.marker_state] - by_state[0]
+            cost[r] = abs(marker_step - single.sum()) / max(abs(marker_step), 1e-300)
+        order = np.argsort(cost)
+        flags: tuple[str, ...] = () if cost[order[0]] < 0.5 * cost[order[1]] else ("frame-ambiguous",)
+        return int(order[0]), flags
+    spread = np.sum(np.abs(folded[:, None] - folded[None, :]) ** 2, axis=1)
+    p0 = int(np.argmin(spread))
+    return int(np.mod(frame.index(0) - p0, n)), ("frame-unmarked",)
+
+
+def _check_switching(folded: np.ndarray, level_noise: float) -> None:
+    step = float(np.max(np.abs(folded - folded.mean())))
+    if step < 8.0 * level_noise or step < 1e-6 * float(np.abs(folded.mean())):
+        raise NoSwitchingError(
+            "the carrier level does not step with the slots: no switching (check the board is started)"
+        )

@@ -1,0 +1,231 @@
+"""SigMF recordings: a reading source and a streaming writer (the sigmf package parses the metadata).
+
+Conventions of POLO recordings, beyond the SigMF core: the global ``polo:sample_count`` is the number of
+samples written (so truncation is detected exactly), and an annotation labelled ``overflow`` at sample k
+(length 0) says samples were dropped just before k. Other ``polo:*`` global fields carry the capture's
+gain, array definition hash and switch configuration (see ``metadata``).
+
+A recording that is truncated (data shorter than declared or a partial last sample) or corrupt (SHA-512
+mismatch) is opened anyway: the problems are listed in ``problems`` and in ``metadata["problems"]``, and
+every whole sample that is there is delivered.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import warnings
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from polo.errors import RecordingError
+from polo.sdr.sources.base import Chunk
+
+# SigMF datatype -> (numpy scalar type of one component pair, scale to full scale 1.0)
+_DATATYPES: dict[str, tuple[str, float]] = {
+    "cf32_le": ("<f4", 1.0),
+    "cf64_le": ("<f8", 1.0),
+    "ci16_le": ("<i2", 1.0 / 32768.0),
+    "ci8": ("i1", 1.0 / 128.0),
+}
+_HASH_LIMIT_BYTES = 512 * 1024 * 1024
+OVERFLOW_LABEL = "overflow"
+
+
+def recording_paths(path: str | os.PathLike[str]) -> tuple[Path, Path]:
+    """(meta, data) paths of a recording given either file or the common base name."""
+    p = Path(path)
+    base = p.with_suffix("") if p.suffix in (".sigmf-meta", ".sigmf-data", ".sigmf") else p
+    return base.with_suffix(".sigmf-meta"), base.with_suffix(".sigmf-data")
+
+
+class SigmfSource:
+    """Samples of a single-channel SigMF recording, in chunks, as complex64."""
+
+    def __init__(self, path: str | os.PathLike[str], *, verify_checksum: bool = True) -> None:
+        from sigmf import sigmffile  # noqa: PLC0415 - keep `import polo.sdr.sources` light
+
+        meta_path, data_path = recording_paths(path)
+        if not meta_path.is_file():
+            raise RecordingError(f"recording metadata {meta_path} not found: give the .sigmf-meta file")
+        if not data_path.is_file():
+            raise RecordingError(f"recording data {data_path} not found: it must sit beside {meta_path.name}")
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                self._sigmf = sigmffile.fromfile(str(meta_path), skip_checksum=True)
+        except (ValueError, KeyError, OSError) as exc:
+            raise RecordingError(f"{meta_path.name} is not valid SigMF metadata ({exc}): re-record it") from exc
+        except Exception as exc:  # the sigmf package raises its own error types for schema problems
+            raise RecordingError(f"{meta_path.name} is not a usable SigMF recording ({exc})") from exc
+        glob = self._sigmf.get_global_info()
+        datatype = str(glob.get("core:datatype", ""))
+        if datatype not in _DATATYPES:
+            raise RecordingError(
+                f"{meta_path.name}: datatype {datatype!r} is not supported: use one of {', '.join(_DATATYPES)}"
+            )
+        if int(glob.get("core:num_channels", 1)) != 1:
+            raise RecordingError(f"{meta_path.name}: only single-channel recordings are supported")
+        rate = glob.get("core:sample_rate")
+        if not isinstance(rate, int | float) or rate <= 0:
+            raise RecordingError(f"{meta_path.name}: core:sample_rate is missing or not positive")
+        component, self._scale = _DATATYPES[datatype]
+        self._component = np.dtype(component)
+        self._rate = float(rate)
+        captures = self._sigmf.get_captures()
+        self._freq = float(captures[0].get("core:frequency", 0.0)) if captures else 0.0
+        self._global = dict(glob)
+        self.problems: list[str] = []
+        sample_bytes = 2 * self._component.itemsize
+        # core:offset only labels the first index; a capture's core:header_bytes is a real byte skip.
+        offset = int(captures[0].get("core:header_bytes", 0)) if captures else 0
+        size = data_path.stat().st_size
+        self._n = (size - offset) // sample_bytes
+        if (size - offset) % sample_bytes:
+            self.problems.append(f"truncated: partial last sample, {self._n} whole samples readable")
+        declared = glob.get("polo:sample_count")
+        if isinstance(declared, int) and declared > self._n:
+            self.problems.append(f"truncated: {self._n} of {declared} samples present")
+        sha = glob.get("core:sha512")
+        if verify_checksum and isinstance(sha, str) and size <= _HASH_LIMIT_BYTES:
+            digest = hashlib.sha512()
+            with data_path.open("rb") as fh:
+                for block in iter(lambda: fh.read(1 << 20), b""):
+                    digest.update(block)
+            if digest.hexdigest() != sha.lower():
+                self.problems.append("corrupt or truncated: the data's SHA-512 does not match the metadata")
+        self._data = (
+            np.memmap(data_path, dtype=self._component, mode="r", offset=offset, shape=(2 * self._n,))
+            if self._n
+            else np.zeros(0, dtype=self._component)
+        )
+        self._overflows = np.array(
+            sorted(
+                int(a.get("core:sample_start", 0))
+                for a in self._sigmf.get_annotations()
+                if a.get("core:label") == OVERFLOW_LABEL
+            ),
+            dtype=np.int64,
+        )
+        self._pos = 0
+        self.meta_path, self.data_path = meta_path, data_path
+
+    @property
+    def sample_rate_hz(self) -> float:
+        return self._rate
+
+    @property
+    def center_freq_hz(self) -> float:
+        return self._freq
+
+    @property
+    def sample_count(self) -> int:
+        """Whole samples readable."""
+        return self._n
+
+    @property
+    def metadata(self) -> dict[str, Any]:
+        out = {k: v for k, v in self._global.items() if k != "core:sha512"}
+        out["source"] = "sigmf"
+        out["problems"] = list(self.problems)
+        return out
+
+    def read_all(self) -> np.ndarray:
+        """Every readable sample, complex64."""
+        return self._convert(0, self._n)
+
+    def samples(self, start: int, stop: int) -> np.ndarray:
+        """Samples [start, stop) clipped to what is readable, complex64 (random access)."""
+        a = min(max(int(start), 0), self._n)
+        return self._convert(a, min(max(int(stop), a), self._n))
+
+    def _convert(self, a: int, b: int) -> np.ndarray:
+        pairs = np.asarray(self._data[2 * a : 2 * b], dtype=np.float32)
+        out = (pairs[0::2] + 1j * pairs[1::2]).astype(np.complex64)
+        if self._scale != 1.0:
+            out *= np.float32(self._scale)
+        return out
+
+    def read(self, n: int) -> Chunk:
+        """The next ``n`` samples (fewer at the end, and a chunk stops at a recorded overflow)."""
+        a = self._pos
+        b = min(a + max(int(n), 0), self._n)
+        later = self._overflows[self._overflows > a]
+        if later.size and later[0] < b:
+            b = int(later[0])
+        overflow = bool(np.any(self._overflows == a)) and a > 0
+        self._pos = b
+        return Chunk(
+            samples=self._convert(a, b), start_sample=a, overflow_before=overflow, end_of_stream=b >= self._n
+        )
+
+
+class SigmfWriter:
+    """Streams complex64 chunks into a SigMF recording, written atomically on :meth:`close`.
+
+    Data go to a temporary file beside the target; ``close`` writes the metadata (with SHA-512 and
+    ``polo:sample_count``) and moves both into place with ``os.replace``.
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike[str],
+        *,
+        sample_rate_hz: float,
+        center_freq_hz: float,
+        extra_global: dict[str, Any] | None = None,
+        description: str = "",
+    ) -> None:
+        self.meta_path, self.data_path = recording_paths(path)
+        self._tmp_data = self.data_path.with_name(self.data_path.name + ".part")
+        self._fh = self._tmp_data.open("wb")
+        self._hash = hashlib.sha512()
+        self._count = 0
+        self._overflows: list[int] = []
+        self._global: dict[str, Any] = {
+            "core:datatype": "cf32_le",
+            "core:sample_rate": float(sample_rate_hz),
+            "core:version": "1.0.0",
+            "core:num_channels": 1,
+            "core:recorder": "polo",
+        }
+        if description:
+            self._global["core:description"] = description
+        self._global.update(extra_global or {})
+        self._freq = float(center_freq_hz)
+
+    def write(self, samples: np.ndarray, *, overflow_before: bool = False) -> None:
+        if overflow_before and self._count:
+            self._overflows.append(self._count)
+        data = np.ascontiguousarray(samples, dtype=np.complex64).tobytes()
+        self._fh.write(data)
+        self._hash.update(data)
+        self._count += int(np.asarray(samples).size)
+
+    def close(self) -> None:
+        self._fh.close()
+        meta = {
+            "global": {**self._global, "core:sha512": self._hash.hexdigest(), "polo:sample_count": self._count},
+            "captures": [{"core:sample_start": 0, "core:frequency": self._freq}],
+            "annotations": [
+                {"core:sample_start": k, "core:sample_count": 0, "core:label": OVERFLOW_LABEL}
+                for k in self._overflows
+            ],
+        }
+        tmp_meta = self.meta_path.with_name(self.meta_path.name + ".part")
+        tmp_meta.write_text(json.dumps(meta, indent=2) + "\n")
+        os.replace(self._tmp_data, self.data_path)
+        os.replace(tmp_meta, self.meta_path)
+
+    def __enter__(self) -> SigmfWriter:
+        return self
+
+    def __exit__(self, exc_type: object, *exc: object) -> None:
+        if exc_type is None:
+            self.close()
+        else:
+            self._fh.close()
+            self._tmp_data.unlink(missing_ok=True)

@@ -1,0 +1,66 @@
+"""polo record / replay round trip, a truncated recording, and the eval tce / bench rx commands."""
+
+import json
+import os
+
+import pytest
+
+from polo.cli.main import main
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory: pytest.TempPathFactory) -> str:
+    path = str(tmp_path_factory.mktemp("rec") / "cap")
+    assert main(["record", "--out", path, "--duration-s", "0.08", "--scene", "outdoor", "--range-m", "2"]) == 0
+    return path
+
+
+def test_record_metadata_describes_the_capture(recording: str) -> None:
+    with open(recording + ".sigmf-meta") as fh:
+        meta = json.load(fh)
+    g = meta["global"]
+    assert g["core:sample_rate"] == 4e6
+    assert meta["captures"][0]["core:frequency"] == pytest.approx(922e6)
+    assert len(g["polo:array_sha256"]) == 64
+    assert g["polo:switch_config"]["count"] == 11 and g["polo:switch_config"]["marker"] is True
+    assert g["polo:reply_format"] == {"blf_hz": 250e3, "m": 4, "trext": False}
+    assert "polo:gain_db" in g
+
+
+def test_replay_gives_snapshots(recording: str, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["replay", recording, "--packets", "4", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["problems"] == []
+    assert len(out["snapshots"]) >= 3
+    assert all(s["valid"] and len(s["h"]) == 11 for s in out["snapshots"])
+    assert out["status"]["decode_success"] == 1.0
+
+
+def test_truncated_recording_is_reported_and_still_used(recording: str, tmp_path, capsys) -> None:
+    cut = str(tmp_path / "cut")
+    for ext in (".sigmf-meta", ".sigmf-data"):
+        with open(recording + ext, "rb") as src, open(cut + ext, "wb") as dst:
+            data = src.read()
+            dst.write(data if ext == ".sigmf-meta" else data[: len(data) * 2 // 3 + 3])
+    assert os.path.getsize(cut + ".sigmf-data") < os.path.getsize(recording + ".sigmf-data")
+    assert main(["replay", cut, "--packets", "4", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert any("truncated" in p for p in out["problems"])
+    assert len(out["snapshots"]) >= 2
+
+
+def test_missing_recording_is_one_line_error(tmp_path, capsys) -> None:
+    assert main(["replay", str(tmp_path / "nothing")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "not found" in err[0]
+
+
+def test_eval_tce_and_bench_rx_keys(capsys) -> None:
+    assert main(["eval", "tce", "--repeats", "2", "--directions-deg", "0", "--distance-m", "2", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    for key in ("phase_noise_rad", "angular_noise_deg", "decode_success", "n"):
+        assert key in out
+    assert out["n"] == 2 and out["decode_success"] > 0.9
+    assert main(["bench", "rx", "--seconds", "0.05", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["msps"] > 0 and out["realtime_factor"] == pytest.approx(out["msps"] / 4)

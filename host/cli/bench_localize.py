@@ -8,7 +8,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from polo.cli.common import array_from, emit_json, progress
+from polo.cli.common import array_from, emit_report, progress
 from polo.cli.main import CommandTree, add_array_option
 from polo.evaluation import evaluate_far, prepare
 from polo.localize.nrp import Nrp
@@ -53,9 +53,5 @@ def run(args: argparse.Namespace) -> int:
         report[key] = _median_ms(ssde.estimate, far_snaps * reps)
     nrp = Nrp.from_calibration(array, cal)
     report["nrp_ms"] = _median_ms(nrp.estimate, near_snaps * reps)
-    if args.json:
-        emit_json(report)
-    else:
-        for k, v in report.items():
-            print(f"{k:>22}: {v}")
+    emit_report(report, args.json)
     return 0

@@ -18,6 +18,16 @@ def emit_json(obj: dict) -> None:
     sys.stdout.flush()
 
 
+def emit_report(report: dict, as_json: bool, keys: list[str] | None = None) -> None:
+    """A command's result: the JSON object with ``--json``, else a ``key: value`` table (of ``keys``)."""
+    if as_json:
+        emit_json(report)
+        return
+    for key in keys if keys is not None else list(report):
+        value = report[key]
+        print(f"{key:>28}: {value:.4g}" if isinstance(value, float) else f"{key:>28}: {value}")
+
+
 def progress(message: str) -> None:
     """Progress goes to stderr so stdout stays machine-readable."""
     print(f"polo: {message}", file=sys.stderr, flush=True)

@@ -12,7 +12,7 @@ from polo.cli.common import (
     add_calibration_option,
     array_from,
     calibration_from,
-    emit_json,
+    emit_report,
     positive_int,
     progress,
 )
@@ -64,11 +64,6 @@ def _setup(args: argparse.Namespace) -> EvaluationSetup:
                    progress=progress)
 
 
-def _print_table(report: dict, keys: list[str]) -> None:
-    for k in keys:
-        print(f"{k:>28}: {report[k]:.4g}" if isinstance(report[k], float) else f"{k:>28}: {report[k]}")
-
-
 def run_far(args: argparse.Namespace) -> int:
     setup = _setup(args)
     result = evaluate_far(setup, args.points, args.seed, packets=args.packets, mode=args.mode, progress=progress)
@@ -86,12 +81,9 @@ def run_far(args: argparse.Namespace) -> int:
 
         eq = EquivalentArray.fit(setup.calibration.cim_far, setup.array.wavelength_m, setup.array.spacing_m)
         plots.equivalent_spacing(out / "equivalent_spacing.png", eq)
-    if args.json:
-        emit_json(report)
-    else:
-        _print_table(report, ["n", "scene", "mean_error_deg", "p90_error_deg", "max_error_deg",
-                              "arraytrack_mean_error_deg", "arraytrack_max_error_deg", "angular_noise_deg",
-                              "angular_crb_deg"])
+    emit_report(report, args.json, ["n", "scene", "mean_error_deg", "p90_error_deg", "max_error_deg",
+                                    "arraytrack_mean_error_deg", "arraytrack_max_error_deg", "angular_noise_deg",
+                                    "angular_crb_deg"])
     return 0
 
 
@@ -108,10 +100,8 @@ def run_near(args: argparse.Namespace) -> int:
                         "location error (cm)", f"near range, {setup.scene.name}")
         plots.similarity_map(out / "similarity_map.png", setup.calibration, result.example,
                              np.asarray(result.truth_m[0]))
-    if args.json:
-        emit_json(report)
-    else:
-        _print_table(report, ["n", "scene", "mean_error_m", "p90_error_m", "rfly_mean_error_m", "near_far_accuracy"])
+    emit_report(report, args.json, ["n", "scene", "mean_error_m", "p90_error_m", "rfly_mean_error_m",
+                                    "near_far_accuracy"])
     return 0
 
 
@@ -119,8 +109,5 @@ def run_los(args: argparse.Namespace) -> int:
     setup = _setup(args)
     report = evaluate_los(setup, args.points, args.seed, steps=args.steps, step_m=args.step_m, packets=args.packets,
                           progress=progress)
-    if args.json:
-        emit_json(report)
-    else:
-        _print_table(report, ["n", "scene", "los_accuracy", "strongest_path_accuracy"])
+    emit_report(report, args.json, ["n", "scene", "los_accuracy", "strongest_path_accuracy"])
     return 0

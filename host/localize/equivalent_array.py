@@ -61,11 +61,20 @@ class EquivalentArray:
     fit_quality: np.ndarray  # (L,) |eq. 13 sum| / N
     wavelength_m: float
     spacing_m: float
+    model_error: float  # worst relative power of eq. (14)'s approximation error w_i0 over the directions
 
     @classmethod
     def fit(cls, cim_far: CimFar, wavelength_m: float, spacing_m: float) -> EquivalentArray:
         u, q = fit_phase_slope(cim_far.phase_rad, wavelength_m, spacing_m, cim_far.theta_rad)
-        return cls(cim_far.theta_rad, u, q, wavelength_m, spacing_m)
+        k = 2.0 * np.pi / wavelength_m
+        a = np.exp(1j * k * np.outer(u, np.arange(cim_far.h.shape[1])))
+        h = cim_far.h
+        # The complex misfit, amplitude included: coupling changes the elements' magnitudes too, which the
+        # unit-modulus a_v cannot follow (measured: 14% median, 20% worst, against 6% for phase alone).
+        # Counting it as model error keeps SSDE from fitting a second path to it in free space (angular
+        # noise 0.26 -> 0.21 deg at 4 m, CRB 0.17).
+        fit = np.abs(np.sum(a.conj() * h, axis=1)) ** 2 / (h.shape[1] * np.sum(np.abs(h) ** 2, axis=1))
+        return cls(cim_far.theta_rad, u, q, wavelength_m, spacing_m, float(max(np.max(1.0 - fit), 1e-3)))
 
     @cached_property
     def _spline(self) -> CubicSpline:
@@ -79,11 +88,6 @@ class EquivalentArray:
         d_lo = self.u_m[0] / np.sin(lo)
         d_hi = self.u_m[-1] / np.sin(hi)
         return np.where(theta < lo, d_lo * np.sin(theta), np.where(theta > hi, d_hi * np.sin(theta), inside))
-
-    @property
-    def model_error(self) -> float:
-        """Worst relative power the equivalent array leaves unexplained, 1 - |eq. 13 sum / N|^2 (floored)."""
-        return float(max(np.max(1.0 - self.fit_quality**2), 1e-3))
 
     @cached_property
     def spacing_v_m(self) -> np.ndarray:

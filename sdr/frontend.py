@@ -18,6 +18,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.fft as sfft
 from scipy import signal
 
 from polo.errors import PoloError
@@ -116,6 +117,13 @@ class FrontEnd:
         self.config = config
         cutoff = config.bandwidth_hz / (config.sample_rate_hz / 2)
         self.taps = signal.firwin(config.filter_taps, cutoff).astype(np.float32)
+        d = config.decimation
+        # Overlap-save frames: a multiple of the decimation, at least 1024 and four times the taps' span; the
+        # 1 / decimation of the spectral fold is taken into the taps' spectrum.
+        self._lead = -(-(self.taps.size - 1) // d) * d
+        self._fft_len = d << max(int(np.ceil(np.log2(max(1024, 4 * self._lead) / d))), 0)
+        spectrum = sfft.fft(self.taps.astype(np.float64), self._fft_len) / d
+        self._spectra = {np.dtype(np.complex64): spectrum.astype(np.complex64), np.dtype(np.complex128): spectrum}
 
     def estimate_carrier(self, samples: np.ndarray) -> CarrierEstimate:
         """Find the reader carrier; raises :class:`NoCarrierError` when the band holds none."""
@@ -129,7 +137,8 @@ class FrontEnd:
         step = x.size // n_seg
         seg = np.stack([x[i * step : i * step + n_fft] for i in range(n_seg)])
         seg = seg * np.hanning(n_fft).astype(np.float32)
-        mag2 = np.mean(np.abs(np.fft.fft(seg, axis=1)) ** 2, axis=0)
+        # Single-precision FFT (numpy's would widen to complex128): the peak search needs no more.
+        mag2 = np.mean(np.abs(sfft.fft(seg, axis=1)) ** 2, axis=0, dtype=np.float64)
         k = int(np.argmax(mag2))
         # Peak bin over the noise floor (the lower quintile of bins: the reader's modulation sidebands and the
         # tag fill only part of the band), less the FFT's processing gain: carrier-to-noise per sample.
@@ -161,39 +170,101 @@ class FrontEnd:
         z = np.asarray(x, dtype=np.complex64) - np.complex64(dc)
         if cross == 0.0 and scale == 1.0:
             return z
-        q = z.imag - np.float32(cross) * z.real
+        q = z.imag  # a view: corrected in place
+        q -= np.float32(cross) * z.real
         q *= np.float32(scale)
-        z.imag = q
         return z
 
     def _residual_hz(self, x: np.ndarray, freq_hz: float) -> float:
         """Phase slope of the mixed carrier: mean lag product of short block averages (noise averages out)."""
         lag = self.config.fine_lag_samples
         n = (x.size // lag) * lag
-        z = self.mix(x[:n], freq_hz, 0).reshape(-1, lag).mean(axis=1)
+        # Block sums of the mixed samples as one matrix-vector product with a block's phasors, times each
+        # block's own phase (no mixed copy of the samples).
+        w = -2 * np.pi * freq_hz / self.config.sample_rate_hz
+        inner = np.exp(1j * w * np.arange(lag)).astype(np.complex64)
+        outer = np.exp(1j * np.mod(w * lag * np.arange(n // lag, dtype=np.float64), 2 * np.pi))
+        z = (np.asarray(x[:n], dtype=np.complex64).reshape(-1, lag) @ inner) * outer
         prod = np.sum(z[1:] * np.conj(z[:-1]))
         return float(np.angle(prod) / (2 * np.pi * lag / self.config.sample_rate_hz))
 
     def mix(self, x: np.ndarray, freq_hz: float, start_sample: int) -> np.ndarray:
         """x * exp(-j 2 pi f n / fs), n counted from sample 0 of the capture (phase-continuous)."""
-        w = -2 * np.pi * freq_hz / self.config.sample_rate_hz
-        return np.asarray(x, dtype=np.complex64) * rotator(x.size, w, start_sample)
+        return np.asarray(x, dtype=np.complex64) * self._rotator(x.size, freq_hz, start_sample)
+
+    def _rotator(self, n: int, freq_hz: float, start_sample: int) -> np.ndarray:
+        return rotator(n, -2 * np.pi * freq_hz / self.config.sample_rate_hz, start_sample)
 
     def channel_filter(self, x: np.ndarray) -> np.ndarray:
         """Linear-phase low-pass around the carrier, delay compensated, decimated: output sample j is input
-        sample j * decimation."""
-        half = (self.taps.size - 1) // 2
+        sample j * decimation (complex64)."""
+        return self._decimating_filter(np.asarray(x, dtype=np.complex64))
+
+    def _decimating_filter(self, x: np.ndarray) -> np.ndarray:
+        """:meth:`channel_filter` in the precision of ``x`` (complex64 or complex128).
+
+        Overlap-save that computes only the kept samples: each frame's spectrum is folded to 1/decimation of
+        its length before the inverse FFT (aliasing in frequency is decimation in time), which halves the
+        inverse transforms at decimation 2.
+        """
         d = self.config.decimation
-        y = signal.oaconvolve(x, self.taps.astype(np.complex64), mode="full")
-        return np.ascontiguousarray(y[half : half + x.size : d], dtype=np.complex64)
+        size, lead = self._fft_len, self._lead
+        n = x.size
+        n_out = -(-n // d)
+        if n_out == 0:
+            return np.zeros(0, dtype=x.dtype)
+        # A frame's outputs from circular index `lead` (the first multiple of d past the wrapped part) on;
+        # the input is delayed so that they are the kept samples half + j * d.
+        step = size - lead
+        frames = -(-n_out // (step // d))
+        xp = np.empty((frames - 1) * step + size, dtype=x.dtype)
+        delay = lead - (self.taps.size - 1) // 2
+        xp[:delay] = 0
+        xp[delay : delay + n] = x
+        xp[delay + n :] = 0
+        view = np.lib.stride_tricks.as_strided(xp, (frames, size), (step * xp.itemsize, xp.itemsize),
+                                               writeable=False)
+        spec = sfft.fft(view, axis=1)
+        spec *= self._spectra[x.dtype]
+        part = size // d
+        folded = spec[:, :part]
+        for i in range(1, d):
+            folded += spec[:, i * part : (i + 1) * part]
+        y = sfft.ifft(folded, axis=1, overwrite_x=True)
+        return np.ascontiguousarray(y[:, lead // d :].ravel()[:n_out])
 
     def filter_waveform(self, w: np.ndarray) -> np.ndarray:
         """A real reference waveform sampled at the input rate through the same filter and decimation."""
-        half = (self.taps.size - 1) // 2
-        y = np.convolve(w, self.taps.astype(float), mode="full")
-        return y[half : half + w.size : self.config.decimation]
+        return self.filter_waveforms([w])[0]
+
+    def filter_waveforms(self, waves: list[np.ndarray]) -> list[np.ndarray]:
+        """:meth:`filter_waveform` of every waveform, in one pass of the channel filter in double precision.
+
+        The taps are real, so two waveforms go through at once as the real and imaginary parts of one
+        signal; the waveforms of each part lie end to end, each at a multiple of the decimation and
+        followed by more zeros than the taps span, so no output sees a neighbour.
+        """
+        if not waves:
+            return []
+        d = self.config.decimation
+        gap = -(-self.taps.size // d) * d
+        spans = np.array([-(-w.size // d) * d + gap for w in waves])
+        lane = np.arange(len(waves)) % 2
+        offset = np.zeros(len(waves), dtype=np.int64)
+        for k in (0, 1):
+            offset[k::2] = np.cumsum(spans[k::2]) - spans[k::2]
+        x = np.zeros(int(np.max(offset + spans)), dtype=np.complex128)
+        parts = (x.real, x.imag)
+        for w, k, o in zip(waves, lane.tolist(), offset.tolist(), strict=True):
+            parts[k][o : o + w.size] = w
+        y = self._decimating_filter(x)
+        out = (y.real, y.imag)
+        return [out[k][o // d : o // d + -(-w.size // d)]
+                for w, k, o in zip(waves, lane.tolist(), offset.tolist(), strict=True)]
 
     def process(self, samples: np.ndarray, start_sample: int, carrier: CarrierEstimate) -> np.ndarray:
         """DC and IQ imbalance removed, carrier at 0 Hz, channel filtered and decimated (complex64)."""
         z = self.correct(samples, carrier.dc, carrier.iq_cross, carrier.iq_scale)
-        return self.channel_filter(self.mix(z, carrier.freq_hz, start_sample))
+        # correct() returned a new array: mix in place.
+        z *= self._rotator(z.size, carrier.freq_hz, start_sample)
+        return self.channel_filter(z)

@@ -19,7 +19,7 @@ from typing import Literal
 import numpy as np
 
 from polo.sdr.gen2.batch import WindowDecode, decode_windows
-from polo.sdr.gen2.chips import highpass, moving_sum, project_real
+from polo.sdr.gen2.chips import block_any, block_mean, highpass, moving_sum, project_real
 from polo.sdr.gen2.crc import bits_to_hex, crc16_ok
 from polo.sdr.gen2.demod import demodulate_zc
 from polo.sdr.gen2.tag_encoding import ReplyFormat, reply_waveform
@@ -107,9 +107,9 @@ def _detect(x: np.ndarray, fs: float, fmt: ReplyFormat, cfg: DetectorConfig, bla
     if n_blocks < 16:
         return []
     # Integrate-and-dump to about 2 values per chip: the whole detector then runs at 1/d of the rate.
-    y = x[: n_blocks * d].reshape(n_blocks, d).mean(axis=1) if d > 1 else x.copy()
+    y = block_mean(x, d)
     lag = max(int(round(chip / d)), 1)
-    blocked = None if blank is None else blank[: n_blocks * d].reshape(n_blocks, d).any(axis=1)
+    blocked = None if blank is None else block_any(blank, d)
     # Noise power per raw sample from the median of lag-1 differences on a strided subset (chips span
     # several samples, so most differences hold noise only); block means have 1/d of it.
     pick = np.arange(0, x.size - 1, max((x.size - 1) // 65536, 1))

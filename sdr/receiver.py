@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from polo.sdr.frontend import FrontEnd, FrontEndConfig, NoCarrierError, rotator
-from polo.sdr.gen2.tag_encoding import ReplyFormat, reply_waveform
+from polo.sdr.gen2.tag_encoding import ReplyFormat, reply_waveforms
 from polo.sdr.packets import Reply, find_replies, max_reply_samples
 from polo.sdr.slots import (
     NoSwitchingError,
@@ -29,7 +29,7 @@ from polo.sdr.slots import (
 )
 from polo.sdr.snapshot import ChannelSnapshot
 from polo.sdr.sources.base import SampleSource
-from polo.sdr.tce import TceAccumulator, fit_slots
+from polo.sdr.tce import TceAccumulator, fit_slots_many
 
 Decoder = Callable[..., list[Reply]]
 
@@ -217,7 +217,7 @@ class Receiver:
             return
         omega = 2 * np.pi * carrier.freq_hz / cfg.frontend.output_rate_hz
         if abs(carrier.freq_hz) * y.size / cfg.frontend.output_rate_hz >= 20:
-            y = y - dc_and_image(y, carrier_model(al, y, self.tail_samples + 2), ~busy, omega, al)
+            y -= dc_and_image(y, carrier_model(al, y, self.tail_samples + 2), ~busy, omega, al)
             al = align_slots(y, cfg.plan, fs_out, busy, tail_samples=self.tail_samples,
                              grid=(al.period_samples, al.first_start))
         self.status.slot_period_samples = al.period_samples
@@ -225,43 +225,59 @@ class Receiver:
             self.status.problem(f"slot alignment: {flag} (enable the firmware's frame marker)")
         x, blank = decoder_baseband(y, al, busy, self.tail_samples + 2)
         limit = y.size if final else y.size - self.overlap // cfg.frontend.decimation
-        for reply in self.decoder(x, sample_rate_hz=fs_out, fmt=cfg.reply, blank=blank):
-            if reply.start_sample >= limit:
-                continue
-            self._reply(reply, y, al, start_sample)
+        usable = [reply for reply in self.decoder(x, sample_rate_hz=fs_out, fmt=cfg.reply, blank=blank)
+                  if reply.start_sample < limit and self._count(reply)]
+        self._fit(usable, y, al, start_sample)
 
-    def _reply(self, reply: Reply, y: np.ndarray, al: SlotAlignment, block_start: int) -> None:
-        cfg = self.config
+    def _count(self, reply: Reply) -> bool:
+        """Count a reply in the status; whether it is an EPC reply of a wanted tag with a good CRC."""
         st = self.status
         if reply.kind == "RN16":
             st.rn16 += 1
-            return
+            return False
         st.epc_replies += 1
         if not reply.crc_ok or reply.epc_hex is None:
             st.crc_failures += 1
-            return
-        if cfg.epc is not None and reply.epc_hex != cfg.epc.upper():
+            return False
+        if self.config.epc is not None and reply.epc_hex != self.config.epc.upper():
             st.other_epcs += 1
-            return
-        # Re-encode at the input rate and pass through the front end's own filter and decimation.
+            return False
+        return True
+
+    def _fit(self, replies: list[Reply], y: np.ndarray, al: SlotAlignment, block_start: int) -> None:
+        """TCE fits of a block's usable replies, in time order into the per-tag accumulators."""
+        cfg = self.config
+        st = self.status
+        # Re-encode at the input rate and pass through the front end's own filter and decimation (all the
+        # block's replies at once).
         d = cfg.frontend.decimation
         fs = cfg.sample_rate_hz
-        w_in = reply_waveform(reply.bits, blf_hz=reply.blf_hz, m=reply.fmt.m, trext=reply.fmt.trext,
-                              sample_rate_hz=fs, time_offset_s=(reply.start_sample - reply.start_exact) * d / fs)
-        w = self.frontend.filter_waveform(w_in[: reply.n_samples * d])
-        fits = fit_slots(y, w, reply.start_sample, al, sample_rate_hz=cfg.frontend.output_rate_hz)
-        if fits.n == 0:
-            return
-        fits = type(fits)(fits.state, fits.b, fits.var, fits.time_s + block_start / fs)
-        st.used_replies += 1
-        self._replies.append(reply)
-        acc = self._acc.get(reply.epc_hex)
-        if acc is None:
-            acc = self._acc[reply.epc_hex] = TceAccumulator(cfg.plan.elements, reply.epc_hex)
-        acc.add(fits)
-        if acc.packets >= cfg.packets:
-            self._snapshots.append(acc.snapshot())
-            del self._acc[reply.epc_hex]
+        waves: list[np.ndarray] = [np.zeros(0)] * len(replies)
+        for fmt in {reply.fmt for reply in replies}:
+            same = [i for i, reply in enumerate(replies) if reply.fmt == fmt]
+            encoded = reply_waveforms(
+                [replies[i].bits for i in same], blf_hz=[replies[i].blf_hz for i in same], m=fmt.m,
+                trext=fmt.trext, sample_rate_hz=fs,
+                time_offset_s=[(replies[i].start_sample - replies[i].start_exact) * d / fs for i in same])
+            for i, w in zip(same, encoded, strict=True):
+                waves[i] = w[: replies[i].n_samples * d]
+        filtered = self.frontend.filter_waveforms(waves)
+        all_fits = fit_slots_many(y, filtered, [reply.start_sample for reply in replies], al,
+                                  sample_rate_hz=cfg.frontend.output_rate_hz)
+        for reply, fits in zip(replies, all_fits, strict=True):
+            assert reply.epc_hex is not None  # _count kept only replies with a decoded EPC
+            if fits.n == 0:
+                continue
+            fits = type(fits)(fits.state, fits.b, fits.var, fits.time_s + block_start / fs)
+            st.used_replies += 1
+            self._replies.append(reply)
+            acc = self._acc.get(reply.epc_hex)
+            if acc is None:
+                acc = self._acc[reply.epc_hex] = TceAccumulator(cfg.plan.elements, reply.epc_hex)
+            acc.add(fits)
+            if acc.packets >= cfg.packets:
+                self._snapshots.append(acc.snapshot())
+                del self._acc[reply.epc_hex]
 
 
 def dc_and_image(y: np.ndarray, model: np.ndarray, use: np.ndarray, omega: float,
@@ -276,21 +292,26 @@ def dc_and_image(y: np.ndarray, model: np.ndarray, use: np.ndarray, omega: float
     rot = rotator(y.size, -omega)
     # The slot levels already absorbed each slot's mean of these terms: fit what they left, on every
     # fourth sample (two coefficients from a block of samples: plenty).
-    sub = np.arange(0, y.size, 4)
-    g = np.stack([rot[sub], np.conj(model[sub]) * rot[sub] ** 2]).astype(np.complex128)
-    slot = np.clip(al.slot_of(sub), 0, al.n_slots - 1)
-    u = use[sub].astype(float)
-    cnt = np.maximum(np.bincount(slot, weights=u, minlength=al.n_slots), 1)
+    keep = use[::4]
+    rot_s = rot[::4][keep]
+    g = np.stack([rot_s, np.conj(model[::4][keep]) * rot_s**2]).astype(np.complex128)
+    # Slot of every fourth sample (clipped to the grid): sample 4 i is in slot k from i = ceil(starts[k] / 4).
+    edges = np.clip(-(-al.starts[1:-1] // 4), 0, keep.size)
+    slot = np.repeat(np.arange(al.n_slots), np.diff(np.concatenate([[0], edges, [keep.size]])))[keep]
+    cnt = np.maximum(np.bincount(slot, minlength=al.n_slots), 1)
     for i in range(2):
-        gw = g[i] * u
-        mean = (np.bincount(slot, weights=gw.real, minlength=al.n_slots)
-                + 1j * np.bincount(slot, weights=gw.imag, minlength=al.n_slots)) / cnt
+        mean = (np.bincount(slot, weights=g[i].real, minlength=al.n_slots)
+                + 1j * np.bincount(slot, weights=g[i].imag, minlength=al.n_slots)) / cnt
         g[i] -= mean[slot]
-    keep = u > 0
-    r = (y[sub] - model[sub])[keep]
-    gu = g[:, keep]
-    coef = np.linalg.solve(gu.conj() @ gu.T, gu.conj() @ r).astype(np.complex64)
-    return coef[0] * rot + coef[1] * (np.conj(model) * (rot * rot))
+    r = (y[::4] - model[::4])[keep]
+    coef = np.linalg.solve(g.conj() @ g.T, g.conj() @ r).astype(np.complex64)
+    # coef[0] rot + coef[1] conj(model) rot^2, factored: three passes over the block instead of five.
+    out = np.conj(model)
+    out *= rot
+    out *= coef[1]
+    out += coef[0]
+    out *= rot
+    return out
 
 
 def decoder_baseband(y: np.ndarray, al: SlotAlignment, busy: np.ndarray, span: int) -> tuple[np.ndarray,
@@ -300,12 +321,11 @@ def decoder_baseband(y: np.ndarray, al: SlotAlignment, busy: np.ndarray, span: i
     lengths = np.diff(al.starts)
     a = int(al.starts[0])
     b = min(a + int(lengths.sum()), y.size)
-    phase = np.ones(y.size, dtype=np.complex64)
-    phase[a:b] = np.repeat(np.conj(al.carrier_phase), lengths)[: b - a]
-    x = (y - carrier_model(al, y, span)) * phase
+    x = (y - carrier_model(al, y, span)).astype(np.complex64, copy=False)
+    x[a:b] *= np.repeat(np.conj(al.carrier_phase), lengths)[: b - a]
     blank = busy.copy()
     blank[a:b] |= np.repeat(~al.valid, lengths)[: b - a]
     blank[:a] = True
     blank[b:] = True
     x[blank] = 0
-    return x.astype(np.complex64), blank
+    return x, blank

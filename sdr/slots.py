@@ -22,6 +22,7 @@ import numpy as np
 from scipy import signal
 
 from polo.errors import PoloError
+from polo.sdr.gen2.chips import block_any, block_mean
 
 
 class NoSwitchingError(PoloError):
@@ -117,17 +118,26 @@ def carrier_model(al: SlotAlignment, y: np.ndarray, span: int, phases: int = 16)
     inside = np.all((j >= 0) & (j < n), axis=1)
     both = al.valid[:-1] & al.valid[1:] & inside
     jj = np.clip(j, 0, n - 1)
-    resid = (y[jj] - model[jj]) / np.where(np.abs(delta) > 0, delta, 1)[:, None]
+    resid = (y[jj] - model[jj]) * (1 / np.where(np.abs(delta) > 0, delta, 1))[:, None]
     wgt = np.abs(delta) ** 2 * both
-    shape = np.zeros((phases, 2 * span + 1), dtype=np.complex128)
-    for p in range(phases):
-        sel = frac == p
-        total = wgt[sel].sum()
-        if total > 0:
-            shape[p] = (wgt[sel, None] * resid[sel]).sum(axis=0) / total
-    corr = delta[:, None] * shape[frac]
-    ok = inside
-    np.add.at(model, j[ok].ravel(), corr[ok].ravel().astype(np.complex64))
+    weighted = wgt[:, None] * resid
+    # Weighted sums per (phase, offset) cell in one pass: bincount over the cell index of every sample.
+    width = 2 * span + 1
+    cell = (frac[:, None] * width + np.arange(width)[None, :]).ravel()
+
+    def cell_sums(v: np.ndarray) -> np.ndarray:
+        return np.bincount(cell, weights=v.ravel(), minlength=phases * width).reshape(phases, width)
+
+    total = np.bincount(frac, weights=wgt, minlength=phases)
+    shape = (cell_sums(weighted.real) + 1j * cell_sums(weighted.imag)) / np.where(total > 0, total, 1)[:, None]
+    corr = (delta[:, None] * shape[frac])[inside].astype(np.complex64)
+    rows = j[inside]
+    if np.all(np.diff(rows[:, 0]) > 2 * span):
+        # Boundaries further apart than the transient's window (always, for slots of many samples): no
+        # index repeats, so a plain indexed add does what np.add.at does, many times faster.
+        model[rows] += corr
+    else:
+        np.add.at(model, rows.ravel(), corr.ravel())
     return model
 
 
@@ -165,6 +175,20 @@ def reader_activity(x: np.ndarray, max_gap: int, margin: int = 8) -> np.ndarray:
     return np.cumsum(edges[:-1]) > 0
 
 
+def _segment_sums(v: np.ndarray, a: np.ndarray, b: np.ndarray, dtype: type) -> np.ndarray:
+    """Sums of v[a[k] : b[k]] (0 where empty) over ordered segments inside [0, v.size] (b[k] <= a[k + 1])."""
+    idx = np.stack([a, b], axis=1).ravel()
+    # reduceat sums from each index to the next and from the last to the end of v, so an index at v.size
+    # is left out (its segment then runs to the end); empty segments get v[a] and are zeroed.
+    keep = idx < v.size
+    sums: np.ndarray = np.zeros(idx.size, dtype=dtype)
+    if keep.any():
+        sums[keep] = np.add.reduceat(v, idx[keep], dtype=dtype)
+    out = sums[0::2]
+    out[b <= a] = 0
+    return out
+
+
 def _dilate(mask: np.ndarray, radius: int) -> np.ndarray:
     c = np.concatenate([[0], np.cumsum(mask, dtype=np.int64)])
     idx = np.arange(mask.size)
@@ -196,12 +220,11 @@ def align_slots(x: np.ndarray, plan: SlotPlan, sample_rate_hz: float, busy: np.n
     # Levels from the settled samples the reader's commands leave free; the frame statistics use only
     # slots with no command at all.
     free = ~busy
-    c = np.concatenate([[0], np.cumsum(np.where(free, x, 0), dtype=np.complex128)])
-    cf = np.concatenate([[0], np.cumsum(free, dtype=np.int64)])
     a = np.clip(starts[:-1] + guard, 0, x.size)
     b = np.clip(starts[1:] - tail_samples, 0, x.size)
-    n_free = cf[b] - cf[a]
-    levels = (c[b] - c[a]) / np.maximum(n_free, 1)
+    n_free = _segment_sums(free, a, b, np.int64)
+    # x times the 0/1 mask (faster than np.where; the front end's samples are finite).
+    levels = _segment_sums(x * free.astype(np.float32), a, b, np.complex128) / np.maximum(n_free, 1)
     inside = (starts[:-1] >= 0) & (starts[1:] <= x.size) & (b - a > guard)
     clean = inside & (n_free == b - a)
     valid = inside & (n_free >= 0.25 * (b - a))
@@ -254,9 +277,8 @@ def _slot_grid(x: np.ndarray, busy: np.ndarray, nominal: float, tolerance: float
     """(period, first boundary) in samples of ``x``. The edges are found on block means of 4 samples when a
     slot spans at least 64 samples (a quarter of the work; the centroid fit keeps sub-sample precision)."""
     dec = 4 if nominal >= 64 else 1
-    n = (x.size // dec) * dec
-    xd = x[:n].reshape(-1, dec).mean(axis=1) if dec > 1 else x
-    bd = busy[:n].reshape(-1, dec).any(axis=1) if dec > 1 else busy
+    xd = block_mean(x, dec)
+    bd = block_any(busy, dec)
     width = max(4, int(nominal / dec // 8))
     e = edge_energy(xd, width)
     e[_dilate(bd, width + 2)] = 0.0

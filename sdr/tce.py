@@ -47,50 +47,67 @@ def fit_slots(
     Slots with fewer than ``min_fraction`` of their samples inside the reply (after the guard and before the
     tail), or marked invalid by the alignment, are not fitted.
     """
-    n = np.arange(max(start, 0), min(start + w.size, y.size))
-    if n.size == 0:
-        return SlotFits(np.zeros(0, np.int64), np.zeros(0, complex), np.zeros(0), start / sample_rate_hz)
-    k = alignment.slot_of(n)
-    inside = k >= 0
-    inside[inside] &= k[inside] < alignment.n_slots
-    kk = np.where(inside, k, 0)
-    settled = (n - alignment.starts[kk] >= alignment.guard_samples) & (
-        alignment.starts[kk + 1] - n > alignment.tail_samples)
-    use = inside & settled & alignment.valid[kk]
-    n, k = n[use], k[use]
-    if n.size == 0:
-        return SlotFits(np.zeros(0, np.int64), np.zeros(0, complex), np.zeros(0), start / sample_rate_hz)
-    # n is increasing, so the slot numbers are sorted: offsets from the first are the bin index.
-    inv = k - k[0]
-    uk = np.arange(k[0], k[-1] + 1)
-    ws = w[n - start]
+    return fit_slots_many(y, [w], [start], alignment, sample_rate_hz=sample_rate_hz, min_fraction=min_fraction)[0]
+
+
+def fit_slots_many(
+    y: np.ndarray,
+    waves: list[np.ndarray],
+    starts: list[int],
+    alignment: SlotAlignment,
+    *,
+    sample_rate_hz: float,
+    min_fraction: float = 0.3,
+) -> list[SlotFits]:
+    """:func:`fit_slots` of every reply ``waves[i]`` at ``y[starts[i]:]``, all in one pass."""
+    if not waves:
+        return []
+    al = alignment
+    start = np.asarray(starts, dtype=np.int64).reshape(-1)
+    size = np.array([w.size for w in waves], dtype=np.int64)
+    lo, hi = np.maximum(start, 0), np.minimum(start + size, y.size)
+    # The settled part of each slot a reply touches, [first, stop): slots are contiguous runs of samples,
+    # so the per-slot sums are segment sums (no per-sample slot lookup), for all replies at once.
+    k_lo = np.maximum(al.slot_of(lo), 0)
+    k_hi = np.minimum(al.slot_of(hi - 1), al.n_slots - 1)
+    count = np.where(hi > lo, np.maximum(k_hi - k_lo + 1, 0), 0)
+    reply = np.repeat(np.arange(start.size), count)
+    k = np.arange(int(count.sum())) - np.repeat(np.cumsum(count) - count - k_lo, count)
+    first = np.maximum(al.starts[k] + al.guard_samples, lo[reply])
+    stop = np.minimum(al.starts[k + 1] - al.tail_samples, hi[reply])
+    use = al.valid[k] & (stop > first)
+    k, first, lengths, reply = k[use], first[use], (stop - first)[use], reply[use]
+    seg = np.cumsum(lengths) - lengths
+    n = np.arange(int(lengths.sum())) + np.repeat(first - seg, lengths)
+    # Sample n of reply r is waves[r][n - starts[r]]: an index into all the waves end to end.
+    offset = np.cumsum(size) - size - start
+    ws = np.concatenate([np.asarray(w, dtype=np.float64) for w in waves])[n + np.repeat(offset[reply], lengths)]
     ys = y[n].astype(np.complex128)
-    cnt = np.bincount(inv).astype(float)
-    safe = np.maximum(cnt, 1)
+    cnt = lengths.astype(float)
 
-    def csum(v: np.ndarray) -> np.ndarray:
-        return np.bincount(inv, weights=v.real) + 1j * np.bincount(inv, weights=v.imag)
+    def ssum(v: np.ndarray) -> np.ndarray:
+        return np.add.reduceat(v, seg) if seg.size else np.zeros(0, dtype=v.dtype)
 
-    w_mean = np.bincount(inv, weights=ws) / safe
-    y_sum = csum(ys)
-    wc = ws - w_mean[inv]
-    sww = np.bincount(inv, weights=wc * wc)
-    b = csum(wc * ys) / np.maximum(sww, 1e-30)
+    w_mean = ssum(ws) / cnt
+    y_sum = ssum(ys)
+    wc = ws - np.repeat(w_mean, lengths)
+    sww = ssum(wc * wc)
+    b = ssum(wc * ys) / np.maximum(sww, 1e-30)
     # Residual energy without a second pass: sum |y - mean|^2 - |b|^2 sww.
-    yy = np.bincount(inv, weights=ys.real**2 + ys.imag**2)
-    resid2 = np.maximum(yy - np.abs(y_sum) ** 2 / safe - np.abs(b) ** 2 * sww, 0.0)
+    yy = ssum(ys.real**2 + ys.imag**2)
+    resid2 = np.maximum(yy - np.abs(y_sum) ** 2 / cnt - np.abs(b) ** 2 * sww, 0.0)
     sigma2 = resid2 / np.maximum(cnt - 2, 1)
     var = sigma2 / np.maximum(sww, 1e-30)
     # The slot's common carrier phase is one constant per slot: undo it on the estimate.
-    b = b * np.conj(alignment.carrier_phase[uk]).astype(np.complex128)
-    full = np.round(alignment.period_samples) - alignment.guard_samples - alignment.tail_samples
+    b = b * np.conj(al.carrier_phase[k]).astype(np.complex128)
+    full = np.round(al.period_samples) - al.guard_samples - al.tail_samples
     keep = (cnt >= min_fraction * full) & (sww > 0)
-    return SlotFits(
-        state=alignment.state[uk[keep]],
-        b=b[keep],
-        var=var[keep],
-        time_s=float(start / sample_rate_hz),
-    )
+    state, b, var, reply = al.state[k[keep]], b[keep], var[keep], reply[keep]
+    bounds = np.searchsorted(reply, np.arange(start.size + 1))
+    return [
+        SlotFits(state=state[i:j], b=b[i:j], var=var[i:j], time_s=float(s / sample_rate_hz))
+        for s, i, j in zip(starts, bounds[:-1].tolist(), bounds[1:].tolist(), strict=True)
+    ]
 
 
 @dataclass

@@ -16,8 +16,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.fft as sfft
 
-from polo.sdr.gen2.chips import fast_len
+from polo.sdr.gen2.chips import block_any, block_mean, fast_len
 from polo.sdr.gen2.crc import crc16_ok
 from polo.sdr.gen2.tag_encoding import ReplyFormat, preamble_chips, reply_chips_rows
 from polo.sdr.gen2.trellis import initial_state, viterbi_rows
@@ -67,8 +68,12 @@ class _Rows:
         np.minimum(i, self.n, out=i)
         u -= i
         i += (rows * self.stride).reshape(shape)
-        lo = self.fp[i]
-        return lo + u * (self.fp_next[i] - lo)
+        lo = self.fp.take(i)
+        out = self.fp_next.take(i)
+        out -= lo
+        out *= u
+        out += lo
+        return out
 
     def chips(self, rows: np.ndarray, start: np.ndarray, period: np.ndarray, count: int) -> np.ndarray:
         """Chip integrals (G, ..., count) for rows (G,), start and period broadcasting to (G, ...)."""
@@ -105,14 +110,15 @@ def _spectral_clock_rows(r: np.ndarray, valid: np.ndarray, nominal: float, tol: 
     p -= (weight / np.maximum(valid[:, 1:].sum(axis=1), 1))[:, None]
     p *= valid[:, 1:]
     n_fft = fast_len(2 * p.shape[1])
-    spec = np.fft.rfft(p, n_fft, axis=1)
-    mag = np.abs(spec)
+    spec = sfft.rfft(p, n_fft, axis=1)
     f0 = 1.0 / nominal
     lo = max(int(np.floor(f0 * (1.0 - tol) * n_fft)), 1)
-    hi = min(int(np.ceil(f0 * (1.0 + tol) * n_fft)), mag.shape[1] - 2)
-    k = lo + np.argmax(mag[:, lo : hi + 1], axis=1)
+    hi = min(int(np.ceil(f0 * (1.0 + tol) * n_fft)), spec.shape[1] - 2)
+    # Magnitudes of the searched bins and their neighbours only (column j is bin lo - 1 + j).
+    mag = np.abs(spec[:, lo - 1 : hi + 2])
+    k = lo + np.argmax(mag[:, 1:-1], axis=1)
     rows = np.arange(r.shape[0])
-    a, b, c = (np.log(mag[rows, k + j] + 1e-300) for j in (-1, 0, 1))
+    a, b, c = (np.log(mag[rows, k - lo + 1 + j] + 1e-300) for j in (-1, 0, 1))
     denom = a - 2 * b + c
     delta = np.where(denom < 0, np.clip(0.5 * (a - c) / np.where(denom < 0, denom, -1.0), -0.5, 0.5), 0.0)
     f = (k + delta) / n_fft
@@ -159,14 +165,17 @@ def _refine_timing(
     s0 = np.maximum(w.sum(axis=1), 2.0)
     s1, s2 = w @ k, w @ (k * k)
     det = np.maximum(s0 * s2 - s1 * s1, 1e-9)
+    halves = 0.5 * np.arange(2 * n_t + 1)
     for _ in range(2):
-        chips = polarity[:, None] * integ.chips(sel, start, period, n_t)
+        # The integral at every half chip, once: the chip bounds are the even points, each gate's outer
+        # points the odd ones either side of its edge.
+        g = integ.at(sel, start[:, None] + period[:, None] * halves)
+        chips = polarity[:, None] * np.diff(g[:, 0::2], axis=1)
         amp = np.maximum(np.einsum("gt,gt->g", chips, template) / (n_t * period), 1e-300)
-        b = start[:, None] + period[:, None] * k
         half = 0.5 * period[:, None]
-        mid = integ.at(sel, b)
-        left = polarity[:, None] * (mid - integ.at(sel, b - half))
-        right = polarity[:, None] * (integ.at(sel, b + half) - mid)
+        mid = g[:, 2:-1:2]
+        left = polarity[:, None] * (mid - g[:, 1:-2:2])
+        right = polarity[:, None] * (g[:, 3::2] - mid)
         tau = np.clip((left * template[:, :-1] - right * template[:, 1:]) / (2.0 * amp[:, None]), -half, half)
         t0, t1 = (w * tau).sum(axis=1), (w * tau) @ k
         slope = (s0 * t1 - s1 * t0) / det
@@ -229,7 +238,7 @@ def decode_windows(
     # Single precision up to the projection (memory traffic dominates); running sums in double after it.
     raw = np.zeros((b, n), dtype=np.complex64)
     for i, w in enumerate(windows):
-        raw[i, : lengths[i]] = w if q == 1 else w[: lengths[i] * q].reshape(-1, q).mean(axis=1)
+        raw[i, : lengths[i]] = block_mean(w, q)
     valid = np.arange(n)[None, :] < lengths[:, None]
     chip_q = chip / q
     symbol_q = fmt.m * 2 * chip_q
@@ -240,7 +249,7 @@ def decode_windows(
     hp = _highpass_rows((raw - level[:, None]) * valid, int(round(symbol_q * (1 if fmt.m > 1 else 4))))
     if blank is not None:
         for i, mask in enumerate(blank):
-            valid[i, : lengths[i]] &= ~mask[: lengths[i] * q].reshape(-1, q).any(axis=1)
+            valid[i, : lengths[i]] &= ~block_any(mask, q)
     hp *= valid
     lag = max(int(round(chip_q)), 1)
     d = hp[:, lag:] - hp[:, :-lag]
@@ -264,8 +273,8 @@ def decode_windows(
     c *= np.arange(total_chips)[None, :] < counts[:, None]
     # Correlation with the preamble template by FFT, all rows at once ("valid" part only).
     n_corr = fast_len(total_chips + n_pre)
-    corr = np.fft.irfft(
-        np.fft.rfft(c, n_corr, axis=1) * np.conj(np.fft.rfft(pre.astype(np.float64), n_corr)), n_corr, axis=1
+    corr = sfft.irfft(
+        sfft.rfft(c, n_corr, axis=1) * np.conj(sfft.rfft(pre.astype(np.float64), n_corr)), n_corr, axis=1
     )[:, : total_chips - n_pre + 1]
     cs2 = np.zeros((b, total_chips + 1))
     np.cumsum(c * c, axis=1, out=cs2[:, 1:])

@@ -25,6 +25,31 @@ def fast_len(n: int) -> int:
     return best
 
 
+def block_mean(x: np.ndarray, d: int) -> np.ndarray:
+    """Means of consecutive blocks of ``d`` samples, a partial last block dropped: what
+    ``x.reshape(-1, d).mean(axis=1)`` gives up to rounding, by strided slices (numpy reduces many short
+    rows slowly). For ``d`` = 1, ``x`` itself."""
+    n = x.size // d * d
+    if d == 1:
+        return x
+    total = x[0:n:d] + x[1:n:d]
+    for i in range(2, d):
+        total += x[i:n:d]
+    return np.true_divide(total, d, out=total)
+
+
+def block_any(mask: np.ndarray, d: int) -> np.ndarray:
+    """Whether any sample of each block of ``d`` is set (a partial last block dropped; ``mask`` itself for
+    ``d`` = 1)."""
+    n = mask.size // d * d
+    if d == 1:
+        return mask
+    out = mask[0:n:d].copy()
+    for i in range(1, d):
+        out |= mask[i:n:d]
+    return out
+
+
 def moving_sum(x: np.ndarray, width: int) -> np.ndarray:
     """Sum over the ``width`` samples ending at each index (shorter at the start), via one cumsum."""
     width = max(int(width), 1)

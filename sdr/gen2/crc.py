@@ -113,8 +113,10 @@ def bits_to_hex(bits: np.ndarray) -> str:
     arr = _as_bits(bits)
     if arr.size % 4:
         raise ValueError("bit count must be a multiple of 4 for hex")
-    nibbles = arr.reshape(-1, 4) @ np.array([8, 4, 2, 1])
-    return "".join(f"{int(n):X}" for n in nibbles)
+    # Whole bytes through packbits; a last odd nibble on its own.
+    whole = arr.size - arr.size % 8
+    text = np.packbits(arr[:whole]).tobytes().hex().upper()
+    return text + (f"{int(arr[whole:] @ np.array([8, 4, 2, 1])):X}" if whole < arr.size else "")
 
 
 def hex_to_bits(text: str) -> np.ndarray:

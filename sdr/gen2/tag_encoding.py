@@ -155,13 +155,37 @@ def reply_waveform(
     Sample k is at time k / fs + ``time_offset_s`` after the reply's first edge; the array covers the whole
     reply, pilot/preamble through the dummy 1. A tag's BLF error is modelled by passing the actual BLF.
     """
-    if not 30e3 <= blf_hz <= 700e3:
-        raise TagEncodingError(f"blf_hz={blf_hz:g} is outside Gen2's 40-640 kHz")
-    chips = reply_chips(bits, m=m, trext=trext).astype(np.float64)
-    duration_s = chips.size * 0.5 / blf_hz - time_offset_s
-    n = max(int(np.ceil(duration_s * sample_rate_hz - 1e-9)), 0)
-    # Chip index of every sample (samples before the first edge, for a negative offset, take chip 0).
-    position = np.arange(n) * (2.0 * blf_hz / sample_rate_hz) + 2.0 * blf_hz * time_offset_s
-    idx = (np.floor(position) if time_offset_s < 0 else position).astype(np.int64)
-    np.clip(idx, 0, chips.size - 1, out=idx)
-    return chips[idx]
+    return reply_waveforms([bits], blf_hz=[blf_hz], m=m, trext=trext, sample_rate_hz=sample_rate_hz,
+                           time_offset_s=[time_offset_s])[0]
+
+
+def reply_waveforms(
+    bits: list[np.ndarray],
+    *,
+    blf_hz: list[float],
+    m: int,
+    trext: bool,
+    sample_rate_hz: float,
+    time_offset_s: list[float],
+) -> list[np.ndarray]:
+    """:func:`reply_waveform` of many replies (replies of one length are encoded together)."""
+    for blf in blf_hz:
+        if not 30e3 <= blf <= 700e3:
+            raise TagEncodingError(f"blf_hz={blf:g} is outside Gen2's 40-640 kHz")
+    rows = [np.asarray(b).reshape(-1) for b in bits]
+    chips: list[np.ndarray] = [np.zeros(0)] * len(rows)
+    for size in {r.size for r in rows}:
+        same = [i for i, r in enumerate(rows) if r.size == size]
+        encoded = reply_chips_rows(np.stack([rows[i] for i in same]), m=m, trext=trext).astype(np.float64)
+        for i, row in zip(same, encoded, strict=True):
+            chips[i] = row
+    out = []
+    for c, blf, offset_s in zip(chips, blf_hz, time_offset_s, strict=True):
+        duration_s = c.size * 0.5 / blf - offset_s
+        n = max(int(np.ceil(duration_s * sample_rate_hz - 1e-9)), 0)
+        # Chip index of every sample (samples before the first edge, for a negative offset, take chip 0).
+        position = np.arange(n) * (2.0 * blf / sample_rate_hz) + 2.0 * blf * offset_s
+        idx = (np.floor(position) if offset_s < 0 else position).astype(np.int64)
+        np.clip(idx, 0, c.size - 1, out=idx)
+        out.append(c[idx])
+    return out

@@ -102,7 +102,8 @@ def _ap_score(b: np.ndarray, r: np.ndarray, q: np.ndarray | None) -> np.ndarray:
     """|b_perp^H r|^2 / |b_perp|^2 for candidate vectors b (G, N), with the columns of q projected out."""
     if q is not None:
         b = b - (b @ q.conj()) @ q.T
-    return np.abs(b.conj() @ r) ** 2 / np.maximum(np.einsum("gn,gn->g", b, b.conj()).real, 1e-30)
+    power = np.einsum("gn,gn->g", b.real, b.real) + np.einsum("gn,gn->g", b.imag, b.imag)
+    return np.abs(b @ r.conj()) ** 2 / np.maximum(power, 1e-30)
 
 
 def refine_paths(h: np.ndarray, theta0_rad: np.ndarray, table: ManifoldTable,
@@ -151,12 +152,14 @@ def _alternating_projection(h: np.ndarray, theta0_rad: np.ndarray, table: Manifo
             others = np.delete(np.arange(m), p)
             q = np.linalg.qr(table.vectors[idx[others]].T)[0] if others.size else None
             r = h if q is None else h - q @ (q.conj().T @ h)
-            coarse_score = _ap_score(coarse, r, q)
-            coarse_score[np.abs(coarse_theta - theta[p]) > _REFINE_HALF_WIDTH_RAD] = -1.0
+            c_lo, c_hi = np.searchsorted(coarse_theta, [theta[p] - _REFINE_HALF_WIDTH_RAD,
+                                                       theta[p] + _REFINE_HALF_WIDTH_RAD])
+            c_hi = max(c_hi, c_lo + 1)
+            coarse_score = _ap_score(coarse[c_lo:c_hi], r, q)
             if others.size:
-                near_other = np.abs(coarse_theta[:, None] - theta[others][None, :]) < _MIN_SEPARATION_RAD
+                near_other = np.abs(coarse_theta[c_lo:c_hi, None] - theta[others][None, :]) < _MIN_SEPARATION_RAD
                 coarse_score[np.any(near_other, axis=1)] = -1.0
-            centre = int(np.argmax(coarse_score)) * _REFINE_COARSE_STRIDE
+            centre = (c_lo + int(np.argmax(coarse_score))) * _REFINE_COARSE_STRIDE
             lo = max(centre - _REFINE_COARSE_STRIDE, 0)
             hi = min(centre + _REFINE_COARSE_STRIDE + 1, table.theta_rad.size)
             score = _ap_score(table.vectors[lo:hi], r, q)

@@ -71,8 +71,8 @@ def music_spectrum(steering: np.ndarray, noise: np.ndarray) -> np.ndarray:
 
     ``steering`` has shape (G, m): one subarray steering vector per grid direction, unit-modulus entries.
     """
-    proj = steering.conj() @ noise  # (G, m - M)
-    denom = np.einsum("gk,gk->g", proj, proj.conj()).real
+    proj = steering @ noise.conj()  # conj(a^H E_N): the same magnitudes without conjugating the grid
+    denom = np.einsum("gk,gk->g", proj.real, proj.real) + np.einsum("gk,gk->g", proj.imag, proj.imag)
     return 1.0 / np.maximum(denom, 1e-15)
 
 

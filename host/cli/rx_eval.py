@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from polo.cli.common import array_from, emit_json, positive_int, progress
+from polo.cli.common import array_from, emit_report, positive_int, progress
 from polo.cli.main import CommandTree, add_array_option
 
 
@@ -93,11 +93,7 @@ def run_eval_tce(args: argparse.Namespace) -> int:
         "directions_deg": directions,
         "predicted_phase_noise_rad": float(np.mean(stds) / np.sqrt(2)) if stds else None,
     }
-    if args.json:
-        emit_json(report)
-    else:
-        for k, v in report.items():
-            print(f"{k:>26}: {v}")
+    emit_report(report, args.json)
     return 0
 
 
@@ -131,9 +127,5 @@ def run_bench_rx(args: argparse.Namespace) -> int:
         "snapshots": len(result.snapshots),
         "used_replies": result.status.used_replies,
     }
-    if args.json:
-        emit_json(report)
-    else:
-        for k, v in report.items():
-            print(f"{k:>16}: {v}")
+    emit_report(report, args.json)
     return 0

@@ -122,6 +122,12 @@ def load_calibration(path: str | Path, array: ArrayDefinition | None = None) -> 
         )
     except (KeyError, TypeError) as exc:
         raise CalibrationError(f"{path}: incomplete calibration ({exc}); {redo}") from None
+    n = md.n_elements
+    shapes_ok = (cal.ccc.h0.shape == (n,) and cal.cim_far.h.shape == (cal.cim_far.theta_rad.size, n)
+                 and cal.cim_near.h.shape == (cal.cim_near.x_m.size, cal.cim_near.y_m.size, n)
+                 and cal.cim_near.valid.shape == cal.cim_near.h.shape[:2])
+    if not shapes_ok:
+        raise CalibrationError(f"{path}: the models' shapes do not fit {n} elements; {redo}")
     if array is not None and md.array_sha256 != array.sha256:
         raise CalibrationError(
             f"{path} was made for array '{md.array_name}' ({md.array_sha256[:12]}), not for '{array.name}' "

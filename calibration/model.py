@@ -11,6 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from polo.errors import EstimationError
+from polo.sdr.snapshot import ChannelSnapshot
 
 
 @dataclass(frozen=True)
@@ -31,6 +32,21 @@ class CccReference:
         if not np.all(np.isfinite(h)):
             raise EstimationError("channel vector contains NaN or inf; discard this snapshot and measure again")
         return h / self.h0
+
+    def calibrate(self, snapshot: ChannelSnapshot) -> np.ndarray:
+        """h^c of a snapshot; a snapshot the receiver marked invalid, or one without a noise estimate or signal,
+        is refused rather than turned into a fix (an all-zero h would look like the 0-degree reference)."""
+        if "invalid" in snapshot.flags:
+            reason = ", ".join(snapshot.flags)
+        elif not np.all(np.isfinite(snapshot.h)):
+            reason = "channel vector contains NaN or inf"
+        elif not np.all(np.isfinite(snapshot.noise_std)):
+            reason = "no noise estimate"
+        elif not np.any(snapshot.h):
+            reason = "no signal"
+        else:
+            return self.apply(snapshot.h)
+        raise EstimationError(f"snapshot of {snapshot.epc} is unusable ({reason}); discard it and measure again")
 
 
 @dataclass(frozen=True)

@@ -121,7 +121,10 @@ def run_calibration(
         snaps = meter.snapshots(pts, packets, rng)
         silent = [p for p, s in zip(pts, snaps, strict=True) if not s.valid]
         if skip_silent:
-            return np.stack([s.h for s in snaps if s.valid])
+            answered = [s.h for s in snaps if s.valid]
+            if not answered:
+                raise CalibrationError("no training placement answered the reader; check the reader and the tag")
+            return np.stack(answered)
         if silent:
             where = ", ".join(f"({p[0]:+.2f}, {p[1]:.2f}) m" for p in silent[:3])
             raise CalibrationError(

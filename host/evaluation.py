@@ -30,12 +30,10 @@ from polo.localize.doa import DirectionFix, SsdeConfig, calibrated_noise_power
 from polo.localize.nrp import LocationFix, Nrp, NrpConfig
 from polo.localize.rfly import RFly
 from polo.localize.ssde import MODES, Ssde
-from polo.sdr.emulator.physics import ArrayPhysics
+from polo.sdr.emulator.physics import UNIT_SEED, ArrayPhysics
 from polo.sdr.emulator.scene import SCENE_NAMES, Scene, make_scene
 from polo.sdr.snapshot import ChannelSnapshot
 
-# The physical array unit (its manufacturing spread) that every evaluation measures and calibrates.
-UNIT_SEED = 0
 MeterFactory = Callable[[ArrayPhysics, Scene], SnapshotMeter]
 Progress = Callable[[str], None]
 
@@ -262,7 +260,7 @@ def evaluate_near(setup: EvaluationSetup, points: int, seed: int, *, packets: in
     )
 
     def decide(s: ChannelSnapshot) -> bool:
-        return cal.near_far.is_near(nrp.similarity(cal.ccc.apply(s.h)))
+        return cal.near_far.is_near(nrp.similarity(cal.ccc.calibrate(s)))
 
     correct = [decide(s) for s in snaps] + [not decide(s) for s in far_snaps]
     report = _report_head(setup, points, seed, packets=packets, unanswered=silent + far_silent)

@@ -144,7 +144,7 @@ class FrontEnd:
         # tag fill only part of the band), less the FFT's processing gain: carrier-to-noise per sample.
         floor = max(float(np.percentile(mag2, 20)), 1e-30)
         peak_db = float(10 * np.log10(mag2[k] / floor / n_fft))
-        if peak_db < cfg.min_carrier_db:
+        if not np.isfinite(peak_db) or peak_db < cfg.min_carrier_db:
             raise NoCarrierError(
                 f"no reader carrier in the captured band (carrier-to-noise {peak_db:.0f} dB per sample, need "
                 f"{cfg.min_carrier_db:.0f}): check the reader is on and the centre frequency"

@@ -142,11 +142,11 @@ class TceAccumulator:
         den = np.bincount(fits.state, weights=wgt, minlength=size)[: self.elements + 1]
         num = (np.bincount(fits.state, weights=wgt * fits.b.real, minlength=size)
                + 1j * np.bincount(fits.state, weights=wgt * fits.b.imag, minlength=size))[: self.elements + 1]
+        if den[0] <= 0:
+            return  # no t_0 slot fitted: this packet contributes nothing, so it is not counted either
         self.packets += 1
         if self.first_time_s is None:
             self.first_time_s = fits.time_s
-        if den[0] <= 0:
-            return
         seen = den[1:] > 0
         mean = num / np.maximum(den, 1e-300)
         self._sum[seen] += mean[1:][seen] - mean[0]

@@ -88,3 +88,39 @@ def test_nrp_and_rfly_locate_exactly_without_coupling(xy: tuple[float, float]) -
     nrp = Nrp(ARRAY, CCC, model, NrpConfig(cancel_paths=0))
     for fix in (nrp.estimate(snapshot(h)), RFly(ARRAY, CCC, model).estimate(snapshot(h))):
         assert np.hypot(fix.x_m - xy[0], fix.y_m - xy[1]) < 2e-3
+
+
+@pytest.mark.parametrize("mode", ["equivalent", "interpolated"])
+def test_an_invalid_snapshot_is_refused_not_located(mode: str) -> None:
+    """The receiver's 'invalid' snapshot (h = 0, no noise estimate) must not become the 0-degree reference."""
+    ssde = Ssde(ARRAY, CCC, ideal_far_model(), SsdeConfig(mode=mode))
+    dead = ChannelSnapshot("e", np.zeros(N, complex), 0.0, 8, np.full(N, np.inf), ("invalid",))
+    with pytest.raises(EstimationError, match="unusable"):
+        ssde.estimate(dead)
+    with pytest.raises(EstimationError, match="unusable"):
+        Nrp(ARRAY, CCC, ideal_near_model(), NrpConfig(cancel_paths=0)).estimate(dead)
+
+
+def test_interpolated_mode_checks_the_subarrays_too() -> None:
+    with pytest.raises(EstimationError, match="rank-deficient"):
+        Ssde(ARRAY, CCC, ideal_far_model(), SsdeConfig(mode="interpolated", subarrays=2))
+
+
+def test_search_is_limited_to_the_calibrated_span_and_flags_its_edge() -> None:
+    theta = np.deg2rad(np.arange(-40.0, 40.5, 1.0))
+    narrow = CimFar(theta, np.stack([plane(np.rad2deg(t)) for t in theta]), distance_m=1e9)
+    fix = Ssde(ARRAY, CCC, narrow).estimate(snapshot(plane(60.0)))
+    assert "outside_calibrated_range" in fix.flags
+    inside = Ssde(ARRAY, CCC, narrow, SsdeConfig(search_min_deg=-75.0, search_max_deg=30.0)).estimate(
+        snapshot(plane(-20.0)))
+    assert abs(inside.theta_deg + 20.0) < 0.05 and not inside.flags
+
+
+def test_nrp_never_returns_nan_in_the_unmeasured_strip() -> None:
+    h = ARRAY.ideal_channel(np.array([0.1, 0.06]))  # paper (0.06, 0.10): in front of the first measured row
+    def far(theta: np.ndarray) -> np.ndarray:
+        return np.exp(1j * ARRAY.wavenumber_rad_m * np.outer(np.sin(theta), ARRAY.element_x_m))
+
+    fix = Nrp(ARRAY, CCC, ideal_near_model(), NrpConfig(), far_manifold=far).estimate_calibrated(h)
+    assert np.isfinite(fix.x_m) and np.isfinite(fix.y_m)
+    assert "outside_near_model" in fix.flags

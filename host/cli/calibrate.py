@@ -8,10 +8,10 @@ import numpy as np
 
 from polo.calibration.fileformat import save_calibration
 from polo.calibration.procedure import CalibrationPlan, run_calibration
-from polo.cli.common import array_from, positive_int, progress
+from polo.cli.common import array_from, check_output_path, positive_int, progress
 from polo.cli.main import CommandTree, add_array_option
-from polo.evaluation import UNIT_SEED, channel_meter
-from polo.sdr.emulator.physics import ArrayPhysics
+from polo.evaluation import channel_meter
+from polo.sdr.emulator.physics import UNIT_SEED, ArrayPhysics
 from polo.sdr.emulator.scene import make_scene
 
 
@@ -25,11 +25,12 @@ def register(tree: CommandTree) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    out = check_output_path(args.out)
     array = array_from(args)
     physics = ArrayPhysics.build(array, seed=UNIT_SEED)
     meter = channel_meter(physics, make_scene("outdoor", seed=args.seed))
     plan = CalibrationPlan(packets=args.packets)
     cal = run_calibration(array, meter, np.random.default_rng(args.seed), plan, progress=progress)
-    path = save_calibration(cal, args.out)
+    path = save_calibration(cal, out)
     progress(f"wrote {path} (array {array.name}, near/far threshold {cal.near_far.count_threshold:g} points)")
     return 0

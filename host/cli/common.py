@@ -4,11 +4,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
+from pathlib import Path
 
 from polo.array import ArrayDefinition, load_array
 from polo.calibration.fileformat import load_calibration
 from polo.calibration.model import Calibration
+from polo.errors import PoloError
 
 
 def emit_json(obj: dict) -> None:
@@ -45,6 +48,18 @@ def calibration_from(args: argparse.Namespace, array: ArrayDefinition) -> Calibr
 def add_calibration_option(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--calibration", metavar="FILE", default=None,
                         help="calibration file (default: calibrate on the emulated outdoor scene first)")
+
+
+def check_output_path(path: str) -> Path:
+    """Refuse an output path that cannot be written, before any long work starts."""
+    out = Path(path)
+    if out.is_dir():
+        raise PoloError(f"{out} is a folder; give a file name inside it, e.g. {out / 'out.npz'}")
+    if not out.parent.is_dir():
+        raise PoloError(f"folder {out.parent} does not exist; create it or choose another path")
+    if not os.access(out.parent, os.W_OK):
+        raise PoloError(f"folder {out.parent} is not writable; choose another path")
+    return out
 
 
 def positive_int(text: str) -> int:

@@ -11,7 +11,7 @@ import argparse
 import numpy as np
 
 from polo.calibration.procedure import far_position_m, near_position_m
-from polo.cli.common import array_from, progress
+from polo.cli.common import array_from, positive_int, progress
 from polo.cli.main import CommandTree, add_array_option
 from polo.evaluation import place_far_objects, place_near_objects, prepare
 from polo.localize.locator import Locator
@@ -20,7 +20,7 @@ from polo.localize.locator import Locator
 def register(tree: CommandTree) -> None:
     p = tree.top.add_parser("demo", help="calibrate outdoors, then locate objects in a room (emulated)")
     p.add_argument("--scene", default="room", help="emulated scene to locate objects in")
-    p.add_argument("--objects", type=int, default=4, help="objects each in the far and the near range")
+    p.add_argument("--objects", type=positive_int, default=4, help="objects each in the far and the near range")
     p.add_argument("--seed", type=int, default=2024, help="seed of the scene, placements and noise")
     add_array_option(p)
     p.set_defaults(handler=run)

@@ -75,6 +75,11 @@ def main(argv: list[str] | None = None) -> int:
         # The reader of our stdout went away (`polo decode ... | head`): not an error of ours.
         sys.stderr.close()
         return 0
+    except OSError as exc:
+        # A path the user gave cannot be read or written (a folder, a missing parent, no permission).
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(f"polo: error: {where}{exc.strerror or exc}; check the path and try again", file=sys.stderr)
+        return 2
     return int(code or 0)
 
 

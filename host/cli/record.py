@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from polo.array import ArrayDefinition
-from polo.cli.common import array_from, emit_json, positive_int, progress
+from polo.cli.common import array_from, check_output_path, emit_json, positive_int, progress
 from polo.cli.main import CommandTree, add_array_option
 from polo.errors import PoloError, RecordingError
 from polo.sdr.gen2.tag_encoding import ReplyFormat
@@ -95,6 +95,7 @@ def receiver_config_from(meta: dict[str, Any], rate_hz: float, array: ArrayDefin
 def run_record(args: argparse.Namespace) -> int:
     from polo.sdr.sources import SigmfWriter
 
+    check_output_path(args.out)
     array = array_from(args)
     if args.duration_s <= 0:
         raise PoloError(f"--duration-s {args.duration_s} must be positive")
@@ -104,14 +105,14 @@ def run_record(args: argparse.Namespace) -> int:
 
 
 def _record_emulator(args: argparse.Namespace, array: ArrayDefinition, writer_cls: Any) -> int:
-    from polo.sdr.emulator.physics import ArrayPhysics
+    from polo.sdr.emulator.physics import UNIT_SEED, ArrayPhysics
     from polo.sdr.emulator.reader import TagSpec
     from polo.sdr.emulator.scene import make_scene
     from polo.sdr.emulator.signal_chain import DEFAULT_EPC, SignalChainConfig, SignalChainTce
 
     plan = SlotPlan(elements=array.count, marker=not args.no_marker)
     cfg = SignalChainConfig(plan=plan)
-    chain = SignalChainTce(ArrayPhysics.build(array, seed=0), make_scene(args.scene, seed=args.seed), cfg)
+    chain = SignalChainTce(ArrayPhysics.build(array, seed=UNIT_SEED), make_scene(args.scene, seed=args.seed), cfg)
     theta = np.deg2rad(args.theta_deg)
     tag = TagSpec(DEFAULT_EPC, (args.range_m * np.sin(theta), args.range_m * np.cos(theta), 0.0), cfg.tag_blf_error)
     progress(f"rendering {args.duration_s:g} s of emulated IQ ({args.scene})")
@@ -191,7 +192,7 @@ def run_replay(args: argparse.Namespace) -> int:
             if s.valid:
                 fix = ssde.estimate(s)
                 fixes.append({"epc": s.epc, "time_s": round(s.time_s, 6),
-                              "theta_deg": round(float(np.rad2deg(fix.theta_rad)), 3)})
+                              "theta_deg": round(float(np.rad2deg(fix.theta_rad)), 3), "flags": list(fix.flags)})
     report = {
         "snapshots": [_snapshot_json(s) for s in result.snapshots],
         "fixes": fixes,

@@ -48,9 +48,9 @@ def phase_noise_rad(h: np.ndarray) -> float:
 
 def run_eval_tce(args: argparse.Namespace) -> int:
     from polo.calibration.procedure import far_position_m
-    from polo.evaluation import UNIT_SEED, prepare
+    from polo.evaluation import prepare
     from polo.localize.ssde import Ssde
-    from polo.sdr.emulator.physics import ArrayPhysics
+    from polo.sdr.emulator.physics import UNIT_SEED, ArrayPhysics
     from polo.sdr.emulator.scene import make_scene
     from polo.sdr.emulator.signal_chain import SignalChainTce
 
@@ -98,8 +98,7 @@ def run_eval_tce(args: argparse.Namespace) -> int:
 
 
 def run_bench_rx(args: argparse.Namespace) -> int:
-    from polo.evaluation import UNIT_SEED
-    from polo.sdr.emulator.physics import ArrayPhysics
+    from polo.sdr.emulator.physics import UNIT_SEED, ArrayPhysics
     from polo.sdr.emulator.reader import TagSpec
     from polo.sdr.emulator.scene import make_scene
     from polo.sdr.emulator.signal_chain import DEFAULT_EPC, SignalChainTce

@@ -8,8 +8,7 @@ import numpy as np
 
 from polo.array import ArrayDefinition
 from polo.calibration.model import CccReference
-from polo.localize.doa import DirectionFix, SmoothedMusic, SsdeConfig, calibrated_noise_power
-from polo.localize.music import minimum_subarrays
+from polo.localize.doa import DirectionFix, SmoothedMusic, SsdeConfig, calibrated_noise_power, checked_subarrays
 from polo.sdr.snapshot import ChannelSnapshot
 
 
@@ -17,14 +16,14 @@ class ArrayTrack:
     def __init__(self, array: ArrayDefinition, ccc: CccReference, config: SsdeConfig = SsdeConfig()):
         self.ccc = ccc
         n = array.count
-        k = config.subarrays if config.subarrays is not None else minimum_subarrays(n)
+        _, m = checked_subarrays(n, config)
         kd = array.wavenumber_rad_m * array.spacing_m
 
         def nominal(theta: np.ndarray, size: int) -> np.ndarray:
             return np.exp(1j * kd * np.outer(np.sin(theta), np.arange(size)))
 
-        self.music = SmoothedMusic(n, lambda t: nominal(t, n - k + 1), lambda t: nominal(t, n), config)
+        self.music = SmoothedMusic(n, lambda t: nominal(t, m), lambda t: nominal(t, n), config)
 
     def estimate(self, snapshot: ChannelSnapshot) -> DirectionFix:
-        hc = self.ccc.apply(snapshot.h)
+        hc = self.ccc.calibrate(snapshot)
         return self.music.estimate(hc, calibrated_noise_power(snapshot, self.ccc))

@@ -25,7 +25,6 @@ from polo.localize.music import (
 )
 from polo.sdr.snapshot import ChannelSnapshot
 
-# Marchenko-Pastur upper edge for an m x m sample covariance of K = m noise vectors: (1 + sqrt(m/K))^2.
 # Relative misfit assumed for an array model nobody measured (the nominal array of a baseline).
 DEFAULT_MODEL_ERROR = 1e-3
 _REFINE_STEP_DEG = 0.02
@@ -193,8 +192,8 @@ def finish_fix(h: np.ndarray, theta0_rad: np.ndarray, table: ManifoldTable, conf
     theta, amp = theta[order], amp[order]
     flags: list[str] = []
     # A path on the edge of the searched range, or a spectrum peaking at an end, may lie beyond the calibration.
-    edge = np.deg2rad(min(abs(config.search_min_deg), abs(config.search_max_deg)) - _EDGE_MARGIN_DEG)
-    if abs(theta[0]) >= edge or int(np.argmax(spectrum)) in (0, spectrum.size - 1):
+    lo, hi = np.deg2rad([config.search_min_deg + _EDGE_MARGIN_DEG, config.search_max_deg - _EDGE_MARGIN_DEG])
+    if not lo < theta[0] < hi or int(np.argmax(spectrum)) in (0, spectrum.size - 1):
         flags.append("outside_calibrated_range")
     return DirectionFix(
         theta_rad=float(theta[0]),
@@ -205,6 +204,27 @@ def finish_fix(h: np.ndarray, theta0_rad: np.ndarray, table: ManifoldTable, conf
         eigenvalues=eigenvalues,
         flags=tuple(flags),
     )
+
+
+def checked_subarrays(n_elements: int, config: SsdeConfig) -> tuple[int, int]:
+    """K (the paper's K >= (N + 1) / 2 enforced) and the subarray length m = N - K + 1 >= 2."""
+    k = config.subarrays if config.subarrays is not None else minimum_subarrays(n_elements)
+    if k < minimum_subarrays(n_elements):
+        raise EstimationError(
+            f"{k} subarrays leave R_bar rank-deficient for {n_elements} elements; use K >= "
+            f"{minimum_subarrays(n_elements)}"
+        )
+    m = n_elements - k + 1
+    if m < 2:
+        raise EstimationError(f"{n_elements} elements are too few for {k} subarrays; use fewer subarrays")
+    return k, m
+
+
+def check_channel(h: np.ndarray, n_elements: int) -> None:
+    if h.shape != (n_elements,):
+        raise EstimationError(f"expected {n_elements} channel coefficients, got shape {h.shape}")
+    if not np.all(np.isfinite(h)):
+        raise EstimationError("channel vector contains NaN or inf; discard this snapshot and measure again")
 
 
 class SmoothedMusic:
@@ -218,16 +238,7 @@ class SmoothedMusic:
         config: SsdeConfig,
         model_error: float = DEFAULT_MODEL_ERROR,
     ) -> None:
-        k = config.subarrays if config.subarrays is not None else minimum_subarrays(n_elements)
-        if k < minimum_subarrays(n_elements):
-            raise EstimationError(
-                f"{k} subarrays leave R_bar rank-deficient for {n_elements} elements; use K >= "
-                f"{minimum_subarrays(n_elements)}"
-            )
-        self.subarrays = k
-        self.m = n_elements - k + 1
-        if self.m < 2:
-            raise EstimationError(f"{n_elements} elements are too few for {k} subarrays; use fewer subarrays")
+        self.subarrays, self.m = checked_subarrays(n_elements, config)
         self.n_elements = n_elements
         self.config = config
         self.model_error = model_error
@@ -239,10 +250,7 @@ class SmoothedMusic:
 
     def estimate(self, h: np.ndarray, noise_power: float | None = None) -> DirectionFix:
         """Directions in one calibrated channel vector ``h`` (N,)."""
-        if h.shape != (self.n_elements,):
-            raise EstimationError(f"expected {self.n_elements} channel coefficients, got shape {h.shape}")
-        if not np.all(np.isfinite(h)):
-            raise EstimationError("channel vector contains NaN or inf; discard this snapshot and measure again")
+        check_channel(h, self.n_elements)
         r = smoothed_covariance(h, self.subarrays)
         eig = np.sort(np.linalg.eigvalsh(r))[::-1]
         n_paths = count_paths(eig, noise_power or 0.0, self.model_error)

@@ -20,13 +20,14 @@ from polo.localize.doa import (
     DirectionFix,
     ManifoldTable,
     SsdeConfig,
+    check_channel,
+    checked_subarrays,
     finish_fix,
 )
 from polo.localize.equivalent_array import CalibratedManifold
 from polo.localize.music import (
     count_paths,
     find_peaks_1d,
-    minimum_subarrays,
     music_spectrum,
     parabolic_offset,
     smoothed_covariance,
@@ -85,8 +86,7 @@ class InterpolatedMusic:
     def __init__(self, array: ArrayDefinition, manifold: CalibratedManifold, config: SsdeConfig) -> None:
         n = array.count
         self.n_elements = n
-        self.subarrays = config.subarrays if config.subarrays is not None else minimum_subarrays(n)
-        self.m = n - self.subarrays + 1
+        self.subarrays, self.m = checked_subarrays(n, config)
         self.config = config
         k = array.wavenumber_rad_m
         positions = np.arange(n) * array.spacing_m
@@ -94,8 +94,9 @@ class InterpolatedMusic:
         def virtual(theta: np.ndarray) -> np.ndarray:
             return np.exp(1j * k * np.outer(np.sin(theta), positions))
 
-        lo_cal = float(np.rad2deg(manifold.equivalent.theta_rad[0]))
-        hi_cal = float(np.rad2deg(manifold.equivalent.theta_rad[-1]))
+        # The configured search range, within the calibrated span (Ssde clips it there).
+        lo_cal = max(config.search_min_deg, float(np.rad2deg(manifold.equivalent.theta_rad[0])))
+        hi_cal = min(config.search_max_deg, float(np.rad2deg(manifold.equivalent.theta_rad[-1])))
         self.grid_theta_rad = np.deg2rad(np.arange(lo_cal, hi_cal + 0.5 * config.grid_step_deg, config.grid_step_deg))
         self.steering = virtual(self.grid_theta_rad)[:, : self.m]
         edges = np.arange(lo_cal, hi_cal + 1e-9, SECTOR_WIDTH_DEG)
@@ -114,6 +115,7 @@ class InterpolatedMusic:
         self.table = ManifoldTable.tabulate(manifold.vectors, lo_cal, hi_cal)
 
     def estimate(self, h: np.ndarray, noise_power: float | None = None) -> DirectionFix:
+        check_channel(h, self.n_elements)
         spectrum = np.zeros(self.grid_theta_rad.size)
         candidates: list[tuple[float, float]] = []
         all_eig = []

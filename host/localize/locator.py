@@ -40,7 +40,7 @@ class Locator:
 
     def is_near(self, snapshot: ChannelSnapshot) -> bool:
         """POLO III-G on the snapshot's similarity map."""
-        gamma = self.nrp.similarity(self.calibration.ccc.apply(snapshot.h))
+        gamma = self.nrp.similarity(self.calibration.ccc.calibrate(snapshot))
         return self.calibration.near_far.is_near(gamma)
 
     def locate(self, snapshot: ChannelSnapshot) -> Fix:

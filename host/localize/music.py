@@ -8,6 +8,8 @@ import numpy as np
 
 from polo.errors import EstimationError
 
+# Marchenko-Pastur upper edge of an m x m sample covariance of K noise vectors, (1 + sqrt(m / K))^2, at
+# K = m (odd N with the minimum K; for even N, K = m + 1 and 4 is conservative).
 NOISE_EIGEN_EDGE = 4.0
 
 

@@ -104,6 +104,9 @@ class Nrp:
         # eq. (21) as phasors: exp(j phi_delta) = exp(j phi_cm) / exp(j ideal)
         self.delta = cm * ideal.conj()
         self.coupling = np.where(cim_near.valid[..., None], cim_near.h * ideal.conj(), 0.0)
+        self.valid_rows = np.flatnonzero(np.any(cim_near.valid, axis=1))
+        if self.valid_rows.size == 0:
+            raise EstimationError("the near-range model has no measured reference point; calibrate again")
         if config.cancel_paths > 0 and far_manifold is None:
             raise EstimationError("multipath cancellation in NRP needs the far-field manifold (CIM far)")
         self.far_vectors = None if far_manifold is None else far_manifold(_FAR_GRID_RAD)
@@ -125,25 +128,34 @@ class Nrp:
         return cls(array, calibration.ccc, calibration.cim_near, config, far_manifold=manifold.vectors)
 
     def coupling_at(self, x_m: float, y_m: float) -> np.ndarray:
-        """Complex coupling h_cm / h_ideal at any point, bilinear between valid reference points (N,)."""
+        """Complex coupling h_cm / h_ideal at any point, bilinear between valid reference points (N,).
+
+        Closer to the array than the first measured row, the nearest measured row is used (the strip there was
+        never measured); the weights of the valid corners are renormalised.
+        """
         xs, ys = self.cim.x_m, self.cim.y_m
-        fx = np.clip(np.interp(x_m, xs, np.arange(xs.size)), 0, xs.size - 1 - 1e-9)
+        first = self.valid_rows[0]
+        fx = np.clip(np.interp(x_m, xs, np.arange(xs.size)), first, xs.size - 1 - 1e-9)
         fy = np.clip(np.interp(y_m, ys, np.arange(ys.size)), 0, ys.size - 1 - 1e-9)
         ix, iy = int(fx), int(fy)
         tx, ty = fx - ix, fy - iy
         acc = np.zeros(self.array.count, dtype=complex)
+        total = 0.0
         for cx, cy, w in ((ix, iy, (1 - tx) * (1 - ty)), (ix + 1, iy, tx * (1 - ty)), (ix, iy + 1, (1 - tx) * ty),
                           (ix + 1, iy + 1, tx * ty)):
-            if self.cim.valid[cx, cy]:
+            if self.cim.valid[cx, cy] and w > 0:
                 acc += w * self.coupling[cx, cy]
-        return acc if np.any(acc) else self.coupling[ix, iy]
+                total += float(w)
+        if total == 0.0:
+            raise EstimationError("no measured reference point near this location; the near model does not cover it")
+        return acc / total
 
     def delta_at(self, x_m: float, y_m: float) -> np.ndarray:
         """Coupling offset phasors exp(j phi_delta) (eq. 21) at any point, interpolated."""
         return unit_phasors(self.coupling_at(x_m, y_m))
 
     def estimate(self, snapshot: ChannelSnapshot) -> LocationFix:
-        return self.estimate_calibrated(self.ccc.apply(snapshot.h))
+        return self.estimate_calibrated(self.ccc.calibrate(snapshot))
 
     def _peak(self, corrected: np.ndarray, x0: float, y0: float, half_m: float, step_m: float) -> tuple[
         float, float, float
@@ -180,7 +192,7 @@ class Nrp:
             x_c, y_c = self._cancel_multipath(hc, best[0], best[1])
             best = (x_c, y_c, best[2], best[3])
         flags: list[str] = []
-        xs, ys = self.cim.x_m, self.cim.y_m
+        xs, ys = self.cim.x_m[self.valid_rows], self.cim.y_m
         if not (xs[0] <= best[0] <= xs[-1] and ys[0] <= best[1] <= ys[-1]):
             flags.append("outside_near_model")
         if best[2] < 0.9:

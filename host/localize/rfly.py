@@ -1,5 +1,6 @@
 """RFly baseline (Ma et al., SIGCOMM 2017) as POLO section V applies it: a location hologram on the nominal
-array geometry, P(x, y) = |sum_i h_i^c exp(+j k L_OT(i, x, y))| / sum |h_i^c|, with CCC but no coupling model."""
+array geometry, P(x, y) = |sum_i exp(j [phase(h_i^c) + k L_OT(i, x, y)])| / N (phases only, as NRP), with CCC
+but no coupling model."""
 
 from __future__ import annotations
 
@@ -31,7 +32,7 @@ class RFly:
         return np.abs(ideal_conj @ z) / z.size
 
     def estimate(self, snapshot: ChannelSnapshot) -> LocationFix:
-        hc = self.ccc.apply(snapshot.h)
+        hc = self.ccc.calibrate(snapshot)
         z = unit_phasors(hc)
         coarse = self._hologram(z, self.coarse_conj)
         i, j = np.unravel_index(int(np.argmax(coarse)), coarse.shape)

@@ -9,13 +9,16 @@ aperture refines them below the grid (:mod:`polo.localize.doa`).
 
 from __future__ import annotations
 
+from dataclasses import replace
+
+import numpy as np
+
 from polo.array import ArrayDefinition
 from polo.calibration.model import CccReference, CimFar
 from polo.errors import EstimationError
-from polo.localize.doa import DirectionFix, SmoothedMusic, SsdeConfig, calibrated_noise_power
+from polo.localize.doa import DirectionFix, SmoothedMusic, SsdeConfig, calibrated_noise_power, checked_subarrays
 from polo.localize.equivalent_array import CalibratedManifold, EquivalentArray
 from polo.localize.interpolation import InterpolatedMusic
-from polo.localize.music import minimum_subarrays
 from polo.sdr.snapshot import ChannelSnapshot
 
 MODES = ("equivalent", "interpolated")
@@ -27,6 +30,12 @@ class Ssde:
     def __init__(self, array: ArrayDefinition, ccc: CccReference, cim_far: CimFar, config: SsdeConfig = SsdeConfig()):
         if config.mode not in MODES:
             raise EstimationError(f"unknown SSDE mode '{config.mode}'; choose one of {', '.join(MODES)}")
+        # Search only where the array was calibrated: beyond, the model is extrapolated.
+        config = replace(
+            config,
+            search_min_deg=max(config.search_min_deg, float(np.rad2deg(cim_far.theta_rad[0]))),
+            search_max_deg=min(config.search_max_deg, float(np.rad2deg(cim_far.theta_rad[-1]))),
+        )
         self.array = array
         self.ccc = ccc
         self.config = config
@@ -34,8 +43,7 @@ class Ssde:
         self.music: SmoothedMusic | InterpolatedMusic
         self.equivalent = EquivalentArray.fit(cim_far, array.wavelength_m, array.spacing_m)
         if config.mode == "equivalent":
-            k = config.subarrays if config.subarrays is not None else minimum_subarrays(n)
-            m = n - k + 1
+            _, m = checked_subarrays(n, config)
             self.music = SmoothedMusic(
                 n,
                 lambda t: self.equivalent.steering(t, m),
@@ -49,5 +57,5 @@ class Ssde:
 
     def estimate(self, snapshot: ChannelSnapshot) -> DirectionFix:
         """Direction of the object in ``snapshot`` (radians from broadside, positive towards +x)."""
-        hc = self.ccc.apply(snapshot.h)
+        hc = self.ccc.calibrate(snapshot)
         return self.music.estimate(hc, calibrated_noise_power(snapshot, self.ccc))

@@ -43,6 +43,11 @@ MIN_SOURCE_DISTANCE_M = 0.05
 _BUILT: dict[tuple[str, int, bool], ArrayPhysics] = {}
 
 
+# The emulated physical array unit (the seed of its manufacturing spread) that calibration, evaluations and
+# recordings all measure, so that a calibration fits every emulated measurement.
+UNIT_SEED = 0
+
+
 class ArrayPhysics:
     """The physical array (one manufacturing draw) and its receiver, ready for fast per-state solves."""
 

@@ -206,6 +206,8 @@ class SigmfWriter:
         self._count += int(np.asarray(samples).size)
 
     def close(self) -> None:
+        self._fh.flush()
+        os.fsync(self._fh.fileno())
         self._fh.close()
         meta = {
             "global": {**self._global, "core:sha512": self._hash.hexdigest(), "polo:sample_count": self._count},
@@ -216,7 +218,10 @@ class SigmfWriter:
             ],
         }
         tmp_meta = self.meta_path.with_name(self.meta_path.name + ".part")
-        tmp_meta.write_text(json.dumps(meta, indent=2) + "\n")
+        with open(tmp_meta, "w") as f:
+            f.write(json.dumps(meta, indent=2) + "\n")
+            f.flush()
+            os.fsync(f.fileno())
         os.replace(self._tmp_data, self.data_path)
         os.replace(tmp_meta, self.meta_path)
 

@@ -17,13 +17,17 @@ import numpy as np
 from polo.array import ArrayDefinition
 from polo.cli.common import array_from, check_output_path, emit_json, positive_int, progress
 from polo.cli.main import CommandTree, add_array_option
-from polo.errors import PoloError, RecordingError
+from polo.errors import DeviceError, PoloError, RecordingError
 from polo.sdr.gen2.tag_encoding import ReplyFormat
 from polo.sdr.receiver import Receiver, ReceiverConfig, ReceiverResult
 from polo.sdr.slots import SlotPlan
 from polo.sdr.snapshot import ChannelSnapshot
 
 RECORDING_VERSION = 1
+
+
+# Reads that time out in a row before a recording is abandoned (each waits the source's own timeout).
+MAX_CONSECUTIVE_TIMEOUTS = 20
 
 
 def register(tree: CommandTree) -> None:
@@ -141,11 +145,19 @@ def _record_usrp(args: argparse.Namespace, array: ArrayDefinition, writer_cls: A
         with writer_cls(args.out, sample_rate_hz=src.sample_rate_hz, center_freq_hz=src.center_freq_hz,
                         extra_global=meta, description="POLO USRP capture") as writer:
             src.start()
+            silent = 0
             while got < want:
                 chunk = src.read(min(65536, want - got))
                 if chunk.samples.size:
                     writer.write(chunk.samples, overflow_before=chunk.overflow_before)
                     got += chunk.samples.size
+                    silent = 0
+                elif chunk.timeout:
+                    silent += 1
+                    if silent > MAX_CONSECUTIVE_TIMEOUTS:
+                        src.stop()
+                        raise DeviceError(f"the USRP stopped delivering samples after {got} of {want}; check its "
+                                          "connection and clock, then record again")
             src.stop()
         progress(f"wrote {got} samples, counters {src.metadata.get('counters')}")
     return 0

@@ -10,6 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from polo.array import paper_to_world
 from polo.errors import EstimationError
 from polo.sdr.snapshot import ChannelSnapshot
 
@@ -79,7 +80,7 @@ class CimNear:
     def points_world_m(self) -> np.ndarray:
         """Reference points in the world frame (x along the array, y broadside), shape (Gx, Gy, 2)."""
         xx, yy = np.meshgrid(self.x_m, self.y_m, indexing="ij")
-        return np.stack([yy, xx], axis=-1)
+        return paper_to_world(xx, yy)
 
 
 @dataclass(frozen=True)

@@ -16,7 +16,7 @@ from typing import Protocol
 import numpy as np
 
 from polo import __version__
-from polo.array import ArrayDefinition
+from polo.array import ArrayDefinition, paper_to_world
 from polo.calibration.model import (
     Calibration,
     CalibrationMetadata,
@@ -26,7 +26,7 @@ from polo.calibration.model import (
 )
 from polo.errors import CalibrationError
 from polo.localize.nearfar import choose_rule
-from polo.localize.nrp import Nrp, NrpConfig, to_world
+from polo.localize.nrp import Nrp, NrpConfig
 from polo.sdr.snapshot import ChannelSnapshot
 
 
@@ -78,7 +78,7 @@ def far_position_m(theta_rad: np.ndarray, distance_m: np.ndarray | float) -> np.
 
 def near_position_m(x_m: np.ndarray, y_m: np.ndarray) -> np.ndarray:
     """World positions (..., 3) of paper-frame near-range points."""
-    xy = to_world(np.asarray(x_m, dtype=float), np.asarray(y_m, dtype=float))
+    xy = paper_to_world(x_m, y_m)
     return np.concatenate([xy, np.zeros(xy.shape[:-1] + (1,))], axis=-1)
 
 

@@ -79,6 +79,11 @@ class ArrayDefinition:
         return np.exp(-1j * self.wavenumber_rad_m * np.linalg.norm(diff, axis=-1))
 
 
+def paper_to_world(x_m: np.ndarray, y_m: np.ndarray) -> np.ndarray:
+    """The paper's near-range frame (x away from the array, y along it) to the array frame, shape (..., 2)."""
+    return np.stack([np.asarray(y_m, dtype=float), np.asarray(x_m, dtype=float)], axis=-1)
+
+
 def _require(table: dict, key: str, where: str, path: Path) -> object:
     if key not in table:
         raise ArrayDefinitionError(f"{path}: missing '{key}' in [{where}]; see hw/arrays/default.toml")

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from polo.array import ArrayDefinition
+from polo.array import ArrayDefinition, paper_to_world
 from polo.calibration.model import Calibration, CccReference, CimNear
 from polo.errors import EstimationError
 from polo.localize.music import parabolic_offset
@@ -63,9 +63,6 @@ class LocationFix:
     gamma: np.ndarray
     flags: tuple[str, ...] = field(default=())
 
-    @property
-    def world_xy_m(self) -> np.ndarray:
-        return np.array([self.y_m, self.x_m])
 
 
 def unit_phasors(h: np.ndarray) -> np.ndarray:
@@ -83,11 +80,6 @@ def grid_peak(spectrum: np.ndarray, gx: np.ndarray, gy: np.ndarray, step_m: floa
     if 0 < j < spectrum.shape[1] - 1:
         y_hat += step_m * float(parabolic_offset(spectrum[i, j - 1], spectrum[i, j], spectrum[i, j + 1]))
     return x_hat, y_hat, float(spectrum[i, j])
-
-
-def to_world(x_m: np.ndarray, y_m: np.ndarray) -> np.ndarray:
-    """Paper near-range frame (x away, y along) to world (x along, y broadside), shape (..., 2)."""
-    return np.stack([np.asarray(y_m), np.asarray(x_m)], axis=-1)
 
 
 class Nrp:
@@ -163,7 +155,7 @@ class Nrp:
         """Maximum of the location spectrum P_L (POLO eq. 22) on a square grid centred on (x0, y0)."""
         offsets = np.arange(-half_m, half_m + 0.5 * step_m, step_m)
         gx, gy = np.meshgrid(x0 + offsets, y0 + offsets, indexing="ij")
-        ideal = self.array.ideal_channel(to_world(gx, gy))
+        ideal = self.array.ideal_channel(paper_to_world(gx, gy))
         return grid_peak(np.abs(ideal.conj() @ corrected) / self.array.count, gx, gy, step_m)
 
     def estimate_calibrated(self, hc: np.ndarray) -> LocationFix:
@@ -208,7 +200,7 @@ class Nrp:
         offsets = np.arange(-cfg.cancel_window_m, cfg.cancel_window_m + 0.5 * cfg.cancel_step_m, cfg.cancel_step_m)
         for _ in range(cfg.cancel_iterations):
             coupling = self.coupling_at(x_m, y_m)
-            b = self.array.ideal_channel(np.array([y_m, x_m])) * coupling
+            b = self.array.ideal_channel(paper_to_world(x_m, y_m)) * coupling
             residual = hc - b * (b.conj() @ hc) / (b.conj() @ b)
             chosen: list[int] = []
             q = np.zeros((hc.size, 0), dtype=complex)
@@ -218,7 +210,7 @@ class Nrp:
                 q, _r = np.linalg.qr(far[chosen].T)
             h_clean = hc - q @ (q.conj().T @ hc)
             gx, gy = np.meshgrid(x_m + offsets, y_m + offsets, indexing="ij")
-            cand = self.array.ideal_channel(to_world(gx, gy)).reshape(-1, hc.size) * coupling
+            cand = self.array.ideal_channel(paper_to_world(gx, gy)).reshape(-1, hc.size) * coupling
             cand = cand - (cand @ q.conj()) @ q.T
             cost = np.abs(cand.conj() @ h_clean) ** 2 / np.einsum("gn,gn->g", cand, cand.conj()).real
             k = int(np.argmax(cost))

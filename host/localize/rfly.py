@@ -6,9 +6,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from polo.array import ArrayDefinition
+from polo.array import ArrayDefinition, paper_to_world
 from polo.calibration.model import CccReference, CimNear
-from polo.localize.nrp import LocationFix, grid_peak, to_world, unit_phasors
+from polo.localize.nrp import LocationFix, grid_peak, unit_phasors
 from polo.sdr.snapshot import ChannelSnapshot
 
 COARSE_STEP_M = 0.01
@@ -26,7 +26,7 @@ class RFly:
         xs = np.arange(valid_x[0], cim_near.x_m[-1] + 1e-9, COARSE_STEP_M)
         ys = np.arange(cim_near.y_m[0], cim_near.y_m[-1] + 1e-9, COARSE_STEP_M)
         self.gx, self.gy = np.meshgrid(xs, ys, indexing="ij")
-        self.coarse_conj = array.ideal_channel(to_world(self.gx, self.gy)).conj()
+        self.coarse_conj = array.ideal_channel(paper_to_world(self.gx, self.gy)).conj()
 
     def _hologram(self, z: np.ndarray, ideal_conj: np.ndarray) -> np.ndarray:
         return np.abs(ideal_conj @ z) / z.size
@@ -38,6 +38,6 @@ class RFly:
         i, j = np.unravel_index(int(np.argmax(coarse)), coarse.shape)
         off = np.arange(-FINE_HALF_WIDTH_M, FINE_HALF_WIDTH_M + 0.5 * FINE_STEP_M, FINE_STEP_M)
         fx, fy = np.meshgrid(self.gx[i, j] + off, self.gy[i, j] + off, indexing="ij")
-        fine = self._hologram(z, self.array.ideal_channel(to_world(fx, fy)).conj())
+        fine = self._hologram(z, self.array.ideal_channel(paper_to_world(fx, fy)).conj())
         x_hat, y_hat, peak = grid_peak(fine, fx, fy, FINE_STEP_M)
         return LocationFix(x_hat, y_hat, (float(self.gx[i, j]), float(self.gy[i, j])), peak, coarse)

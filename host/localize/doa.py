@@ -16,12 +16,12 @@ from polo.calibration.model import CccReference
 from polo.errors import EstimationError
 from polo.localize.music import (
     count_paths,
+    eigen_descending,
     find_peaks_1d,
     minimum_subarrays,
     music_spectrum,
     parabolic_offset,
     smoothed_covariance,
-    subspaces,
 )
 from polo.sdr.snapshot import ChannelSnapshot
 
@@ -113,9 +113,9 @@ def refine_paths(h: np.ndarray, theta0_rad: np.ndarray, table: ManifoldTable,
     ``theta0_rad`` (Li & Stoica, RELAX, IEEE T-SP 1996). Each step searches the tabulated manifold within
     ``_REFINE_HALF_WIDTH_RAD`` of the path's current direction, coarsely and then finely, so a path that MUSIC
     misplaced (more coherent paths than the smoothed subarrays resolve) can move to where the full aperture
-    puts it. A path whose own contribution to
-    the fit (the drop in residual energy it alone explains) is below ``_PATH_SIGNIFICANCE`` times the noise
-    power is noise being fitted: the weakest such path is dropped and the others re-estimated.
+    puts it. A path whose own contribution to the fit (the drop in residual energy it alone explains) is below
+    ``_PATH_SIGNIFICANCE`` times the noise power is noise being fitted: the weakest such path is dropped and
+    the others re-estimated.
     Returns (theta, LS amplitudes s).
     """
     theta, idx = _alternating_projection(h, theta0_rad, table)
@@ -187,8 +187,7 @@ def finish_fix(h: np.ndarray, theta0_rad: np.ndarray, table: ManifoldTable, conf
         amp, *_ = np.linalg.lstsq(table.vectors[idx].T, h, rcond=None)
     idx = np.clip(np.searchsorted(table.theta_rad, theta), 0, table.theta_rad.size - 1)
     a = table.vectors[idx]
-    beam_power = np.abs(a.conj() @ h) ** 2 / np.einsum("pn,pn->p", a, a.conj()).real
-    order = np.argsort(beam_power)[::-1]
+    order = np.argsort(_ap_score(a, h, None))[::-1]  # beam power |a^H h|^2 / |a|^2
     theta, amp = theta[order], amp[order]
     flags: list[str] = []
     # A path on the edge of the searched range, or a spectrum peaking at an end, may lie beyond the calibration.
@@ -252,12 +251,11 @@ class SmoothedMusic:
         """Directions in one calibrated channel vector ``h`` (N,)."""
         check_channel(h, self.n_elements)
         r = smoothed_covariance(h, self.subarrays)
-        eig = np.sort(np.linalg.eigvalsh(r))[::-1]
+        eig, vectors = eigen_descending(r)
         n_paths = count_paths(eig, noise_power or 0.0, self.model_error)
         if self.config.max_paths is not None:
             n_paths = min(n_paths, self.config.max_paths)
-        sub = subspaces(r, n_paths)
-        spectrum = music_spectrum(self.steering, sub.noise)
+        spectrum = music_spectrum(self.steering, vectors[:, n_paths:])
         peaks = find_peaks_1d(spectrum, n_paths)
         step = self.grid_theta_rad[1] - self.grid_theta_rad[0]
         inner = np.clip(peaks, 1, spectrum.size - 2)

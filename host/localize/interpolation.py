@@ -27,11 +27,11 @@ from polo.localize.doa import (
 from polo.localize.equivalent_array import CalibratedManifold
 from polo.localize.music import (
     count_paths,
+    eigen_descending,
     find_peaks_1d,
     music_spectrum,
     parabolic_offset,
     smoothed_covariance,
-    subspaces,
 )
 
 # One sector over the whole calibrated span by default: with multipath arriving from every direction, narrow
@@ -125,7 +125,7 @@ class InterpolatedMusic:
             r_best = sector.best_rank(noise_to_signal)
             y = sector.mappings[r_best] @ h
             r = smoothed_covariance(y, self.subarrays)
-            eig = np.sort(np.linalg.eigvalsh(r))[::-1]
+            eig, vectors = eigen_descending(r)
             all_eig.append(eig)
             # B_s colours and scales the noise: its mean row power is the noise gain of the virtual array.
             n_paths = count_paths(
@@ -133,11 +133,10 @@ class InterpolatedMusic:
                 (noise_power or 0.0) * sector.noise_gains[r_best],
                 max(sector.relative_errors[r_best] ** 2, DEFAULT_MODEL_ERROR),
             )
-            sub = subspaces(r, n_paths)
             # Extend the sector by one grid point each side so that a peak on its edge is seen as a maximum.
             lo = max(int(sector.grid_index[0]) - 1, 0)
             hi = min(int(sector.grid_index[-1]) + 2, self.grid_theta_rad.size)
-            local = music_spectrum(self.steering[lo:hi], sub.noise)
+            local = music_spectrum(self.steering[lo:hi], vectors[:, n_paths:])
             spectrum[sector.grid_index] = local[sector.grid_index - lo]
             for p in find_peaks_1d(local, n_paths):
                 in_sector = 0 < p < local.size - 1 and sector.grid_index[0] <= lo + p <= sector.grid_index[-1]

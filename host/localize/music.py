@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
 from polo.errors import EstimationError
@@ -47,25 +45,11 @@ def count_paths(eigenvalues_desc: np.ndarray, noise_power: float, model_error: f
     return int(min(max(np.count_nonzero(lam > floor), 1), lam.size - 1))
 
 
-@dataclass(frozen=True)
-class Subspaces:
-    """Eigen-decomposition of R_bar: descending eigenvalues and the split into signal and noise subspaces."""
-
-    eigenvalues: np.ndarray
-    signal: np.ndarray  # (m, M)
-    noise: np.ndarray  # (m, m - M)
-
-    @property
-    def n_paths(self) -> int:
-        return self.signal.shape[1]
-
-
-def subspaces(r: np.ndarray, n_paths: int) -> Subspaces:
-    """Split R_bar into E_S and E_N (POLO eq. 17) for a given number of paths."""
+def eigen_descending(r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Eigenvalues, largest first, and eigenvectors of the Hermitian R_bar (POLO eq. 17); the first M columns
+    span the signal subspace E_S, the rest the noise subspace E_N."""
     w, v = np.linalg.eigh(r)
-    order = np.argsort(w)[::-1]
-    w, v = w[order], v[:, order]
-    return Subspaces(eigenvalues=w, signal=v[:, :n_paths], noise=v[:, n_paths:])
+    return w[::-1], v[:, ::-1]
 
 
 def music_spectrum(steering: np.ndarray, noise: np.ndarray) -> np.ndarray:

@@ -97,8 +97,9 @@ class ManifoldTable:
         return cls(theta, fn(theta))
 
 
-def _ap_score(b: np.ndarray, r: np.ndarray, q: np.ndarray | None) -> np.ndarray:
-    """|b_perp^H r|^2 / |b_perp|^2 for candidate vectors b (G, N), with the columns of q projected out."""
+def projected_beam_power(b: np.ndarray, r: np.ndarray, q: np.ndarray | None) -> np.ndarray:
+    """|b_perp^H r|^2 / |b_perp|^2 for candidate vectors b (G, N), with the orthonormal columns of q projected
+    out of b: the drop in ||r||^2 that adding each candidate to the model explains."""
     if q is not None:
         b = b - (b @ q.conj()) @ q.T
     power = np.einsum("gn,gn->g", b.real, b.real) + np.einsum("gn,gn->g", b.imag, b.imag)
@@ -154,14 +155,14 @@ def _alternating_projection(h: np.ndarray, theta0_rad: np.ndarray, table: Manifo
             c_lo, c_hi = np.searchsorted(coarse_theta, [theta[p] - _REFINE_HALF_WIDTH_RAD,
                                                        theta[p] + _REFINE_HALF_WIDTH_RAD])
             c_hi = max(c_hi, c_lo + 1)
-            coarse_score = _ap_score(coarse[c_lo:c_hi], r, q)
+            coarse_score = projected_beam_power(coarse[c_lo:c_hi], r, q)
             if others.size:
                 near_other = np.abs(coarse_theta[c_lo:c_hi, None] - theta[others][None, :]) < _MIN_SEPARATION_RAD
                 coarse_score[np.any(near_other, axis=1)] = -1.0
             centre = (c_lo + int(np.argmax(coarse_score))) * _REFINE_COARSE_STRIDE
             lo = max(centre - _REFINE_COARSE_STRIDE, 0)
             hi = min(centre + _REFINE_COARSE_STRIDE + 1, table.theta_rad.size)
-            score = _ap_score(table.vectors[lo:hi], r, q)
+            score = projected_beam_power(table.vectors[lo:hi], r, q)
             best = int(np.argmax(score))
             idx[p] = lo + best
             theta[p] = table.theta_rad[idx[p]]
@@ -187,7 +188,7 @@ def finish_fix(h: np.ndarray, theta0_rad: np.ndarray, table: ManifoldTable, conf
         amp, *_ = np.linalg.lstsq(table.vectors[idx].T, h, rcond=None)
     idx = np.clip(np.searchsorted(table.theta_rad, theta), 0, table.theta_rad.size - 1)
     a = table.vectors[idx]
-    order = np.argsort(_ap_score(a, h, None))[::-1]  # beam power |a^H h|^2 / |a|^2
+    order = np.argsort(projected_beam_power(a, h, None))[::-1]  # beam power |a^H h|^2 / |a|^2
     theta, amp = theta[order], amp[order]
     flags: list[str] = []
     # A path on the edge of the searched range, or a spectrum peaking at an end, may lie beyond the calibration.

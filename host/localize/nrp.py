@@ -15,6 +15,7 @@ import numpy as np
 from polo.array import ArrayDefinition, paper_to_world
 from polo.calibration.model import Calibration, CccReference, CimNear
 from polo.errors import EstimationError
+from polo.localize.doa import projected_beam_power
 from polo.localize.music import parabolic_offset
 from polo.sdr.snapshot import ChannelSnapshot
 
@@ -62,7 +63,6 @@ class LocationFix:
     peak: float
     gamma: np.ndarray
     flags: tuple[str, ...] = field(default=())
-
 
 
 def unit_phasors(h: np.ndarray) -> np.ndarray:
@@ -196,7 +196,6 @@ class Nrp:
         assert self.far_vectors is not None
         cfg = self.config
         far = self.far_vectors
-        far_power = np.einsum("gn,gn->g", far, far.conj()).real
         offsets = np.arange(-cfg.cancel_window_m, cfg.cancel_window_m + 0.5 * cfg.cancel_step_m, cfg.cancel_step_m)
         for _ in range(cfg.cancel_iterations):
             coupling = self.coupling_at(x_m, y_m)
@@ -206,13 +205,11 @@ class Nrp:
             q = np.zeros((hc.size, 0), dtype=complex)
             for _ in range(cfg.cancel_paths):
                 r = residual - q @ (q.conj().T @ residual)
-                chosen.append(int(np.argmax(np.abs(far.conj() @ r) ** 2 / far_power)))
+                chosen.append(int(np.argmax(projected_beam_power(far, r, None))))
                 q, _r = np.linalg.qr(far[chosen].T)
             h_clean = hc - q @ (q.conj().T @ hc)
             gx, gy = np.meshgrid(x_m + offsets, y_m + offsets, indexing="ij")
             cand = self.array.ideal_channel(paper_to_world(gx, gy)).reshape(-1, hc.size) * coupling
-            cand = cand - (cand @ q.conj()) @ q.T
-            cost = np.abs(cand.conj() @ h_clean) ** 2 / np.einsum("gn,gn->g", cand, cand.conj()).real
-            k = int(np.argmax(cost))
+            k = int(np.argmax(projected_beam_power(cand, h_clean, q)))
             x_m, y_m = float(gx.ravel()[k]), float(gy.ravel()[k])
         return x_m, y_m

@@ -8,9 +8,10 @@ from collections.abc import Callable
 
 import numpy as np
 
+from polo.calibration.procedure import far_position_m, near_position_m
 from polo.cli.common import array_from, emit_report, progress
 from polo.cli.main import CommandTree, add_array_option
-from polo.evaluation import evaluate_far, prepare
+from polo.evaluation import measure_answering, place_far_objects, place_near_objects, prepare
 from polo.localize.nrp import Nrp
 from polo.localize.ssde import MODES, Ssde, SsdeConfig
 from polo.sdr.snapshot import ChannelSnapshot
@@ -37,14 +38,12 @@ def run(args: argparse.Namespace) -> int:
     array = array_from(args)
     setup = prepare(array, "room", 0, progress=progress)
     cal = setup.calibration
-    # Snapshots are made before timing: only the estimators are measured.
-    far = evaluate_far(setup, 20, 0)
+    # Snapshots of answering tags are made before timing: only the estimators are measured.
     rng = np.random.default_rng(7)
-    positions = np.column_stack([rng.uniform(-0.4, 0.4, 20), rng.uniform(0.4, 0.9, 20), np.zeros(20)])
-    near_snaps = setup.meter.snapshots(positions, 8, rng)
-    far_snaps = setup.meter.snapshots(
-        np.column_stack([4 * np.sin(far.truth_rad), 4 * np.cos(far.truth_rad), np.zeros(far.truth_rad.size)]), 8, rng
-    )
+    _, far_snaps, _ = measure_answering(setup, lambda n: place_far_objects(setup.scene, rng, n),
+                                        lambda p: far_position_m(*p), 20, 8, rng)
+    _, near_snaps, _ = measure_answering(setup, lambda n: place_near_objects(setup.scene, rng, n),
+                                         lambda p: near_position_m(p[:, 0], p[:, 1]), 20, 8, rng)
     reps = max(1, args.repeats // len(far_snaps))
     report: dict = {"array": array.name, "repeats": reps * len(far_snaps)}
     for mode in MODES:

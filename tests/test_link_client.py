@@ -14,7 +14,7 @@ from polo.errors import DeviceError
 from polo.link import BoardCommandError, BoardLink, SlotConfig, SlotConfigError
 from polo.link import constants as c
 from polo.link.frame import cobs_decode, cobs_encode, crc16
-from polo.sdr.emulator.board import EmulatedBoard, FirmwareCore
+from polo.sdr.emulator.board import BoardClock, EmulatedBoard, FirmwareCore
 
 
 @pytest.fixture
@@ -246,8 +246,10 @@ def test_gives_up_with_a_clear_message_when_the_board_stays_away():
     link.close()
 
 
-def test_a_second_configure_waits_for_the_frame_boundary(board):
-    with BoardLink(board.port) as link:
+def test_a_second_configure_waits_for_the_frame_boundary():
+    # The board's time follows the wall clock; slowed 100x, its 48 ms frame lasts 4.8 s, so the second
+    # configure lands inside it however loaded the machine is.
+    with EmulatedBoard(BoardClock(ppm=-990_000.0), pace_baud=0) as board, BoardLink(board.port) as link:
         link.configure(SlotConfig(slot_us=4000, count=11))
         link.configure(SlotConfig(slot_us=50, count=11))  # busy until the 48 ms frame ends: retried
         assert link.retry_count >= 1

@@ -20,7 +20,7 @@ import numpy as np
 
 from polo.sdr.gen2.batch import WindowDecode, decode_windows
 from polo.sdr.gen2.chips import block_any, block_mean, highpass, moving_sum, project_real
-from polo.sdr.gen2.crc import bits_to_hex, crc16_ok
+from polo.sdr.gen2.crc import bits_to_hex
 from polo.sdr.gen2.demod import demodulate_zc
 from polo.sdr.gen2.tag_encoding import ReplyFormat, reply_waveform
 
@@ -112,16 +112,18 @@ def _detect(x: np.ndarray, fs: float, fmt: ReplyFormat, cfg: DetectorConfig, bla
     blocked = None if blank is None else block_any(blank, d)
     # Noise power per raw sample from the median of lag-1 differences on a strided subset (chips span
     # several samples, so most differences hold noise only); block means have 1/d of it.
-    pick = np.arange(0, x.size - 1, max((x.size - 1) // 65536, 1))
-    step1 = x[pick + 1] - x[pick]
+    every = max((x.size - 1) // 65536, 1)
+    step1 = x[1::every] - x[0 : x.size - 1 : every]
     noise = float(np.median(step1.real**2 + step1.imag**2)) / (2.0 * np.log(2.0)) / d
     diff = y[lag:] - y[:-lag]
-    energy = diff.real**2 + diff.imag**2
+    energy = diff.real**2
+    energy += diff.imag**2
     if blocked is not None:
         # Differences touching a blanked sample (the reader's commands) carry no tag signal.
         energy[blocked[lag:] | blocked[:-lag]] = 0.0
     width = max(int(round(8 * chip / d)), 1)
-    mean_e = moving_sum(energy, width) / width
+    mean_e = moving_sum(energy, width)
+    mean_e /= width
     # Lag-1 differences underestimate band-limited (oversampled) noise, so the quietest 5 % of the
     # stream bounds the noise level from below too (blanked and reply-free stretches are always there).
     stride = max(mean_e.size // 65536, 1)
@@ -130,9 +132,9 @@ def _detect(x: np.ndarray, fs: float, fmt: ReplyFormat, cfg: DetectorConfig, bla
     above = mean_e > max(2.0 * noise, floor, 1e-30) * (1.0 + cfg.threshold)
     if blocked is not None:
         above &= ~blocked[lag:]
-    edges = np.diff(np.concatenate([[0], above.astype(np.int8), [0]]))
-    starts = np.flatnonzero(edges == 1)
-    ends = np.flatnonzero(edges == -1)
+    # Runs of True as [start, end): where the value changes, with False beyond both ends.
+    change = np.flatnonzero(np.diff(np.concatenate([[False], above, [False]])))
+    starts, ends = change[0::2], change[1::2]
     if starts.size == 0:
         return []
     # The moving sum ends at its index, so a run starts about one window late and ends one window late.
@@ -178,7 +180,7 @@ def _reply_from(
     if start_sample + n_samples > x.size:
         return None
     return Reply(
-        kind=kind, start_sample=start_sample, bits=bits, crc_ok=None if kind == "RN16" else crc16_ok(bits),
+        kind=kind, start_sample=start_sample, bits=bits, crc_ok=wd.crc_ok,
         epc_hex=bits_to_hex(bits[16:-16]) if kind == "EPC" and bits.size > 32 else None,
         n_samples=n_samples, fmt=fmt, start_exact=start_exact, blf_hz=blf,
         amplitude=None if np.isnan(wd.amplitude) else wd.amplitude,

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.fft as sfft
+from scipy.ndimage import uniform_filter1d
 
 from polo.sdr.gen2.chips import block_any, block_mean, fast_len
 from polo.sdr.gen2.crc import crc16_ok
@@ -33,7 +34,7 @@ class WindowDecode:
 
     ``amplitude`` is the complex modulation constant of the raw window (samples ~ DC + amplitude x
     waveform), by least squares against the decoded waveform (NaN when not asked for); ``noise`` the
-    noise power per sample.
+    noise power per sample; ``crc_ok`` whether an EPC reply's CRC-16 holds (None for an RN16).
     """
 
     kind: str
@@ -43,79 +44,87 @@ class WindowDecode:
     quality: float
     amplitude: complex
     noise: float
+    crc_ok: bool | None = None
 
 
 class _Rows:
-    """Running integrals of the rows of a (B, L) real array, evaluated at fractional times per row."""
+    """Running integrals of the rows of a (B, L) real array, evaluated on a uniform time grid per row."""
 
     def __init__(self, r: np.ndarray) -> None:
         b, n = r.shape
-        self.stride = n + 2
-        cs = np.zeros((b, n + 2))
-        np.cumsum(r, axis=1, out=cs[:, 1 : n + 1])
-        cs[:, n + 1] = cs[:, n]
         # Row b's integral at time t (samples) is cs[b, t + 0.5], linear in between: on a uniform grid the
-        # interpolation is a gather, no search.
+        # interpolation is a gather, no search. Two end columns hold the total, so that the point after
+        # the last one can be gathered too.
+        self.stride = n + 3
+        cs = np.zeros((b, n + 3))
+        # In double, in place (numpy's cumsum is slow when it converts on the fly).
+        cs[:, 1 : n + 1] = r
+        np.cumsum(cs[:, 1 : n + 1], axis=1, out=cs[:, 1 : n + 1])
+        cs[:, n + 1 :] = cs[:, n : n + 1]
         self.fp = cs.ravel()
         self.fp_next = self.fp[1:]
         self.n = n
 
-    def at(self, rows: np.ndarray, t: np.ndarray) -> np.ndarray:
-        shape = (-1,) + (1,) * (t.ndim - 1)
-        u = np.clip(t, -0.5, self.n + 0.5)
-        u += 0.5
-        i = u.astype(np.int64)
-        np.minimum(i, self.n, out=i)
-        u -= i
-        i += (rows * self.stride).reshape(shape)
-        lo = self.fp.take(i)
-        out = self.fp_next.take(i)
+    def grid(self, rows: np.ndarray, start: np.ndarray, step: np.ndarray, count: int) -> np.ndarray:
+        """Integrals (G, count) of rows (G,) at times start + step x k, k = 0 .. count - 1."""
+        u = np.multiply.outer(step, np.arange(count, dtype=np.float64))
+        u += (start + 0.5)[:, None]
+        # Times beyond a row's ends take its end values. The times are linear in k, so the first and last
+        # column bound them.
+        ends = u[:, :: max(count - 1, 1)]
+        if count and (ends.min() < 0.0 or ends.max() > self.n + 1.0):
+            np.clip(u, 0.0, self.n + 1.0, out=u)
+        i = np.floor(u)
+        frac = np.subtract(u, i, out=u)
+        i += (rows * float(self.stride))[:, None]
+        flat = i.astype(np.int64)
+        # The indices are in range, so "wrap" only skips the bounds check (and the copy "raise" makes of out).
+        lo = self.fp.take(flat, out=i, mode="wrap")
+        out = self.fp_next.take(flat, mode="wrap")
         out -= lo
-        out *= u
+        out *= frac
         out += lo
         return out
 
     def chips(self, rows: np.ndarray, start: np.ndarray, period: np.ndarray, count: int) -> np.ndarray:
-        """Chip integrals (G, ..., count) for rows (G,), start and period broadcasting to (G, ...)."""
-        bounds = start[..., None] + period[..., None] * np.arange(count + 1)
-        return np.diff(self.at(rows, bounds), axis=-1)
+        """Chip integrals (G, count) for rows (G,), chip edges at start + period x k."""
+        return np.diff(self.grid(rows, start, period, count + 1), axis=1)
 
 
 def _highpass_rows(x: np.ndarray, width: int) -> np.ndarray:
-    """Each row minus its centred moving mean over ``width`` samples (zeros beyond the row's ends)."""
+    """Each complex row minus its centred moving mean over ``width`` samples (zeros beyond the row's ends)."""
     width = max(int(width), 1)
-    b, n = x.shape
-    if n <= width:
+    if x.shape[1] <= width:
         return x - x.mean(axis=1, keepdims=True)
-    pad = width // 2
-    c = np.zeros((b, n + 1), dtype=x.dtype)
-    np.cumsum(x, axis=1, out=c[:, 1:])
-    # Sum over [j - pad, j - pad + width) clipped to the row: the interior by slices, then both ends.
-    total = np.empty_like(x)
-    total[:, pad : n - width + pad + 1] = c[:, width:] - c[:, : n + 1 - width]
-    total[:, :pad] = c[:, width - pad : width]
-    total[:, n - width + pad + 1 :] = c[:, n : n + 1] - c[:, n - width + 1 : n - pad]
-    total *= 1.0 / width
-    return x - total
+    # The running mean over [j - width // 2, j - width // 2 + width), on I and Q as a float pair axis
+    # (ndimage keeps its running sum in double precision, one pass).
+    pairs = x.view(x.real.dtype).reshape(*x.shape, 2)
+    mean = uniform_filter1d(pairs, width, axis=1, mode="constant").view(x.dtype)[..., 0]
+    return np.subtract(x, mean, out=mean)
 
 
 def _spectral_clock_rows(r: np.ndarray, valid: np.ndarray, nominal: float, tol: float) -> tuple[np.ndarray, np.ndarray]:
     """(chip length, first chip edge) per row from the chip-rate line of the squared derivative."""
-    p = np.diff(r, axis=1) ** 2
-    p *= valid[:, 1:]
-    weight = np.maximum(p.sum(axis=1), 1e-300)
+    dv = valid[:, 1:]
+    n_fft = fast_len(2 * dv.shape[1])
+    # Built in place in the zero-padded FFT input; single precision is plenty for one strong line.
+    padded = np.zeros((r.shape[0], n_fft), dtype=np.float32)
+    p = padded[:, : dv.shape[1]]
+    np.subtract(r[:, 1:], r[:, :-1], out=p)
+    p *= p
+    p *= dv
+    weight = np.maximum(p.sum(axis=1, dtype=np.float64), 1e-300)
     # Centroid of the transitions: the phase of the line is referred to it, which keeps the phase right
     # between FFT bins (the reply need not fill the window).
-    centre = (p @ (np.arange(p.shape[1]) + 0.5)) / weight
-    p -= (weight / np.maximum(valid[:, 1:].sum(axis=1), 1))[:, None]
-    p *= valid[:, 1:]
-    n_fft = fast_len(2 * p.shape[1])
-    spec = sfft.rfft(p, n_fft, axis=1)
+    centre = (p @ (np.arange(p.shape[1], dtype=np.float32) + 0.5)).astype(np.float64) / weight
+    p -= (weight / np.maximum(dv.sum(axis=1), 1)).astype(np.float32)[:, None]
+    p *= dv
+    spec = sfft.rfft(padded, axis=1)
     f0 = 1.0 / nominal
     lo = max(int(np.floor(f0 * (1.0 - tol) * n_fft)), 1)
     hi = min(int(np.ceil(f0 * (1.0 + tol) * n_fft)), spec.shape[1] - 2)
     # Magnitudes of the searched bins and their neighbours only (column j is bin lo - 1 + j).
-    mag = np.abs(spec[:, lo - 1 : hi + 2])
+    mag = np.abs(spec[:, lo - 1 : hi + 2].astype(np.complex128))
     k = lo + np.argmax(mag[:, 1:-1], axis=1)
     rows = np.arange(r.shape[0])
     a, b, c = (np.log(mag[rows, k - lo + 1 + j] + 1e-300) for j in (-1, 0, 1))
@@ -124,7 +133,7 @@ def _spectral_clock_rows(r: np.ndarray, valid: np.ndarray, nominal: float, tol: 
     f = (k + delta) / n_fft
     # DTFT phase at f, with p[n] at time n + 0.5, from the bin at k: shift by the frequency step times
     # the centroid time.
-    phase = np.angle(spec[rows, k]) - 2 * np.pi * (f - k / n_fft) * centre - np.pi * f
+    phase = np.angle(spec[rows, k].astype(np.complex128)) - 2 * np.pi * (f - k / n_fft) * centre - np.pi * f
     period = 1.0 / f
     first = np.mod(-phase / (2 * np.pi * f), period)
     return period, first
@@ -133,8 +142,11 @@ def _spectral_clock_rows(r: np.ndarray, valid: np.ndarray, nominal: float, tol: 
 def _half_sums(chips: np.ndarray, m: int) -> np.ndarray:
     """(G, n_chips) -> (G, n_symbols, 2): chips correlated with the subcarrier per half symbol."""
     g, n = chips.shape
-    sub = np.tile(np.array([1.0, -1.0]), m // 2) if m > 1 else np.ones(1)
-    halves = (chips[:, : n // m * m].reshape(g, -1, m) * sub).sum(axis=2)
+    end = n // m * m
+    # Subcarrier chips +1, -1, +1, ... by strided slices (numpy reduces over a short axis slowly).
+    halves = chips[:, 0:end:m].copy()
+    for j in range(1, m):
+        (np.subtract if j % 2 else np.add)(halves, chips[:, j:end:m], out=halves)
     n_sym = halves.shape[1] // 2
     return halves[:, : 2 * n_sym].reshape(g, n_sym, 2)
 
@@ -144,45 +156,54 @@ def _hard_rows(u: np.ndarray, m: int) -> np.ndarray:
     return (same if m == 1 else ~same).astype(np.uint8)
 
 
+def _percentile_rows(a: np.ndarray, q: float) -> np.ndarray:
+    """``np.percentile(a, 100 q, axis=1)`` (linear interpolation) from a partition at the two ranks only."""
+    v = (a.shape[1] - 1) * q
+    lo = int(np.floor(v))
+    hi = min(lo + 1, a.shape[1] - 1)
+    part = np.partition(a, [lo, hi], axis=1)
+    return part[:, lo] + (part[:, hi] - part[:, lo]) * (v - lo)
+
+
 def _bits_to_int_rows(bits: np.ndarray) -> np.ndarray:
     return bits.astype(np.int64) @ (1 << np.arange(bits.shape[1] - 1, -1, -1))
 
 
-def _refine_timing(
-    integ: _Rows, sel: np.ndarray, start: np.ndarray, period: np.ndarray, template: np.ndarray, polarity: np.ndarray
+def _gate_step(
+    g: np.ndarray, template: np.ndarray, polarity: np.ndarray, start: np.ndarray, period: np.ndarray,
+    line: tuple[np.ndarray, ...],
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Decision-directed start and chip length over the whole reply (early-late gate at every edge).
+    """One early-late correction of start and chip length from the integrals ``g`` at every half chip.
 
-    At an edge between chips of the template, the integrals over the half chips either side measure
-    how late the true edge is: tau = (left x t[k-1] - right x t[k]) / (2 A). A straight line through
-    tau against the edge index corrects start (offset) and chip length (slope); twice, since the gate
-    is linear only within half a chip.
+    At an edge between chips k - 1 and k of the template, the integrals over the half chips either side
+    measure how late the true edge is: tau = (left x t[k-1] - right x t[k]) / (2 A) = (left + right) x
+    t[k-1] / (2 A), as t[k] = -t[k-1]. A straight line through tau against the edge index corrects start
+    (offset) and chip length (slope). ``line``: :func:`_edge_fit` of the template.
     """
+    edge_sign, k, s0, s1, det = line
     n_t = template.shape[1]
-    k = np.arange(1, n_t, dtype=np.float64)
-    edge = template[:, 1:] != template[:, :-1]
-    w = edge.astype(np.float64)
+    # The chip bounds are the even points, each gate's outer points the odd ones either side of its edge.
+    chips = np.diff(g[:, 0::2], axis=1)
+    amp = np.maximum(polarity * np.einsum("gt,gt->g", chips, template) / (n_t * period), 1e-300)
+    tau = g[:, 3::2] - g[:, 1:-2:2]
+    tau *= edge_sign
+    tau *= (polarity / (2.0 * amp))[:, None]
+    half = 0.5 * period[:, None]
+    np.clip(tau, -half, half, out=tau)
+    t0, t1 = tau.sum(axis=1), tau @ k
+    slope = (s0 * t1 - s1 * t0) / det
+    offset = (t0 - slope * s1) / s0
+    return start + offset, period + slope
+
+
+def _edge_fit(template: np.ndarray) -> tuple[np.ndarray, ...]:
+    """The template's chip before each edge (0 where there is none), and the least-squares sums of a
+    line over the edge indices."""
+    k = np.arange(1, template.shape[1], dtype=np.float64)
+    w = (template[:, 1:] != template[:, :-1]).astype(np.float64)
     s0 = np.maximum(w.sum(axis=1), 2.0)
     s1, s2 = w @ k, w @ (k * k)
-    det = np.maximum(s0 * s2 - s1 * s1, 1e-9)
-    halves = 0.5 * np.arange(2 * n_t + 1)
-    for _ in range(2):
-        # The integral at every half chip, once: the chip bounds are the even points, each gate's outer
-        # points the odd ones either side of its edge.
-        g = integ.at(sel, start[:, None] + period[:, None] * halves)
-        chips = polarity[:, None] * np.diff(g[:, 0::2], axis=1)
-        amp = np.maximum(np.einsum("gt,gt->g", chips, template) / (n_t * period), 1e-300)
-        half = 0.5 * period[:, None]
-        mid = g[:, 2:-1:2]
-        left = polarity[:, None] * (mid - g[:, 1:-2:2])
-        right = polarity[:, None] * (g[:, 3::2] - mid)
-        tau = np.clip((left * template[:, :-1] - right * template[:, 1:]) / (2.0 * amp[:, None]), -half, half)
-        t0, t1 = (w * tau).sum(axis=1), (w * tau) @ k
-        slope = (s0 * t1 - s1 * t0) / det
-        offset = (t0 - slope * s1) / s0
-        start = start + offset
-        period = period + slope
-    return start, period
+    return w * template[:, :-1], k, s0, s1, np.maximum(s0 * s2 - s1 * s1, 1e-9)
 
 
 def _amplitudes(
@@ -236,28 +257,36 @@ def decode_windows(
     n = int(lengths.max())
     b = len(windows)
     # Single precision up to the projection (memory traffic dominates); running sums in double after it.
+    # Each row less its mean, zeros after it.
     raw = np.zeros((b, n), dtype=np.complex64)
     for i, w in enumerate(windows):
         raw[i, : lengths[i]] = block_mean(w, q)
+    raw -= (raw.sum(axis=1, dtype=np.complex128) / np.maximum(lengths, 1)).astype(np.complex64)[:, None]
+    for i in np.flatnonzero(lengths < n).tolist():
+        raw[i, lengths[i] :] = 0
     valid = np.arange(n)[None, :] < lengths[:, None]
     chip_q = chip / q
     symbol_q = fmt.m * 2 * chip_q
     # High-pass over a symbol (Miller, which has no content below the subcarrier) or four (FM0): takes out
     # the carrier (also a slowly rotating one, under CFO), its settling after a command and the slot steps.
     # Blanked samples are zeroed after it: zeroing first would turn the carrier into steps at their edges.
-    level = (raw.sum(axis=1, dtype=np.complex128) / np.maximum(lengths, 1)).astype(np.complex64)
-    hp = _highpass_rows((raw - level[:, None]) * valid, int(round(symbol_q * (1 if fmt.m > 1 else 4))))
+    hp = _highpass_rows(raw, int(round(symbol_q * (1 if fmt.m > 1 else 4))))
+    del raw  # large temporaries go as soon as they are used up: their memory is reused, not faulted in anew
     if blank is not None:
         for i, mask in enumerate(blank):
             valid[i, : lengths[i]] &= ~block_any(mask, q)
     hp *= valid
     lag = max(int(round(chip_q)), 1)
     d = hp[:, lag:] - hp[:, :-lag]
-    m2 = (d * d).sum(axis=1, dtype=np.complex128)
-    direction = np.exp(0.5j * np.angle(m2)).astype(np.complex64)
-    rotated = hp * np.conj(direction)[:, None]
-    r = rotated.real.astype(np.float64)
-    noise = (rotated.imag.astype(np.float64) ** 2).sum(axis=1) / np.maximum(lengths, 1)
+    d *= d
+    m2 = d.sum(axis=1, dtype=np.complex128)
+    del d
+    hp *= np.exp(-0.5j * np.angle(m2)).astype(np.complex64)[:, None]
+    # The projection on the modulation's axis, and the noise power across it.
+    r = np.ascontiguousarray(hp.real)
+    im = hp.imag.astype(np.float64)
+    noise = np.einsum("ij,ij->i", im, im) / np.maximum(lengths, 1)
+    del hp
     if n < 8 * chip_q:
         return [None] * b
     period, first = _spectral_clock_rows(r, valid, chip_q, blf_tolerance)
@@ -269,7 +298,12 @@ def decode_windows(
     total_chips = int(max(counts.max(), 0))
     if total_chips < n_pre:
         return [None] * b
-    c = integ.chips(rows, first, period, total_chips)
+    # Integrals at every half chip of the clock, from a chip before the first edge to three after the last
+    # counted chip: the chips, and the first timing of every decode below (a reply starts on a chip edge
+    # of the clock, one chip either side at most).
+    n_half = 2 * (total_chips + 4) + 1
+    halfgrid = integ.grid(rows, first - period, 0.5 * period, n_half)
+    c = np.diff(halfgrid[:, 2 : 2 * total_chips + 3 : 2], axis=1)
     c *= np.arange(total_chips)[None, :] < counts[:, None]
     # Correlation with the preamble template by FFT, all rows at once ("valid" part only).
     n_corr = fast_len(total_chips + n_pre)
@@ -283,7 +317,7 @@ def decode_windows(
     norm *= np.arange(norm.shape[1])[None, :] <= (counts - n_pre)[:, None]
     # Also demand 0.6 of the window's high (90th percentile) chip energy (the preamble lies inside the
     # reply): noise just before the reply must not match a short (FM0) preamble by chance.
-    high = np.percentile(energy, 90, axis=1, keepdims=True)
+    high = _percentile_rows(energy, 0.9)[:, None]
     hits = (norm >= accept) & (energy >= 0.6 * high)
     k_first = np.where(hits.any(axis=1), np.argmax(hits, axis=1), np.argmax(norm, axis=1))
     span = max(n_pre // 4, 1)
@@ -294,27 +328,34 @@ def decode_windows(
     start = first + k0 * period
     chips_per_symbol = 2 * fmt.m
 
-    def data_chips(sel: np.ndarray, st: np.ndarray, per: np.ndarray, n_bits: int, pol: np.ndarray) -> np.ndarray:
-        return pol[:, None] * integ.chips(sel, st + n_pre * per, per, n_bits * chips_per_symbol)
-
-    def fit(sel: np.ndarray, b: np.ndarray, st: np.ndarray, per: np.ndarray, pol: np.ndarray) -> np.ndarray:
-        """Correlation of each row's window with its decoded reply (pilot and preamble included)."""
-        t = reply_chips_rows(b, m=fmt.m, trext=fmt.trext).astype(np.float64)
-        return pol * np.einsum("gt,gt->g", integ.chips(sel, st, per, t.shape[1]), t)
-
     def decode_at(
-        sel: np.ndarray, st: np.ndarray, per: np.ndarray, pol: np.ndarray, n_bits: int
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Refined timing and Viterbi bits for the rows ``sel`` from a first timing and polarity."""
-        guess = _hard_rows(_half_sums(data_chips(sel, st, per, n_bits, pol), fmt.m), fmt.m)
+        sel: np.ndarray, k: np.ndarray, pol: np.ndarray, n_bits: int
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Refined timing, Viterbi bits and the reply's chips (times polarity) for the rows ``sel``, the
+        reply first taken to start at their clock's chip edge ``k``.
+
+        The timing is refined over the whole reply by two early-late steps (the gate is linear only
+        within half a chip) against the hard decisions at the first timing.
+        """
+        n_t = n_pre + (n_bits + 1) * chips_per_symbol
+        per = period[sel]
+        st = first[sel] + k * per
+        g = halfgrid.take((sel * n_half + 2 * (k + 1))[:, None] + np.arange(2 * n_t + 1))
+        # The chip bounds of the hard decisions are the even points of the first step's integrals.
+        data = np.diff(g[:, 2 * n_pre : 2 * (n_pre + n_bits * chips_per_symbol) + 1 : 2], axis=1)
+        guess = _hard_rows(_half_sums(pol[:, None] * data, fmt.m), fmt.m)
         template = reply_chips_rows(guess, m=fmt.m, trext=fmt.trext).astype(np.float64)
-        st, per = _refine_timing(integ, sel, st, per, template, pol)
-        u = _half_sums(data_chips(sel, st, per, n_bits + 1, pol), fmt.m)
-        return viterbi_rows(u, fmt.m, state0)[:, :n_bits], st, per
+        line = _edge_fit(template)
+        st, per = _gate_step(g, template, pol, st, per, line)
+        st, per = _gate_step(integ.grid(sel, st, 0.5 * per, 2 * n_t + 1), template, pol, st, per, line)
+        chips = pol[:, None] * integ.chips(sel, st, per, n_t)
+        return viterbi_rows(_half_sums(chips[:, n_pre:], fmt.m), fmt.m, state0)[:, :n_bits], st, per, chips
 
     ok = quality >= accept
     ok &= start + (n_pre + (RN16_BITS + 1) * chips_per_symbol) * period <= lengths
-    head = _hard_rows(_half_sums(data_chips(rows, start, period, RN16_BITS, polarity), fmt.m), fmt.m)
+    # The first 16 bits' chips are already in c (clipped where no RN16 fits: those rows are not decoded).
+    head_at = np.minimum((k0 + n_pre)[:, None] + np.arange(RN16_BITS * chips_per_symbol), total_chips - 1)
+    head = _hard_rows(_half_sums(polarity[:, None] * np.take_along_axis(c, head_at, axis=1), fmt.m), fmt.m)
     if expect is None:
         # An RN16 ends with its dummy 1 and the tag stays quiet for T2 >= 3 Tpri (6 chips); an EPC reply goes
         # on. The window follows the detected burst, so it must also hold at least the shortest EPC reply
@@ -340,31 +381,36 @@ def decode_windows(
         sel = sel[fits]
         if sel.size == 0:
             continue
-        bits, st, per = decode_at(sel, start[sel], period[sel], polarity[sel], n_bits)
         if n_bits == RN16_BITS:
             # No CRC: keep, of the acquired alignment and the two inverted ones a chip either side (where
-            # a Miller preamble also matches), the one whose decoded reply explains the window best.
-            score = fit(sel, bits, st, per, polarity[sel])
-            for shift in (-1.0, 1.0):
-                pol = -polarity[sel]
-                b2, st2, per2 = decode_at(sel, start[sel] + shift * period[sel], period[sel], pol, n_bits)
-                s2 = fit(sel, b2, st2, per2, pol)
-                better = s2 > score
-                bits[better], st[better], per[better], score[better] = b2[better], st2[better], per2[better], s2[better]
+            # a Miller preamble also matches), the one whose decoded reply explains the window best. The
+            # three are decoded together, one block of rows each.
+            size = sel.size
+            offsets = np.repeat([0, -1, 1], size)
+            pol3 = np.tile(polarity[sel], 3) * np.where(offsets, -1.0, 1.0)
+            bits3, st3, per3, chips3 = decode_at(np.tile(sel, 3), np.tile(k0[sel], 3) + offsets, pol3, n_bits)
+            score = np.einsum("gt,gt->g", chips3, reply_chips_rows(bits3, m=fmt.m, trext=fmt.trext)).reshape(3, size)
+            cols = np.arange(size)
+            best = np.zeros(size, dtype=np.int64)
+            for candidate in (1, 2):
+                best[score[candidate] > score[best, cols]] = candidate
+            pick = best * size + cols
+            bits, st, per = bits3[pick], st3[pick], per3[pick]
+            crc: list[bool | None] = [None] * size
         else:
+            bits, st, per, _ = decode_at(sel, k0[sel], polarity[sel], n_bits)
             # A Miller preamble also matches, inverted, one chip off (the subcarrier's period): where the
             # CRC fails, try those alignments before giving up.
             bad = np.flatnonzero([not crc16_ok(b) for b in bits])
-            for shift, flip in ((-1.0, -1.0), (1.0, -1.0), (-1.0, 1.0), (1.0, 1.0)):
+            for shift, flip in ((-1, -1.0), (1, -1.0), (-1, 1.0), (1, 1.0)):
                 if bad.size == 0:
                     break
                 rows_b = sel[bad]
-                b2, st2, per2 = decode_at(
-                    rows_b, start[rows_b] + shift * period[rows_b], period[rows_b], flip * polarity[rows_b], n_bits
-                )
+                b2, st2, per2, _ = decode_at(rows_b, k0[rows_b] + shift, flip * polarity[rows_b], n_bits)
                 good = np.array([crc16_ok(b) for b in b2], dtype=bool)
                 bits[bad[good]], st[bad[good]], per[bad[good]] = b2[good], st2[good], per2[good]
                 bad = bad[~good]
+            crc = np.isin(np.arange(sel.size), bad, invert=True).tolist()
         final = reply_chips_rows(bits, m=fmt.m, trext=fmt.trext).astype(np.float64)
         amplitude = (
             _amplitudes(windows, sel, st * q + 0.5 * (q - 1), per * q, final)
@@ -372,15 +418,14 @@ def decode_windows(
             else np.full(sel.size, np.nan + 0j)
         )
         kind = "EPC" if bool(is_epc[sel[0]]) else "RN16"
-        for j, i in enumerate(sel.tolist()):
+        # Back to the windows' own sample rate: block j stands for raw samples jq .. jq + q - 1.
+        fields = zip(
+            sel.tolist(), bits, (st * q + 0.5 * (q - 1)).tolist(), (per * q).tolist(), quality[sel].tolist(),
+            amplitude.tolist(), (noise[sel] * q).tolist(), crc, strict=True,
+        )
+        for i, row_bits, at, chip_samples, qual, amp, noise_i, crc_i in fields:
             results[i] = WindowDecode(
-                kind=kind,
-                bits=bits[j].copy(),
-                # back to the windows' own sample rate: block j stands for raw samples jq .. jq + q - 1
-                start=float(st[j] * q + 0.5 * (q - 1)),
-                chip_samples=float(per[j] * q),
-                quality=float(quality[i]),
-                amplitude=complex(amplitude[j]),
-                noise=float(noise[i] * q),
+                kind=kind, bits=row_bits.copy(), start=at, chip_samples=chip_samples, quality=qual,
+                amplitude=complex(amp), noise=noise_i, crc_ok=crc_i,
             )
     return results

@@ -35,7 +35,11 @@ def block_mean(x: np.ndarray, d: int) -> np.ndarray:
     total = x[0:n:d] + x[1:n:d]
     for i in range(2, d):
         total += x[i:n:d]
-    return np.true_divide(total, d, out=total)
+    # Complex sums divided per component (numpy's complex division is slow): the same numbers for d a
+    # power of 2, correctly rounded ones otherwise.
+    parts = total.view(total.real.dtype) if np.iscomplexobj(total) else total
+    np.true_divide(parts, d, out=parts)
+    return total
 
 
 def block_any(mask: np.ndarray, d: int) -> np.ndarray:
@@ -54,8 +58,9 @@ def moving_sum(x: np.ndarray, width: int) -> np.ndarray:
     """Sum over the ``width`` samples ending at each index (shorter at the start), via one cumsum."""
     width = max(int(width), 1)
     c = np.cumsum(x, axis=0)
-    out = c.copy()
-    out[width:] = c[width:] - c[:-width]
+    out = np.empty_like(c)
+    out[:width] = c[:width]
+    np.subtract(c[width:], c[:-width], out=out[width:])
     return out
 
 

@@ -60,27 +60,30 @@ def viterbi_rows(u: np.ndarray, m: int, start_state: int) -> np.ndarray:
     """ML bit sequences for rows of half-symbol values u (G, n, 2) from a known start state: (G, n).
 
     The add-compare-select runs once per symbol over all rows (every state has exactly two
-    predecessors), so the Python loop is over symbols, not over replies.
+    predecessors), so the Python loop is over symbols, not over replies. A state's low bit is the bit
+    that led to it, so the trace back only follows predecessors.
     """
     out, _ = _TABLES[m]
     g, n, _ = u.shape
-    inc = _INCOMING[m]
-    branch = np.einsum("sbh,gnh->ngsb", out, u).reshape(n, g, 8)
-    metric = np.full((g, 4), -np.inf)
-    metric[:, start_state] = 0.0
-    pair_state = np.arange(8) >> 1
-    choice = np.empty((n, g, 4), dtype=np.int64)
+    # Rows j and 4 + j: the first and the second transition into state j. States run along the first
+    # axis, rows along the last, so every step works on contiguous blocks.
+    pairs = _INCOMING[m].T.ravel()
+    branch = out.reshape(8, 2)[pairs] @ np.ascontiguousarray(u.transpose(1, 2, 0))
+    source = pairs >> 1
+    metric = np.full((4, g), -np.inf)
+    metric[start_state] = 0.0
+    take = np.empty((n, 4, g), dtype=bool)
     for k in range(n):
-        cand = metric[:, pair_state] + branch[k]
-        c0, c1 = cand[:, inc[:, 0]], cand[:, inc[:, 1]]
-        take = c1 > c0
-        metric = np.where(take, c1, c0)
-        choice[k] = np.where(take, inc[:, 1], inc[:, 0])
-    state = np.argmax(metric, axis=1)
-    bits = np.zeros((g, n), dtype=np.uint8)
+        cand = metric.take(source, axis=0)
+        cand += branch[k]
+        np.greater(cand[4:], cand[:4], out=take[k])
+        np.maximum(cand[:4], cand[4:], out=metric)
+    # Predecessors as flat indices into (4, G), so each step back is one gather.
     rows = np.arange(g)
+    back = np.where(take, source[4:, None], source[:4, None]) * g + rows
+    state = np.argmax(metric, axis=0) * g + rows
+    path = np.empty((n, g), dtype=np.int64)
     for k in range(n - 1, -1, -1):
-        pair = choice[k, rows, state]
-        bits[:, k] = pair & 1
-        state = pair >> 1
-    return bits
+        path[k] = state
+        state = back[k].take(state)
+    return ((path.T // g) & 1).astype(np.uint8)

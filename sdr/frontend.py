@@ -15,7 +15,7 @@ rotate over the block (then the imbalance is a fixed linear map of a constant an
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import scipy.fft as sfft
@@ -36,7 +36,8 @@ class FrontEndConfig:
     reply (FM0/Miller energy lies within about 2 BLF of the carrier). ``decimation``: output rate = input rate /
     decimation, after the filter. ``min_carrier_db``: the carrier-to-noise ratio per sample a reader's carrier
     reaches at least (its leakage into the USRP is about 50 dB over the floor; a DC offset alone, -40 dBc of
-    that carrier, stays near 15 dB).
+    that carrier, stays near 15 dB). ``track_samples``: samples the carrier is followed on from one block to
+    the next (:meth:`FrontEnd.track_carrier`).
     """
 
     @property
@@ -60,6 +61,7 @@ class FrontEndConfig:
     min_carrier_db: float = 30.0
     fine_lag_samples: int = 2048
     fine_max_samples: int = 1 << 19
+    track_samples: int = 1 << 17
 
     def __post_init__(self) -> None:
         if self.decimation < 1:
@@ -161,7 +163,7 @@ class FrontEnd:
             # A carrier near 0 Hz and the DC offset are one constant: keep both (the slot levels absorb it).
             dc, cross, scale = 0j, 0.0, 1.0
         part = x[: cfg.fine_max_samples]
-        fine_hz = coarse_hz + self._residual_hz(self.correct(part, dc, cross, scale), coarse_hz)
+        fine_hz = coarse_hz + self._residual(self.correct(part, dc, cross, scale), coarse_hz)[0]
         return CarrierEstimate(freq_hz=fine_hz, peak_over_median_db=peak_db, dc=dc, iq_cross=cross, iq_scale=scale)
 
     @staticmethod
@@ -175,8 +177,25 @@ class FrontEnd:
         q *= np.float32(scale)
         return z
 
-    def _residual_hz(self, x: np.ndarray, freq_hz: float) -> float:
-        """Phase slope of the mixed carrier: mean lag product of short block averages (noise averages out)."""
+    def track_carrier(self, samples: np.ndarray, previous: CarrierEstimate) -> CarrierEstimate | None:
+        """The carrier of the previous block followed into this one (None: it is not there any more).
+
+        The radio's DC offset and IQ imbalance are kept, the frequency refined on the block's first
+        ``track_samples``; the carrier is taken as still there when it stays coherent over the lag of the
+        refinement (a hop to another channel, or a reader that stopped, decorrelates it: then search again).
+        """
+        part = self.correct(np.asarray(samples)[: self.config.track_samples], previous.dc, previous.iq_cross,
+                            previous.iq_scale)
+        if part.size < 4 * self.config.fine_lag_samples:
+            return None
+        residual, coherence = self._residual(part, previous.freq_hz)
+        if coherence < 0.5:
+            return None
+        return replace(previous, freq_hz=previous.freq_hz + residual)
+
+    def _residual(self, x: np.ndarray, freq_hz: float) -> tuple[float, float]:
+        """Phase slope of the mixed carrier: mean lag product of short block averages (noise averages out),
+        and its coherence |sum z_k+1 z_k*| / sum |z_k|^2 (1 for a steady carrier at ``freq_hz``)."""
         lag = self.config.fine_lag_samples
         n = (x.size // lag) * lag
         # Block sums of the mixed samples as one matrix-vector product with a block's phasors, times each
@@ -186,7 +205,9 @@ class FrontEnd:
         outer = np.exp(1j * np.mod(w * lag * np.arange(n // lag, dtype=np.float64), 2 * np.pi))
         z = (np.asarray(x[:n], dtype=np.complex64).reshape(-1, lag) @ inner) * outer
         prod = np.sum(z[1:] * np.conj(z[:-1]))
-        return float(np.angle(prod) / (2 * np.pi * lag / self.config.sample_rate_hz))
+        power = float(np.sum(np.abs(z[:-1]) ** 2))
+        coherence = abs(prod) / power if power > 0 else 0.0
+        return float(np.angle(prod) / (2 * np.pi * lag / self.config.sample_rate_hz)), coherence
 
     def mix(self, x: np.ndarray, freq_hz: float, start_sample: int) -> np.ndarray:
         """x * exp(-j 2 pi f n / fs), n counted from sample 0 of the capture (phase-continuous)."""
@@ -238,7 +259,8 @@ class FrontEnd:
         return self.filter_waveforms([w])[0]
 
     def filter_waveforms(self, waves: list[np.ndarray]) -> list[np.ndarray]:
-        """:meth:`filter_waveform` of every waveform, in one pass of the channel filter in double precision.
+        """:meth:`filter_waveform` of every waveform, in one pass of the channel filter (single precision: the
+        waveforms are +-1 chips, and the LS fits against them need nothing near 1e-7).
 
         The taps are real, so two waveforms go through at once as the real and imaginary parts of one
         signal; the waveforms of each part lie end to end, each at a multiple of the decimation and
@@ -253,7 +275,7 @@ class FrontEnd:
         offset = np.zeros(len(waves), dtype=np.int64)
         for k in (0, 1):
             offset[k::2] = np.cumsum(spans[k::2]) - spans[k::2]
-        x = np.zeros(int(np.max(offset + spans)), dtype=np.complex128)
+        x = np.zeros(int(np.max(offset + spans)), dtype=np.complex64)
         parts = (x.real, x.imag)
         for w, k, o in zip(waves, lane.tolist(), offset.tolist(), strict=True):
             parts[k][o : o + w.size] = w

@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from polo.sdr.frontend import FrontEnd, FrontEndConfig, NoCarrierError, rotator
+from polo.sdr.frontend import CarrierEstimate, FrontEnd, FrontEndConfig, NoCarrierError, rotator
 from polo.sdr.gen2.tag_encoding import ReplyFormat, reply_waveforms
 from polo.sdr.packets import Reply, find_replies, max_reply_samples
 from polo.sdr.slots import (
@@ -108,6 +108,7 @@ class Receiver:
         self._replies: list[Reply] = []
         self.overlap = max_reply_samples(config.reply, config.sample_rate_hz)
         self._carrier_level = 0.0
+        self._carrier: CarrierEstimate | None = None  # followed from block to block
         # The channel filter spreads a slot's step over its half length before the edge, too.
         self.tail_samples = -(-(self.frontend.taps.size // 2) // config.frontend.decimation) + 1
 
@@ -190,11 +191,15 @@ class Receiver:
     def _block(self, samples: np.ndarray, start_sample: int, final: bool) -> None:
         cfg = self.config
         self.status.blocks += 1
-        try:
-            carrier = self.frontend.estimate_carrier(samples)
-        except NoCarrierError:
-            self.status.no_carrier_blocks += 1
-            return
+        carrier = None if self._carrier is None else self.frontend.track_carrier(samples, self._carrier)
+        if carrier is None:
+            try:
+                carrier = self.frontend.estimate_carrier(samples)
+            except NoCarrierError:
+                self._carrier = None
+                self.status.no_carrier_blocks += 1
+                return
+        self._carrier = carrier
         level = float(np.mean(np.abs(samples[:: 97]) ** 2))
         self._carrier_level = max(self._carrier_level, level)
         if level < 0.01 * self._carrier_level:
@@ -217,7 +222,7 @@ class Receiver:
             return
         omega = 2 * np.pi * carrier.freq_hz / cfg.frontend.output_rate_hz
         if abs(carrier.freq_hz) * y.size / cfg.frontend.output_rate_hz >= 20:
-            y -= dc_and_image(y, carrier_model(al, y, self.tail_samples + 2), ~busy, omega, al)
+            y -= dc_and_image(y, ~busy, omega, al, self.tail_samples + 2)
             al = align_slots(y, cfg.plan, fs_out, busy, tail_samples=self.tail_samples,
                              grid=(al.period_samples, al.first_start))
         self.status.slot_period_samples = al.period_samples
@@ -280,33 +285,39 @@ class Receiver:
                 del self._acc[reply.epc_hex]
 
 
-def dc_and_image(y: np.ndarray, model: np.ndarray, use: np.ndarray, omega: float,
-                 al: SlotAlignment) -> np.ndarray:
-    """The receiver's residual DC offset and IQ image, fitted jointly against the carrier model.
+def dc_and_image(y: np.ndarray, use: np.ndarray, omega: float, al: SlotAlignment, span: int) -> np.ndarray:
+    """The receiver's residual DC offset and IQ image, fitted jointly against the slot levels.
 
-    After mixing, the DC offset is a tone at -f (``omega`` rad per sample) and the IQ image of the carrier is
-    conj(carrier) at -2f. Their first estimates (block means, moments) are biased by the carrier's own
-    modulation sidebands at those offsets; here they are least-squares fitted to ``y - model`` with the
-    modulated carrier model as the image's regressor, which removes that bias.
+    After mixing, the DC offset is a tone at -f (``omega`` rad per sample) and the IQ image of the signal is
+    its conjugate at -2f. Their first estimates (block means, moments) are biased by the carrier's own
+    modulation sidebands at those offsets; here they are least-squares fitted to ``y`` less the slot levels,
+    with the levels' conjugate as the image's regressor, which removes that bias. Samples within ``span``
+    of a slot boundary (the switching transients) and those ``use`` excludes are left out of the fit.
     """
     rot = rotator(y.size, -omega)
-    # The slot levels already absorbed each slot's mean of these terms: fit what they left, on every
-    # fourth sample (two coefficients from a block of samples: plenty).
-    keep = use[::4]
-    rot_s = rot[::4][keep]
-    g = np.stack([rot_s, np.conj(model[::4][keep]) * rot_s**2]).astype(np.complex128)
-    # Slot of every fourth sample (clipped to the grid): sample 4 i is in slot k from i = ceil(starts[k] / 4).
-    edges = np.clip(-(-al.starts[1:-1] // 4), 0, keep.size)
-    slot = np.repeat(np.arange(al.n_slots), np.diff(np.concatenate([[0], edges, [keep.size]])))[keep]
-    cnt = np.maximum(np.bincount(slot, minlength=al.n_slots), 1)
+    # The slot levels already absorbed each slot's mean of these terms: fit what they left, on the settled
+    # samples of every fourth slot (two coefficients from a block of samples: plenty). Whole slots, not
+    # every k-th sample: a subsample would alias a carrier at a multiple of rate / k (a reader on the
+    # channel grid) to a constant, which the slot means then swallow.
+    k = np.flatnonzero(al.valid[::4]) * 4
+    first = np.clip(al.starts[k] + span, 0, y.size)
+    lengths = np.clip(np.clip(al.starts[k + 1] - span, 0, y.size) - first, 0, None)
+    n = np.arange(int(lengths.sum())) + np.repeat(first - (np.cumsum(lengths) - lengths), lengths)
+    slot = np.repeat(np.arange(k.size), lengths)
+    keep = use[n]
+    n, slot = n[keep], slot[keep]
+    level = al.levels[k][slot]
+    rot_s = rot[n]
+    g = np.stack([rot_s, np.conj(level) * rot_s**2]).astype(np.complex128)
+    cnt = np.maximum(np.bincount(slot, minlength=k.size), 1)
     for i in range(2):
-        mean = (np.bincount(slot, weights=g[i].real, minlength=al.n_slots)
-                + 1j * np.bincount(slot, weights=g[i].imag, minlength=al.n_slots)) / cnt
+        mean = (np.bincount(slot, weights=g[i].real, minlength=k.size)
+                + 1j * np.bincount(slot, weights=g[i].imag, minlength=k.size)) / cnt
         g[i] -= mean[slot]
-    r = (y[::4] - model[::4])[keep]
+    r = y[n] - level
     coef = np.linalg.solve(g.conj() @ g.T, g.conj() @ r).astype(np.complex64)
-    # coef[0] rot + coef[1] conj(model) rot^2, factored: three passes over the block instead of five.
-    out = np.conj(model)
+    # coef[0] rot + coef[1] conj(y) rot^2, factored: three passes over the block instead of five.
+    out = np.conj(y)
     out *= rot
     out *= coef[1]
     out += coef[0]
@@ -327,5 +338,5 @@ def decoder_baseband(y: np.ndarray, al: SlotAlignment, busy: np.ndarray, span: i
     blank[a:b] |= np.repeat(~al.valid, lengths)[: b - a]
     blank[:a] = True
     blank[b:] = True
-    x[blank] = 0
+    x *= ~blank  # faster than a masked assignment; the front end's samples are finite
     return x, blank

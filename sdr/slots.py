@@ -161,18 +161,20 @@ def reader_activity(x: np.ndarray, max_gap: int, margin: int = 8) -> np.ndarray:
     Low pulses closer than ``max_gap`` samples (the longest PIE symbol, TRcal) belong to one command; the
     mask stops ``margin`` samples after a command's last rising edge, so the tag's reply (T1 later) is kept.
     """
-    mag = np.abs(x)
-    low = np.flatnonzero(mag < 0.5 * float(np.median(mag)))  # PIE depth is 80-100 %
-    mask = np.zeros(x.size, dtype=bool)
+    power = x.real**2 + x.imag**2
+    # PIE depth is 80-100 %: a low pulse is below half the median amplitude (the median from a subsample:
+    # the carrier is on most of the time).
+    low = np.flatnonzero(power < 0.25 * float(np.median(power[::7])))
     if low.size == 0:
-        return mask
+        return np.zeros(x.size, dtype=bool)
     breaks = np.flatnonzero(np.diff(low) > max_gap)
     first = np.clip(low[np.concatenate([[0], breaks + 1])] - margin, 0, x.size)
     last = np.clip(low[np.concatenate([breaks, [low.size - 1]])] + margin + 1, 0, x.size)
-    edges = np.zeros(x.size + 1, dtype=np.int64)
-    np.add.at(edges, first, 1)
-    np.add.at(edges, last, -1)
-    return np.cumsum(edges[:-1]) > 0
+    # Commands whose margins touch are one; then the mask is runs of False, True, False, ...
+    apart = first[1:] > last[:-1]
+    first, last = first[np.concatenate([[True], apart])], last[np.concatenate([apart, [True]])]
+    runs = np.diff(np.concatenate([[0], np.column_stack([first, last]).ravel(), [x.size]]))
+    return np.repeat(np.arange(runs.size) % 2 == 1, runs)
 
 
 def _segment_sums(v: np.ndarray, a: np.ndarray, b: np.ndarray, dtype: type) -> np.ndarray:

@@ -81,16 +81,19 @@ def fit_slots_many(
     n = np.arange(int(lengths.sum())) + np.repeat(first - seg, lengths)
     # Sample n of reply r is waves[r][n - starts[r]]: an index into all the waves end to end.
     offset = np.cumsum(size) - size - start
-    ws = np.concatenate([np.asarray(w, dtype=np.float64) for w in waves])[n + np.repeat(offset[reply], lengths)]
-    ys = y[n].astype(np.complex128)
+    # Single precision with sums in double, on y less the slot's carrier level: what is left is the tag and
+    # the noise, of one size, so the residual energy below does not cancel the carrier's power.
+    ws = np.concatenate([np.asarray(w, dtype=np.float32) for w in waves])[n + np.repeat(offset[reply], lengths)]
+    ys = np.asarray(y[n], dtype=np.complex64) - np.repeat(al.levels[k].astype(np.complex64), lengths)
     cnt = lengths.astype(float)
 
     def ssum(v: np.ndarray) -> np.ndarray:
-        return np.add.reduceat(v, seg) if seg.size else np.zeros(0, dtype=v.dtype)
+        wide = np.complex128 if np.iscomplexobj(v) else np.float64
+        return np.add.reduceat(v, seg, dtype=wide) if seg.size else np.zeros(0, dtype=wide)
 
     w_mean = ssum(ws) / cnt
     y_sum = ssum(ys)
-    wc = ws - np.repeat(w_mean, lengths)
+    wc = ws - np.repeat(w_mean.astype(np.float32), lengths)
     sww = ssum(wc * wc)
     b = ssum(wc * ys) / np.maximum(sww, 1e-30)
     # Residual energy without a second pass: sum |y - mean|^2 - |b|^2 sww.

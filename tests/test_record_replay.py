@@ -58,7 +58,7 @@ def test_missing_recording_is_one_line_error(tmp_path, capsys) -> None:
 def test_eval_tce_and_bench_rx_keys(capsys) -> None:
     assert main(["eval", "tce", "--repeats", "2", "--directions-deg", "0", "--distance-m", "2", "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
-    for key in ("phase_noise_rad", "angular_noise_deg", "decode_success", "n"):
+    for key in ("phase_noise_rad", "angular_noise_deg", "decode_success", "n", "snr_db"):
         assert key in out
     assert out["n"] == 2 and out["decode_success"] > 0.9
     assert main(["bench", "rx", "--seconds", "0.05", "--json"]) == 0

@@ -18,7 +18,9 @@ def register(tree: CommandTree) -> None:
     ev.add_argument("--scene", default="outdoor", help="emulated scene")
     ev.add_argument("--seed", type=int, default=0, help="seed of scene and noise")
     ev.add_argument("--repeats", type=positive_int, default=10, help="estimates per direction")
-    ev.add_argument("--distance-m", type=float, default=4.0, help="object tag distance")
+    ev.add_argument("--distance-m", type=float, default=1.0,
+                    help="object tag distance (default: the link budget's reference point, where the per-sample "
+                         "SNR is the emulator's default)")
     ev.add_argument("--directions-deg", default="-50,-25,0,25,50", help="comma-separated directions")
     ev.add_argument("--json", action="store_true", help="print one JSON object")
     add_array_option(ev)
@@ -46,6 +48,16 @@ def phase_noise_rad(h: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.angle(h * np.conj(mean)) ** 2)))
 
 
+def _snr_db(chain: Any, position_m: np.ndarray) -> float:
+    """Per-sample SNR of the tag's modulated backscatter in state t_0 at ``position_m``, as the link budget
+    defines it (`polo.sdr.emulator.measure`): the emulator's truth, reported beside the measured noise."""
+    levels = chain.levels
+    base = np.zeros((1, chain.physics.array.count), dtype=bool)
+    amp = abs(levels.illumination(position_m[None, :], chain.scene)[0])
+    amp *= abs(chain.physics.received(position_m, chain.scene, base)[0])
+    return float(20 * np.log10(amp / levels.sigma_w))
+
+
 def run_eval_tce(args: argparse.Namespace) -> int:
     from polo.calibration.procedure import far_position_m
     from polo.evaluation import prepare
@@ -62,11 +74,12 @@ def run_eval_tce(args: argparse.Namespace) -> int:
     progress("calibrating (channel-level, outdoor) for the SSDE of the angular noise")
     setup = prepare(array, "outdoor", args.seed, progress=progress)
     ssde = Ssde(array, setup.calibration.ccc, setup.calibration.cim_far)
-    phase, angle, stds = [], [], []
+    phase, angle, stds, snr = [], [], [], []
     sent = decoded = invalid = 0
     for theta_deg in directions:
         progress(f"{args.repeats} estimates at {theta_deg:+g} deg, {args.distance_m:g} m")
         pos = far_position_m(np.deg2rad([theta_deg]), args.distance_m)[0]
+        snr.append(_snr_db(chain, pos))
         snaps = []
         for _ in range(args.repeats):
             snaps.append(chain.snapshot(pos, args.packets, rng))
@@ -92,6 +105,7 @@ def run_eval_tce(args: argparse.Namespace) -> int:
         "distance_m": args.distance_m,
         "directions_deg": directions,
         "predicted_phase_noise_rad": float(np.mean(stds) / np.sqrt(2)) if stds else None,
+        "snr_db": float(np.mean(snr)),
     }
     emit_report(report, args.json)
     return 0

@@ -21,11 +21,13 @@ Link budget at the reference point, 922 MHz (lambda = 0.325 m):
   tag signal at the USRP               -32.6 dBm
 
   noise floor: the reader's CW reaches the USRP antenna at about -5 dBm (35 dBm EIRP over 0.35 m,
-  panel front-to-back ~20 dB, +2 dBi). Its phase noise (reader synthesiser and USRP LO, ~-120 dBc/Hz
-  at the backscatter offsets) multiplies carrier and backscatter alike, and the receiver removes it
-  with the carrier phase it tracks in every slot (`polo.sdr.tce`; the carrier is ~28 dB above the
-  reference tag and ~70 dB above the noise, so its phase is known to a fraction of a milliradian).
-  What stays, relative to the carrier:
+  panel front-to-back ~20 dB, +2 dBi). Its phase noise (reader synthesiser and USRP LO) multiplies
+  carrier and backscatter alike: the receiver removes what moves slower than a slot with the carrier
+  phase it tracks in every slot (`polo.sdr.tce`), but the skirt at the backscatter offsets (BLF) is
+  indistinguishable from the tag's own modulation and adds to the floor. The signal-level emulator
+  models it as Wiener phase noise (`polo.sdr.emulator.usrp`, -140 dBc/Hz at 250 kHz), which this
+  channel-level model leaves out; measured at 4 m it raises the TCE phase noise 1.3-1.6x.
+  What stays, relative to the carrier, in this model:
     ADC: 14-bit N210 (ADS62P44, 73 dBFS SNR over 50 MHz), carrier 10 dB below full scale: -140 dBc/Hz
     the reader's transmit AM / wideband noise floor (an assumption for a COTS reader):   -145 dBc/Hz
     kT + NF (-174 + 8 dBm/Hz) against a -5 dBm carrier:                               -161 dBc/Hz

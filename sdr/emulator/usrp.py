@@ -6,9 +6,10 @@ Defaults, with their reasoning (each can be switched off with :meth:`UsrpImpairm
   +-2.5 ppm give up to about +-11 kHz at 922 MHz; a few kHz is typical.
 - ``channel_offset_hz`` 0: the reader's channel relative to the USRP's centre frequency (hopping readers
   land on any 500 kHz channel of the band).
-- ``linewidth_hz`` 0.002 Hz: Wiener phase noise, the slow common wander of reader synthesiser and USRP LO
-  (a few mrad per ms); its skirt at the backscatter offsets stays below the white floor of the budget
-  (-140 dBc/Hz at 250 kHz). Common to carrier and tag: the receiver tracks it per slot.
+- ``linewidth_hz`` 0.002 Hz: Wiener phase noise, the common wander of reader synthesiser and USRP LO (a few
+  mrad per ms). The receiver tracks its slow part per slot; its skirt at the backscatter offsets (-140 dBc/Hz
+  at 250 kHz, about the budget's white floor of -138.8) cannot be told from the tag's modulation and adds to
+  the floor.
 - ``noise_dbc``: complex noise power per sample relative to the carrier; the signal chain sets it from the
   budget of `polo.sdr.emulator.measure` (-(snr_db + cw_over_reference_tag_db) = -72.8 dBc by default).
 - ``dc_dbc`` -40 dBc, IQ imbalance 0.2 dB / 1 degree: a calibrated UHD daughterboard's residuals.

@@ -50,8 +50,11 @@ class FrontEndConfig:
         pass band of 2.5 BLF (the subcarrier and its data sidebands; the 3rd harmonic carries 1/9)."""
         decimation = max(1, int(sample_rate_hz // (8 * blf_hz)))
         out = sample_rate_hz / decimation
+        # The transition band narrows with the taps: 16 per decimation step keep what aliases into the output
+        # band as far down at 25 MS/s as at 4 (the overlap-save filter's cost hardly depends on the taps).
         return cls(sample_rate_hz=sample_rate_hz, decimation=decimation,
-                   bandwidth_hz=min(0.4 * out, max(2.5 * blf_hz, 0.1 * out)))
+                   bandwidth_hz=min(0.4 * out, max(2.5 * blf_hz, 0.1 * out)),
+                   filter_taps=max(33, 16 * decimation + 1))
 
     sample_rate_hz: float = 4e6
     bandwidth_hz: float = 1.0e6

@@ -1,6 +1,6 @@
 """The receiver pipeline: source -> front end -> slot alignment -> reply decoding -> TCE -> snapshots.
 
-Samples are processed in blocks (contiguous runs of the stream). A block ends at ``block_samples``, at an
+Samples are processed in blocks (contiguous runs of the stream). A block ends after ``block_s``, at an
 overflow or a gap in the sample count (samples were dropped: the slot grid and the carrier phase must be
 found again), or at the end of the stream. Consecutive blocks of one contiguous run overlap by the longest
 reply, so a reply cut by a block edge is decoded whole in the next block; a reply cut by an overflow is lost
@@ -39,7 +39,8 @@ class ReceiverConfig:
     """Receiver settings. ``epc``: keep replies of this tag only (hex; None: every tag, one stream each).
     ``packets``: EPC replies averaged into one snapshot (8: POLO section V-B). ``max_pie_symbol_s``: the
     longest gap between a reader command's low pulses (TRcal is at most 3 RTcal = 225 us at Tari 25 us;
-    110 us covers Tari up to 12.5 us)."""
+    110 us covers Tari up to 12.5 us). ``block_s``: the length of a processing block (the carrier, slot grid
+    and DC/IQ residual are estimated per block)."""
 
     sample_rate_hz: float = 4e6
     frontend: FrontEndConfig = FrontEndConfig.for_reply(4e6, 250e3)
@@ -47,9 +48,14 @@ class ReceiverConfig:
     reply: ReplyFormat = ReplyFormat(blf_hz=250e3, m=4, trext=False)
     epc: str | None = None
     packets: int = 8
-    block_samples: int = 1 << 20
+    block_s: float = 0.25
     max_timeouts: int = 20
     max_pie_symbol_s: float = 110e-6
+
+    @property
+    def block_samples(self) -> int:
+        """Samples per block: a duration, so the per-block work is shared by as many replies at any rate."""
+        return max(1 << 14, int(self.block_s * self.sample_rate_hz))
 
 
 @dataclass

@@ -26,7 +26,7 @@ def physics() -> ArrayPhysics:
 
 
 def _run(physics, *, duration_s=0.05, tags=None, faults=StreamFaults(), corrupt=(), reader_until=None,
-         no_switching=False, carrier_gain=1.0, channel_offset_hz=0.0, epc=DEFAULT_EPC, block=1 << 20,
+         no_switching=False, carrier_gain=1.0, channel_offset_hz=0.0, epc=DEFAULT_EPC, block_s=0.25,
          seed=3, q=0) -> tuple[ReceiverResult, int]:
     cfg = SignalChainConfig()
     cfg = replace(cfg, reader=replace(cfg.reader, q=q),
@@ -53,7 +53,7 @@ def _run(physics, *, duration_s=0.05, tags=None, faults=StreamFaults(), corrupt=
     x = apply_impairments(clean.samples * carrier_gain, cfg.impairments, rng, sample_rate_hz=4e6,
                           carrier_power=clean.carrier_power)
     src = EmulatedSource(x, sample_rate_hz=4e6, center_freq_hz=922e6, faults=faults)
-    rx = Receiver(replace(chain.receiver_config, epc=epc, packets=4, block_samples=block))
+    rx = Receiver(replace(chain.receiver_config, epc=epc, packets=4, block_s=block_s))
     sent = sum(1 for r in sched.replies if r.kind == "EPC" and r.tag == 0)
     return rx.run(src), sent
 
@@ -106,7 +106,7 @@ def test_other_tag_ignored_and_collisions_survive(physics) -> None:
 
 
 def test_reader_stopping_is_reported(physics) -> None:
-    result, _ = _run(physics, duration_s=0.08, reader_until=0.04, block=1 << 16)
+    result, _ = _run(physics, duration_s=0.08, reader_until=0.04, block_s=(1 << 16) / 4e6)
     st = result.status
     assert st.no_carrier_blocks >= 1
     assert any("carrier was missing" in p for p in st.problems)

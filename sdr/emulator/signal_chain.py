@@ -69,8 +69,10 @@ class SignalChainConfig:
     extra_tags: tuple[TagSpec, ...] = field(default=())
 
     def noise_dbc(self) -> float:
-        """Noise per sample relative to the carrier that gives ``measurement.snr_db`` at the reference."""
-        return -(self.measurement.snr_db + self.measurement.cw_over_reference_tag_db)
+        """Noise per sample relative to the carrier that gives ``measurement.snr_db`` at the reference (at the
+        budget's sample rate; the noise density stays, so a faster capture has more noise per sample)."""
+        wider_db = 10 * np.log10(self.signal.sample_rate_hz / self.measurement.sample_rate_hz)
+        return -(self.measurement.snr_db + self.measurement.cw_over_reference_tag_db) + float(wider_db)
 
 
 def _reference_amplitude(levels: ChannelLevelTce, physics: ArrayPhysics, ref_m: np.ndarray) -> float:

@@ -130,6 +130,14 @@ class FrontEnd:
         spectrum = sfft.fft(self.taps.astype(np.float64), self._fft_len) / d
         self._spectra = {np.dtype(np.complex64): spectrum.astype(np.complex64), np.dtype(np.complex128): spectrum}
 
+    @property
+    def noise_excess(self) -> float:
+        """How much a least-squares fit's variance exceeds sigma^2 / sum w^2 on the output, for white input
+        noise and a reference inside the pass band: the output's noise per sample (sigma^2, what a fit's
+        residual measures) is the noise density times the filter's noise bandwidth fs sum h^2, while a
+        reference in the pass band sees the full density over the output rate: 1 / (decimation sum h^2)."""
+        return float(1.0 / (self.config.decimation * np.sum(self.taps.astype(np.float64) ** 2)))
+
     def estimate_carrier(self, samples: np.ndarray) -> CarrierEstimate:
         """Find the reader carrier; raises :class:`NoCarrierError` when the band holds none."""
         cfg = self.config

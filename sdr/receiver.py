@@ -274,7 +274,7 @@ class Receiver:
                 waves[i] = w[: replies[i].n_samples * d]
         filtered = self.frontend.filter_waveforms(waves)
         all_fits = fit_slots_many(y, filtered, [reply.start_sample for reply in replies], al,
-                                  sample_rate_hz=cfg.frontend.output_rate_hz)
+                                  sample_rate_hz=cfg.frontend.output_rate_hz, noise_excess=self.frontend.noise_excess)
         for reply, fits in zip(replies, all_fits, strict=True):
             assert reply.epc_hex is not None  # _count kept only replies with a decoded EPC
             if fits.n == 0:

@@ -6,7 +6,8 @@ carrier level; the least-squares ``b_k`` is the combined channel h_hat(t) of eq.
 removing the slot's common carrier phase (residual CFO and phase noise hit the carrier and the backscatter
 alike). Within each packet the slots of a state are averaged with inverse-variance weights and
 ``h_i = h_hat(t_i) - h_hat(t_0)`` (eq. 7) is formed; the packets' differences are averaged (eq. 8); the
-per-element noise is propagated from the LS residuals.
+per-element noise is the standard error of that mean from the packets' scatter (from the LS residuals for
+an element seen in one packet only).
 """
 
 from __future__ import annotations
@@ -41,13 +42,17 @@ def fit_slots(
     *,
     sample_rate_hz: float,
     min_fraction: float = 0.3,
+    noise_excess: float = 1.0,
 ) -> SlotFits:
     """Least-squares modulation amplitude per slot for the reply ``w`` placed at ``y[start:]``.
 
     Slots with fewer than ``min_fraction`` of their samples inside the reply (after the guard and before the
-    tail), or marked invalid by the alignment, are not fitted.
+    tail), or marked invalid by the alignment, are not fitted. ``noise_excess``: the variance of b over the
+    white-noise formula sigma^2 / sum w^2, for noise the channel filter coloured
+    (:attr:`polo.sdr.frontend.FrontEnd.noise_excess`).
     """
-    return fit_slots_many(y, [w], [start], alignment, sample_rate_hz=sample_rate_hz, min_fraction=min_fraction)[0]
+    return fit_slots_many(y, [w], [start], alignment, sample_rate_hz=sample_rate_hz, min_fraction=min_fraction,
+                          noise_excess=noise_excess)[0]
 
 
 def fit_slots_many(
@@ -58,6 +63,7 @@ def fit_slots_many(
     *,
     sample_rate_hz: float,
     min_fraction: float = 0.3,
+    noise_excess: float = 1.0,
 ) -> list[SlotFits]:
     """:func:`fit_slots` of every reply ``waves[i]`` at ``y[starts[i]:]``, all in one pass."""
     if not waves:
@@ -100,7 +106,7 @@ def fit_slots_many(
     yy = ssum(ys.real**2 + ys.imag**2)
     resid2 = np.maximum(yy - np.abs(y_sum) ** 2 / cnt - np.abs(b) ** 2 * sww, 0.0)
     sigma2 = resid2 / np.maximum(cnt - 2, 1)
-    var = sigma2 / np.maximum(sww, 1e-30)
+    var = noise_excess * sigma2 / np.maximum(sww, 1e-30)
     # The slot's common carrier phase is one constant per slot: undo it on the estimate.
     b = b * np.conj(al.carrier_phase[k]).astype(np.complex128)
     full = np.round(al.period_samples) - al.guard_samples - al.tail_samples
@@ -129,11 +135,13 @@ class TceAccumulator:
     packets: int = 0
     first_time_s: float | None = None
     _sum: np.ndarray = field(init=False)
+    _power: np.ndarray = field(init=False)
     _var: np.ndarray = field(init=False)
     _count: np.ndarray = field(init=False)
 
     def __post_init__(self) -> None:
         self._sum = np.zeros(self.elements, dtype=np.complex128)
+        self._power = np.zeros(self.elements)
         self._var = np.zeros(self.elements)
         self._count = np.zeros(self.elements, dtype=np.int64)
 
@@ -152,7 +160,9 @@ class TceAccumulator:
             self.first_time_s = fits.time_s
         seen = den[1:] > 0
         mean = num / np.maximum(den, 1e-300)
-        self._sum[seen] += mean[1:][seen] - mean[0]
+        diff = mean[1:][seen] - mean[0]
+        self._sum[seen] += diff
+        self._power[seen] += np.abs(diff) ** 2
         self._var[seen] += 1.0 / den[1:][seen] + 1.0 / den[0]
         self._count[seen] += 1
 
@@ -171,7 +181,13 @@ class TceAccumulator:
             noise = np.full(self.elements, np.inf)
         else:
             h = self._sum / self._count
-            noise = np.sqrt(self._var) / self._count
+            # The scatter of the packets' differences, as the channel-level model reports it: it holds every
+            # error that varies from packet to packet (phase noise at the BLF, which the LS residual cannot
+            # tell from the tag's modulation, as much as white noise); the LS propagation where a state
+            # was seen only once.
+            n = self._count
+            scatter = np.maximum(self._power / n - np.abs(h) ** 2, 0.0) / np.maximum(n - 1, 1)
+            noise = np.where(n >= 2, np.sqrt(scatter), np.sqrt(self._var) / n)
         return ChannelSnapshot(
             epc=self.epc,
             h=h,

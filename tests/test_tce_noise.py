@@ -1,0 +1,28 @@
+"""The snapshot's per-element noise estimate (its quality) against the scatter of repeated estimates."""
+
+import numpy as np
+import pytest
+
+from polo.array import load_array
+from polo.calibration.procedure import far_position_m
+from polo.sdr.emulator.physics import UNIT_SEED, ArrayPhysics
+from polo.sdr.emulator.scene import make_scene
+from polo.sdr.emulator.signal_chain import SignalChainConfig, SignalChainTce
+from polo.sdr.emulator.usrp import UsrpImpairments
+
+
+@pytest.mark.parametrize("impairments", [UsrpImpairments(), UsrpImpairments.ideal()], ids=["default", "ideal"])
+def test_noise_estimate_matches_the_scatter_of_repeats(impairments: UsrpImpairments) -> None:
+    """At 4 m (noise well above every bias): with the radio's phase noise, whose skirt at the BLF the LS residual
+    does not see as such, and without it, where the channel filter colours the noise."""
+    chain = SignalChainTce(ArrayPhysics.build(load_array(), seed=UNIT_SEED), make_scene("outdoor", seed=1),
+                           SignalChainConfig(impairments=impairments))
+    rng = np.random.default_rng(11)
+    pos = far_position_m(np.deg2rad([20.0]), 4.0)[0]
+    snaps = [chain.snapshot(pos, 8, rng) for _ in range(16)]
+    assert all(s.valid for s in snaps)
+    h = np.stack([s.h for s in snaps])
+    observed = np.sqrt(np.mean(np.abs(h - h.mean(axis=0)) ** 2) * h.shape[0] / (h.shape[0] - 1))
+    estimated = np.sqrt(np.mean(np.stack([s.noise_std for s in snaps]) ** 2))
+    # 16 repeats x 11 complex elements: the ratio is known to about 4 %.
+    assert 0.85 < estimated / observed < 1.25

@@ -93,7 +93,7 @@ def _parabolic_peak(mag2: np.ndarray, k: int) -> float:
     return float(0.5 * (a - c) / den) if den < 0 else 0.0
 
 
-def rotator(n: int, omega: float, start: int = 0) -> np.ndarray:
+def rotator(n: int, omega: float, start: float = 0) -> np.ndarray:
     """exp(j omega (start + k)) for k < n, complex64: an outer product of short tables (no per-sample exp),
     block phases in float64 from the absolute count so long captures do not drift."""
     block = 4096
@@ -127,8 +127,7 @@ class FrontEnd:
         # 1 / decimation of the spectral fold is taken into the taps' spectrum.
         self._lead = -(-(self.taps.size - 1) // d) * d
         self._fft_len = d << max(int(np.ceil(np.log2(max(1024, 4 * self._lead) / d))), 0)
-        spectrum = sfft.fft(self.taps.astype(np.float64), self._fft_len) / d
-        self._spectra = {np.dtype(np.complex64): spectrum.astype(np.complex64), np.dtype(np.complex128): spectrum}
+        self._spectra: dict[float, np.ndarray] = {}
 
     @property
     def noise_excess(self) -> float:
@@ -178,9 +177,9 @@ class FrontEnd:
         return CarrierEstimate(freq_hz=fine_hz, peak_over_median_db=peak_db, dc=dc, iq_cross=cross, iq_scale=scale)
 
     @staticmethod
-    def correct(x: np.ndarray, dc: complex, cross: float, scale: float) -> np.ndarray:
-        """DC removed and IQ imbalance undone: Q' = scale * (Q - cross * I)."""
-        z = np.asarray(x, dtype=np.complex64) - np.complex64(dc)
+    def correct(x: np.ndarray, dc: complex, cross: float, scale: float, out: np.ndarray | None = None) -> np.ndarray:
+        """DC removed and IQ imbalance undone: Q' = scale * (Q - cross * I) (complex64, into ``out`` if given)."""
+        z = np.subtract(np.asarray(x, dtype=np.complex64), np.complex64(dc), out=out)
         if cross == 0.0 and scale == 1.0:
             return z
         q = z.imag  # a view: corrected in place
@@ -220,44 +219,53 @@ class FrontEnd:
         coherence = abs(prod) / power if power > 0 else 0.0
         return float(np.angle(prod) / (2 * np.pi * lag / self.config.sample_rate_hz)), coherence
 
-    def mix(self, x: np.ndarray, freq_hz: float, start_sample: int) -> np.ndarray:
-        """x * exp(-j 2 pi f n / fs), n counted from sample 0 of the capture (phase-continuous)."""
-        return np.asarray(x, dtype=np.complex64) * self._rotator(x.size, freq_hz, start_sample)
-
-    def _rotator(self, n: int, freq_hz: float, start_sample: int) -> np.ndarray:
-        return rotator(n, -2 * np.pi * freq_hz / self.config.sample_rate_hz, start_sample)
-
     def channel_filter(self, x: np.ndarray) -> np.ndarray:
         """Linear-phase low-pass around the carrier, delay compensated, decimated: output sample j is input
         sample j * decimation (complex64)."""
         return self._decimating_filter(np.asarray(x, dtype=np.complex64))
 
-    def _decimating_filter(self, x: np.ndarray) -> np.ndarray:
-        """:meth:`channel_filter` in the precision of ``x`` (complex64 or complex128).
+    def _spectrum(self, omega: float) -> np.ndarray:
+        """Spectrum of the taps moved to ``omega`` (rad per input sample) about their centre, over the fold's
+        1 / decimation; the last few carriers are kept (a block's carrier changes by fractions of a Hz)."""
+        spectrum = self._spectra.get(omega)
+        if spectrum is None:
+            centre = (self.taps.size - 1) // 2
+            taps = self.taps * np.exp(1j * omega * (np.arange(self.taps.size) - centre))
+            spectrum = (sfft.fft(taps, self._fft_len) / self.config.decimation).astype(np.complex64)
+            if len(self._spectra) >= 4:
+                self._spectra.pop(next(iter(self._spectra)))
+            self._spectra[omega] = spectrum
+        return spectrum
+
+    def _decimating_filter(self, x: np.ndarray, omega: float = 0.0, dc: complex = 0j, cross: float = 0.0,
+                           scale: float = 1.0) -> np.ndarray:
+        """:meth:`channel_filter` of x (complex64) after :meth:`correct` with ``dc``, ``cross``, ``scale``,
+        centred on ``omega`` rad per input sample: the output is still to be mixed down by omega.
 
         Overlap-save that computes only the kept samples: each frame's spectrum is folded to 1/decimation of
         its length before the inverse FFT (aliasing in frequency is decimation in time), which halves the
-        inverse transforms at decimation 2.
+        inverse transforms at decimation 2. Filtering with the taps moved to the carrier and mixing the
+        output is filtering the mixed input: the mixer then runs at the output rate.
         """
         d = self.config.decimation
         size, lead = self._fft_len, self._lead
         n = x.size
         n_out = -(-n // d)
         if n_out == 0:
-            return np.zeros(0, dtype=x.dtype)
+            return np.zeros(0, dtype=np.complex64)
         # A frame's outputs from circular index `lead` (the first multiple of d past the wrapped part) on;
         # the input is delayed so that they are the kept samples half + j * d.
         step = size - lead
         frames = -(-n_out // (step // d))
-        xp = np.empty((frames - 1) * step + size, dtype=x.dtype)
+        xp = np.empty((frames - 1) * step + size, dtype=np.complex64)
         delay = lead - (self.taps.size - 1) // 2
         xp[:delay] = 0
-        xp[delay : delay + n] = x
+        self.correct(x, dc, cross, scale, out=xp[delay : delay + n])
         xp[delay + n :] = 0
         view = np.lib.stride_tricks.as_strided(xp, (frames, size), (step * xp.itemsize, xp.itemsize),
                                                writeable=False)
         spec = sfft.fft(view, axis=1)
-        spec *= self._spectra[x.dtype]
+        spec *= self._spectrum(omega)
         part = size // d
         folded = spec[:, :part]
         for i in range(1, d):
@@ -296,8 +304,11 @@ class FrontEnd:
                 for w, k, o in zip(waves, lane.tolist(), offset.tolist(), strict=True)]
 
     def process(self, samples: np.ndarray, start_sample: int, carrier: CarrierEstimate) -> np.ndarray:
-        """DC and IQ imbalance removed, carrier at 0 Hz, channel filtered and decimated (complex64)."""
-        z = self.correct(samples, carrier.dc, carrier.iq_cross, carrier.iq_scale)
-        # correct() returned a new array: mix in place.
-        z *= self._rotator(z.size, carrier.freq_hz, start_sample)
-        return self.channel_filter(z)
+        """DC and IQ imbalance removed, carrier at 0 Hz, channel filtered and decimated (complex64); the mixer's
+        phase counts from sample 0 of the capture, so consecutive blocks are phase-continuous."""
+        omega = 2 * np.pi * carrier.freq_hz / self.config.sample_rate_hz
+        y = self._decimating_filter(np.asarray(samples, dtype=np.complex64), omega, carrier.dc, carrier.iq_cross,
+                                    carrier.iq_scale)
+        d = self.config.decimation
+        y *= rotator(y.size, -omega * d, start_sample / d)
+        return y

@@ -64,3 +64,7 @@ def test_eval_tce_and_bench_rx_keys(capsys) -> None:
     assert main(["bench", "rx", "--seconds", "0.05", "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["msps"] > 0 and out["realtime_factor"] == pytest.approx(out["msps"] / 4)
+    assert main(["bench", "rx", "--seconds", "0.05", "--sample-rate-hz", "25e6", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["sample_rate_hz"] == 25e6 and out["used_replies"] > 0 and out["decode_success"] == 1.0
+    assert out["capture_realtime_factor"] == pytest.approx(out["msps"] / 25)

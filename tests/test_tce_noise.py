@@ -26,3 +26,20 @@ def test_noise_estimate_matches_the_scatter_of_repeats(impairments: UsrpImpairme
     estimated = np.sqrt(np.mean(np.stack([s.noise_std for s in snaps]) ** 2))
     # 16 repeats x 11 complex elements: the ratio is known to about 4 %.
     assert 0.85 < estimated / observed < 1.25
+
+
+def test_receiver_at_the_n210_top_rate_measures_what_it_does_at_4_msps() -> None:
+    """A 25 MS/s capture (decimation 12, a longer filter, the same noise density): the same channel as at
+    4 MS/s, within the noise of both."""
+    from polo.sdr.emulator.signal import SignalConfig
+
+    physics = ArrayPhysics.build(load_array(), seed=UNIT_SEED)
+    scene = make_scene("outdoor", seed=1)
+    pos = far_position_m(np.deg2rad([-15.0]), 2.0)[0]
+    snaps = {}
+    for fs in (4e6, 25e6):
+        chain = SignalChainTce(physics, scene, SignalChainConfig(signal=SignalConfig(sample_rate_hz=fs)))
+        snaps[fs] = chain.snapshot(pos, 8, np.random.default_rng(3))
+        assert snaps[fs].valid
+    a, b = snaps[4e6], snaps[25e6]
+    assert np.all(np.abs(a.h - b.h) < 4 * np.hypot(a.noise_std, b.noise_std))

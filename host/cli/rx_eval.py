@@ -27,6 +27,8 @@ def register(tree: CommandTree) -> None:
     ev.set_defaults(handler=run_eval_tce)
     b = tree.bench.add_parser("rx", help="receiver throughput (front end, decoding, TCE) on one core")
     b.add_argument("--seconds", type=float, default=1.0, help="length of the emulated capture")
+    b.add_argument("--sample-rate-hz", type=float, default=4e6,
+                   help="capture rate (POLO's 4 MS/s; 25e6 is the N210's top rate over gigabit Ethernet)")
     b.add_argument("--seed", type=int, default=0)
     b.add_argument("--json", action="store_true", help="print one JSON object")
     add_array_option(b)
@@ -112,14 +114,19 @@ def run_eval_tce(args: argparse.Namespace) -> int:
 
 
 def run_bench_rx(args: argparse.Namespace) -> int:
+    from polo.errors import PoloError
     from polo.sdr.emulator.physics import UNIT_SEED, ArrayPhysics
     from polo.sdr.emulator.reader import TagSpec
     from polo.sdr.emulator.scene import make_scene
-    from polo.sdr.emulator.signal_chain import DEFAULT_EPC, SignalChainTce
+    from polo.sdr.emulator.signal import SignalConfig
+    from polo.sdr.emulator.signal_chain import DEFAULT_EPC, SignalChainConfig, SignalChainTce
     from polo.sdr.receiver import Receiver
 
+    if not 1e6 <= args.sample_rate_hz <= 50e6:
+        raise PoloError(f"--sample-rate-hz {args.sample_rate_hz:g} must be within 1e6-50e6 (a USRP's host rates)")
     array = array_from(args)
-    chain = SignalChainTce(ArrayPhysics.build(array, seed=UNIT_SEED), make_scene("room", seed=args.seed))
+    config = SignalChainConfig(signal=SignalConfig(sample_rate_hz=args.sample_rate_hz))
+    chain = SignalChainTce(ArrayPhysics.build(array, seed=UNIT_SEED), make_scene("room", seed=args.seed), config)
     tag = TagSpec(DEFAULT_EPC, (1.0, 2.8, 0.0), chain.config.tag_blf_error)
     progress(f"rendering {args.seconds:g} s of emulated IQ (not timed)")
     samples = chain.capture((tag,), args.seconds, np.random.default_rng(args.seed))
@@ -133,12 +140,16 @@ def run_bench_rx(args: argparse.Namespace) -> int:
     msps = samples.size / wall_s / 1e6
     report = {
         "msps": msps,
-        "realtime_factor": msps / (chain.config.signal.sample_rate_hz / 1e6),
+        # As the issue defines it, against POLO's 4 MS/s; and against the capture's own rate.
+        "realtime_factor": msps / 4.0,
+        "capture_realtime_factor": msps / (args.sample_rate_hz / 1e6),
+        "sample_rate_hz": args.sample_rate_hz,
         "samples": int(samples.size),
         "wall_s": wall_s,
         "cpu_s": cpu_s,
         "snapshots": len(result.snapshots),
         "used_replies": result.status.used_replies,
+        "decode_success": result.status.decode_success,
     }
     emit_report(report, args.json)
     return 0

@@ -228,7 +228,9 @@ class Receiver:
             return
         omega = 2 * np.pi * carrier.freq_hz / cfg.frontend.output_rate_hz
         if abs(carrier.freq_hz) * y.size / cfg.frontend.output_rate_hz >= 20:
-            y -= dc_and_image(y, ~busy, omega, al, self.tail_samples + 2)
+            block = max(2, int(round(2 * fs_out / cfg.reply.blf_hz)))
+            passband = 2 * np.pi * cfg.frontend.bandwidth_hz / fs_out
+            y -= dc_and_image(y, ~busy, omega, al, self.tail_samples + 2, block, passband)
             al = align_slots(y, cfg.plan, fs_out, busy, tail_samples=self.tail_samples,
                              grid=(al.period_samples, al.first_start))
         self.status.slot_period_samples = al.period_samples
@@ -291,42 +293,58 @@ class Receiver:
                 del self._acc[reply.epc_hex]
 
 
-def dc_and_image(y: np.ndarray, use: np.ndarray, omega: float, al: SlotAlignment, span: int) -> np.ndarray:
+def dc_and_image(y: np.ndarray, use: np.ndarray, omega: float, al: SlotAlignment, span: int, block: int,
+                 passband: float) -> np.ndarray:
     """The receiver's residual DC offset and IQ image, fitted jointly against the slot levels.
 
     After mixing, the DC offset is a tone at -f (``omega`` rad per sample) and the IQ image of the signal is
-    its conjugate at -2f. Their first estimates (block means, moments) are biased by the carrier's own
-    modulation sidebands at those offsets; here they are least-squares fitted to ``y`` less the slot levels,
-    with the levels' conjugate as the image's regressor, which removes that bias. Samples within ``span``
-    of a slot boundary (the switching transients) and those ``use`` excludes are left out of the fit.
+    its conjugate at -2f; a term beyond the channel filter's ``passband`` (rad per sample) is not in ``y``.
+    Their first estimates (block means, moments) are biased by the carrier's own modulation sidebands at
+    those offsets; here they are least-squares fitted to ``y`` less the slot levels, with the levels'
+    conjugate as the image's regressor, which removes that bias. The fit runs on means over up to
+    ``block`` samples (two subcarrier periods: the tag's reply, the strongest thing left, averages out of
+    them; shorter for a fast tone, down to single samples on every fourth slot) of the slots' settled parts,
+    outside what ``use`` excludes.
     """
-    rot = rotator(y.size, -omega)
-    # The slot levels already absorbed each slot's mean of these terms: fit what they left, on the settled
-    # samples of every fourth slot (two coefficients from a block of samples: plenty). Whole slots, not
-    # every k-th sample: a subsample would alias a carrier at a multiple of rate / k (a reader on the
-    # channel grid) to a constant, which the slot means then swallow.
-    k = np.flatnonzero(al.valid[::4]) * 4
-    first = np.clip(al.starts[k] + span, 0, y.size)
-    lengths = np.clip(np.clip(al.starts[k + 1] - span, 0, y.size) - first, 0, None)
-    n = np.arange(int(lengths.sum())) + np.repeat(first - (np.cumsum(lengths) - lengths), lengths)
-    slot = np.repeat(np.arange(k.size), lengths)
-    keep = use[n]
-    n, slot = n[keep], slot[keep]
+    terms = [t for t in (1, 2) if t * abs(omega) < passband]
+    if not terms:
+        return np.zeros_like(y)
+
+    def dirichlet(w: float, n: int) -> float:
+        return float(np.sinc(w * n / (2 * np.pi)) / np.sinc(w / (2 * np.pi)))
+
+    while block > 1 and dirichlet(terms[-1] * omega, block) < 0.9:
+        block //= 2
+    k = np.flatnonzero(al.valid) if block >= 4 else np.flatnonzero(al.valid[::4]) * 4
+    first = np.clip(al.starts[k] + span, 0, y.size - 1)
+    count = np.clip((np.clip(al.starts[k + 1] - span, 0, y.size - 1) - first) // block, 0, None)
+    slot = np.repeat(np.arange(k.size), count)
+    start = np.repeat(first, count) + block * (np.arange(int(count.sum())) - np.repeat(np.cumsum(count) - count,
+                                                                                        count))
+    if start.size < 8:
+        return np.zeros_like(y)
+    # Block sums as segment sums: reduceat from each block's start to its end, every other entry.
+    bounds = np.column_stack([start, start + block]).ravel()
+    sums = np.add.reduceat(y, bounds, dtype=np.complex128)[::2]
+    quiet = np.add.reduceat(~use, bounds, dtype=np.int64)[::2] == 0
+    slot, start, sums = slot[quiet], start[quiet], sums[quiet]
+    # A tone's mean over a block is its value at the block's centre times the Dirichlet kernel (real).
+    rot_c = np.exp(-1j * omega * (start + 0.5 * (block - 1)))
     level = al.levels[k][slot]
-    rot_s = rot[n]
-    g = np.stack([rot_s, np.conj(level) * rot_s**2]).astype(np.complex128)
-    cnt = np.maximum(np.bincount(slot, minlength=k.size), 1)
-    for i in range(2):
-        mean = (np.bincount(slot, weights=g[i].real, minlength=k.size)
-                + 1j * np.bincount(slot, weights=g[i].imag, minlength=k.size)) / cnt
-        g[i] -= mean[slot]
-    r = y[n] - level
-    coef = np.linalg.solve(g.conj() @ g.T, g.conj() @ r).astype(np.complex64)
-    # coef[0] rot + coef[1] conj(y) rot^2, factored: three passes over the block instead of five.
+    g = np.stack([(rot_c * dirichlet(omega, block)) if t == 1 else
+                  (np.conj(level) * rot_c**2 * dirichlet(2 * omega, block)) for t in terms])
+    r = sums / block - level
+    # The slot levels already absorbed each slot's mean of these terms: fit what they left.
+    runs = np.flatnonzero(np.diff(slot, prepend=-1))
+    per_slot = np.diff(np.append(runs, slot.size))
+    g -= np.repeat(np.add.reduceat(g, runs, axis=1) / per_slot, per_slot, axis=1)
+    coef = dict(zip(terms, np.linalg.solve(g.conj() @ g.T, g.conj() @ r).astype(np.complex64), strict=True))
+    rot = rotator(y.size, -omega)
+    # coef[1] rot + coef[2] conj(y) rot^2, factored: three passes over the block instead of five.
     out = np.conj(y)
     out *= rot
-    out *= coef[1]
-    out += coef[0]
+    out *= coef.get(2, np.complex64(0))
+    out += coef.get(1, np.complex64(0))
     out *= rot
     return out
 

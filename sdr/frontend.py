@@ -15,7 +15,7 @@ rotate over the block (then the imbalance is a fixed linear map of a constant an
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import scipy.fft as sfft
@@ -36,7 +36,8 @@ class FrontEndConfig:
     reply (FM0/Miller energy lies within about 2 BLF of the carrier). ``decimation``: output rate = input rate /
     decimation, after the filter. ``min_carrier_db``: the carrier-to-noise ratio per sample a reader's carrier
     reaches at least (its leakage into the USRP is about 50 dB over the floor; a DC offset alone, -40 dBc of
-    that carrier, stays near 15 dB).
+    that carrier, stays near 15 dB). ``track_samples``: samples the carrier is followed on from one block to
+    the next (:meth:`FrontEnd.track_carrier`).
     """
 
     @property
@@ -49,8 +50,11 @@ class FrontEndConfig:
         pass band of 2.5 BLF (the subcarrier and its data sidebands; the 3rd harmonic carries 1/9)."""
         decimation = max(1, int(sample_rate_hz // (8 * blf_hz)))
         out = sample_rate_hz / decimation
+        # The transition band narrows with the taps: 16 per decimation step keep what aliases into the output
+        # band as far down at 25 MS/s as at 4 (the overlap-save filter's cost hardly depends on the taps).
         return cls(sample_rate_hz=sample_rate_hz, decimation=decimation,
-                   bandwidth_hz=min(0.4 * out, max(2.5 * blf_hz, 0.1 * out)))
+                   bandwidth_hz=min(0.4 * out, max(2.5 * blf_hz, 0.1 * out)),
+                   filter_taps=max(33, 16 * decimation + 1))
 
     sample_rate_hz: float = 4e6
     bandwidth_hz: float = 1.0e6
@@ -60,6 +64,7 @@ class FrontEndConfig:
     min_carrier_db: float = 30.0
     fine_lag_samples: int = 2048
     fine_max_samples: int = 1 << 19
+    track_samples: int = 1 << 17
 
     def __post_init__(self) -> None:
         if self.decimation < 1:
@@ -88,7 +93,7 @@ def _parabolic_peak(mag2: np.ndarray, k: int) -> float:
     return float(0.5 * (a - c) / den) if den < 0 else 0.0
 
 
-def rotator(n: int, omega: float, start: int = 0) -> np.ndarray:
+def rotator(n: int, omega: float, start: float = 0) -> np.ndarray:
     """exp(j omega (start + k)) for k < n, complex64: an outer product of short tables (no per-sample exp),
     block phases in float64 from the absolute count so long captures do not drift."""
     block = 4096
@@ -122,8 +127,15 @@ class FrontEnd:
         # 1 / decimation of the spectral fold is taken into the taps' spectrum.
         self._lead = -(-(self.taps.size - 1) // d) * d
         self._fft_len = d << max(int(np.ceil(np.log2(max(1024, 4 * self._lead) / d))), 0)
-        spectrum = sfft.fft(self.taps.astype(np.float64), self._fft_len) / d
-        self._spectra = {np.dtype(np.complex64): spectrum.astype(np.complex64), np.dtype(np.complex128): spectrum}
+        self._spectra: dict[float, np.ndarray] = {}
+
+    @property
+    def noise_excess(self) -> float:
+        """How much a least-squares fit's variance exceeds sigma^2 / sum w^2 on the output, for white input
+        noise and a reference inside the pass band: the output's noise per sample (sigma^2, what a fit's
+        residual measures) is the noise density times the filter's noise bandwidth fs sum h^2, while a
+        reference in the pass band sees the full density over the output rate: 1 / (decimation sum h^2)."""
+        return float(1.0 / (self.config.decimation * np.sum(self.taps.astype(np.float64) ** 2)))
 
     def estimate_carrier(self, samples: np.ndarray) -> CarrierEstimate:
         """Find the reader carrier; raises :class:`NoCarrierError` when the band holds none."""
@@ -161,13 +173,13 @@ class FrontEnd:
             # A carrier near 0 Hz and the DC offset are one constant: keep both (the slot levels absorb it).
             dc, cross, scale = 0j, 0.0, 1.0
         part = x[: cfg.fine_max_samples]
-        fine_hz = coarse_hz + self._residual_hz(self.correct(part, dc, cross, scale), coarse_hz)
+        fine_hz = coarse_hz + self._residual(self.correct(part, dc, cross, scale), coarse_hz)[0]
         return CarrierEstimate(freq_hz=fine_hz, peak_over_median_db=peak_db, dc=dc, iq_cross=cross, iq_scale=scale)
 
     @staticmethod
-    def correct(x: np.ndarray, dc: complex, cross: float, scale: float) -> np.ndarray:
-        """DC removed and IQ imbalance undone: Q' = scale * (Q - cross * I)."""
-        z = np.asarray(x, dtype=np.complex64) - np.complex64(dc)
+    def correct(x: np.ndarray, dc: complex, cross: float, scale: float, out: np.ndarray | None = None) -> np.ndarray:
+        """DC removed and IQ imbalance undone: Q' = scale * (Q - cross * I) (complex64, into ``out`` if given)."""
+        z = np.subtract(np.asarray(x, dtype=np.complex64), np.complex64(dc), out=out)
         if cross == 0.0 and scale == 1.0:
             return z
         q = z.imag  # a view: corrected in place
@@ -175,8 +187,25 @@ class FrontEnd:
         q *= np.float32(scale)
         return z
 
-    def _residual_hz(self, x: np.ndarray, freq_hz: float) -> float:
-        """Phase slope of the mixed carrier: mean lag product of short block averages (noise averages out)."""
+    def track_carrier(self, samples: np.ndarray, previous: CarrierEstimate) -> CarrierEstimate | None:
+        """The carrier of the previous block followed into this one (None: it is not there any more).
+
+        The radio's DC offset and IQ imbalance are kept, the frequency refined on the block's first
+        ``track_samples``; the carrier is taken as still there when it stays coherent over the lag of the
+        refinement (a hop to another channel, or a reader that stopped, decorrelates it: then search again).
+        """
+        part = self.correct(np.asarray(samples)[: self.config.track_samples], previous.dc, previous.iq_cross,
+                            previous.iq_scale)
+        if part.size < 4 * self.config.fine_lag_samples:
+            return None
+        residual, coherence = self._residual(part, previous.freq_hz)
+        if coherence < 0.5:
+            return None
+        return replace(previous, freq_hz=previous.freq_hz + residual)
+
+    def _residual(self, x: np.ndarray, freq_hz: float) -> tuple[float, float]:
+        """Phase slope of the mixed carrier: mean lag product of short block averages (noise averages out),
+        and its coherence |sum z_k+1 z_k*| / sum |z_k|^2 (1 for a steady carrier at ``freq_hz``)."""
         lag = self.config.fine_lag_samples
         n = (x.size // lag) * lag
         # Block sums of the mixed samples as one matrix-vector product with a block's phasors, times each
@@ -186,46 +215,57 @@ class FrontEnd:
         outer = np.exp(1j * np.mod(w * lag * np.arange(n // lag, dtype=np.float64), 2 * np.pi))
         z = (np.asarray(x[:n], dtype=np.complex64).reshape(-1, lag) @ inner) * outer
         prod = np.sum(z[1:] * np.conj(z[:-1]))
-        return float(np.angle(prod) / (2 * np.pi * lag / self.config.sample_rate_hz))
-
-    def mix(self, x: np.ndarray, freq_hz: float, start_sample: int) -> np.ndarray:
-        """x * exp(-j 2 pi f n / fs), n counted from sample 0 of the capture (phase-continuous)."""
-        return np.asarray(x, dtype=np.complex64) * self._rotator(x.size, freq_hz, start_sample)
-
-    def _rotator(self, n: int, freq_hz: float, start_sample: int) -> np.ndarray:
-        return rotator(n, -2 * np.pi * freq_hz / self.config.sample_rate_hz, start_sample)
+        power = float(np.sum(np.abs(z[:-1]) ** 2))
+        coherence = abs(prod) / power if power > 0 else 0.0
+        return float(np.angle(prod) / (2 * np.pi * lag / self.config.sample_rate_hz)), coherence
 
     def channel_filter(self, x: np.ndarray) -> np.ndarray:
         """Linear-phase low-pass around the carrier, delay compensated, decimated: output sample j is input
         sample j * decimation (complex64)."""
         return self._decimating_filter(np.asarray(x, dtype=np.complex64))
 
-    def _decimating_filter(self, x: np.ndarray) -> np.ndarray:
-        """:meth:`channel_filter` in the precision of ``x`` (complex64 or complex128).
+    def _spectrum(self, omega: float) -> np.ndarray:
+        """Spectrum of the taps moved to ``omega`` (rad per input sample) about their centre, over the fold's
+        1 / decimation; the last few carriers are kept (a block's carrier changes by fractions of a Hz)."""
+        spectrum = self._spectra.get(omega)
+        if spectrum is None:
+            centre = (self.taps.size - 1) // 2
+            taps = self.taps * np.exp(1j * omega * (np.arange(self.taps.size) - centre))
+            spectrum = (sfft.fft(taps, self._fft_len) / self.config.decimation).astype(np.complex64)
+            if len(self._spectra) >= 4:
+                self._spectra.pop(next(iter(self._spectra)))
+            self._spectra[omega] = spectrum
+        return spectrum
+
+    def _decimating_filter(self, x: np.ndarray, omega: float = 0.0, dc: complex = 0j, cross: float = 0.0,
+                           scale: float = 1.0) -> np.ndarray:
+        """:meth:`channel_filter` of x (complex64) after :meth:`correct` with ``dc``, ``cross``, ``scale``,
+        centred on ``omega`` rad per input sample: the output is still to be mixed down by omega.
 
         Overlap-save that computes only the kept samples: each frame's spectrum is folded to 1/decimation of
         its length before the inverse FFT (aliasing in frequency is decimation in time), which halves the
-        inverse transforms at decimation 2.
+        inverse transforms at decimation 2. Filtering with the taps moved to the carrier and mixing the
+        output is filtering the mixed input: the mixer then runs at the output rate.
         """
         d = self.config.decimation
         size, lead = self._fft_len, self._lead
         n = x.size
         n_out = -(-n // d)
         if n_out == 0:
-            return np.zeros(0, dtype=x.dtype)
+            return np.zeros(0, dtype=np.complex64)
         # A frame's outputs from circular index `lead` (the first multiple of d past the wrapped part) on;
         # the input is delayed so that they are the kept samples half + j * d.
         step = size - lead
         frames = -(-n_out // (step // d))
-        xp = np.empty((frames - 1) * step + size, dtype=x.dtype)
+        xp = np.empty((frames - 1) * step + size, dtype=np.complex64)
         delay = lead - (self.taps.size - 1) // 2
         xp[:delay] = 0
-        xp[delay : delay + n] = x
+        self.correct(x, dc, cross, scale, out=xp[delay : delay + n])
         xp[delay + n :] = 0
         view = np.lib.stride_tricks.as_strided(xp, (frames, size), (step * xp.itemsize, xp.itemsize),
                                                writeable=False)
         spec = sfft.fft(view, axis=1)
-        spec *= self._spectra[x.dtype]
+        spec *= self._spectrum(omega)
         part = size // d
         folded = spec[:, :part]
         for i in range(1, d):
@@ -238,7 +278,8 @@ class FrontEnd:
         return self.filter_waveforms([w])[0]
 
     def filter_waveforms(self, waves: list[np.ndarray]) -> list[np.ndarray]:
-        """:meth:`filter_waveform` of every waveform, in one pass of the channel filter in double precision.
+        """:meth:`filter_waveform` of every waveform, in one pass of the channel filter (single precision: the
+        waveforms are +-1 chips, and the LS fits against them need nothing near 1e-7).
 
         The taps are real, so two waveforms go through at once as the real and imaginary parts of one
         signal; the waveforms of each part lie end to end, each at a multiple of the decimation and
@@ -253,7 +294,7 @@ class FrontEnd:
         offset = np.zeros(len(waves), dtype=np.int64)
         for k in (0, 1):
             offset[k::2] = np.cumsum(spans[k::2]) - spans[k::2]
-        x = np.zeros(int(np.max(offset + spans)), dtype=np.complex128)
+        x = np.zeros(int(np.max(offset + spans)), dtype=np.complex64)
         parts = (x.real, x.imag)
         for w, k, o in zip(waves, lane.tolist(), offset.tolist(), strict=True):
             parts[k][o : o + w.size] = w
@@ -263,8 +304,11 @@ class FrontEnd:
                 for w, k, o in zip(waves, lane.tolist(), offset.tolist(), strict=True)]
 
     def process(self, samples: np.ndarray, start_sample: int, carrier: CarrierEstimate) -> np.ndarray:
-        """DC and IQ imbalance removed, carrier at 0 Hz, channel filtered and decimated (complex64)."""
-        z = self.correct(samples, carrier.dc, carrier.iq_cross, carrier.iq_scale)
-        # correct() returned a new array: mix in place.
-        z *= self._rotator(z.size, carrier.freq_hz, start_sample)
-        return self.channel_filter(z)
+        """DC and IQ imbalance removed, carrier at 0 Hz, channel filtered and decimated (complex64); the mixer's
+        phase counts from sample 0 of the capture, so consecutive blocks are phase-continuous."""
+        omega = 2 * np.pi * carrier.freq_hz / self.config.sample_rate_hz
+        y = self._decimating_filter(np.asarray(samples, dtype=np.complex64), omega, carrier.dc, carrier.iq_cross,
+                                    carrier.iq_scale)
+        d = self.config.decimation
+        y *= rotator(y.size, -omega * d, start_sample / d)
+        return y

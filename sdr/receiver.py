@@ -1,6 +1,6 @@
 """The receiver pipeline: source -> front end -> slot alignment -> reply decoding -> TCE -> snapshots.
 
-Samples are processed in blocks (contiguous runs of the stream). A block ends at ``block_samples``, at an
+Samples are processed in blocks (contiguous runs of the stream). A block ends after ``block_s``, at an
 overflow or a gap in the sample count (samples were dropped: the slot grid and the carrier phase must be
 found again), or at the end of the stream. Consecutive blocks of one contiguous run overlap by the longest
 reply, so a reply cut by a block edge is decoded whole in the next block; a reply cut by an overflow is lost
@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from polo.sdr.frontend import FrontEnd, FrontEndConfig, NoCarrierError, rotator
+from polo.sdr.frontend import CarrierEstimate, FrontEnd, FrontEndConfig, NoCarrierError, rotator
 from polo.sdr.gen2.tag_encoding import ReplyFormat, reply_waveforms
 from polo.sdr.packets import Reply, find_replies, max_reply_samples
 from polo.sdr.slots import (
@@ -39,7 +39,8 @@ class ReceiverConfig:
     """Receiver settings. ``epc``: keep replies of this tag only (hex; None: every tag, one stream each).
     ``packets``: EPC replies averaged into one snapshot (8: POLO section V-B). ``max_pie_symbol_s``: the
     longest gap between a reader command's low pulses (TRcal is at most 3 RTcal = 225 us at Tari 25 us;
-    110 us covers Tari up to 12.5 us)."""
+    110 us covers Tari up to 12.5 us). ``block_s``: the length of a processing block (the carrier, slot grid
+    and DC/IQ residual are estimated per block)."""
 
     sample_rate_hz: float = 4e6
     frontend: FrontEndConfig = FrontEndConfig.for_reply(4e6, 250e3)
@@ -47,9 +48,14 @@ class ReceiverConfig:
     reply: ReplyFormat = ReplyFormat(blf_hz=250e3, m=4, trext=False)
     epc: str | None = None
     packets: int = 8
-    block_samples: int = 1 << 20
+    block_s: float = 0.25
     max_timeouts: int = 20
     max_pie_symbol_s: float = 110e-6
+
+    @property
+    def block_samples(self) -> int:
+        """Samples per block: a duration, so the per-block work is shared by as many replies at any rate."""
+        return max(1 << 14, int(self.block_s * self.sample_rate_hz))
 
 
 @dataclass
@@ -108,6 +114,7 @@ class Receiver:
         self._replies: list[Reply] = []
         self.overlap = max_reply_samples(config.reply, config.sample_rate_hz)
         self._carrier_level = 0.0
+        self._carrier: CarrierEstimate | None = None  # followed from block to block
         # The channel filter spreads a slot's step over its half length before the edge, too.
         self.tail_samples = -(-(self.frontend.taps.size // 2) // config.frontend.decimation) + 1
 
@@ -190,11 +197,15 @@ class Receiver:
     def _block(self, samples: np.ndarray, start_sample: int, final: bool) -> None:
         cfg = self.config
         self.status.blocks += 1
-        try:
-            carrier = self.frontend.estimate_carrier(samples)
-        except NoCarrierError:
-            self.status.no_carrier_blocks += 1
-            return
+        carrier = None if self._carrier is None else self.frontend.track_carrier(samples, self._carrier)
+        if carrier is None:
+            try:
+                carrier = self.frontend.estimate_carrier(samples)
+            except NoCarrierError:
+                self._carrier = None
+                self.status.no_carrier_blocks += 1
+                return
+        self._carrier = carrier
         level = float(np.mean(np.abs(samples[:: 97]) ** 2))
         self._carrier_level = max(self._carrier_level, level)
         if level < 0.01 * self._carrier_level:
@@ -217,7 +228,9 @@ class Receiver:
             return
         omega = 2 * np.pi * carrier.freq_hz / cfg.frontend.output_rate_hz
         if abs(carrier.freq_hz) * y.size / cfg.frontend.output_rate_hz >= 20:
-            y -= dc_and_image(y, carrier_model(al, y, self.tail_samples + 2), ~busy, omega, al)
+            block = max(2, int(round(2 * fs_out / cfg.reply.blf_hz)))
+            passband = 2 * np.pi * cfg.frontend.bandwidth_hz / fs_out
+            y -= dc_and_image(y, ~busy, omega, al, self.tail_samples + 2, block, passband)
             al = align_slots(y, cfg.plan, fs_out, busy, tail_samples=self.tail_samples,
                              grid=(al.period_samples, al.first_start))
         self.status.slot_period_samples = al.period_samples
@@ -263,7 +276,7 @@ class Receiver:
                 waves[i] = w[: replies[i].n_samples * d]
         filtered = self.frontend.filter_waveforms(waves)
         all_fits = fit_slots_many(y, filtered, [reply.start_sample for reply in replies], al,
-                                  sample_rate_hz=cfg.frontend.output_rate_hz)
+                                  sample_rate_hz=cfg.frontend.output_rate_hz, noise_excess=self.frontend.noise_excess)
         for reply, fits in zip(replies, all_fits, strict=True):
             assert reply.epc_hex is not None  # _count kept only replies with a decoded EPC
             if fits.n == 0:
@@ -280,36 +293,58 @@ class Receiver:
                 del self._acc[reply.epc_hex]
 
 
-def dc_and_image(y: np.ndarray, model: np.ndarray, use: np.ndarray, omega: float,
-                 al: SlotAlignment) -> np.ndarray:
-    """The receiver's residual DC offset and IQ image, fitted jointly against the carrier model.
+def dc_and_image(y: np.ndarray, use: np.ndarray, omega: float, al: SlotAlignment, span: int, block: int,
+                 passband: float) -> np.ndarray:
+    """The receiver's residual DC offset and IQ image, fitted jointly against the slot levels.
 
-    After mixing, the DC offset is a tone at -f (``omega`` rad per sample) and the IQ image of the carrier is
-    conj(carrier) at -2f. Their first estimates (block means, moments) are biased by the carrier's own
-    modulation sidebands at those offsets; here they are least-squares fitted to ``y - model`` with the
-    modulated carrier model as the image's regressor, which removes that bias.
+    After mixing, the DC offset is a tone at -f (``omega`` rad per sample) and the IQ image of the signal is
+    its conjugate at -2f; a term beyond the channel filter's ``passband`` (rad per sample) is not in ``y``.
+    Their first estimates (block means, moments) are biased by the carrier's own modulation sidebands at
+    those offsets; here they are least-squares fitted to ``y`` less the slot levels, with the levels'
+    conjugate as the image's regressor, which removes that bias. The fit runs on means over up to
+    ``block`` samples (two subcarrier periods: the tag's reply, the strongest thing left, averages out of
+    them; shorter for a fast tone, down to single samples on every fourth slot) of the slots' settled parts,
+    outside what ``use`` excludes.
     """
+    terms = [t for t in (1, 2) if t * abs(omega) < passband]
+    if not terms:
+        return np.zeros_like(y)
+
+    def dirichlet(w: float, n: int) -> float:
+        return float(np.sinc(w * n / (2 * np.pi)) / np.sinc(w / (2 * np.pi)))
+
+    while block > 1 and dirichlet(terms[-1] * omega, block) < 0.9:
+        block //= 2
+    k = np.flatnonzero(al.valid) if block >= 4 else np.flatnonzero(al.valid[::4]) * 4
+    first = np.clip(al.starts[k] + span, 0, y.size - 1)
+    count = np.clip((np.clip(al.starts[k + 1] - span, 0, y.size - 1) - first) // block, 0, None)
+    slot = np.repeat(np.arange(k.size), count)
+    start = np.repeat(first, count) + block * (np.arange(int(count.sum())) - np.repeat(np.cumsum(count) - count,
+                                                                                        count))
+    if start.size < 8:
+        return np.zeros_like(y)
+    # Block sums as segment sums: reduceat from each block's start to its end, every other entry.
+    bounds = np.column_stack([start, start + block]).ravel()
+    sums = np.add.reduceat(y, bounds, dtype=np.complex128)[::2]
+    quiet = np.add.reduceat(~use, bounds, dtype=np.int64)[::2] == 0
+    slot, start, sums = slot[quiet], start[quiet], sums[quiet]
+    # A tone's mean over a block is its value at the block's centre times the Dirichlet kernel (real).
+    rot_c = np.exp(-1j * omega * (start + 0.5 * (block - 1)))
+    level = al.levels[k][slot]
+    g = np.stack([(rot_c * dirichlet(omega, block)) if t == 1 else
+                  (np.conj(level) * rot_c**2 * dirichlet(2 * omega, block)) for t in terms])
+    r = sums / block - level
+    # The slot levels already absorbed each slot's mean of these terms: fit what they left.
+    runs = np.flatnonzero(np.diff(slot, prepend=-1))
+    per_slot = np.diff(np.append(runs, slot.size))
+    g -= np.repeat(np.add.reduceat(g, runs, axis=1) / per_slot, per_slot, axis=1)
+    coef = dict(zip(terms, np.linalg.solve(g.conj() @ g.T, g.conj() @ r).astype(np.complex64), strict=True))
     rot = rotator(y.size, -omega)
-    # The slot levels already absorbed each slot's mean of these terms: fit what they left, on every
-    # fourth sample (two coefficients from a block of samples: plenty).
-    keep = use[::4]
-    rot_s = rot[::4][keep]
-    g = np.stack([rot_s, np.conj(model[::4][keep]) * rot_s**2]).astype(np.complex128)
-    # Slot of every fourth sample (clipped to the grid): sample 4 i is in slot k from i = ceil(starts[k] / 4).
-    edges = np.clip(-(-al.starts[1:-1] // 4), 0, keep.size)
-    slot = np.repeat(np.arange(al.n_slots), np.diff(np.concatenate([[0], edges, [keep.size]])))[keep]
-    cnt = np.maximum(np.bincount(slot, minlength=al.n_slots), 1)
-    for i in range(2):
-        mean = (np.bincount(slot, weights=g[i].real, minlength=al.n_slots)
-                + 1j * np.bincount(slot, weights=g[i].imag, minlength=al.n_slots)) / cnt
-        g[i] -= mean[slot]
-    r = (y[::4] - model[::4])[keep]
-    coef = np.linalg.solve(g.conj() @ g.T, g.conj() @ r).astype(np.complex64)
-    # coef[0] rot + coef[1] conj(model) rot^2, factored: three passes over the block instead of five.
-    out = np.conj(model)
+    # coef[1] rot + coef[2] conj(y) rot^2, factored: three passes over the block instead of five.
+    out = np.conj(y)
     out *= rot
-    out *= coef[1]
-    out += coef[0]
+    out *= coef.get(2, np.complex64(0))
+    out += coef.get(1, np.complex64(0))
     out *= rot
     return out
 
@@ -327,5 +362,5 @@ def decoder_baseband(y: np.ndarray, al: SlotAlignment, busy: np.ndarray, span: i
     blank[a:b] |= np.repeat(~al.valid, lengths)[: b - a]
     blank[:a] = True
     blank[b:] = True
-    x[blank] = 0
+    x *= ~blank  # faster than a masked assignment; the front end's samples are finite
     return x, blank

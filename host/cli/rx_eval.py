@@ -18,13 +18,17 @@ def register(tree: CommandTree) -> None:
     ev.add_argument("--scene", default="outdoor", help="emulated scene")
     ev.add_argument("--seed", type=int, default=0, help="seed of scene and noise")
     ev.add_argument("--repeats", type=positive_int, default=10, help="estimates per direction")
-    ev.add_argument("--distance-m", type=float, default=4.0, help="object tag distance")
+    ev.add_argument("--distance-m", type=float, default=1.0,
+                    help="object tag distance (default: the link budget's reference point, where the per-sample "
+                         "SNR is the emulator's default)")
     ev.add_argument("--directions-deg", default="-50,-25,0,25,50", help="comma-separated directions")
     ev.add_argument("--json", action="store_true", help="print one JSON object")
     add_array_option(ev)
     ev.set_defaults(handler=run_eval_tce)
     b = tree.bench.add_parser("rx", help="receiver throughput (front end, decoding, TCE) on one core")
     b.add_argument("--seconds", type=float, default=1.0, help="length of the emulated capture")
+    b.add_argument("--sample-rate-hz", type=float, default=4e6,
+                   help="capture rate (POLO's 4 MS/s; 25e6 is the N210's top rate over gigabit Ethernet)")
     b.add_argument("--seed", type=int, default=0)
     b.add_argument("--json", action="store_true", help="print one JSON object")
     add_array_option(b)
@@ -46,6 +50,16 @@ def phase_noise_rad(h: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.angle(h * np.conj(mean)) ** 2)))
 
 
+def _snr_db(chain: Any, position_m: np.ndarray) -> float:
+    """Per-sample SNR of the tag's modulated backscatter in state t_0 at ``position_m``, as the link budget
+    defines it (`polo.sdr.emulator.measure`): the emulator's truth, reported beside the measured noise."""
+    levels = chain.levels
+    base = np.zeros((1, chain.physics.array.count), dtype=bool)
+    amp = abs(levels.illumination(position_m[None, :], chain.scene)[0])
+    amp *= abs(chain.physics.received(position_m, chain.scene, base)[0])
+    return float(20 * np.log10(amp / levels.sigma_w))
+
+
 def run_eval_tce(args: argparse.Namespace) -> int:
     from polo.calibration.procedure import far_position_m
     from polo.evaluation import prepare
@@ -62,11 +76,12 @@ def run_eval_tce(args: argparse.Namespace) -> int:
     progress("calibrating (channel-level, outdoor) for the SSDE of the angular noise")
     setup = prepare(array, "outdoor", args.seed, progress=progress)
     ssde = Ssde(array, setup.calibration.ccc, setup.calibration.cim_far)
-    phase, angle, stds = [], [], []
+    phase, angle, stds, snr = [], [], [], []
     sent = decoded = invalid = 0
     for theta_deg in directions:
         progress(f"{args.repeats} estimates at {theta_deg:+g} deg, {args.distance_m:g} m")
         pos = far_position_m(np.deg2rad([theta_deg]), args.distance_m)[0]
+        snr.append(_snr_db(chain, pos))
         snaps = []
         for _ in range(args.repeats):
             snaps.append(chain.snapshot(pos, args.packets, rng))
@@ -92,20 +107,26 @@ def run_eval_tce(args: argparse.Namespace) -> int:
         "distance_m": args.distance_m,
         "directions_deg": directions,
         "predicted_phase_noise_rad": float(np.mean(stds) / np.sqrt(2)) if stds else None,
+        "snr_db": float(np.mean(snr)),
     }
     emit_report(report, args.json)
     return 0
 
 
 def run_bench_rx(args: argparse.Namespace) -> int:
+    from polo.errors import PoloError
     from polo.sdr.emulator.physics import UNIT_SEED, ArrayPhysics
     from polo.sdr.emulator.reader import TagSpec
     from polo.sdr.emulator.scene import make_scene
-    from polo.sdr.emulator.signal_chain import DEFAULT_EPC, SignalChainTce
+    from polo.sdr.emulator.signal import SignalConfig
+    from polo.sdr.emulator.signal_chain import DEFAULT_EPC, SignalChainConfig, SignalChainTce
     from polo.sdr.receiver import Receiver
 
+    if not 1e6 <= args.sample_rate_hz <= 50e6:
+        raise PoloError(f"--sample-rate-hz {args.sample_rate_hz:g} must be within 1e6-50e6 (a USRP's host rates)")
     array = array_from(args)
-    chain = SignalChainTce(ArrayPhysics.build(array, seed=UNIT_SEED), make_scene("room", seed=args.seed))
+    config = SignalChainConfig(signal=SignalConfig(sample_rate_hz=args.sample_rate_hz))
+    chain = SignalChainTce(ArrayPhysics.build(array, seed=UNIT_SEED), make_scene("room", seed=args.seed), config)
     tag = TagSpec(DEFAULT_EPC, (1.0, 2.8, 0.0), chain.config.tag_blf_error)
     progress(f"rendering {args.seconds:g} s of emulated IQ (not timed)")
     samples = chain.capture((tag,), args.seconds, np.random.default_rng(args.seed))
@@ -119,12 +140,16 @@ def run_bench_rx(args: argparse.Namespace) -> int:
     msps = samples.size / wall_s / 1e6
     report = {
         "msps": msps,
-        "realtime_factor": msps / (chain.config.signal.sample_rate_hz / 1e6),
+        # As the issue defines it, against POLO's 4 MS/s; and against the capture's own rate.
+        "realtime_factor": msps / 4.0,
+        "capture_realtime_factor": msps / (args.sample_rate_hz / 1e6),
+        "sample_rate_hz": args.sample_rate_hz,
         "samples": int(samples.size),
         "wall_s": wall_s,
         "cpu_s": cpu_s,
         "snapshots": len(result.snapshots),
         "used_replies": result.status.used_replies,
+        "decode_success": result.status.decode_success,
     }
     emit_report(report, args.json)
     return 0

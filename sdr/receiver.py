@@ -29,7 +29,7 @@ from polo.sdr.slots import (
 )
 from polo.sdr.snapshot import ChannelSnapshot
 from polo.sdr.sources.base import SampleSource
-from polo.sdr.tce import TceAccumulator, fit_slots_many
+from polo.sdr.tce import TceAccumulator, fit_slots_many, packet_differences
 
 Decoder = Callable[..., list[Reply]]
 
@@ -280,17 +280,17 @@ class Receiver:
         filtered = self.frontend.filter_waveforms(waves)
         all_fits = fit_slots_many(y, filtered, [reply.start_sample for reply in replies], al,
                                   sample_rate_hz=cfg.frontend.output_rate_hz, noise_excess=self.frontend.noise_excess)
-        for reply, fits in zip(replies, all_fits, strict=True):
+        diff, var, seen = packet_differences(all_fits, cfg.plan.elements)
+        for i, (reply, fits) in enumerate(zip(replies, all_fits, strict=True)):
             assert reply.epc_hex is not None  # _count kept only replies with a decoded EPC
             if fits.n == 0:
                 continue
-            fits = type(fits)(fits.state, fits.b, fits.var, fits.time_s + block_start / fs)
             st.used_replies += 1
             self._replies.append(reply)
             acc = self._acc.get(reply.epc_hex)
             if acc is None:
                 acc = self._acc[reply.epc_hex] = TceAccumulator(cfg.plan.elements, reply.epc_hex)
-            acc.add(fits)
+            acc.add_packet(diff[i], var[i], seen[i], fits.time_s + block_start / fs)
             if acc.packets >= cfg.packets:
                 self._snapshots.append(acc.snapshot())
                 del self._acc[reply.epc_hex]

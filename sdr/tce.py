@@ -119,6 +119,30 @@ def fit_slots_many(
     ]
 
 
+def packet_differences(fits: list[SlotFits], elements: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Eq. 7 inside each packet: the inverse-variance means of its slots per state, h_hat(t_i) - h_hat(t_0).
+
+    Returns (diff, var, seen), each (packets, elements): the differences, their variances, and whether
+    the packet fitted both t_i and t_0 (all False without a t_0 slot). One pass over all packets' slots.
+    """
+    size = elements + 2
+    rows = len(fits)
+    packet = np.repeat(np.arange(rows), [f.n for f in fits])
+    cell = packet * size + np.concatenate([f.state for f in fits]) if rows else np.zeros(0, dtype=np.int64)
+    b = np.concatenate([f.b for f in fits]) if rows else np.zeros(0, dtype=complex)
+    wgt = 1.0 / np.maximum(np.concatenate([f.var for f in fits]) if rows else np.zeros(0), 1e-300)
+
+    def per_cell(v: np.ndarray) -> np.ndarray:
+        return np.bincount(cell, weights=v, minlength=rows * size).reshape(rows, size)[:, : elements + 1]
+
+    den = per_cell(wgt)
+    mean = (per_cell(wgt * b.real) + 1j * per_cell(wgt * b.imag)) / np.maximum(den, 1e-300)
+    seen = (den[:, 1:] > 0) & (den[:, :1] > 0)
+    diff = np.where(seen, mean[:, 1:] - mean[:, :1], 0)
+    var = np.where(seen, 1.0 / np.maximum(den[:, 1:], 1e-300) + 1.0 / np.maximum(den[:, :1], 1e-300), 0.0)
+    return diff, var, seen
+
+
 @dataclass
 class TceAccumulator:
     """Eq. 7 per packet, then the average over packets (eq. 8) for one object tag.
@@ -146,24 +170,21 @@ class TceAccumulator:
         self._count = np.zeros(self.elements, dtype=np.int64)
 
     def add(self, fits: SlotFits) -> None:
-        if fits.n == 0:
+        """One packet's slot fits (see :func:`packet_differences` for many at once)."""
+        diff, var, seen = packet_differences([fits], self.elements)
+        self.add_packet(diff[0], var[0], seen[0], fits.time_s)
+
+    def add_packet(self, diff: np.ndarray, var: np.ndarray, seen: np.ndarray, time_s: float) -> None:
+        """One packet's eq. 7 differences (N,), their variances and which elements it saw; a packet that saw
+        none (no t_0 slot fitted) contributes nothing and is not counted either."""
+        if not seen.any():
             return
-        size = self.elements + 2
-        wgt = 1.0 / np.maximum(fits.var, 1e-300)
-        den = np.bincount(fits.state, weights=wgt, minlength=size)[: self.elements + 1]
-        num = (np.bincount(fits.state, weights=wgt * fits.b.real, minlength=size)
-               + 1j * np.bincount(fits.state, weights=wgt * fits.b.imag, minlength=size))[: self.elements + 1]
-        if den[0] <= 0:
-            return  # no t_0 slot fitted: this packet contributes nothing, so it is not counted either
         self.packets += 1
         if self.first_time_s is None:
-            self.first_time_s = fits.time_s
-        seen = den[1:] > 0
-        mean = num / np.maximum(den, 1e-300)
-        diff = mean[1:][seen] - mean[0]
-        self._sum[seen] += diff
-        self._power[seen] += np.abs(diff) ** 2
-        self._var[seen] += 1.0 / den[1:][seen] + 1.0 / den[0]
+            self.first_time_s = time_s
+        self._sum[seen] += diff[seen]
+        self._power[seen] += np.abs(diff[seen]) ** 2
+        self._var[seen] += var[seen]
         self._count[seen] += 1
 
     @property

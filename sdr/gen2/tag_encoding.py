@@ -173,19 +173,22 @@ def reply_waveforms(
         if not 30e3 <= blf <= 700e3:
             raise TagEncodingError(f"blf_hz={blf:g} is outside Gen2's 40-640 kHz")
     rows = [np.asarray(b).reshape(-1) for b in bits]
-    chips: list[np.ndarray] = [np.zeros(0)] * len(rows)
+    out: list[np.ndarray] = [np.zeros(0)] * len(rows)
     for size in {r.size for r in rows}:
         same = [i for i, r in enumerate(rows) if r.size == size]
-        encoded = reply_chips_rows(np.stack([rows[i] for i in same]), m=m, trext=trext).astype(np.float64)
-        for i, row in zip(same, encoded, strict=True):
-            chips[i] = row
-    out = []
-    for c, blf, offset_s in zip(chips, blf_hz, time_offset_s, strict=True):
-        duration_s = c.size * 0.5 / blf - offset_s
-        n = max(int(np.ceil(duration_s * sample_rate_hz - 1e-9)), 0)
-        # Chip index of every sample (samples before the first edge, for a negative offset, take chip 0).
-        position = np.arange(n) * (2.0 * blf / sample_rate_hz) + 2.0 * blf * offset_s
-        idx = (np.floor(position) if offset_s < 0 else position).astype(np.int64)
-        np.clip(idx, 0, c.size - 1, out=idx)
-        out.append(c[idx])
+        chips = reply_chips_rows(np.stack([rows[i] for i in same]), m=m, trext=trext).astype(np.float64)
+        for row, i in enumerate(same):
+            out[i] = _sampled(chips[row], blf_hz[i], time_offset_s[i], sample_rate_hz)
     return out
+
+
+def _sampled(chips: np.ndarray, blf_hz: float, offset_s: float, sample_rate_hz: float) -> np.ndarray:
+    """Chips held over the samples they cover: sample k (at k / fs + offset) is in chip floor(2 BLF t), clipped
+    to the reply (samples before its first edge, for a negative offset, take chip 0)."""
+    duration_s = chips.size * 0.5 / blf_hz - offset_s
+    n = max(int(np.ceil(duration_s * sample_rate_hz - 1e-9)), 0)
+    step = 2.0 * blf_hz / sample_rate_hz
+    # The first sample of chip j is the first k with k step + 2 BLF offset >= j: one run length per chip.
+    first = np.ceil((np.arange(1, chips.size) - 2.0 * blf_hz * offset_s) / step).astype(np.int64)
+    edges = np.clip(np.concatenate([[0], first, [n]]), 0, n)
+    return np.repeat(chips, np.diff(edges))

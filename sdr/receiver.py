@@ -40,7 +40,8 @@ class ReceiverConfig:
     ``packets``: EPC replies averaged into one snapshot (8: POLO section V-B). ``max_pie_symbol_s``: the
     longest gap between a reader command's low pulses (TRcal is at most 3 RTcal = 225 us at Tari 25 us;
     110 us covers Tari up to 12.5 us). ``block_s``: the length of a processing block (the carrier, slot grid
-    and DC/IQ residual are estimated per block)."""
+    and DC/IQ residual are estimated per block). ``decode_rn16``: decode the RN16s too (they carry nothing
+    TCE uses; decoding them only counts them, for debugging a link)."""
 
     sample_rate_hz: float = 4e6
     frontend: FrontEndConfig = FrontEndConfig.for_reply(4e6, 250e3)
@@ -51,6 +52,7 @@ class ReceiverConfig:
     block_s: float = 0.25
     max_timeouts: int = 20
     max_pie_symbol_s: float = 110e-6
+    decode_rn16: bool = False
 
     @property
     def block_samples(self) -> int:
@@ -68,7 +70,7 @@ class ReceiverStatus:
     timeouts: int = 0
     no_carrier_blocks: int = 0
     no_switching_blocks: int = 0
-    rn16: int = 0
+    rn16: int = 0  # decoded RN16s (with ReceiverConfig.decode_rn16 only)
     epc_replies: int = 0
     crc_failures: int = 0
     other_epcs: int = 0
@@ -241,7 +243,8 @@ class Receiver:
             self.status.problem(f"slot alignment: {flag} (enable the firmware's frame marker)")
         x, blank = decoder_baseband(y, al, busy, self.tail_samples + 2)
         limit = y.size if final else y.size - self.overlap // cfg.frontend.decimation
-        usable = [reply for reply in self.decoder(x, sample_rate_hz=fs_out, fmt=cfg.reply, blank=blank)
+        kinds = ("RN16", "EPC") if cfg.decode_rn16 else ("EPC",)
+        usable = [reply for reply in self.decoder(x, sample_rate_hz=fs_out, fmt=cfg.reply, blank=blank, kinds=kinds)
                   if reply.start_sample < limit and self._count(reply)]
         self._fit(usable, y, al, start_sample)
 

@@ -27,7 +27,7 @@ def physics() -> ArrayPhysics:
 
 def _run(physics, *, duration_s=0.05, tags=None, faults=StreamFaults(), corrupt=(), reader_until=None,
          no_switching=False, carrier_gain=1.0, channel_offset_hz=0.0, epc=DEFAULT_EPC, block_s=0.25,
-         seed=3, q=0) -> tuple[ReceiverResult, int]:
+         seed=3, q=0, decode_rn16=False) -> tuple[ReceiverResult, int]:
     cfg = SignalChainConfig()
     cfg = replace(cfg, reader=replace(cfg.reader, q=q),
                   impairments=cfg.impairments.with_(noise_dbc=cfg.noise_dbc(), channel_offset_hz=channel_offset_hz))
@@ -53,7 +53,7 @@ def _run(physics, *, duration_s=0.05, tags=None, faults=StreamFaults(), corrupt=
     x = apply_impairments(clean.samples * carrier_gain, cfg.impairments, rng, sample_rate_hz=4e6,
                           carrier_power=clean.carrier_power)
     src = EmulatedSource(x, sample_rate_hz=4e6, center_freq_hz=922e6, faults=faults)
-    rx = Receiver(replace(chain.receiver_config, epc=epc, packets=4, block_s=block_s))
+    rx = Receiver(replace(chain.receiver_config, epc=epc, packets=4, block_s=block_s, decode_rn16=decode_rn16))
     sent = sum(1 for r in sched.replies if r.kind == "EPC" and r.tag == 0)
     return rx.run(src), sent
 
@@ -158,3 +158,11 @@ def test_real_capture_without_array_gives_a_clear_status() -> None:
     assert not result.snapshots
     assert abs(result.status.carrier_hz) < 5.0
     assert any("no slot switching" in p for p in result.status.problems)
+
+
+def test_rn16s_are_decoded_on_request_only(physics) -> None:
+    """They carry nothing TCE uses: by default not even demodulated; on request every one is counted."""
+    plain, sent = _run(physics)
+    counted, _ = _run(physics, decode_rn16=True)
+    assert plain.status.rn16 == 0 and counted.status.rn16 >= sent
+    assert counted.status.used_replies == plain.status.used_replies == sent

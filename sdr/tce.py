@@ -107,8 +107,13 @@ def fit_slots_many(
     resid2 = np.maximum(yy - np.abs(y_sum) ** 2 / cnt - np.abs(b) ** 2 * sww, 0.0)
     sigma2 = resid2 / np.maximum(cnt - 2, 1)
     var = noise_excess * sigma2 / np.maximum(sww, 1e-30)
-    # The slot's common carrier phase is one constant per slot: undo it on the estimate.
-    b = b * np.conj(al.carrier_phase[k]).astype(np.complex128)
+    # The slot's common carrier phase (residual CFO, phase noise) is one constant per slot: undo it on the
+    # estimate. It is taken from this fit's own intercept, the slot's carrier level with the tag's share
+    # removed: the slot level of the alignment holds the reply's mean over the slot, whose phase against a
+    # strong tag would tilt h_hat(t) by as much as the noise at 1 m.
+    level = al.levels[k] + y_sum / cnt - b * w_mean
+    ratio = level / al.state_levels[al.state[k]]
+    b = b * np.conj(ratio) / np.maximum(np.abs(ratio), 1e-300)
     full = np.round(al.period_samples) - al.guard_samples - al.tail_samples
     keep = (cnt >= min_fraction * full) & (sww > 0)
     state, b, var, reply = al.state[k[keep]], b[keep], var[keep], reply[keep]

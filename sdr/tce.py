@@ -107,16 +107,24 @@ def fit_slots_many(
     resid2 = np.maximum(yy - np.abs(y_sum) ** 2 / cnt - np.abs(b) ** 2 * sww, 0.0)
     sigma2 = resid2 / np.maximum(cnt - 2, 1)
     var = noise_excess * sigma2 / np.maximum(sww, 1e-30)
-    # The slot's common carrier phase (residual CFO, phase noise) is one constant per slot: undo it on the
-    # estimate. It is taken from this fit's own intercept, the slot's carrier level with the tag's share
-    # removed: the slot level of the alignment holds the reply's mean over the slot, whose phase against a
-    # strong tag would tilt h_hat(t) by as much as the noise at 1 m.
+    # The slot's carrier level with the tag's share removed: the fit's intercept.
     level = al.levels[k] + y_sum / cnt - b * w_mean
-    ratio = level / al.state_levels[al.state[k]]
-    b = b * np.conj(ratio) / np.maximum(np.abs(ratio), 1e-300)
     full = np.round(al.period_samples) - al.guard_samples - al.tail_samples
     keep = (cnt >= min_fraction * full) & (sww > 0)
-    state, b, var, reply = al.state[k[keep]], b[keep], var[keep], reply[keep]
+    k, b, var, reply, cnt, level = k[keep], b[keep], var[keep], reply[keep], cnt[keep], level[keep]
+    # The slot's common carrier phase (residual CFO, phase noise) is one constant per slot: undo it on the
+    # estimate. It is measured on the intercepts against each state's mean intercept (drift taken out with
+    # the frame's phase): the alignment's levels hold the reply's mean over each slot, which tilts the slots'
+    # phases, and its state levels keep some of it, as a phase per state that no averaging over packets
+    # removes.
+    level = level * np.conj(al.frame_phase[k])
+    state = al.state[k]
+    size = al.state_levels.size
+    weight = np.bincount(state, weights=cnt, minlength=size)
+    ref = (np.bincount(state, weights=cnt * level.real, minlength=size)
+           + 1j * np.bincount(state, weights=cnt * level.imag, minlength=size)) / np.maximum(weight, 1e-300)
+    ratio = level / ref[state]
+    b = b * np.conj(al.frame_phase[k] * ratio / np.maximum(np.abs(ratio), 1e-300))
     bounds = np.searchsorted(reply, np.arange(start.size + 1))
     return [
         SlotFits(state=state[i:j], b=b[i:j], var=var[i:j], time_s=float(s / sample_rate_hz))

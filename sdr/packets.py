@@ -94,6 +94,15 @@ def max_reply_samples(fmt: ReplyFormat, sample_rate_hz: float) -> int:
     return int(np.ceil(fmt.reply_s(bits) * sample_rate_hz * 1.15)) + 64
 
 
+def _power(z: np.ndarray) -> np.ndarray:
+    """|z|^2 of complex ``z`` as real^2 + imag^2, squaring ``z``'s own parts in place (one new array)."""
+    if not np.iscomplexobj(z):
+        return z * z
+    parts = z.view(z.real.dtype).reshape(-1, 2)
+    parts *= parts
+    return parts[:, 0] + parts[:, 1]
+
+
 @dataclass(frozen=True)
 class _Burst:
     start: int
@@ -113,16 +122,14 @@ def _detect(x: np.ndarray, fs: float, fmt: ReplyFormat, cfg: DetectorConfig, bla
     # Noise power per raw sample from the median of lag-1 differences on a strided subset (chips span
     # several samples, so most differences hold noise only); block means have 1/d of it.
     every = max((x.size - 1) // 65536, 1)
-    step1 = x[1::every] - x[0 : x.size - 1 : every]
-    noise = float(np.median(step1.real**2 + step1.imag**2)) / (2.0 * np.log(2.0)) / d
-    diff = y[lag:] - y[:-lag]
-    energy = diff.real**2
-    energy += diff.imag**2
+    noise = float(np.median(_power(x[1::every] - x[0 : x.size - 1 : every]))) / (2.0 * np.log(2.0)) / d
+    energy = _power(y[lag:] - y[:-lag])
+    del y
     if blocked is not None:
         # Differences touching a blanked sample (the reader's commands) carry no tag signal.
         energy[blocked[lag:] | blocked[:-lag]] = 0.0
     width = max(int(round(8 * chip / d)), 1)
-    mean_e = moving_sum(energy, width)
+    mean_e = moving_sum(energy, width, overwrite=True)
     mean_e /= width
     # Lag-1 differences underestimate band-limited (oversampled) noise, so the quietest 5 % of the
     # stream bounds the noise level from below too (blanked and reply-free stretches are always there).
@@ -199,11 +206,14 @@ def _length_groups(sorted_lengths: list[int], ratio: float = 1.3) -> list[int]:
 
 def _decode_batched(
     x: np.ndarray, bursts: list[_Burst], fs: float, fmt: ReplyFormat, expect: Kind | None, cfg: DetectorConfig,
-    blank: np.ndarray | None,
+    blank: np.ndarray | None, kinds: tuple[Kind, ...],
 ) -> list[Reply]:
     """All bursts through the batched matched-filter decoder; bursts holding more go round again."""
     symbol = fmt.symbol_s * fs
     margin = int(np.ceil(3 * symbol))
+    # Without RN16s, the rest of a burst is not decoded when even the shortest EPC reply (PC + CRC-16,
+    # at the fastest BLF allowed) cannot fit in it: the decoder would find no EPC reply there.
+    rest = fmt.reply_s(32) * fs / (1.0 + cfg.blf_tolerance) if "RN16" not in kinds else 0.0
     # The detector's run can end a little early in a weak reply: allow a few more symbols after it.
     spans = [(max(b.start - margin, 0), min(b.end + 2 * margin, x.size), b.end) for b in bursts]
     replies: list[Reply] = []
@@ -228,7 +238,7 @@ def _decode_batched(
                 replies.append(reply)
                 nxt = reply.start_sample + reply.n_samples
                 # Another reply only if the detected energy goes on for at least a preamble past this one.
-                if burst_end - nxt >= fmt.preamble_symbols * symbol:
+                if burst_end - nxt >= fmt.preamble_symbols * symbol and e - nxt >= rest:
                     again.append((nxt, e, burst_end))
         spans = again
     return sorted(replies, key=lambda r: r.start_sample)
@@ -262,7 +272,7 @@ def find_replies(
         # An EPC reply is at least PC + one word + CRC-16 (48 bits); an RN16 burst is 17 symbols.
         shortest = (fmt.preamble_symbols + 30) * fmt.symbol_s * sample_rate_hz
         bursts = [b for b in bursts if b.end - b.start >= shortest]
-    replies = _decode_batched(x, bursts, sample_rate_hz, fmt, expect, cfg, blank)
+    replies = _decode_batched(x, bursts, sample_rate_hz, fmt, expect, cfg, blank, kinds)
     replies = [r for r in replies if r.kind in kinds]
     return select_epc(replies, epc) if epc is not None else replies
 

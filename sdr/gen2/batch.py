@@ -4,9 +4,10 @@ Per window: a high-pass and the projection on the modulation's axis; the clock (
 from the spectral line of the squared derivative at the chip rate; chip integrals (the chip matched
 filter) correlated with the pilot + preamble to find the reply and its polarity; the kind (RN16 or EPC,
 from a quiet T2 after 17 symbols) and the EPC length from the PC; start and chip length refined over
-the whole reply by an early-late gate at every decided edge; bits by Viterbi (maximum-likelihood
-sequence). Every step is one numpy operation over all windows of a chunk, so the Python overhead is
-paid per chunk, not per reply. Windows are first block-averaged to about 4 samples per chip.
+the whole reply by an early-late gate at every decided edge; bits by hard decisions where they pass
+the CRC-16, else by Viterbi (maximum-likelihood sequence). Every step is one numpy operation over all
+windows of a pass, so the Python overhead is paid per pass, not per reply. Windows are first
+block-averaged to about 4 samples per chip.
 
 Time convention as in :mod:`polo.sdr.gen2.chips`: sample n stands for [n - 0.5, n + 0.5).
 """
@@ -20,7 +21,7 @@ import scipy.fft as sfft
 from scipy.ndimage import uniform_filter1d
 
 from polo.sdr.gen2.chips import block_any, block_mean, fast_len
-from polo.sdr.gen2.crc import crc16_ok
+from polo.sdr.gen2.crc import crc16_ok_rows
 from polo.sdr.gen2.tag_encoding import ReplyFormat, preamble_chips, reply_chips_rows
 from polo.sdr.gen2.trellis import initial_state, viterbi_rows
 
@@ -56,7 +57,8 @@ class _Rows:
         # interpolation is a gather, no search. Two end columns hold the total, so that the point after
         # the last one can be gathered too.
         self.stride = n + 3
-        cs = np.zeros((b, n + 3))
+        cs = np.empty((b, n + 3))
+        cs[:, 0] = 0.0
         # In double, in place (numpy's cumsum is slow when it converts on the fly).
         cs[:, 1 : n + 1] = r
         np.cumsum(cs[:, 1 : n + 1], axis=1, out=cs[:, 1 : n + 1])
@@ -74,12 +76,12 @@ class _Rows:
         ends = u[:, :: max(count - 1, 1)]
         if count and (ends.min() < 0.0 or ends.max() > self.n + 1.0):
             np.clip(u, 0.0, self.n + 1.0, out=u)
-        i = np.floor(u)
-        frac = np.subtract(u, i, out=u)
-        i += (rows * float(self.stride))[:, None]
-        flat = i.astype(np.int64)
+        # The times are not negative, so truncation is the floor.
+        flat = u.astype(np.int64)
+        frac = np.subtract(u, flat, out=u)
+        flat += (rows * self.stride)[:, None]
         # The indices are in range, so "wrap" only skips the bounds check (and the copy "raise" makes of out).
-        lo = self.fp.take(flat, out=i, mode="wrap")
+        lo = self.fp.take(flat, mode="wrap")
         out = self.fp_next.take(flat, mode="wrap")
         out -= lo
         out *= frac
@@ -112,13 +114,15 @@ def _spectral_clock_rows(r: np.ndarray, valid: np.ndarray, nominal: float, tol: 
     p = padded[:, : dv.shape[1]]
     np.subtract(r[:, 1:], r[:, :-1], out=p)
     p *= p
-    p *= dv
+    # Zeros where the mask is off, set by copyto (a product with the mask is a slower, casting pass).
+    off = ~dv
+    np.copyto(p, 0, where=off)
     weight = np.maximum(p.sum(axis=1, dtype=np.float64), 1e-300)
     # Centroid of the transitions: the phase of the line is referred to it, which keeps the phase right
     # between FFT bins (the reply need not fill the window).
     centre = (p @ (np.arange(p.shape[1], dtype=np.float32) + 0.5)).astype(np.float64) / weight
     p -= (weight / np.maximum(dv.sum(axis=1), 1)).astype(np.float32)[:, None]
-    p *= dv
+    np.copyto(p, 0, where=off)
     spec = sfft.rfft(padded, axis=1)
     f0 = 1.0 / nominal
     lo = max(int(np.floor(f0 * (1.0 - tol) * n_fft)), 1)
@@ -189,7 +193,9 @@ def _gate_step(
     tau *= edge_sign
     tau *= (polarity / (2.0 * amp))[:, None]
     half = 0.5 * period[:, None]
-    np.clip(tau, -half, half, out=tau)
+    # Clipped by minimum and maximum: np.clip's wrapper costs more than the two passes here.
+    np.minimum(tau, half, out=tau)
+    np.maximum(tau, -half, out=tau)
     t0, t1 = tau.sum(axis=1), tau @ k
     slope = (s0 * t1 - s1 * t0) / det
     offset = (t0 - slope * s1) / s0
@@ -200,10 +206,13 @@ def _edge_fit(template: np.ndarray) -> tuple[np.ndarray, ...]:
     """The template's chip before each edge (0 where there is none), and the least-squares sums of a
     line over the edge indices."""
     k = np.arange(1, template.shape[1], dtype=np.float64)
-    w = (template[:, 1:] != template[:, :-1]).astype(np.float64)
+    # Chips are +/-1: half the step is the chip before an edge, and 0 where there is none.
+    edge_sign = template[:, :-1] - template[:, 1:]
+    edge_sign *= 0.5
+    w = np.abs(edge_sign)
     s0 = np.maximum(w.sum(axis=1), 2.0)
     s1, s2 = w @ k, w @ (k * k)
-    return w * template[:, :-1], k, s0, s1, np.maximum(s0 * s2 - s1 * s1, 1e-9)
+    return edge_sign, k, s0, s1, np.maximum(s0 * s2 - s1 * s1, 1e-9)
 
 
 def _amplitudes(
@@ -233,29 +242,14 @@ def _amplitudes(
     return np.einsum("gt,gt->g", raw - mean_x[:, None], centred) / power
 
 
-def decode_windows(
-    windows: list[np.ndarray],
-    *,
-    fmt: ReplyFormat,
-    sample_rate_hz: float,
-    expect: str | None = None,
-    blank: list[np.ndarray] | None = None,
-    blf_tolerance: float = 0.12,
-    accept: float = 0.6,
-    with_amplitude: bool = True,
-) -> list[WindowDecode | None]:
-    """Decode the first reply of every window (complex samples, DC allowed); None where there is none.
-
-    ``with_amplitude`` adds the complex modulation constant of each reply (one more pass over it).
-    """
-    if not windows:
-        return []
-    fs = sample_rate_hz
-    chip = fs / (2.0 * fmt.blf_hz)
-    q = max(int(chip // 4), 1)
-    lengths = np.array([w.size // q for w in windows])
-    n = int(lengths.max())
+def _acquire(
+    windows: list[np.ndarray], blank: list[np.ndarray] | None, lengths: np.ndarray, n: int, q: int,
+    chip_q: float, fmt: ReplyFormat, blf_tolerance: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Rows (padded to ``n``) projected on the modulation's axis, the noise power across it, and the
+    spectral clock: (r, noise, chip length, first chip edge), in blocks of ``q`` samples."""
     b = len(windows)
+    symbol_q = fmt.m * 2 * chip_q
     # Single precision up to the projection (memory traffic dominates); running sums in double after it.
     # Each row less its mean, zeros after it.
     raw = np.zeros((b, n), dtype=np.complex64)
@@ -265,8 +259,6 @@ def decode_windows(
     for i in np.flatnonzero(lengths < n).tolist():
         raw[i, lengths[i] :] = 0
     valid = np.arange(n)[None, :] < lengths[:, None]
-    chip_q = chip / q
-    symbol_q = fmt.m * 2 * chip_q
     # High-pass over a symbol (Miller, which has no content below the subcarrier) or four (FM0): takes out
     # the carrier (also a slowly rotating one, under CFO), its settling after a command and the slot steps.
     # Blanked samples are zeroed after it: zeroing first would turn the carrier into steps at their edges.
@@ -275,7 +267,7 @@ def decode_windows(
     if blank is not None:
         for i, mask in enumerate(blank):
             valid[i, : lengths[i]] &= ~block_any(mask, q)
-    hp *= valid
+    np.copyto(hp, 0, where=~valid)
     lag = max(int(round(chip_q)), 1)
     d = hp[:, lag:] - hp[:, :-lag]
     d *= d
@@ -284,20 +276,25 @@ def decode_windows(
     hp *= np.exp(-0.5j * np.angle(m2)).astype(np.complex64)[:, None]
     # The projection on the modulation's axis, and the noise power across it.
     r = np.ascontiguousarray(hp.real)
-    im = hp.imag.astype(np.float64)
-    noise = np.einsum("ij,ij->i", im, im) / np.maximum(lengths, 1)
+    noise = np.einsum("ij,ij->i", hp.imag, hp.imag, dtype=np.float64) / np.maximum(lengths, 1)
     del hp
-    if n < 8 * chip_q:
-        return [None] * b
     period, first = _spectral_clock_rows(r, valid, chip_q, blf_tolerance)
+    return r, noise, period, first
+
+
+def _decode_pass(
+    windows: list[np.ndarray], r: np.ndarray, lengths: np.ndarray, noise: np.ndarray, period: np.ndarray,
+    first: np.ndarray, total_chips: int, *, fmt: ReplyFormat, q: int, expect: str | None, accept: float,
+    with_amplitude: bool,
+) -> list[WindowDecode | None]:
+    """:func:`decode_windows` after the clock, for rows of ``r`` whose clock (chip length ``period``, first
+    edge ``first``) is known; ``total_chips`` the chips of the longest row of all passes."""
+    b = len(windows)
     integ = _Rows(r)
     rows = np.arange(b)
     pre = preamble_chips(m=fmt.m, trext=fmt.trext)
     n_pre = pre.size
     counts = np.floor((lengths - first) / period).astype(np.int64) - 1
-    total_chips = int(max(counts.max(), 0))
-    if total_chips < n_pre:
-        return [None] * b
     # Integrals at every half chip of the clock, from a chip before the first edge to three after the last
     # counted chip: the chips, and the first timing of every decode below (a reply starts on a chip edge
     # of the clock, one chip either side at most).
@@ -328,11 +325,11 @@ def decode_windows(
     start = first + k0 * period
     chips_per_symbol = 2 * fmt.m
 
-    def decode_at(
+    def refine(
         sel: np.ndarray, k: np.ndarray, pol: np.ndarray, n_bits: int
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Refined timing, Viterbi bits and the reply's chips (times polarity) for the rows ``sel``, the
-        reply first taken to start at their clock's chip edge ``k``.
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Refined start and chip length, and the hard decisions at the first timing, for the rows
+        ``sel``, the reply first taken to start at their clock's chip edge ``k``.
 
         The timing is refined over the whole reply by two early-late steps (the gate is linear only
         within half a chip) against the hard decisions at the first timing.
@@ -340,7 +337,7 @@ def decode_windows(
         n_t = n_pre + (n_bits + 1) * chips_per_symbol
         per = period[sel]
         st = first[sel] + k * per
-        g = halfgrid.take((sel * n_half + 2 * (k + 1))[:, None] + np.arange(2 * n_t + 1))
+        g = np.lib.stride_tricks.sliding_window_view(halfgrid, 2 * n_t + 1, axis=1)[sel, 2 * (k + 1)]
         # The chip bounds of the hard decisions are the even points of the first step's integrals.
         data = np.diff(g[:, 2 * n_pre : 2 * (n_pre + n_bits * chips_per_symbol) + 1 : 2], axis=1)
         guess = _hard_rows(_half_sums(pol[:, None] * data, fmt.m), fmt.m)
@@ -348,8 +345,30 @@ def decode_windows(
         line = _edge_fit(template)
         st, per = _gate_step(g, template, pol, st, per, line)
         st, per = _gate_step(integ.grid(sel, st, 0.5 * per, 2 * n_t + 1), template, pol, st, per, line)
-        chips = pol[:, None] * integ.chips(sel, st, per, n_t)
-        return viterbi_rows(_half_sums(chips[:, n_pre:], fmt.m), fmt.m, state0)[:, :n_bits], st, per, chips
+        return st, per, guess
+
+    def viterbi_at(
+        sel: np.ndarray, st: np.ndarray, per: np.ndarray, pol: np.ndarray, n_bits: int
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Viterbi bits and the reply's chips (times polarity) for the rows ``sel`` at their timing."""
+        chips = pol[:, None] * integ.chips(sel, st, per, n_pre + (n_bits + 1) * chips_per_symbol)
+        return viterbi_rows(_half_sums(chips[:, n_pre:], fmt.m), fmt.m, state0)[:, :n_bits], chips
+
+    def decode_epc(
+        sel: np.ndarray, k: np.ndarray, pol: np.ndarray, n_bits: int
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Bits, start, chip length and CRC-16 check of EPC replies (see ``refine``).
+
+        Hard decisions whose CRC-16 holds are the ML sequence too (barring a 2^-16 coincidence), so
+        Viterbi runs only on the rows where they fail.
+        """
+        st, per, bits = refine(sel, k, pol, n_bits)
+        good = crc16_ok_rows(bits)
+        redo = np.flatnonzero(~good)
+        if redo.size:
+            bits[redo] = viterbi_at(sel[redo], st[redo], per[redo], pol[redo], n_bits)[0]
+            good[redo] = crc16_ok_rows(bits[redo])
+        return bits, st, per, good
 
     ok = quality >= accept
     ok &= start + (n_pre + (RN16_BITS + 1) * chips_per_symbol) * period <= lengths
@@ -388,7 +407,9 @@ def decode_windows(
             size = sel.size
             offsets = np.repeat([0, -1, 1], size)
             pol3 = np.tile(polarity[sel], 3) * np.where(offsets, -1.0, 1.0)
-            bits3, st3, per3, chips3 = decode_at(np.tile(sel, 3), np.tile(k0[sel], 3) + offsets, pol3, n_bits)
+            sel3 = np.tile(sel, 3)
+            st3, per3, _ = refine(sel3, np.tile(k0[sel], 3) + offsets, pol3, n_bits)
+            bits3, chips3 = viterbi_at(sel3, st3, per3, pol3, n_bits)
             score = np.einsum("gt,gt->g", chips3, reply_chips_rows(bits3, m=fmt.m, trext=fmt.trext)).reshape(3, size)
             cols = np.arange(size)
             best = np.zeros(size, dtype=np.int64)
@@ -398,22 +419,23 @@ def decode_windows(
             bits, st, per = bits3[pick], st3[pick], per3[pick]
             crc: list[bool | None] = [None] * size
         else:
-            bits, st, per, _ = decode_at(sel, k0[sel], polarity[sel], n_bits)
+            bits, st, per, good = decode_epc(sel, k0[sel], polarity[sel], n_bits)
             # A Miller preamble also matches, inverted, one chip off (the subcarrier's period): where the
             # CRC fails, try those alignments before giving up.
-            bad = np.flatnonzero([not crc16_ok(b) for b in bits])
+            bad = np.flatnonzero(~good)
             for shift, flip in ((-1, -1.0), (1, -1.0), (-1, 1.0), (1, 1.0)):
                 if bad.size == 0:
                     break
                 rows_b = sel[bad]
-                b2, st2, per2, _ = decode_at(rows_b, k0[rows_b] + shift, flip * polarity[rows_b], n_bits)
-                good = np.array([crc16_ok(b) for b in b2], dtype=bool)
+                b2, st2, per2, good = decode_epc(rows_b, k0[rows_b] + shift, flip * polarity[rows_b], n_bits)
                 bits[bad[good]], st[bad[good]], per[bad[good]] = b2[good], st2[good], per2[good]
                 bad = bad[~good]
             crc = np.isin(np.arange(sel.size), bad, invert=True).tolist()
-        final = reply_chips_rows(bits, m=fmt.m, trext=fmt.trext).astype(np.float64)
         amplitude = (
-            _amplitudes(windows, sel, st * q + 0.5 * (q - 1), per * q, final)
+            _amplitudes(
+                windows, sel, st * q + 0.5 * (q - 1), per * q,
+                reply_chips_rows(bits, m=fmt.m, trext=fmt.trext).astype(np.float64),
+            )
             if with_amplitude
             else np.full(sel.size, np.nan + 0j)
         )
@@ -428,4 +450,54 @@ def decode_windows(
                 kind=kind, bits=row_bits.copy(), start=at, chip_samples=chip_samples, quality=qual,
                 amplitude=complex(amp), noise=noise_i, crc_ok=crc_i,
             )
+    return results
+
+
+def decode_windows(
+    windows: list[np.ndarray],
+    *,
+    fmt: ReplyFormat,
+    sample_rate_hz: float,
+    expect: str | None = None,
+    blank: list[np.ndarray] | None = None,
+    blf_tolerance: float = 0.12,
+    accept: float = 0.6,
+    with_amplitude: bool = True,
+    rows_per_pass: int = 40,
+) -> list[WindowDecode | None]:
+    """Decode the first reply of every window (complex samples, DC allowed); None where there is none.
+
+    ``with_amplitude`` adds the complex modulation constant of each reply (one more pass over it).
+    The windows go through in passes of ``rows_per_pass``, so that the arrays of a pass stay in the
+    CPU's caches; all passes share the padded lengths (FFT sizes), so a window's decode does not depend
+    on the pass it is in.
+    """
+    if not windows:
+        return []
+    fs = sample_rate_hz
+    chip = fs / (2.0 * fmt.blf_hz)
+    q = max(int(chip // 4), 1)
+    lengths = np.array([w.size // q for w in windows])
+    n = int(lengths.max())
+    b = len(windows)
+    chip_q = chip / q
+    if n < 8 * chip_q:
+        return [None] * b
+    n_passes = -(-b // rows_per_pass)
+    passes = [slice(b * j // n_passes, b * (j + 1) // n_passes) for j in range(n_passes)]
+    parts = [
+        _acquire(windows[p], None if blank is None else blank[p], lengths[p], n, q, chip_q, fmt, blf_tolerance)
+        for p in passes
+    ]
+    period, first = np.concatenate([part[2] for part in parts]), np.concatenate([part[3] for part in parts])
+    n_pre = preamble_chips(m=fmt.m, trext=fmt.trext).size
+    total_chips = int(max((np.floor((lengths - first) / period).astype(np.int64) - 1).max(), 0))
+    if total_chips < n_pre:
+        return [None] * b
+    results: list[WindowDecode | None] = []
+    for p, (r, noise, _, _) in zip(passes, parts, strict=True):
+        results += _decode_pass(
+            windows[p], r, lengths[p], noise, period[p], first[p], total_chips, fmt=fmt, q=q, expect=expect,
+            accept=accept, with_amplitude=with_amplitude,
+        )
     return results

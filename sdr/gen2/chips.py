@@ -54,10 +54,13 @@ def block_any(mask: np.ndarray, d: int) -> np.ndarray:
     return out
 
 
-def moving_sum(x: np.ndarray, width: int) -> np.ndarray:
-    """Sum over the ``width`` samples ending at each index (shorter at the start), via one cumsum."""
+def moving_sum(x: np.ndarray, width: int, *, overwrite: bool = False) -> np.ndarray:
+    """Sum over the ``width`` samples ending at each index (shorter at the start), via one cumsum.
+
+    ``overwrite``: the running sum goes into ``x`` itself (float or complex), saving an array.
+    """
     width = max(int(width), 1)
-    c = np.cumsum(x, axis=0)
+    c = np.cumsum(x, axis=0, out=x if overwrite else None)
     out = np.empty_like(c)
     out[:width] = c[:width]
     np.subtract(c[width:], c[:-width], out=out[width:])

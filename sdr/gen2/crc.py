@@ -11,6 +11,8 @@ Bits are numpy uint8 arrays of 0/1, most significant (first transmitted) bit fir
 
 from __future__ import annotations
 
+from functools import cache
+
 import numpy as np
 
 CRC5_PRESET = 0b01001
@@ -86,6 +88,24 @@ def crc5_ok(bits_with_crc: np.ndarray) -> bool:
 def crc16_ok(bits_with_crc: np.ndarray) -> bool:
     """True if the last 16 bits are the CRC-16 of the bits before them (Gen2 residue 0x1D0F)."""
     return _crc16_register(bits_with_crc) == CRC16_RESIDUE
+
+
+@cache
+def _crc16_affine(n_bits: int) -> tuple[np.ndarray, np.ndarray]:
+    """The CRC-16 as an affine map over GF(2) of ``n_bits`` bits (Gen2 Annex F): (n_bits, 16) rows, one
+    per input bit, and the 16 bits an intact reply (data + its CRC-16) gives."""
+    unit = np.eye(n_bits, dtype=np.uint8)
+    zero = crc16(np.zeros(n_bits, dtype=np.uint8))
+    bit = 1 << np.arange(15, -1, -1)
+    rows = np.array([crc16(e) ^ zero for e in unit])[:, None] & bit
+    target = ((CRC16_RESIDUE ^ 0xFFFF ^ zero) & bit) != 0
+    return (rows != 0).astype(np.float64), target
+
+
+def crc16_ok_rows(bits: np.ndarray) -> np.ndarray:
+    """:func:`crc16_ok` of every row of ``bits`` (G, n), by one matrix product."""
+    rows, target = _crc16_affine(bits.shape[1])
+    return np.all((bits @ rows) % 2 == target, axis=1)
 
 
 def int_to_bits(value: int, width: int) -> np.ndarray:

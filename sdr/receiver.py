@@ -95,6 +95,18 @@ class ReceiverStatus:
 
 
 @dataclass(frozen=True)
+class DecoderInput:
+    """One block ready for the reply decoder, at the front end's output rate: ``x`` with the carrier model
+    removed and each slot's phase undone, ``blank`` over the reader's commands and off the slot grid; ``y``
+    the front end's output and ``alignment`` its slots (for TCE)."""
+
+    x: np.ndarray
+    blank: np.ndarray
+    y: np.ndarray
+    alignment: SlotAlignment
+
+
+@dataclass(frozen=True)
 class ReceiverResult:
     snapshots: tuple[ChannelSnapshot, ...]
     status: ReceiverStatus
@@ -198,6 +210,20 @@ class Receiver:
     # -- one block ------------------------------------------------------------------------------------------
     def _block(self, samples: np.ndarray, start_sample: int, final: bool) -> None:
         cfg = self.config
+        block = self.prepare(samples, start_sample)
+        if block is None:
+            return
+        limit = block.y.size if final else block.y.size - self.overlap // cfg.frontend.decimation
+        kinds = ("RN16", "EPC") if cfg.decode_rn16 else ("EPC",)
+        found = self.decoder(block.x, sample_rate_hz=cfg.frontend.output_rate_hz, fmt=cfg.reply, blank=block.blank,
+                             kinds=kinds)
+        usable = [reply for reply in found if reply.start_sample < limit and self._count(reply)]
+        self._fit(usable, block.y, block.alignment, start_sample)
+
+    def prepare(self, samples: np.ndarray, start_sample: int) -> DecoderInput | None:
+        """One block through the front end and the slot alignment, made ready for the reply decoder; None
+        (and counted in the status) when it holds no carrier or no switching."""
+        cfg = self.config
         self.status.blocks += 1
         carrier = None if self._carrier is None else self.frontend.track_carrier(samples, self._carrier)
         if carrier is None:
@@ -206,14 +232,14 @@ class Receiver:
             except NoCarrierError:
                 self._carrier = None
                 self.status.no_carrier_blocks += 1
-                return
+                return None
         self._carrier = carrier
         level = float(np.mean(np.abs(samples[:: 97]) ** 2))
         self._carrier_level = max(self._carrier_level, level)
         if level < 0.01 * self._carrier_level:
             # 20 dB below what this capture's carrier reached: the reader stopped (what is left is DC).
             self.status.no_carrier_blocks += 1
-            return
+            return None
         self.status.carrier_hz = carrier.freq_hz
         # The IQ image of the carrier sits at -2 f: inside the pass band the fit of dc_and_image below
         # removes it (with the image of everything else), outside only the front end's blind correction can.
@@ -230,7 +256,7 @@ class Receiver:
                 self.status.no_carrier_blocks += 1
             else:
                 self.status.no_switching_blocks += 1
-            return
+            return None
         omega = 2 * np.pi * carrier.freq_hz / cfg.frontend.output_rate_hz
         if abs(carrier.freq_hz) * y.size / cfg.frontend.output_rate_hz >= 20:
             block = max(2, int(round(2 * fs_out / cfg.reply.blf_hz)))
@@ -242,11 +268,7 @@ class Receiver:
         for flag in al.flags:
             self.status.problem(f"slot alignment: {flag} (enable the firmware's frame marker)")
         x, blank = decoder_baseband(y, al, busy, self.tail_samples + 2)
-        limit = y.size if final else y.size - self.overlap // cfg.frontend.decimation
-        kinds = ("RN16", "EPC") if cfg.decode_rn16 else ("EPC",)
-        usable = [reply for reply in self.decoder(x, sample_rate_hz=fs_out, fmt=cfg.reply, blank=blank, kinds=kinds)
-                  if reply.start_sample < limit and self._count(reply)]
-        self._fit(usable, y, al, start_sample)
+        return DecoderInput(x=x, blank=blank, y=y, alignment=al)
 
     def _count(self, reply: Reply) -> bool:
         """Count a reply in the status; whether it is an EPC reply of a wanted tag with a good CRC."""

@@ -369,7 +369,12 @@ def _frame_average(levels: np.ndarray, valid: np.ndarray, n_frame: int) -> np.nd
 
 
 def _fold(levels: np.ndarray, valid: np.ndarray, position: np.ndarray, n_frame: int) -> tuple[np.ndarray, float]:
-    """Mean level per frame position, and the standard error of those means."""
+    """Mean level per frame position, and the standard error of those means.
+
+    The spread is measured between consecutive frames (same position, one frame apart), so that the
+    background's slow drift (people walking through the reader's field move the carrier over a capture)
+    does not count as noise; with the wrong frame length the pairs mix states and the spread is large.
+    """
     w = valid.astype(float)
     cnt = np.bincount(position, weights=w, minlength=n_frame)
     if np.any(cnt == 0):
@@ -378,8 +383,11 @@ def _fold(levels: np.ndarray, valid: np.ndarray, position: np.ndarray, n_frame: 
         np.bincount(position, weights=w * levels.real, minlength=n_frame)
         + 1j * np.bincount(position, weights=w * levels.imag, minlength=n_frame)
     ) / cnt
-    resid = np.abs(levels - mean[position]) ** 2 * w
-    var = np.bincount(position, weights=resid, minlength=n_frame) / np.maximum(cnt - 1, 1)
+    pair = w[n_frame:] * w[:-n_frame]
+    pairs = np.bincount(position[:-n_frame], weights=pair, minlength=n_frame)
+    spread = np.bincount(position[:-n_frame], weights=np.abs(levels[n_frame:] - levels[:-n_frame]) ** 2 * pair,
+                         minlength=n_frame)
+    var = np.where(pairs > 0, spread / (2 * np.maximum(pairs, 1)), np.inf)
     return mean, float(np.sqrt(np.max(var / cnt)))
 
 

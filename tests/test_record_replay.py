@@ -68,3 +68,27 @@ def test_eval_tce_and_bench_rx_keys(capsys) -> None:
     out = json.loads(capsys.readouterr().out)
     assert out["sample_rate_hz"] == 25e6 and out["used_replies"] > 0 and out["decode_success"] == 1.0
     assert out["capture_realtime_factor"] == pytest.approx(out["msps"] / 25)
+
+
+def test_decode_of_a_polo_recording_in_a_room_with_people(tmp_path, capsys) -> None:
+    """A recording with the board switching, in the room (people walking move the carrier): polo decode goes
+    through the receiver's front end, every RN16 is the one the reader ACKed (the reader's own decode), every
+    EPC reply has a good CRC, both demodulators agree; polo replay gives snapshots from the whole capture."""
+    path = str(tmp_path / "room")
+    assert main(["record", "--out", path, "--duration-s", "0.2", "--scene", "room", "--seed", "3"]) == 0
+    capsys.readouterr()
+    assert main(["decode", path + ".sigmf-meta", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["front_end"] == "receiver"
+    acks = [c for c in out["commands"] if c["type"] == "ACK"]
+    rn16 = [r for r in out["replies"] if r["kind"] == "RN16"]
+    epc = [r for r in out["replies"] if r["kind"] == "EPC"]
+    assert len(acks) >= 40 and len(rn16) == len(acks) and len(epc) == len(acks)
+    for ack in acks:
+        before = [r for r in rn16 if r["start"] < ack["start"]]
+        assert int(before[-1]["hex"], 16) == ack["rn16"]
+    assert all(r["crc_ok"] for r in epc)
+    assert all(r["demodulators_agree"] for r in out["replies"])
+    assert main(["replay", path, "--json"]) == 0
+    replay = json.loads(capsys.readouterr().out)
+    assert len(replay["snapshots"]) >= len(epc) // 8 - 1 and all(s["valid"] for s in replay["snapshots"])

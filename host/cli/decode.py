@@ -16,6 +16,7 @@ from polo.sdr.gen2.commands import Query
 from polo.sdr.gen2.pie import ReaderFrame, decode_commands
 from polo.sdr.gen2.tag_encoding import ReplyFormat
 from polo.sdr.packets import DetectorConfig, Reply, find_replies, max_reply_samples
+from polo.sdr.receiver import Receiver
 from polo.sdr.sources import SigmfSource
 
 
@@ -91,6 +92,34 @@ def _reply_json(r: Reply, frames: list[ReaderFrame], fs: float) -> dict[str, Any
 CHUNK_SAMPLES = 1 << 22
 
 
+def _polo_receiver(meta: dict[str, Any], fs: float, fmt: ReplyFormat) -> Receiver | None:
+    """The receiver for a recording that holds the board's switch configuration (None for others)."""
+    if "polo:switch_config" not in meta:
+        return None
+    from polo.array import load_array  # noqa: PLC0415
+    from polo.cli.record import receiver_config_from  # noqa: PLC0415
+    from polo.sdr.frontend import FrontEndConfig  # noqa: PLC0415
+
+    config = receiver_config_from(meta, fs, load_array())
+    return Receiver(replace(config, reply=fmt, frontend=FrontEndConfig.for_reply(fs, fmt.blf_hz)))
+
+
+def _minimal_decode(x: np.ndarray, a: int, fs: float, cfo_hz: float, fmt: ReplyFormat, local: list[ReaderFrame],
+                    frames: list[ReaderFrame]) -> list[Reply]:
+    """Replies in the chunk ``x`` (from sample ``a``) after the minimal front end, reader commands blanked."""
+    rotated = x * np.exp(-2j * np.pi * cfo_hz / fs * (a + np.arange(x.size)))
+    baseband = rotated - complex(np.median(rotated.real), np.median(rotated.imag))
+    blank = np.zeros(x.size, dtype=bool)
+    # This chunk's commands, and those kept from the previous one that reach into it (a chunk can start
+    # inside a command, whose fragment alone does not decode).
+    shifted = [(f.start_sample, f.end_sample, f.tari_s) for f in local]
+    shifted += [(f.start_sample - a, f.end_sample - a, f.tari_s) for f in frames if f.end_sample > a]
+    for lo, hi, tari_s in shifted:
+        guard = int(2 * tari_s * fs)
+        blank[max(int(lo) - guard, 0) : max(int(hi) + guard, 0)] = True
+    return find_replies(baseband, sample_rate_hz=fs, fmt=fmt, blank=blank, config=DetectorConfig(demodulator="both"))
+
+
 def _reply_format(frames: list[ReaderFrame], source: SigmfSource, blf_hz: float | None, m: int | None,
                   trext: bool | None) -> ReplyFormat:
     """The tags' reply format: from the first good Query, else the options, else the recording's metadata."""
@@ -135,28 +164,32 @@ def decode_recording(
 
     head = samples(0, min(chunk_samples, total))
     fmt = _reply_format(decode_commands(np.abs(head), sample_rate_hz=fs), source, blf_hz, m, trext)
-    # Minimal front end for recordings: the carrier's frequency offset undone (the reader and the radio
-    # need not share a clock), its level removed (median); the reader's commands are blanked.
+    # A POLO recording (its switch configuration in the metadata) goes through the receiver's own front end
+    # and slot alignment, whose carrier model takes out the array's switching steps (tens of dB over a
+    # far tag). Any other recording gets a minimal front end: the carrier's frequency offset undone (the
+    # reader and the radio need not share a clock), its level removed (median), the reader's commands
+    # blanked.
+    receiver = _polo_receiver(source.metadata, fs, fmt)
     cfo_hz = carrier_offset_hz(head, fs)
     overlap = max_reply_samples(fmt, fs) + int(5e-3 * fs)
     frames: list[ReaderFrame] = []
     replies: list[Reply] = []
+    front_ends: set[str] = set()
     for a in range(0, total, chunk_samples):
         x = samples(a, min(a + chunk_samples + overlap, total))
         local = decode_commands(np.abs(x), sample_rate_hz=fs)
-        rotated = x * np.exp(-2j * np.pi * cfo_hz / fs * (a + np.arange(x.size)))
-        baseband = rotated - complex(np.median(rotated.real), np.median(rotated.imag))
-        blank = np.zeros(x.size, dtype=bool)
-        # This chunk's commands, and those kept from the previous one that reach into it (a chunk can
-        # start inside a command, whose fragment alone does not decode).
-        shifted = [(f.start_sample, f.end_sample, f.tari_s) for f in local]
-        shifted += [(f.start_sample - a, f.end_sample - a, f.tari_s) for f in frames if f.end_sample > a]
-        for lo, hi, tari_s in shifted:
-            guard = int(2 * tari_s * fs)
-            blank[max(int(lo) - guard, 0) : max(int(hi) + guard, 0)] = True
-        found = find_replies(
-            baseband, sample_rate_hz=fs, fmt=fmt, blank=blank, config=DetectorConfig(demodulator="both")
-        )
+        prepared = None if receiver is None else receiver.prepare(x, a)
+        if receiver is not None and prepared is not None:
+            d = receiver.config.frontend.decimation
+            decoded = find_replies(prepared.x, sample_rate_hz=fs / d, fmt=fmt, blank=prepared.blank,
+                                   config=DetectorConfig(demodulator="both"))
+            # Back to the recording's samples from the front end's decimated ones.
+            found = [replace(r, start_sample=r.start_sample * d, start_exact=r.start_exact * d,
+                             n_samples=r.n_samples * d) for r in decoded]
+            front_ends.add("receiver")
+        else:
+            found = _minimal_decode(x, a, fs, cfo_hz, fmt, local, frames)
+            front_ends.add("minimal")
         # Keep what starts in this chunk's own part and after everything already kept (an overlap's
         # fragment of a command or reply seen whole before is dropped).
         last = a + chunk_samples if a + chunk_samples < total else total + 1
@@ -174,6 +207,7 @@ def decode_recording(
         "sample_rate_hz": fs,
         "samples": int(total),
         "carrier_offset_hz": round(cfo_hz, 1),
+        "front_end": "+".join(sorted(front_ends)),
         "problems": source.problems,
         "reply_format": {"blf_hz": round(fmt.blf_hz, 1), "m": fmt.m, "trext": fmt.trext, "name": fmt.name},
         "commands": [_command_json(f, fs) for f in frames],

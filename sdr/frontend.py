@@ -303,15 +303,12 @@ class FrontEnd:
         return [out[k][o // d : o // d + -(-w.size // d)]
                 for w, k, o in zip(waves, lane.tolist(), offset.tolist(), strict=True)]
 
-    def process(self, samples: np.ndarray, start_sample: int, carrier: CarrierEstimate,
-                correct_iq: bool = True) -> np.ndarray:
+    def process(self, samples: np.ndarray, start_sample: int, carrier: CarrierEstimate) -> np.ndarray:
         """DC and IQ imbalance removed, carrier at 0 Hz, channel filtered and decimated (complex64); the mixer's
-        phase counts from sample 0 of the capture, so consecutive blocks are phase-continuous.
-        ``correct_iq=False`` leaves the IQ image for a later fit on the output (the receiver's, which
-        also takes what the blind correction here leaves)."""
+        phase counts from sample 0 of the capture, so consecutive blocks are phase-continuous."""
         omega = 2 * np.pi * carrier.freq_hz / self.config.sample_rate_hz
-        cross, scale = (carrier.iq_cross, carrier.iq_scale) if correct_iq else (0.0, 1.0)
-        y = self._decimating_filter(np.asarray(samples, dtype=np.complex64), omega, carrier.dc, cross, scale)
+        y = self._decimating_filter(np.asarray(samples, dtype=np.complex64), omega, carrier.dc, carrier.iq_cross,
+                                    carrier.iq_scale)
         d = self.config.decimation
         y *= rotator(y.size, -omega * d, start_sample / d)
         return y

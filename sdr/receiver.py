@@ -241,10 +241,7 @@ class Receiver:
             self.status.no_carrier_blocks += 1
             return None
         self.status.carrier_hz = carrier.freq_hz
-        # The IQ image of the carrier sits at -2 f: inside the pass band the fit of dc_and_image below
-        # removes it (with the image of everything else), outside only the front end's blind correction can.
-        image_in_band = 2 * abs(carrier.freq_hz) < cfg.frontend.bandwidth_hz
-        y = self.frontend.process(samples, start_sample, carrier, correct_iq=not image_in_band)
+        y = self.frontend.process(samples, start_sample, carrier)
         fs_out = cfg.frontend.output_rate_hz
         busy = reader_activity(y, max_gap=int(cfg.max_pie_symbol_s * fs_out), margin=2 * self.tail_samples)
         try:

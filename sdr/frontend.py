@@ -77,13 +77,16 @@ class FrontEndConfig:
 
 @dataclass(frozen=True)
 class CarrierEstimate:
-    """The reader carrier in a block: frequency from the centre, level over the noise, DC offset removed."""
+    """The reader carrier in a block: frequency from the centre, level over the noise, DC offset removed.
+    ``rotating``: the carrier turned over enough cycles in the block to tell it from the DC offset (then DC
+    and IQ imbalance were estimated; else they are one constant with the carrier)."""
 
     freq_hz: float
     peak_over_median_db: float
     dc: complex
     iq_cross: float = 0.0
     iq_scale: float = 1.0
+    rotating: bool = False
 
 
 def _parabolic_peak(mag2: np.ndarray, k: int) -> float:
@@ -127,7 +130,7 @@ class FrontEnd:
         # 1 / decimation of the spectral fold is taken into the taps' spectrum.
         self._lead = -(-(self.taps.size - 1) // d) * d
         self._fft_len = d << max(int(np.ceil(np.log2(max(1024, 4 * self._lead) / d))), 0)
-        self._spectra: dict[float, np.ndarray] = {}
+        self._spectrum_at_dc = self._moved_spectrum(0.0)
 
     @property
     def noise_excess(self) -> float:
@@ -165,7 +168,8 @@ class FrontEnd:
         kk = k if k < n_fft // 2 else k - n_fft
         coarse_hz = (kk + _parabolic_peak(mag2, k)) * bin_hz
         cycles = abs(coarse_hz) * x.size / cfg.sample_rate_hz
-        if cycles >= 20:
+        rotating = cycles >= 20
+        if rotating:
             whole = int(round(np.floor(cycles) / abs(coarse_hz) * cfg.sample_rate_hz))
             dc = complex(np.mean(x[:whole]))
             cross, scale = _iq_moments(x[::3] - dc)
@@ -174,7 +178,8 @@ class FrontEnd:
             dc, cross, scale = 0j, 0.0, 1.0
         part = x[: cfg.fine_max_samples]
         fine_hz = coarse_hz + self._residual(self.correct(part, dc, cross, scale), coarse_hz)[0]
-        return CarrierEstimate(freq_hz=fine_hz, peak_over_median_db=peak_db, dc=dc, iq_cross=cross, iq_scale=scale)
+        return CarrierEstimate(freq_hz=fine_hz, peak_over_median_db=peak_db, dc=dc, iq_cross=cross, iq_scale=scale,
+                               rotating=rotating)
 
     @staticmethod
     def correct(x: np.ndarray, dc: complex, cross: float, scale: float, out: np.ndarray | None = None) -> np.ndarray:
@@ -191,21 +196,24 @@ class FrontEnd:
         """The carrier of the previous block followed into this one (None: it is not there any more).
 
         The radio's DC offset and IQ imbalance are kept, the frequency refined on the block's first
-        ``track_samples``; the carrier is taken as still there when it stays coherent over the lag of the
-        refinement (a hop to another channel, or a reader that stopped, decorrelates it: then search again).
+        ``track_samples``. The carrier is taken as still there when the block sums at its frequency hold most of
+        the block's power and stay coherent from one to the next: a carrier that hopped to another channel
+        averages out of the sums (a steady tone anywhere is coherent, so coherence alone cannot tell), one
+        that stopped leaves only noise. Then the caller searches again.
         """
         part = self.correct(np.asarray(samples)[: self.config.track_samples], previous.dc, previous.iq_cross,
                             previous.iq_scale)
         if part.size < 4 * self.config.fine_lag_samples:
             return None
-        residual, coherence = self._residual(part, previous.freq_hz)
-        if coherence < 0.5:
+        residual, coherence, captured = self._residual(part, previous.freq_hz)
+        if coherence < 0.5 or captured < 0.5:
             return None
         return replace(previous, freq_hz=previous.freq_hz + residual)
 
-    def _residual(self, x: np.ndarray, freq_hz: float) -> tuple[float, float]:
-        """Phase slope of the mixed carrier: mean lag product of short block averages (noise averages out),
-        and its coherence |sum z_k+1 z_k*| / sum |z_k|^2 (1 for a steady carrier at ``freq_hz``)."""
+    def _residual(self, x: np.ndarray, freq_hz: float) -> tuple[float, float, float]:
+        """Phase slope of the mixed carrier: mean lag product of short block averages (noise averages out);
+        its coherence |sum z_k+1 z_k*| / sum |z_k|^2, and the share of the samples' power the block sums
+        capture (both about 1 for a carrier at ``freq_hz`` that dominates the band)."""
         lag = self.config.fine_lag_samples
         n = (x.size // lag) * lag
         # Block sums of the mixed samples as one matrix-vector product with a block's phasors, times each
@@ -217,25 +225,21 @@ class FrontEnd:
         prod = np.sum(z[1:] * np.conj(z[:-1]))
         power = float(np.sum(np.abs(z[:-1]) ** 2))
         coherence = abs(prod) / power if power > 0 else 0.0
-        return float(np.angle(prod) / (2 * np.pi * lag / self.config.sample_rate_hz)), coherence
+        total = float(np.vdot(x[:n], x[:n]).real) * lag
+        captured = float(np.sum(np.abs(z) ** 2)) / total if total > 0 else 0.0
+        return float(np.angle(prod) / (2 * np.pi * lag / self.config.sample_rate_hz)), coherence, captured
 
     def channel_filter(self, x: np.ndarray) -> np.ndarray:
         """Linear-phase low-pass around the carrier, delay compensated, decimated: output sample j is input
         sample j * decimation (complex64)."""
         return self._decimating_filter(np.asarray(x, dtype=np.complex64))
 
-    def _spectrum(self, omega: float) -> np.ndarray:
+    def _moved_spectrum(self, omega: float) -> np.ndarray:
         """Spectrum of the taps moved to ``omega`` (rad per input sample) about their centre, over the fold's
-        1 / decimation; the last few carriers are kept (a block's carrier changes by fractions of a Hz)."""
-        spectrum = self._spectra.get(omega)
-        if spectrum is None:
-            centre = (self.taps.size - 1) // 2
-            taps = self.taps * np.exp(1j * omega * (np.arange(self.taps.size) - centre))
-            spectrum = (sfft.fft(taps, self._fft_len) / self.config.decimation).astype(np.complex64)
-            if len(self._spectra) >= 4:
-                self._spectra.pop(next(iter(self._spectra)))
-            self._spectra[omega] = spectrum
-        return spectrum
+        1 / decimation (one short FFT per block: the carrier's frequency is refined in every block)."""
+        centre = (self.taps.size - 1) // 2
+        taps = self.taps * np.exp(1j * omega * (np.arange(self.taps.size) - centre))
+        return (sfft.fft(taps, self._fft_len) / self.config.decimation).astype(np.complex64)
 
     def _decimating_filter(self, x: np.ndarray, omega: float = 0.0, dc: complex = 0j, cross: float = 0.0,
                            scale: float = 1.0) -> np.ndarray:
@@ -265,7 +269,7 @@ class FrontEnd:
         view = np.lib.stride_tricks.as_strided(xp, (frames, size), (step * xp.itemsize, xp.itemsize),
                                                writeable=False)
         spec = sfft.fft(view, axis=1)
-        spec *= self._spectrum(omega)
+        spec *= self._spectrum_at_dc if omega == 0.0 else self._moved_spectrum(omega)
         part = size // d
         folded = spec[:, :part]
         for i in range(1, d):
@@ -305,7 +309,7 @@ class FrontEnd:
 
     def process(self, samples: np.ndarray, start_sample: int, carrier: CarrierEstimate) -> np.ndarray:
         """DC and IQ imbalance removed, carrier at 0 Hz, channel filtered and decimated (complex64); the mixer's
-        phase counts from sample 0 of the capture, so consecutive blocks are phase-continuous."""
+        phase counts from sample 0 of the capture (each slot's carrier phase is measured again downstream)."""
         omega = 2 * np.pi * carrier.freq_hz / self.config.sample_rate_hz
         y = self._decimating_filter(np.asarray(samples, dtype=np.complex64), omega, carrier.dc, carrier.iq_cross,
                                     carrier.iq_scale)

@@ -22,7 +22,7 @@ from polo.sdr.gen2.batch import WindowDecode, decode_windows
 from polo.sdr.gen2.chips import block_any, block_mean, highpass, moving_sum, project_real
 from polo.sdr.gen2.crc import bits_to_hex
 from polo.sdr.gen2.demod import demodulate_zc
-from polo.sdr.gen2.tag_encoding import ReplyFormat, reply_waveform
+from polo.sdr.gen2.tag_encoding import SHORTEST_EPC_BITS, ReplyFormat, reply_waveform
 
 Kind = Literal["RN16", "EPC"]
 MAX_EPC_WORDS = 31  # the PC's 5-bit length field
@@ -211,9 +211,9 @@ def _decode_batched(
     """All bursts through the batched matched-filter decoder; bursts holding more go round again."""
     symbol = fmt.symbol_s * fs
     margin = int(np.ceil(3 * symbol))
-    # Without RN16s, the rest of a burst is not decoded when even the shortest EPC reply (PC + CRC-16,
-    # at the fastest BLF allowed) cannot fit in it: the decoder would find no EPC reply there.
-    rest = fmt.reply_s(32) * fs / (1.0 + cfg.blf_tolerance) if "RN16" not in kinds else 0.0
+    # Without RN16s, the rest of a burst is not decoded when even the shortest EPC reply (at the fastest
+    # BLF allowed) cannot fit in it: the decoder would find no EPC reply there.
+    rest = fmt.reply_s(SHORTEST_EPC_BITS) * fs / (1.0 + cfg.blf_tolerance) if "RN16" not in kinds else 0.0
     # The detector's run can end a little early in a weak reply: allow a few more symbols after it.
     spans = [(max(b.start - margin, 0), min(b.end + 2 * margin, x.size), b.end) for b in bursts]
     replies: list[Reply] = []
@@ -269,7 +269,8 @@ def find_replies(
         raise ValueError("blank must have the shape of baseband")
     bursts = _detect(x, sample_rate_hz, fmt, cfg, blank)
     if "RN16" not in kinds:
-        # An EPC reply is at least PC + one word + CRC-16 (48 bits); an RN16 burst is 17 symbols.
+        # An EPC reply is at least SHORTEST_EPC_BITS + 1 symbols, an RN16 burst 17: a burst of 30 symbols
+        # (the detector's run can end a little early) tells them apart.
         shortest = (fmt.preamble_symbols + 30) * fmt.symbol_s * sample_rate_hz
         bursts = [b for b in bursts if b.end - b.start >= shortest]
     replies = _decode_batched(x, bursts, sample_rate_hz, fmt, expect, cfg, blank, kinds)

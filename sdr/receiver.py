@@ -247,6 +247,7 @@ class Receiver:
         try:
             al = align_slots(y, cfg.plan, fs_out, busy, tail_samples=self.tail_samples)
         except NoSwitchingError:
+            self._carrier = None  # whatever was followed into this block, search afresh in the next
             if not busy.any():
                 # A steady tone with neither reader commands nor switching: the receiver's own DC offset
                 # (or a stray carrier), not a reader.
@@ -254,11 +255,12 @@ class Receiver:
             else:
                 self.status.no_switching_blocks += 1
             return None
-        omega = 2 * np.pi * carrier.freq_hz / cfg.frontend.output_rate_hz
-        if abs(carrier.freq_hz) * y.size / cfg.frontend.output_rate_hz >= 20:
+        omega = 2 * np.pi * carrier.freq_hz / fs_out
+        if carrier.rotating:
+            # The front end told DC and carrier apart: fit what its DC and IQ estimates left.
             block = max(2, int(round(2 * fs_out / cfg.reply.blf_hz)))
             passband = 2 * np.pi * cfg.frontend.bandwidth_hz / fs_out
-            y -= dc_and_image(y, ~busy, omega, al, self.tail_samples + 2, block, passband)
+            y -= dc_and_image(y, busy, omega, al, self.tail_samples + 2, block, passband)
             al = align_slots(y, cfg.plan, fs_out, busy, tail_samples=self.tail_samples,
                              grid=(al.period_samples, al.first_start))
         self.status.slot_period_samples = al.period_samples
@@ -318,7 +320,7 @@ class Receiver:
                 del self._acc[reply.epc_hex]
 
 
-def dc_and_image(y: np.ndarray, use: np.ndarray, omega: float, al: SlotAlignment, span: int, block: int,
+def dc_and_image(y: np.ndarray, busy: np.ndarray, omega: float, al: SlotAlignment, span: int, block: int,
                  passband: float) -> np.ndarray:
     """The receiver's residual DC offset and IQ image, fitted jointly against the slot levels.
 
@@ -328,8 +330,8 @@ def dc_and_image(y: np.ndarray, use: np.ndarray, omega: float, al: SlotAlignment
     those offsets; here they are least-squares fitted to ``y`` less the slot levels, with the levels'
     conjugate as the image's regressor, which removes that bias. The fit runs on means over up to
     ``block`` samples (two subcarrier periods: the tag's reply, the strongest thing left, averages out of
-    them; shorter for a fast tone, down to single samples on every fourth slot) of the slots' settled parts,
-    outside what ``use`` excludes.
+    them; halved for a fast tone, and below 4 samples on every fourth slot only) of the slots' settled parts,
+    away from the reader's commands (``busy``).
     """
     terms = [t for t in (1, 2) if t * abs(omega) < passband]
     if not terms:
@@ -346,13 +348,15 @@ def dc_and_image(y: np.ndarray, use: np.ndarray, omega: float, al: SlotAlignment
     slot = np.repeat(np.arange(k.size), count)
     start = np.repeat(first, count) + block * (np.arange(int(count.sum())) - np.repeat(np.cumsum(count) - count,
                                                                                         count))
-    if start.size < 8:
+    if start.size == 0:
         return np.zeros_like(y)
     # Block sums as segment sums: reduceat from each block's start to its end, every other entry.
     bounds = np.column_stack([start, start + block]).ravel()
     sums = np.add.reduceat(y, bounds, dtype=np.complex128)[::2]
-    quiet = np.add.reduceat(~use, bounds, dtype=np.int64)[::2] == 0
+    quiet = np.add.reduceat(busy, bounds, dtype=np.int64)[::2] == 0
     slot, start, sums = slot[quiet], start[quiet], sums[quiet]
+    if slot.size < 8 * len(terms):
+        return np.zeros_like(y)
     # A tone's mean over a block is its value at the block's centre times the Dirichlet kernel (real).
     rot_c = np.exp(-1j * omega * (start + 0.5 * (block - 1)))
     level = al.levels[k][slot]
@@ -363,7 +367,8 @@ def dc_and_image(y: np.ndarray, use: np.ndarray, omega: float, al: SlotAlignment
     runs = np.flatnonzero(np.diff(slot, prepend=-1))
     per_slot = np.diff(np.append(runs, slot.size))
     g -= np.repeat(np.add.reduceat(g, runs, axis=1) / per_slot, per_slot, axis=1)
-    coef = dict(zip(terms, np.linalg.solve(g.conj() @ g.T, g.conj() @ r).astype(np.complex64), strict=True))
+    # Least squares that stays defined when slots of one block each leave the regressors nothing to fit.
+    coef = dict(zip(terms, np.linalg.lstsq(g.T, r, rcond=None)[0].astype(np.complex64), strict=True))
     rot = rotator(y.size, -omega)
     # coef[1] rot + coef[2] conj(y) rot^2, factored: three passes over the block instead of five.
     out = np.conj(y)

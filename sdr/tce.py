@@ -65,13 +65,18 @@ def fit_slots_many(
     min_fraction: float = 0.3,
     noise_excess: float = 1.0,
 ) -> list[SlotFits]:
-    """:func:`fit_slots` of every reply ``waves[i]`` at ``y[starts[i]:]``, all in one pass."""
+    """:func:`fit_slots` of every reply ``waves[i]`` at ``y[starts[i]:]``, all in one pass.
+
+    The states' reference levels for the slots' carrier phase are pooled over all the replies given (the
+    fits' intercepts are carrier levels with the tag removed, so every reply in a block serves, whichever
+    tag sent it): one call per block, not per reply.
+    """
     if not waves:
         return []
     al = alignment
     start = np.asarray(starts, dtype=np.int64).reshape(-1)
-    size = np.array([w.size for w in waves], dtype=np.int64)
-    lo, hi = np.maximum(start, 0), np.minimum(start + size, y.size)
+    wave_size = np.array([w.size for w in waves], dtype=np.int64)
+    lo, hi = np.maximum(start, 0), np.minimum(start + wave_size, y.size)
     # The settled part of each slot a reply touches, [first, stop): slots are contiguous runs of samples,
     # so the per-slot sums are segment sums (no per-sample slot lookup), for all replies at once.
     k_lo = np.maximum(al.slot_of(lo), 0)
@@ -86,7 +91,7 @@ def fit_slots_many(
     seg = np.cumsum(lengths) - lengths
     n = np.arange(int(lengths.sum())) + np.repeat(first - seg, lengths)
     # Sample n of reply r is waves[r][n - starts[r]]: an index into all the waves end to end.
-    offset = np.cumsum(size) - size - start
+    offset = np.cumsum(wave_size) - wave_size - start
     # Single precision with sums in double, on y less the slot's carrier level: what is left is the tag and
     # the noise, of one size, so the residual energy below does not cancel the carrier's power.
     ws = np.concatenate([np.asarray(w, dtype=np.float32) for w in waves])[n + np.repeat(offset[reply], lengths)]
@@ -119,10 +124,10 @@ def fit_slots_many(
     # removes.
     level = level * np.conj(al.frame_phase[k])
     state = al.state[k]
-    size = al.state_levels.size
-    weight = np.bincount(state, weights=cnt, minlength=size)
-    ref = (np.bincount(state, weights=cnt * level.real, minlength=size)
-           + 1j * np.bincount(state, weights=cnt * level.imag, minlength=size)) / np.maximum(weight, 1e-300)
+    n_states = al.state_levels.size
+    weight = np.bincount(state, weights=cnt, minlength=n_states)
+    ref = (np.bincount(state, weights=cnt * level.real, minlength=n_states)
+           + 1j * np.bincount(state, weights=cnt * level.imag, minlength=n_states)) / np.maximum(weight, 1e-300)
     ratio = level / ref[state]
     b = b * np.conj(al.frame_phase[k] * ratio / np.maximum(np.abs(ratio), 1e-300))
     bounds = np.searchsorted(reply, np.arange(start.size + 1))
@@ -138,12 +143,13 @@ def packet_differences(fits: list[SlotFits], elements: int) -> tuple[np.ndarray,
     Returns (diff, var, seen), each (packets, elements): the differences, their variances, and whether
     the packet fitted both t_i and t_0 (all False without a t_0 slot). One pass over all packets' slots.
     """
-    size = elements + 2
     rows = len(fits)
-    packet = np.repeat(np.arange(rows), [f.n for f in fits])
-    cell = packet * size + np.concatenate([f.state for f in fits]) if rows else np.zeros(0, dtype=np.int64)
-    b = np.concatenate([f.b for f in fits]) if rows else np.zeros(0, dtype=complex)
-    wgt = 1.0 / np.maximum(np.concatenate([f.var for f in fits]) if rows else np.zeros(0), 1e-300)
+    if rows == 0:
+        return np.zeros((0, elements), dtype=complex), np.zeros((0, elements)), np.zeros((0, elements), dtype=bool)
+    size = elements + 2
+    cell = np.repeat(np.arange(rows), [f.n for f in fits]) * size + np.concatenate([f.state for f in fits])
+    b = np.concatenate([f.b for f in fits])
+    wgt = 1.0 / np.maximum(np.concatenate([f.var for f in fits]), 1e-300)
 
     def per_cell(v: np.ndarray) -> np.ndarray:
         return np.bincount(cell, weights=v, minlength=rows * size).reshape(rows, size)[:, : elements + 1]
@@ -221,7 +227,7 @@ class TceAccumulator:
             # was seen only once.
             n = self._count
             scatter = np.maximum(self._power / n - np.abs(h) ** 2, 0.0) / np.maximum(n - 1, 1)
-            noise = np.where(n >= 2, np.sqrt(scatter), np.sqrt(self._var) / n)
+            noise = np.where(n >= 2, np.sqrt(scatter), np.sqrt(self._var))
         return ChannelSnapshot(
             epc=self.epc,
             h=h,

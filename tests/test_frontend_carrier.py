@@ -62,3 +62,21 @@ def test_filter_and_decimation_keep_time_alignment() -> None:
     assert np.interp(0.5, y, np.arange(y.size)) * 2 == pytest.approx(2000.5, abs=1.0)
     w = fe.filter_waveform(step)
     assert np.allclose(w, y, atol=1e-6)
+
+
+@pytest.mark.parametrize("hop_hz", [6.0e5, 2.5e5, -1.0e6])
+def test_carrier_tracking_lets_go_of_a_hopped_carrier(hop_hz: float) -> None:
+    """Followed into the next block while it stays; after a hop (a steady tone elsewhere is coherent too) or with
+    the reader off, tracking gives up so the caller searches the band again."""
+    rng = np.random.default_rng(4)
+    fe = FrontEnd(FrontEndConfig(sample_rate_hz=FS))
+    imp = UsrpImpairments(cfo_hz=3.7e3, noise_dbc=-60.0)
+    first = fe.estimate_carrier(apply_impairments(_carrier_with_tone(1 << 18, 250e3), imp, rng, sample_rate_hz=FS))
+    same = apply_impairments(_carrier_with_tone(1 << 18, 250e3), imp, rng, sample_rate_hz=FS)
+    followed = fe.track_carrier(same, first)
+    assert followed is not None and followed.freq_hz == pytest.approx(3.7e3, abs=2.0)
+    hopped = apply_impairments(_carrier_with_tone(1 << 18, 250e3), imp.with_(channel_offset_hz=hop_hz), rng,
+                               sample_rate_hz=FS)
+    assert fe.track_carrier(hopped, first) is None
+    silent = (1e-3 * (rng.standard_normal(1 << 18) + 1j * rng.standard_normal(1 << 18))).astype(np.complex64)
+    assert fe.track_carrier(silent, first) is None

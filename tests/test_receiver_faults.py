@@ -166,3 +166,28 @@ def test_rn16s_are_decoded_on_request_only(physics) -> None:
     counted, _ = _run(physics, decode_rn16=True)
     assert plain.status.rn16 == 0 and counted.status.rn16 >= sent
     assert counted.status.used_replies == plain.status.used_replies == sent
+
+
+def test_reader_hopping_mid_capture_is_followed(physics) -> None:
+    """The reader hops 600 kHz (ETSI channel spacing) half way: the carrier followed from block to block is
+    given up and found again on the new channel, and the replies there are decoded as before."""
+    cfg = SignalChainConfig()
+    chain = SignalChainTce(physics, make_scene("outdoor"), cfg)
+    rng = np.random.default_rng(4)
+    duration_s = 0.1
+    tags = (TagSpec(DEFAULT_EPC, TAG_POS, 0.02),)
+    tl = board_timeline(cfg.plan, cfg.clock_ppm, cfg.board_start_s, duration_s + 1e-4, 0.0)
+    sched = inventory(cfg.reader, tags, duration_s, rng, start_s=0.2e-3)
+    amps = tuple(chain.levels.illumination(np.array([TAG_POS]), chain.scene))
+    clean = render(physics, chain.scene, tl, cfg.reader, sched, tags, cfg.signal, n_samples=int(duration_s * 4e6),
+                   tag_amplitudes=amps, reference_tag=chain.reference_tag)
+    half = clean.samples.size // 2
+    radio = [cfg.impairments.with_(noise_dbc=cfg.noise_dbc(), channel_offset_hz=off) for off in (0.0, 6.0e5)]
+    parts = [apply_impairments(clean.samples[a:b], imp, rng, sample_rate_hz=4e6, carrier_power=clean.carrier_power)
+             for (a, b), imp in zip(((0, half), (half, clean.samples.size)), radio, strict=True)]
+    rx = Receiver(replace(chain.receiver_config, epc=DEFAULT_EPC, packets=4, block_s=0.01))
+    result = rx.process(np.concatenate(parts))
+    assert result.status.carrier_hz == pytest.approx(6.0e5 + 3.7e3, abs=5.0)
+    sent = sum(1 for r in sched.replies if r.kind == "EPC" and r.tag == 0)
+    # The replies of the block that straddles the hop (10 ms: up to three) may be lost; every other one is used.
+    assert result.status.used_replies >= sent - 3

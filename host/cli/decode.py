@@ -181,8 +181,8 @@ def decode_recording(
         prepared = None if receiver is None else receiver.prepare(x, a)
         if receiver is not None and prepared is not None:
             d = receiver.config.frontend.decimation
-            decoded = find_replies(prepared.x, sample_rate_hz=fs / d, fmt=fmt, blank=prepared.blank,
-                                   config=DetectorConfig(demodulator="both"))
+            decoded = find_replies(prepared.x, sample_rate_hz=receiver.config.frontend.output_rate_hz, fmt=fmt,
+                                   blank=prepared.blank, config=DetectorConfig(demodulator="both"))
             # Back to the recording's samples from the front end's decimated ones.
             found = [replace(r, start_sample=r.start_sample * d, start_exact=r.start_exact * d,
                              n_samples=r.n_samples * d) for r in decoded]

@@ -50,16 +50,6 @@ def phase_noise_rad(h: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.angle(h * np.conj(mean)) ** 2)))
 
 
-def _snr_db(chain: Any, position_m: np.ndarray) -> float:
-    """Per-sample SNR of the tag's modulated backscatter in state t_0 at ``position_m``, as the link budget
-    defines it (`polo.sdr.emulator.measure`): the emulator's truth, reported beside the measured noise."""
-    levels = chain.levels
-    base = np.zeros((1, chain.physics.array.count), dtype=bool)
-    amp = abs(levels.illumination(position_m[None, :], chain.scene)[0])
-    amp *= abs(chain.physics.received(position_m, chain.scene, base)[0])
-    return float(20 * np.log10(amp / levels.sigma_w))
-
-
 def run_eval_tce(args: argparse.Namespace) -> int:
     from polo.calibration.procedure import far_position_m
     from polo.evaluation import prepare
@@ -81,7 +71,8 @@ def run_eval_tce(args: argparse.Namespace) -> int:
     for theta_deg in directions:
         progress(f"{args.repeats} estimates at {theta_deg:+g} deg, {args.distance_m:g} m")
         pos = far_position_m(np.deg2rad([theta_deg]), args.distance_m)[0]
-        snr.append(_snr_db(chain, pos))
+        if chain.levels.sigma_w > 0:
+            snr.append(20 * np.log10(chain.levels.tag_amplitude(pos) / chain.levels.sigma_w))
         snaps = []
         for _ in range(args.repeats):
             snaps.append(chain.snapshot(pos, args.packets, rng))
@@ -107,7 +98,8 @@ def run_eval_tce(args: argparse.Namespace) -> int:
         "distance_m": args.distance_m,
         "directions_deg": directions,
         "predicted_phase_noise_rad": float(np.mean(stds) / np.sqrt(2)) if stds else None,
-        "snr_db": float(np.mean(snr)),
+        # The link budget's per-sample SNR at the object (mean over the directions, in dB).
+        "snr_db": float(np.mean(snr)) if snr else None,
     }
     emit_report(report, args.json)
     return 0

@@ -106,10 +106,18 @@ class ChannelLevelTce:
         n = physics.array.count
         self.states = np.vstack([np.zeros(n, dtype=bool), np.eye(n, dtype=bool)])
         ref_scene = Scene("reference")       # the SNR is defined in free space, whatever the scene
-        ref_pos = np.array([REFERENCE_POSITION_M])
-        self._illumination_ref = abs(self.illumination(ref_pos, ref_scene)[0])
-        ref = self._illumination_ref * abs(physics.received(ref_pos[0], ref_scene, self.states[:1])[0])
-        self.sigma_w = ref * 10.0 ** (-config.snr_db / 20.0) if config.noise else 0.0
+        ref_pos = np.array(REFERENCE_POSITION_M)
+        self._illumination_ref = abs(self.illumination(ref_pos[None, :], ref_scene)[0])
+        self.reference_amplitude = self.tag_amplitude(ref_pos, ref_scene)
+        self.sigma_w = self.reference_amplitude * 10.0 ** (-config.snr_db / 20.0) if config.noise else 0.0
+
+    def tag_amplitude(self, tag_position_m: np.ndarray, scene: Scene | None = None) -> float:
+        """|tag signal| at the receiver in t_0 (all shorted) for a tag at ``tag_position_m`` (3,): the budget's
+        SNR is this over ``sigma_w`` (``scene``: this measurement's scene unless given)."""
+        scene = self.scene if scene is None else scene
+        pos = np.asarray(tag_position_m, dtype=float).reshape(3)
+        return float(abs(self.illumination(pos[None, :], scene)[0])
+                     * abs(self.physics.received(pos, scene, self.states[:1])[0]))
 
     def chip_power_dbm(self, tag_positions_m: np.ndarray) -> np.ndarray:
         """Reader power reaching each tag's chip (B,), from the reference budget and the scene's field."""

@@ -16,7 +16,7 @@ import numpy as np
 from polo.link.client import BoardLink
 from polo.link.config import SlotConfig
 from polo.sdr.emulator.board import BoardClock, EmulatedBoard
-from polo.sdr.emulator.measure import REFERENCE_POSITION_M, ChannelLevelTce, MeasurementConfig
+from polo.sdr.emulator.measure import ChannelLevelTce, MeasurementConfig
 from polo.sdr.emulator.physics import ArrayPhysics
 from polo.sdr.emulator.reader import ReaderConfig, TagSpec, inventory
 from polo.sdr.emulator.scene import Scene
@@ -75,15 +75,6 @@ class SignalChainConfig:
         return -(self.measurement.snr_db + self.measurement.cw_over_reference_tag_db) + float(wider_db)
 
 
-def _reference_amplitude(levels: ChannelLevelTce, physics: ArrayPhysics, ref_m: np.ndarray) -> float:
-    """|tag signal| in t_0 at the budget's reference point, in free space (as ChannelLevelTce defines SNR)."""
-    from polo.sdr.emulator.scene import Scene
-
-    free = Scene("reference")
-    base = np.zeros((1, physics.array.count), dtype=bool)
-    return float(abs(levels.illumination(ref_m, free)[0]) * abs(physics.received(ref_m[0], free, base)[0]))
-
-
 class SignalChainTce:
     """Snapshots of object tags measured by the emulated receiver, like ``ChannelLevelTce``."""
 
@@ -101,8 +92,7 @@ class SignalChainTce:
         self.receiver_config = rx
         # The link levels of the channel-level model, so both measurements face the same budget.
         self.levels = ChannelLevelTce(physics, scene, config.measurement)
-        ref = np.array([REFERENCE_POSITION_M])
-        self.reference_tag = _reference_amplitude(self.levels, physics, ref)
+        self.reference_tag = self.levels.reference_amplitude
         self.last_result: ReceiverResult | None = None  # of the last snapshot, for evaluations
         self.last_sent = 0  # EPC replies the first tag sent in the last capture (ground truth, for eval only)
 

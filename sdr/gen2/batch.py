@@ -22,7 +22,7 @@ from scipy.ndimage import uniform_filter1d
 
 from polo.sdr.gen2.chips import block_any, block_mean, fast_len
 from polo.sdr.gen2.crc import crc16_ok_rows
-from polo.sdr.gen2.tag_encoding import ReplyFormat, preamble_chips, reply_chips_rows
+from polo.sdr.gen2.tag_encoding import SHORTEST_EPC_BITS, ReplyFormat, preamble_chips, reply_chips_rows
 from polo.sdr.gen2.trellis import initial_state, viterbi_rows
 
 RN16_BITS = 16
@@ -359,8 +359,8 @@ def _decode_pass(
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Bits, start, chip length and CRC-16 check of EPC replies (see ``refine``).
 
-        Hard decisions whose CRC-16 holds are the ML sequence too (barring a 2^-16 coincidence), so
-        Viterbi runs only on the rows where they fail.
+        Hard decisions whose CRC-16 holds are the bits the tag sent (barring a 2^-16 coincidence), so the
+        Viterbi runs only on the rows where it fails.
         """
         st, per, bits = refine(sel, k, pol, n_bits)
         good = crc16_ok_rows(bits)
@@ -385,7 +385,7 @@ def _decode_pass(
         body = (cs2[rows, np.minimum(k_end, top)] - cs2[rows, k0]) / np.maximum(k_end - k0, 1)
         tail = (cs2[rows, np.minimum(k_end + 6, top)] - cs2[rows, np.minimum(k_end + 1, top)]) / 5.0
         chip_noise = noise * period
-        shortest_epc = start + (n_pre + 49 * chips_per_symbol) * period
+        shortest_epc = start + (n_pre + (SHORTEST_EPC_BITS + 1) * chips_per_symbol) * period
         is_epc = (tail - chip_noise > 0.1 * (body - chip_noise)) & (shortest_epc <= lengths)
     else:
         is_epc = np.full(b, expect == "EPC")
@@ -427,10 +427,11 @@ def _decode_pass(
                 if bad.size == 0:
                     break
                 rows_b = sel[bad]
-                b2, st2, per2, good = decode_epc(rows_b, k0[rows_b] + shift, flip * polarity[rows_b], n_bits)
-                bits[bad[good]], st[bad[good]], per[bad[good]] = b2[good], st2[good], per2[good]
-                bad = bad[~good]
-            crc = np.isin(np.arange(sel.size), bad, invert=True).tolist()
+                b2, st2, per2, fixed = decode_epc(rows_b, k0[rows_b] + shift, flip * polarity[rows_b], n_bits)
+                bits[bad[fixed]], st[bad[fixed]], per[bad[fixed]] = b2[fixed], st2[fixed], per2[fixed]
+                good[bad[fixed]] = True
+                bad = bad[~fixed]
+            crc = good.tolist()
         amplitude = (
             _amplitudes(
                 windows, sel, st * q + 0.5 * (q - 1), per * q,

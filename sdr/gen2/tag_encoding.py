@@ -29,6 +29,9 @@ class TagEncodingError(PoloError):
     """Tag reply parameters outside the Gen2 ranges."""
 
 
+# The shortest EPC reply a tag sends: PC, one EPC word, CRC-16.
+SHORTEST_EPC_BITS = 48
+
 @dataclass(frozen=True)
 class ReplyFormat:
     """How a tag answers: BLF (40-640 kHz), m (1 = FM0, 2/4/8 = Miller-M) and the pilot (TRext)."""

@@ -68,9 +68,7 @@ class SlotAlignment:
     ``levels[k]`` is the settled carrier level (``guard_samples`` after the start and ``tail_samples`` before
     the end excluded: the channel filter smears each step over its length on both sides),
     ``carrier_phase[k]`` the unit phasor of the carrier's deviation from that state's mean level: the common
-    phase (residual CFO, phase noise) of everything received in that slot; ``frame_phase[k]`` the unit phasor
-    of the mean level over the frame around slot k (the same drift, smoothed over a frame, with the
-    switching averaged out).
+    phase (residual CFO, phase noise) of everything received in that slot.
     """
 
     period_samples: float
@@ -82,7 +80,6 @@ class SlotAlignment:
     carrier_phase: np.ndarray
     state_levels: np.ndarray
     guard_samples: int
-    frame_phase: np.ndarray
     tail_samples: int = 0
     flags: tuple[str, ...] = field(default=())
 
@@ -273,7 +270,6 @@ def align_slots(x: np.ndarray, plan: SlotPlan, sample_rate_hz: float, busy: np.n
         carrier_phase=phase.astype(np.complex64),
         state_levels=state_levels,
         guard_samples=guard,
-        frame_phase=common.astype(np.complex64),
         tail_samples=int(tail_samples),
         flags=flags,
     )

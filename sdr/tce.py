@@ -118,23 +118,45 @@ def fit_slots_many(
     keep = (cnt >= min_fraction * full) & (sww > 0)
     k, b, var, reply, cnt, level = k[keep], b[keep], var[keep], reply[keep], cnt[keep], level[keep]
     # The slot's common carrier phase (residual CFO, phase noise) is one constant per slot: undo it on the
-    # estimate. It is measured on the intercepts against each state's mean intercept (drift taken out with
-    # the frame's phase): the alignment's levels hold the reply's mean over each slot, which tilts the slots'
-    # phases, and its state levels keep some of it, as a phase per state that no averaging over packets
-    # removes.
-    level = level * np.conj(al.frame_phase[k])
+    # estimate. It is measured on the intercepts alone, the carrier with the tag removed (the alignment's
+    # levels hold each reply's mean over the slot, and anything derived from them, state levels or a frame
+    # average, carries that into every slot of a state): each intercept against its state's mean gives the
+    # phase up to that state's share of the drift; the drift, smoothed over a frame within each reply, is
+    # taken out of the state means; the intercepts against those are the slots' phases.
+    # The phase that is left common to all states is set against the alignment's state levels, which
+    # refer to the carrier's mean over the frame (each state's bias there averages out over the states).
     state = al.state[k]
-    n_states = al.state_levels.size
-    weight = np.bincount(state, weights=cnt, minlength=n_states)
-    ref = (np.bincount(state, weights=cnt * level.real, minlength=n_states)
-           + 1j * np.bincount(state, weights=cnt * level.imag, minlength=n_states)) / np.maximum(weight, 1e-300)
-    ratio = level / ref[state]
-    b = b * np.conj(al.frame_phase[k] * ratio / np.maximum(np.abs(ratio), 1e-300))
+    present = np.unique(state)
+    drift = _moving_phasor(level / _state_mean(level, state, cnt)[state], reply, present.size // 2)
+    ref = _state_mean(level * np.conj(drift), state, cnt)
+    common = np.sum(ref[present] * np.conj(al.state_levels[present]))
+    ratio = level / ref[state] * (common / max(abs(common), 1e-300))
+    b = b * np.conj(ratio / np.maximum(np.abs(ratio), 1e-300))
     bounds = np.searchsorted(reply, np.arange(start.size + 1))
     return [
         SlotFits(state=state[i:j], b=b[i:j], var=var[i:j], time_s=float(s / sample_rate_hz))
         for s, i, j in zip(starts, bounds[:-1].tolist(), bounds[1:].tolist(), strict=True)
     ]
+
+
+def _state_mean(v: np.ndarray, state: np.ndarray, weight: np.ndarray) -> np.ndarray:
+    """Weighted mean of complex ``v`` per state (indexable by state)."""
+    size = int(state.max(initial=0)) + 1
+    total = np.maximum(np.bincount(state, weights=weight, minlength=size), 1e-300)
+    return (np.bincount(state, weights=weight * v.real, minlength=size)
+            + 1j * np.bincount(state, weights=weight * v.imag, minlength=size)) / total
+
+
+def _moving_phasor(z: np.ndarray, group: np.ndarray, half: int) -> np.ndarray:
+    """Unit phasor of the mean of ``z`` over the ``2 half + 1`` entries around each one, within its group
+    (``group`` sorted: a reply's slots in time order)."""
+    c = np.concatenate([[0], np.cumsum(z / np.maximum(np.abs(z), 1e-300))])
+    idx = np.arange(z.size)
+    lo = np.searchsorted(group, group, side="left")
+    hi = np.searchsorted(group, group, side="right")
+    a, e = np.maximum(idx - half, lo), np.minimum(idx + half + 1, hi)
+    mean = c[e] - c[a]
+    return mean / np.maximum(np.abs(mean), 1e-300)
 
 
 def packet_differences(fits: list[SlotFits], elements: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

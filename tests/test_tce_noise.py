@@ -1,4 +1,5 @@
-"""The snapshot's per-element noise estimate (its quality) against the scatter of repeated estimates."""
+"""TCE through the signal chain against the emulator: the per-element noise estimate (the snapshot's quality)
+against the scatter of repeated estimates, the estimate itself against the model's channel, and 25 MS/s."""
 
 import numpy as np
 import pytest
@@ -43,3 +44,27 @@ def test_receiver_at_the_n210_top_rate_measures_what_it_does_at_4_msps() -> None
         assert snaps[fs].valid
     a, b = snaps[4e6], snaps[25e6]
     assert np.all(np.abs(a.h - b.h) < 4 * np.hypot(a.noise_std, b.noise_std))
+
+
+def test_tce_equals_the_model_channel_without_noise() -> None:
+    """Noiseless, free space, an ideal radio: h_i from the signal chain is the model's h(t_i) - h(t_0) up to one
+    complex factor (the tag's modulation and the filter's gain), element by element. A per-state phase bias
+    (from reference levels that keep part of the replies) once reached 30 mrad on the weakest elements."""
+    from polo.sdr.emulator.measure import MeasurementConfig
+    from polo.sdr.emulator.scene import Scene
+
+    physics = ArrayPhysics.build(load_array(), seed=UNIT_SEED)
+    config = SignalChainConfig(impairments=UsrpImpairments.ideal(), measurement=MeasurementConfig(noise=False),
+                               tag_blf_error=0.0)
+    chain = SignalChainTce(physics, Scene("reference"), config)
+    n = physics.array.count
+    states = np.vstack([np.zeros(n, dtype=bool), np.eye(n, dtype=bool)])
+    rng = np.random.default_rng(2)
+    for theta_deg in (-40.0, 0.0, 40.0):
+        pos = far_position_m(np.deg2rad([theta_deg]), 2.0)[0]
+        h = chain.snapshot(pos, 8, rng).h
+        received = physics.received(pos, chain.scene, states)
+        ratio = h / (received[1:] - received[0])
+        ratio /= np.mean(ratio)
+        assert np.max(np.abs(np.angle(ratio))) < 3e-3
+        assert np.max(np.abs(np.abs(ratio) - 1)) < 0.01

@@ -364,6 +364,16 @@ def _frame_average(levels: np.ndarray, valid: np.ndarray, n_frame: int) -> np.nd
     return mean / np.maximum(np.abs(mean), 1e-300)
 
 
+def grouped_mean(index: np.ndarray, values: np.ndarray, weights: np.ndarray, size: int) -> tuple[np.ndarray,
+                                                                                              np.ndarray]:
+    """Weighted mean of complex ``values`` per ``index`` (0 where a group has no weight), and each group's
+    total weight; ``size`` groups."""
+    total = np.bincount(index, weights=weights, minlength=size)
+    sums = (np.bincount(index, weights=weights * values.real, minlength=size)
+            + 1j * np.bincount(index, weights=weights * values.imag, minlength=size))
+    return sums / np.maximum(total, 1e-300), total
+
+
 def _fold(levels: np.ndarray, valid: np.ndarray, position: np.ndarray, n_frame: int) -> tuple[np.ndarray, float]:
     """Mean level per frame position, and the standard error of those means.
 
@@ -372,13 +382,9 @@ def _fold(levels: np.ndarray, valid: np.ndarray, position: np.ndarray, n_frame: 
     does not count as noise; with the wrong frame length the pairs mix states and the spread is large.
     """
     w = valid.astype(float)
-    cnt = np.bincount(position, weights=w, minlength=n_frame)
+    mean, cnt = grouped_mean(position, levels, w, n_frame)
     if np.any(cnt == 0):
         raise NoSwitchingError("no clean carrier in some slot positions: capture longer or check the reader")
-    mean = (
-        np.bincount(position, weights=w * levels.real, minlength=n_frame)
-        + 1j * np.bincount(position, weights=w * levels.imag, minlength=n_frame)
-    ) / cnt
     pair = w[n_frame:] * w[:-n_frame]
     pairs = np.bincount(position[:-n_frame], weights=pair, minlength=n_frame)
     spread = np.bincount(position[:-n_frame], weights=np.abs(levels[n_frame:] - levels[:-n_frame]) ** 2 * pair,

@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from polo.sdr.slots import SlotAlignment
+from polo.sdr.slots import SlotAlignment, grouped_mean
 from polo.sdr.snapshot import ChannelSnapshot
 
 
@@ -127,8 +127,9 @@ def fit_slots_many(
     # refer to the carrier's mean over the frame (each state's bias there averages out over the states).
     state = al.state[k]
     present = np.unique(state)
-    drift = _moving_phasor(level / _state_mean(level, state, cnt)[state], reply, present.size // 2)
-    ref = _state_mean(level * np.conj(drift), state, cnt)
+    n_states = al.state_levels.size
+    drift = _moving_phasor(level / grouped_mean(state, level, cnt, n_states)[0][state], reply, present.size // 2)
+    ref = grouped_mean(state, level * np.conj(drift), cnt, n_states)[0]
     common = np.sum(ref[present] * np.conj(al.state_levels[present]))
     ratio = level / ref[state] * (common / max(abs(common), 1e-300))
     b = b * np.conj(ratio / np.maximum(np.abs(ratio), 1e-300))
@@ -137,14 +138,6 @@ def fit_slots_many(
         SlotFits(state=state[i:j], b=b[i:j], var=var[i:j], time_s=float(s / sample_rate_hz))
         for s, i, j in zip(starts, bounds[:-1].tolist(), bounds[1:].tolist(), strict=True)
     ]
-
-
-def _state_mean(v: np.ndarray, state: np.ndarray, weight: np.ndarray) -> np.ndarray:
-    """Weighted mean of complex ``v`` per state (indexable by state)."""
-    size = int(state.max(initial=0)) + 1
-    total = np.maximum(np.bincount(state, weights=weight, minlength=size), 1e-300)
-    return (np.bincount(state, weights=weight * v.real, minlength=size)
-            + 1j * np.bincount(state, weights=weight * v.imag, minlength=size)) / total
 
 
 def _moving_phasor(z: np.ndarray, group: np.ndarray, half: int) -> np.ndarray:
@@ -173,11 +166,7 @@ def packet_differences(fits: list[SlotFits], elements: int) -> tuple[np.ndarray,
     b = np.concatenate([f.b for f in fits])
     wgt = 1.0 / np.maximum(np.concatenate([f.var for f in fits]), 1e-300)
 
-    def per_cell(v: np.ndarray) -> np.ndarray:
-        return np.bincount(cell, weights=v, minlength=rows * size).reshape(rows, size)[:, : elements + 1]
-
-    den = per_cell(wgt)
-    mean = (per_cell(wgt * b.real) + 1j * per_cell(wgt * b.imag)) / np.maximum(den, 1e-300)
+    mean, den = (v.reshape(rows, size)[:, : elements + 1] for v in grouped_mean(cell, b, wgt, rows * size))
     seen = (den[:, 1:] > 0) & (den[:, :1] > 0)
     diff = np.where(seen, mean[:, 1:] - mean[:, :1], 0)
     var = np.where(seen, 1.0 / np.maximum(den[:, 1:], 1e-300) + 1.0 / np.maximum(den[:, :1], 1e-300), 0.0)

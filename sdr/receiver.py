@@ -129,6 +129,9 @@ class Receiver:
         self.overlap = max_reply_samples(config.reply, config.sample_rate_hz)
         self._carrier_level = 0.0
         self._carrier: CarrierEstimate | None = None  # followed from block to block
+        # The slot grid (period, first boundary in output samples from the stream's start), followed from a
+        # block to the next contiguous one.
+        self._grid: tuple[float, float] | None = None
         # The channel filter spreads a slot's step over its half length before the edge, too.
         self.tail_samples = -(-(self.frontend.taps.size // 2) // config.frontend.decimation) + 1
 
@@ -219,6 +222,9 @@ class Receiver:
                              kinds=kinds)
         usable = [reply for reply in found if reply.start_sample < limit and self._count(reply)]
         self._fit(usable, block.y, block.alignment, start_sample)
+        if final:
+            # Samples were dropped or the stream ended: the next block's grid is not this one's.
+            self._grid = None
 
     def prepare(self, samples: np.ndarray, start_sample: int) -> DecoderInput | None:
         """One block through the front end and the slot alignment, made ready for the reply decoder; None
@@ -244,10 +250,12 @@ class Receiver:
         y = self.frontend.process(samples, start_sample, carrier)
         fs_out = cfg.frontend.output_rate_hz
         busy = reader_activity(y, max_gap=int(cfg.max_pie_symbol_s * fs_out), margin=2 * self.tail_samples)
+        d = cfg.frontend.decimation
         try:
-            al = align_slots(y, cfg.plan, fs_out, busy, tail_samples=self.tail_samples)
+            al = self._align(y, busy, start_sample / d)
         except NoSwitchingError:
             self._carrier = None  # whatever was followed into this block, search afresh in the next
+            self._grid = None
             if not busy.any():
                 # A steady tone with neither reader commands nor switching: the receiver's own DC offset
                 # (or a stray carrier), not a reader.
@@ -264,10 +272,25 @@ class Receiver:
             al = align_slots(y, cfg.plan, fs_out, busy, tail_samples=self.tail_samples,
                              grid=(al.period_samples, al.first_start))
         self.status.slot_period_samples = al.period_samples
+        self._grid = (al.period_samples, al.first_start + start_sample / d)
         for flag in al.flags:
             self.status.problem(f"slot alignment: {flag} (enable the firmware's frame marker)")
         x, blank = decoder_baseband(y, al, busy, self.tail_samples + 2)
         return DecoderInput(x=x, blank=blank, y=y, alignment=al)
+
+    def _align(self, y: np.ndarray, busy: np.ndarray, start: float) -> SlotAlignment:
+        """The block's slots (``start``: its first output sample in the stream), on the previous block's grid
+        refined where there is one, searched afresh where there is none or the slots are not on it."""
+        cfg = self.config
+        fs_out = cfg.frontend.output_rate_hz
+        if self._grid is not None:
+            period, first = self._grid
+            try:
+                return align_slots(y, cfg.plan, fs_out, busy, tail_samples=self.tail_samples,
+                                   track=(period, float(np.mod(first - start, period))))
+            except NoSwitchingError:
+                pass
+        return align_slots(y, cfg.plan, fs_out, busy, tail_samples=self.tail_samples)
 
     def _count(self, reply: Reply) -> bool:
         """Count a reply in the status; whether it is an EPC reply of a wanted tag with a good CRC."""
@@ -350,15 +373,17 @@ def dc_and_image(y: np.ndarray, busy: np.ndarray, omega: float, al: SlotAlignmen
                                                                                         count))
     if start.size == 0:
         return np.zeros_like(y)
-    # Block sums as segment sums: reduceat from each block's start to its end, every other entry.
+    # Block sums as segment sums: reduceat from each block's start to its end, every other entry (in
+    # single precision, as y is: reduceat converts slowly).
     bounds = np.column_stack([start, start + block]).ravel()
-    sums = np.add.reduceat(y, bounds, dtype=np.complex128)[::2]
-    quiet = np.add.reduceat(busy, bounds, dtype=np.int64)[::2] == 0
+    sums = np.add.reduceat(y, bounds)[::2].astype(np.complex128)
+    quiet = ~np.logical_or.reduceat(busy, bounds)[::2]
     slot, start, sums = slot[quiet], start[quiet], sums[quiet]
     if slot.size < 8 * len(terms):
         return np.zeros_like(y)
+    rot = rotator(y.size, -omega)
     # A tone's mean over a block is its value at the block's centre times the Dirichlet kernel (real).
-    rot_c = np.exp(-1j * omega * (start + 0.5 * (block - 1)))
+    rot_c = rot[start].astype(np.complex128) * np.exp(-0.5j * omega * (block - 1))
     level = al.levels[k][slot]
     g = np.stack([(rot_c * dirichlet(omega, block)) if t == 1 else
                   (np.conj(level) * rot_c**2 * dirichlet(2 * omega, block)) for t in terms])
@@ -367,9 +392,10 @@ def dc_and_image(y: np.ndarray, busy: np.ndarray, omega: float, al: SlotAlignmen
     runs = np.flatnonzero(np.diff(slot, prepend=-1))
     per_slot = np.diff(np.append(runs, slot.size))
     g -= np.repeat(np.add.reduceat(g, runs, axis=1) / per_slot, per_slot, axis=1)
-    # Least squares that stays defined when slots of one block each leave the regressors nothing to fit.
-    coef = dict(zip(terms, np.linalg.lstsq(g.T, r, rcond=None)[0].astype(np.complex64), strict=True))
-    rot = rotator(y.size, -omega)
+    # Least squares by its normal equations (two unknowns), solved so that they stay defined when the
+    # slots of one block each leave the regressors nothing to fit.
+    gram = np.conj(g) @ g.T
+    coef = dict(zip(terms, np.linalg.lstsq(gram, np.conj(g) @ r, rcond=None)[0].astype(np.complex64), strict=True))
     # coef[1] rot + coef[2] conj(y) rot^2, factored: three passes over the block instead of five.
     out = np.conj(y)
     out *= rot
@@ -386,11 +412,16 @@ def decoder_baseband(y: np.ndarray, al: SlotAlignment, busy: np.ndarray, span: i
     lengths = np.diff(al.starts)
     a = int(al.starts[0])
     b = min(a + int(lengths.sum()), y.size)
-    x = (y - carrier_model(al, y, span)).astype(np.complex64, copy=False)
-    x[a:b] *= np.repeat(np.conj(al.carrier_phase), lengths)[: b - a]
+    x = carrier_model(al, y, span)
+    np.subtract(y, x, out=x)
+    # One gain per slot: its phase undone, or zero where the slot is not valid (blanked).
+    gain = np.where(al.valid, np.conj(al.carrier_phase), 0).astype(np.complex64)
+    x[a:b] *= np.repeat(gain, lengths)[: b - a]
+    x[:a] = 0
+    x[b:] = 0
+    np.copyto(x, 0, where=busy)
     blank = busy.copy()
     blank[a:b] |= np.repeat(~al.valid, lengths)[: b - a]
     blank[:a] = True
     blank[b:] = True
-    x *= ~blank  # faster than a masked assignment; the front end's samples are finite
     return x, blank

@@ -15,6 +15,7 @@ shift against more than 3.7 for every wrong one).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from functools import lru_cache
 
@@ -110,29 +111,26 @@ def carrier_model(al: SlotAlignment, y: np.ndarray, span: int, phases: int = 16)
     model[b:] = al.levels[-1]
     if al.levels.size < 3:
         return model
-    delta = np.diff(al.levels)
+    delta = np.diff(al.levels).astype(np.complex64)
     exact = al.first_start + np.arange(1, al.levels.size) * al.period_samples
     hard = al.starts[1:-1]
-    frac = np.clip(((exact - hard + 0.5) * phases).astype(np.int64), 0, phases - 1)
-    j = hard[:, None] + np.arange(-span, span + 1)[None, :]
-    inside = np.all((j >= 0) & (j < n), axis=1)
-    both = al.valid[:-1] & al.valid[1:] & inside
-    jj = np.clip(j, 0, n - 1)
-    resid = (y[jj] - model[jj]) * (1 / np.where(np.abs(delta) > 0, delta, 1))[:, None]
-    wgt = np.abs(delta) ** 2 * both
-    weighted = wgt[:, None] * resid
-    # Weighted sums per (phase, offset) cell in one pass: bincount over the cell index of every sample.
-    width = 2 * span + 1
-    cell = (frac[:, None] * width + np.arange(width)[None, :]).ravel()
-
-    def cell_sums(v: np.ndarray) -> np.ndarray:
-        return np.bincount(cell, weights=v.ravel(), minlength=phases * width).reshape(phases, width)
-
-    total = np.bincount(frac, weights=wgt, minlength=phases)
-    shape = (cell_sums(weighted.real) + 1j * cell_sums(weighted.imag)) / np.where(total > 0, total, 1)[:, None]
-    corr = (delta[:, None] * shape[frac])[inside].astype(np.complex64)
-    rows = j[inside]
-    if np.all(np.diff(rows[:, 0]) > 2 * span):
+    inside = np.flatnonzero((hard >= span) & (hard + span < n))
+    delta, hard = delta[inside], hard[inside]
+    frac = np.clip(((exact[inside] - hard + 0.5) * phases).astype(np.int64), 0, phases - 1)
+    rows = hard[:, None] + np.arange(-span, span + 1)[None, :]
+    # The LS mean of (y - m) / step with weights |step|^2 is sum conj(step) (y - m) / sum |step|^2 (no
+    # division per sample); boundaries between two valid slots only.
+    both = (al.valid[:-1] & al.valid[1:])[inside]
+    weight = np.where(both, np.conj(delta), 0).astype(np.complex64)
+    weighted = (y[rows] - model[rows]) * weight[:, None]
+    # Sums per (phase, offset) cell: a one-hot (phase x boundary) matrix times the boundaries' windows.
+    onehot = np.zeros((phases, frac.size), dtype=np.float32)
+    onehot[frac, np.arange(frac.size)] = 1.0
+    sums = (onehot @ weighted.view(np.float32)).view(np.complex64)
+    total = onehot @ (np.abs(delta) ** 2 * both).astype(np.float32)
+    shape = sums / np.where(total > 0, total, 1)[:, None]
+    corr = delta[:, None] * shape[frac]
+    if np.all(np.diff(hard) > 2 * span):
         # Boundaries further apart than the transient's window (always, for slots of many samples): no
         # index repeats, so a plain indexed add does what np.add.at does, many times faster.
         model[rows] += corr
@@ -198,22 +196,26 @@ def _dilate(mask: np.ndarray, radius: int) -> np.ndarray:
 
 
 def align_slots(x: np.ndarray, plan: SlotPlan, sample_rate_hz: float, busy: np.ndarray,
-                tail_samples: int = 0, grid: tuple[float, float] | None = None) -> SlotAlignment:
+                tail_samples: int = 0, grid: tuple[float, float] | None = None,
+                track: tuple[float, float] | None = None) -> SlotAlignment:
     """Find slot boundaries and states in a block of front-end output ``x`` (carrier at 0 Hz).
 
     ``busy`` marks samples to ignore (reader commands). ``grid`` = (period, first start) skips the timing
-    search (re-levelling after a correction of ``x``). Raises :class:`NoSwitchingError` when the block holds
-    no slot structure.
+    search (re-levelling after a correction of ``x``); ``track`` = (period, first start) predicted from the
+    previous block only refines it on the edges near the predicted boundaries (:func:`track_slot_grid`).
+    Raises :class:`NoSwitchingError` when the block holds no slot structure.
     """
     nominal = plan.slot_us * 1e-6 * sample_rate_hz
     frame = plan.frame
     n_frame = len(frame)
     if x.size < 4 * n_frame * nominal:
         raise NoSwitchingError(f"block of {x.size} samples is shorter than 4 TCE frames: capture longer")
-    if grid is None:
-        period, first = _slot_grid(x, busy, nominal, plan.clock_tolerance)
-    else:
+    if grid is not None:
         period, first = grid
+    elif track is not None:
+        period, first = track_slot_grid(x, busy, nominal, track)
+    else:
+        period, first = _slot_grid(x, busy, nominal, plan.clock_tolerance)
     guard = int(np.ceil(plan.guard_us * 1e-6 * sample_rate_hz))
     k0 = int(np.ceil(-first / period))
     n_slots = int(np.floor((x.size - first) / period)) - k0
@@ -224,9 +226,10 @@ def align_slots(x: np.ndarray, plan: SlotPlan, sample_rate_hz: float, busy: np.n
     free = ~busy
     a = np.clip(starts[:-1] + guard, 0, x.size)
     b = np.clip(starts[1:] - tail_samples, 0, x.size)
-    n_free = _segment_sums(free, a, b, np.int64)
-    # x times the 0/1 mask (faster than np.where; the front end's samples are finite).
-    levels = _segment_sums(x * free.astype(np.float32), a, b, np.complex128) / np.maximum(n_free, 1)
+    n_free = _segment_sums(free.view(np.int8), a, b, np.int32)
+    # x times the 0/1 mask (faster than np.where; the front end's samples are finite), summed in single
+    # precision: a slot's hundred samples lose nothing there, and reduceat does not convert on the fly.
+    levels = _segment_sums(x * free.astype(np.float32), a, b, np.complex64) / np.maximum(n_free, 1)
     inside = (starts[:-1] >= 0) & (starts[1:] <= x.size) & (b - a > guard)
     clean = inside & (n_free == b - a)
     valid = inside & (n_free >= 0.25 * (b - a))
@@ -275,19 +278,70 @@ def align_slots(x: np.ndarray, plan: SlotPlan, sample_rate_hz: float, busy: np.n
     )
 
 
+def _edge_decimation(nominal: float) -> int:
+    # Edges are found on block means of 4 samples when a slot spans at least 64 samples (a quarter of the
+    # work; the centroid fit keeps sub-sample precision).
+    return 4 if nominal >= 64 else 1
+
+
 def _slot_grid(x: np.ndarray, busy: np.ndarray, nominal: float, tolerance: float) -> tuple[float, float]:
-    """(period, first boundary) in samples of ``x``. The edges are found on block means of 4 samples when a
-    slot spans at least 64 samples (a quarter of the work; the centroid fit keeps sub-sample precision)."""
-    dec = 4 if nominal >= 64 else 1
+    """(period, first boundary) in samples of ``x``, searched over the clock ``tolerance``."""
+    dec = _edge_decimation(nominal)
     xd = block_mean(x, dec)
     bd = block_any(busy, dec)
     width = max(4, int(nominal / dec // 8))
     e = edge_energy(xd, width)
     e[_dilate(bd, width + 2)] = 0.0
     period, first = _periodicity(e, nominal / dec, tolerance)
-    period, first = _refine_edges(e, period, first, width)
+    offsets = np.arange(-width, width + 1)
+    period, first, _ = _refine_edges(lambda centre, mid: (e[centre[:, None] + offsets], e[mid]), e.size,
+                                     period, first, width)
     # Block d covers samples d*dec .. d*dec + dec - 1: a boundary between blocks d-1 and d is at d*dec - 0.5.
     return period * dec, first * dec - 0.5 * (dec > 1)
+
+
+def track_slot_grid(x: np.ndarray, busy: np.ndarray, nominal: float,
+                    predicted: tuple[float, float]) -> tuple[float, float]:
+    """(period, first boundary) refined from a prediction (the previous block's grid carried over: the
+    board's clock is steady): the edge energy is computed only in short windows around the
+    predicted boundaries (a subset of them) and midpoints, and a window that touches the reader's commands
+    is left out, instead of the whole block's edge energy for the periodicity search. Raises :class:`NoSwitchingError`
+    when the edges are not where predicted."""
+    dec = _edge_decimation(nominal)
+    xd = block_mean(x, dec)
+    bd = block_any(busy, dec)
+    width = max(4, int(nominal / dec // 8))
+    n = xd.size
+
+    def local(at: np.ndarray, reach: int) -> tuple[np.ndarray, np.ndarray]:
+        # Running sums of xd over [at - reach, at + reach] (a leading zero), and whether that window lies
+        # inside the block, away from the reader's commands (by the margin _slot_grid dilates them with).
+        lo = np.clip(at - reach, 0, n - 2 * reach)
+        c = np.zeros((at.size, 2 * reach + 1), dtype=np.complex128)
+        c[:, 1:] = xd[lo[:, None] + np.arange(2 * reach)]
+        np.cumsum(c, axis=1, out=c)
+        quiet = ~bd[np.clip(lo[:, None] + np.arange(-2, 2 * reach + 3), 0, n - 1)].any(axis=1)
+        return c, quiet & (at - reach >= 0) & (at + reach <= n)
+
+    def energy(centre: np.ndarray, mid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        # |mean(right) - mean(left)|^2 as a second difference of running sums (edge_energy's definition).
+        c, ok = local(centre, 2 * width)
+        win = np.abs(c[:, 2 * width :] - 2 * c[:, width : 3 * width + 1] + c[:, : 2 * width + 1]) ** 2
+        cm, ok_m = local(mid, width)
+        floor = np.abs(cm[:, 2 * width] - 2 * cm[:, width] + cm[:, 0]) ** 2
+        return win * (ok / width**2)[:, None], floor * (ok_m / width**2)
+
+    period, first = predicted[0] / dec, (predicted[1] + 0.5 * (dec > 1)) / dec
+    # A thousand edges pin the grid far below a sample; the search's own fit uses all of them.
+    period, first, contrast = _refine_edges(energy, n, period, first, width,
+                                            every=max(1, int(n / period) // 1024))
+    period, first = period * dec, first * dec - 0.5 * (dec > 1)
+    # A steady clock stays within a small fraction of a sample of its prediction, with the windows on the
+    # edges (the search's peak stands 6 times over the spectrum's median; edges 4 times over the midpoints
+    # here); otherwise (the board restarted, its clock changed) the slots are searched for again.
+    if contrast < 4.0 or abs(period - predicted[0]) > 1e-3 * predicted[0] or abs(first - predicted[1]) > 1.0:
+        raise NoSwitchingError("the slots moved from the previous block's grid: searching again")
+    return period, first
 
 
 @lru_cache(maxsize=8)
@@ -318,14 +372,21 @@ def _periodicity(e: np.ndarray, nominal: float, tolerance: float) -> tuple[float
     return float(dec / f), float(first)
 
 
-def _refine_edges(e: np.ndarray, period: float, first: float, width: int) -> tuple[float, float]:
-    """Weighted LS fit of measured edge centroids against the slot number (two passes)."""
+EdgeEnergy = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
+
+
+def _refine_edges(energy: EdgeEnergy, size: int, period: float, first: float, width: int,
+                  every: int = 1) -> tuple[float, float, float]:
+    """Weighted LS fit of measured edge centroids against the slot number (two passes, on every
+    ``every``-th boundary). ``energy(centre, mid)`` gives the edge energy within ``width`` of each
+    predicted boundary, (boundaries, 2 width + 1), and at the midpoints between them (the floor), in a
+    stream of ``size``. Returns (period, first, contrast): the contrast is the edge energy per sample of
+    the windows over that at the midpoints in the last pass (near 1 when the windows miss the edges)."""
     offsets = np.arange(-width, width + 1)
     for _ in range(2):
-        k = np.arange(int(np.ceil((width - first) / period)), int((e.size - width - 1 - first) // period))
+        k = np.arange(int(np.ceil((width - first) / period)), int((size - width - 1 - first) // period), every)
         centre = np.round(first + k * period).astype(np.int64)
-        win = e[centre[:, None] + offsets[None, :]]
-        mid = e[np.clip(np.round(centre + period / 2).astype(np.int64), 0, e.size - 1)]
+        win, mid = energy(centre, np.clip(np.round(centre + period / 2).astype(np.int64), 0, size - 1))
         floor = float(np.median(mid)) * win.shape[1]
         strength = win.sum(axis=1)
         weight = np.clip(strength - floor, 0, None)
@@ -336,7 +397,8 @@ def _refine_edges(e: np.ndarray, period: float, first: float, width: int) -> tup
         design = np.stack([np.ones_like(k, dtype=float), k.astype(float)], axis=1) * sw[:, None]
         coef = np.linalg.lstsq(design, measured * sw, rcond=None)[0]
         first, period = float(coef[0]), float(coef[1])
-    return period, first
+    contrast = float(np.mean(strength)) / max(float(np.mean(mid)) * win.shape[1], 1e-300)
+    return period, first, contrast
 
 
 def _has_marker(levels: np.ndarray, clean: np.ndarray, k: np.ndarray, elements: int) -> bool:

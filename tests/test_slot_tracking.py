@@ -1,0 +1,97 @@
+"""The slot grid followed from block to block: refined from the previous block's grid instead of searched, it
+finds the boundaries the search finds, gives the model's channel in every block, and gives way to the search
+when the board's slots move."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from polo.array import load_array
+from polo.calibration.procedure import far_position_m
+from polo.sdr.emulator.measure import MeasurementConfig
+from polo.sdr.emulator.physics import UNIT_SEED, ArrayPhysics
+from polo.sdr.emulator.reader import TagSpec
+from polo.sdr.emulator.scene import Scene, make_scene
+from polo.sdr.emulator.signal_chain import DEFAULT_EPC, SignalChainConfig, SignalChainTce
+from polo.sdr.emulator.usrp import UsrpImpairments
+from polo.sdr.receiver import Receiver
+from polo.sdr.slots import NoSwitchingError, _slot_grid, reader_activity, track_slot_grid
+
+
+@pytest.fixture(scope="module")
+def physics() -> ArrayPhysics:
+    return ArrayPhysics.build(load_array(), seed=UNIT_SEED)
+
+
+def _block(chain: SignalChainTce, seed: int) -> tuple[np.ndarray, np.ndarray, float]:
+    """One block of front-end output from a room capture, its reader mask and the nominal slot length."""
+    rx = Receiver(chain.receiver_config)
+    cfg = rx.config
+    tag = TagSpec(DEFAULT_EPC, (1.0, 2.8, 0.0), chain.config.tag_blf_error)
+    samples = chain.capture((tag,), 0.1, np.random.default_rng(seed))
+    y = rx.frontend.process(samples, 0, rx.frontend.estimate_carrier(samples))
+    fs = cfg.frontend.output_rate_hz
+    busy = reader_activity(y, max_gap=int(cfg.max_pie_symbol_s * fs), margin=2 * rx.tail_samples)
+    return y, busy, cfg.plan.slot_us * 1e-6 * fs
+
+
+def test_tracked_grid_is_the_searched_grid(physics: ArrayPhysics) -> None:
+    """From a prediction half a sample and 20 ppm off, the boundaries come out where the search puts them."""
+    chain = SignalChainTce(physics, make_scene("room", seed=0))
+    y, busy, nominal = _block(chain, seed=4)
+    period, first = _slot_grid(y, busy, nominal, chain.receiver_config.plan.clock_tolerance)
+    tracked = track_slot_grid(y, busy, nominal, (period * (1 + 2e-5), first + 0.5))
+    assert abs(tracked[0] - period) < 1e-5 * period
+    assert abs(tracked[1] - first) < 0.05
+
+
+def test_tracking_gives_way_when_the_slots_are_not_where_predicted(physics: ArrayPhysics) -> None:
+    chain = SignalChainTce(physics, make_scene("room", seed=0))
+    y, busy, nominal = _block(chain, seed=5)
+    period, first = _slot_grid(y, busy, nominal, chain.receiver_config.plan.clock_tolerance)
+    with pytest.raises(NoSwitchingError):
+        track_slot_grid(y, busy, nominal, (period, first + period / 2))
+    with pytest.raises(NoSwitchingError):
+        track_slot_grid(y, busy, nominal, (period, first + 6.0))
+    with pytest.raises(NoSwitchingError):
+        track_slot_grid(y, busy, nominal, (period * 1.03, first))
+
+
+def test_every_block_of_a_long_capture_gives_the_model_channel(physics: ArrayPhysics) -> None:
+    """Noiseless, free space, an ideal radio, four blocks (three on the followed grid): every snapshot is the
+    model's h(t_i) - h(t_0) up to one complex factor, as a single block's is (test_tce_noise.py)."""
+    config = SignalChainConfig(impairments=UsrpImpairments.ideal(), measurement=MeasurementConfig(noise=False),
+                               tag_blf_error=0.0)
+    chain = SignalChainTce(physics, Scene("reference"), config)
+    pos = far_position_m(np.deg2rad([25.0]), 2.0)[0]
+    samples = chain.capture((TagSpec(DEFAULT_EPC, tuple(pos), 0.0),), 0.9, np.random.default_rng(6))
+    rx = Receiver(chain.receiver_config)
+    result = rx.process(samples)
+    assert result.status.blocks == 4 and result.status.no_switching_blocks == 0
+    n = physics.array.count
+    received = physics.received(pos, chain.scene, np.vstack([np.zeros(n, dtype=bool), np.eye(n, dtype=bool)]))
+    block_s = rx.config.block_s
+    assert {int(s.time_s // block_s) for s in result.snapshots} == {0, 1, 2, 3}
+    for snap in result.snapshots:
+        ratio = snap.h / (received[1:] - received[0])
+        ratio /= np.mean(ratio)
+        assert np.max(np.abs(np.angle(ratio))) < 3e-3
+        assert np.max(np.abs(np.abs(ratio) - 1)) < 0.01
+
+
+def test_a_board_restart_mid_capture_is_searched_again(physics: ArrayPhysics) -> None:
+    """Two captures spliced into one stream at a block boundary, the board's frames shifted by a third of a
+    slot there (the board restarted): the blocks after it are aligned afresh and their replies are used."""
+    base = SignalChainTce(physics, make_scene("room", seed=0))
+    shifted = SignalChainTce(physics, base.scene,
+                             replace(base.config, board_start_s=base.config.board_start_s + 17e-6))
+    tag = TagSpec(DEFAULT_EPC, (1.0, 2.8, 0.0), base.config.tag_blf_error)
+    block_s = base.receiver_config.block_s
+    parts = [chain.capture((tag,), duration_s, np.random.default_rng(7))
+             for chain, duration_s in ((base, block_s), (shifted, 2 * block_s))]
+    used = [Receiver(base.receiver_config).process(p).status.used_replies for p in parts]
+    spliced = Receiver(base.receiver_config).process(np.concatenate(parts)).status
+    assert spliced.no_switching_blocks == 0
+    # At most the replies the splice cuts are lost.
+    assert spliced.used_replies >= sum(used) - 2

@@ -180,18 +180,25 @@ def reply_waveforms(
     for size in {r.size for r in rows}:
         same = [i for i, r in enumerate(rows) if r.size == size]
         chips = reply_chips_rows(np.stack([rows[i] for i in same]), m=m, trext=trext).astype(np.float64)
-        for row, i in enumerate(same):
-            out[i] = _sampled(chips[row], blf_hz[i], time_offset_s[i], sample_rate_hz)
+        waves = _sampled_rows(chips, np.array([blf_hz[i] for i in same], dtype=np.float64),
+                              np.array([time_offset_s[i] for i in same], dtype=np.float64), sample_rate_hz)
+        for i, w in zip(same, waves, strict=True):
+            out[i] = w
     return out
 
 
-def _sampled(chips: np.ndarray, blf_hz: float, offset_s: float, sample_rate_hz: float) -> np.ndarray:
-    """Chips held over the samples they cover: sample k (at k / fs + offset) is in chip floor(2 BLF t), clipped
-    to the reply (samples before its first edge, for a negative offset, take chip 0)."""
-    duration_s = chips.size * 0.5 / blf_hz - offset_s
-    n = max(int(np.ceil(duration_s * sample_rate_hz - 1e-9)), 0)
+def _sampled_rows(chips: np.ndarray, blf_hz: np.ndarray, offset_s: np.ndarray,
+                  sample_rate_hz: float) -> list[np.ndarray]:
+    """Each row of chips (R, C) held over the samples it covers: sample k (at k / fs + offset) is in chip
+    floor(2 BLF t), clipped to the reply (samples before its first edge, for a negative offset, take chip
+    0). One run length per chip, all rows in one repeat; the rows' waveforms are views of one array."""
+    duration_s = chips.shape[1] * 0.5 / blf_hz - offset_s
+    n = np.maximum(np.ceil(duration_s * sample_rate_hz - 1e-9).astype(np.int64), 0)
     step = 2.0 * blf_hz / sample_rate_hz
-    # The first sample of chip j is the first k with k step + 2 BLF offset >= j: one run length per chip.
-    first = np.ceil((np.arange(1, chips.size) - 2.0 * blf_hz * offset_s) / step).astype(np.int64)
-    edges = np.clip(np.concatenate([[0], first, [n]]), 0, n)
-    return np.repeat(chips, np.diff(edges))
+    # The first sample of chip j is the first k with k step + 2 BLF offset >= j.
+    first = np.ceil((np.arange(1, chips.shape[1])[None, :] - (2.0 * blf_hz * offset_s)[:, None])
+                    / step[:, None]).astype(np.int64)
+    edges = np.concatenate([np.zeros((chips.shape[0], 1), dtype=np.int64), first, n[:, None]], axis=1)
+    edges = np.clip(edges, 0, n[:, None])
+    flat = np.repeat(chips.ravel(), np.diff(edges, axis=1).ravel())
+    return np.split(flat, np.cumsum(n)[:-1])

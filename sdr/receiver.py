@@ -11,8 +11,10 @@ every fault. Problems never become NaNs: they are counted in :class:`ReceiverSta
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -32,6 +34,7 @@ from polo.sdr.sources.base import SampleSource
 from polo.sdr.tce import TceAccumulator, fit_slots_many, packet_differences
 
 Decoder = Callable[..., list[Reply]]
+T = TypeVar("T")
 
 
 @dataclass(frozen=True)
@@ -132,6 +135,8 @@ class Receiver:
         # The slot grid (period, first boundary in output samples from the stream's start), followed from a
         # block to the next contiguous one.
         self._grid: tuple[float, float] | None = None
+        # Wall time per stage of the pipeline (seconds, summed over blocks).
+        self.stage_s: dict[str, float] = {}
         # The channel filter spreads a slot's step over its half length before the edge, too.
         self.tail_samples = -(-(self.frontend.taps.size // 2) // config.frontend.decimation) + 1
 
@@ -218,10 +223,10 @@ class Receiver:
             return
         limit = block.y.size if final else block.y.size - self.overlap // cfg.frontend.decimation
         kinds = ("RN16", "EPC") if cfg.decode_rn16 else ("EPC",)
-        found = self.decoder(block.x, sample_rate_hz=cfg.frontend.output_rate_hz, fmt=cfg.reply, blank=block.blank,
-                             kinds=kinds)
+        found = self._timed("decoder", self.decoder, block.x, sample_rate_hz=cfg.frontend.output_rate_hz,
+                            fmt=cfg.reply, blank=block.blank, kinds=kinds)
         usable = [reply for reply in found if reply.start_sample < limit and self._count(reply)]
-        self._fit(usable, block.y, block.alignment, start_sample)
+        self._timed("tce", self._fit, usable, block.y, block.alignment, start_sample)
         if final:
             # Samples were dropped or the stream ended: the next block's grid is not this one's.
             self._grid = None
@@ -231,10 +236,11 @@ class Receiver:
         (and counted in the status) when it holds no carrier or no switching."""
         cfg = self.config
         self.status.blocks += 1
-        carrier = None if self._carrier is None else self.frontend.track_carrier(samples, self._carrier)
+        carrier = None if self._carrier is None else self._timed("carrier", self.frontend.track_carrier, samples,
+                                                                 self._carrier)
         if carrier is None:
             try:
-                carrier = self.frontend.estimate_carrier(samples)
+                carrier = self._timed("carrier", self.frontend.estimate_carrier, samples)
             except NoCarrierError:
                 self._carrier = None
                 self.status.no_carrier_blocks += 1
@@ -247,12 +253,13 @@ class Receiver:
             self.status.no_carrier_blocks += 1
             return None
         self.status.carrier_hz = carrier.freq_hz
-        y = self.frontend.process(samples, start_sample, carrier)
+        y = self._timed("front_end", self.frontend.process, samples, start_sample, carrier)
         fs_out = cfg.frontend.output_rate_hz
-        busy = reader_activity(y, max_gap=int(cfg.max_pie_symbol_s * fs_out), margin=2 * self.tail_samples)
+        busy = self._timed("reader_mask", reader_activity, y, max_gap=int(cfg.max_pie_symbol_s * fs_out),
+                           margin=2 * self.tail_samples)
         d = cfg.frontend.decimation
         try:
-            al = self._align(y, busy, start_sample / d)
+            al = self._timed("slot_alignment", self._align, y, busy, start_sample / d)
         except NoSwitchingError:
             self._carrier = None  # whatever was followed into this block, search afresh in the next
             self._grid = None
@@ -268,14 +275,14 @@ class Receiver:
             # The front end told DC and carrier apart: fit what its DC and IQ estimates left.
             block = max(2, int(round(2 * fs_out / cfg.reply.blf_hz)))
             passband = 2 * np.pi * cfg.frontend.bandwidth_hz / fs_out
-            y -= dc_and_image(y, busy, omega, al, self.tail_samples + 2, block, passband)
-            al = align_slots(y, cfg.plan, fs_out, busy, tail_samples=self.tail_samples,
-                             grid=(al.period_samples, al.first_start))
+            y -= self._timed("dc_iq", dc_and_image, y, busy, omega, al, self.tail_samples + 2, block, passband)
+            al = self._timed("slot_alignment", align_slots, y, cfg.plan, fs_out, busy,
+                             tail_samples=self.tail_samples, grid=(al.period_samples, al.first_start))
         self.status.slot_period_samples = al.period_samples
         self._grid = (al.period_samples, al.first_start + start_sample / d)
         for flag in al.flags:
             self.status.problem(f"slot alignment: {flag} (enable the firmware's frame marker)")
-        x, blank = decoder_baseband(y, al, busy, self.tail_samples + 2)
+        x, blank = self._timed("decoder_input", decoder_baseband, y, al, busy, self.tail_samples + 2)
         return DecoderInput(x=x, blank=blank, y=y, alignment=al)
 
     def _align(self, y: np.ndarray, busy: np.ndarray, start: float) -> SlotAlignment:
@@ -291,6 +298,13 @@ class Receiver:
             except NoSwitchingError:
                 pass
         return align_slots(y, cfg.plan, fs_out, busy, tail_samples=self.tail_samples)
+
+    def _timed(self, stage: str, fn: Callable[..., T], *args: Any, **kwargs: Any) -> T:
+        """fn(*args, **kwargs), its wall time added to ``stage_s[stage]`` (a benchmark's stage split)."""
+        start = time.perf_counter()
+        out = fn(*args, **kwargs)
+        self.stage_s[stage] = self.stage_s.get(stage, 0.0) + time.perf_counter() - start
+        return out
 
     def _count(self, reply: Reply) -> bool:
         """Count a reply in the status; whether it is an EPC reply of a wanted tag with a good CRC."""

@@ -30,6 +30,8 @@ def register(tree: CommandTree) -> None:
     b.add_argument("--sample-rate-hz", type=float, default=4e6,
                    help="capture rate (POLO's 4 MS/s; 25e6 is the N210's top rate over gigabit Ethernet)")
     b.add_argument("--seed", type=int, default=0)
+    b.add_argument("--repeats", type=positive_int, default=3,
+                   help="timed runs of the receiver over the same capture; the fastest is reported")
     b.add_argument("--json", action="store_true", help="print one JSON object")
     add_array_option(b)
     b.set_defaults(handler=run_bench_rx)
@@ -112,7 +114,7 @@ def run_bench_rx(args: argparse.Namespace) -> int:
     from polo.sdr.emulator.scene import make_scene
     from polo.sdr.emulator.signal import SignalConfig
     from polo.sdr.emulator.signal_chain import DEFAULT_EPC, SignalChainConfig, SignalChainTce
-    from polo.sdr.receiver import Receiver
+    from polo.sdr.receiver import Receiver, ReceiverResult
 
     if not 1e6 <= args.sample_rate_hz <= 50e6:
         raise PoloError(f"--sample-rate-hz {args.sample_rate_hz:g} must be within 1e6-50e6 (a USRP's host rates)")
@@ -122,14 +124,20 @@ def run_bench_rx(args: argparse.Namespace) -> int:
     tag = TagSpec(DEFAULT_EPC, (1.0, 2.8, 0.0), chain.config.tag_blf_error)
     progress(f"rendering {args.seconds:g} s of emulated IQ (not timed)")
     samples = chain.capture((tag,), args.seconds, np.random.default_rng(args.seed))
-    rx = Receiver(chain.receiver_config)
-    progress("timing the receiver")
-    t0 = time.process_time()
-    w0 = time.perf_counter()
-    result = rx.process(samples)
-    cpu_s = time.process_time() - t0
-    wall_s = time.perf_counter() - w0
+    progress(f"timing the receiver ({args.repeats} runs, the fastest kept)")
+    best: tuple[float, float, Receiver, ReceiverResult] | None = None
+    for _ in range(args.repeats):
+        rx = Receiver(chain.receiver_config)
+        t0 = time.process_time()
+        w0 = time.perf_counter()
+        result = rx.process(samples)
+        run = (time.perf_counter() - w0, time.process_time() - t0, rx, result)
+        if best is None or run[0] < best[0]:
+            best = run
+    assert best is not None
+    wall_s, cpu_s, rx, result = best
     msps = samples.size / wall_s / 1e6
+    seconds = samples.size / args.sample_rate_hz
     report = {
         "msps": msps,
         # As the issue defines it, against POLO's 4 MS/s; and against the capture's own rate.
@@ -139,6 +147,9 @@ def run_bench_rx(args: argparse.Namespace) -> int:
         "samples": int(samples.size),
         "wall_s": wall_s,
         "cpu_s": cpu_s,
+        "repeats": args.repeats,
+        # Where the time goes: milliseconds per second of capture, stage by stage (the fastest run).
+        "stage_ms_per_s": {k: 1e3 * v / seconds for k, v in sorted(rx.stage_s.items(), key=lambda kv: -kv[1])},
         "snapshots": len(result.snapshots),
         "used_replies": result.status.used_replies,
         "decode_success": result.status.decode_success,

@@ -13,13 +13,15 @@ Replies that are not complete inside ``baseband`` are not reported: a streaming 
 
 from __future__ import annotations
 
+import cmath
+import math
 from dataclasses import dataclass, replace
 from typing import Literal
 
 import numpy as np
 
 from polo.sdr.gen2.batch import WindowDecode, decode_windows
-from polo.sdr.gen2.chips import block_any, block_mean, highpass, moving_sum, project_real
+from polo.sdr.gen2.chips import block_any, block_mean, highpass, moving_sum, order_statistics, project_real
 from polo.sdr.gen2.crc import bits_to_hex
 from polo.sdr.gen2.demod import demodulate_zc
 from polo.sdr.gen2.tag_encoding import SHORTEST_EPC_BITS, ReplyFormat, reply_waveform
@@ -103,6 +105,14 @@ def _power(z: np.ndarray) -> np.ndarray:
     return parts[:, 0] + parts[:, 1]
 
 
+def _percentile(a: np.ndarray, q: float) -> float:
+    """``np.percentile(a, 100 q)`` (linear interpolation between the two ranks) of a 1-D array."""
+    v = (a.size - 1) * q
+    lo = int(v)
+    pair = order_statistics(a, [lo, min(lo + 1, a.size - 1)])
+    return float(pair[0]) + float(pair[1] - pair[0]) * (v - lo)
+
+
 @dataclass(frozen=True)
 class _Burst:
     start: int
@@ -122,7 +132,10 @@ def _detect(x: np.ndarray, fs: float, fmt: ReplyFormat, cfg: DetectorConfig, bla
     # Noise power per raw sample from the median of lag-1 differences on a strided subset (chips span
     # several samples, so most differences hold noise only); block means have 1/d of it.
     every = max((x.size - 1) // 65536, 1)
-    noise = float(np.median(_power(x[1::every] - x[0 : x.size - 1 : every]))) / (2.0 * np.log(2.0)) / d
+    diff_power = _power(x[1::every] - x[0 : x.size - 1 : every])
+    # The median as np.median takes it: the mean of the middle two values (one value twice for an odd count).
+    middle = order_statistics(diff_power, [(diff_power.size - 1) // 2, diff_power.size // 2])
+    noise = float(np.mean(middle)) / (2.0 * np.log(2.0)) / d
     energy = _power(y[lag:] - y[:-lag])
     del y
     if blocked is not None:
@@ -135,7 +148,7 @@ def _detect(x: np.ndarray, fs: float, fmt: ReplyFormat, cfg: DetectorConfig, bla
     # stream bounds the noise level from below too (blanked and reply-free stretches are always there).
     stride = max(mean_e.size // 65536, 1)
     usable = mean_e[::stride] if blocked is None else mean_e[::stride][~blocked[lag:][::stride]]
-    floor = float(np.percentile(usable, 5)) if usable.size else 0.0
+    floor = _percentile(usable, 0.05) if usable.size else 0.0
     above = mean_e > max(2.0 * noise, floor, 1e-30) * (1.0 + cfg.threshold)
     if blocked is not None:
         above &= ~blocked[lag:]
@@ -178,19 +191,20 @@ def _zc_agrees(x: np.ndarray, a: int, e: int, reply: Reply, fs: float, fmt: Repl
 def _reply_from(
     x: np.ndarray, a: int, wd: WindowDecode, fs: float, fmt: ReplyFormat
 ) -> Reply | None:
+    # On Python scalars: the numpy scalar functions cost more than the rest of a reply here.
     bits = wd.bits
     kind: Kind = "EPC" if wd.kind == "EPC" else "RN16"
     start_exact = a + wd.start
-    start_sample = int(np.ceil(start_exact))
+    start_sample = math.ceil(start_exact)
     blf = fs / (2.0 * wd.chip_samples)
-    n_samples = int(np.ceil(fmt.reply_s(bits.size) * fmt.blf_hz / blf * fs))
+    n_samples = math.ceil(fmt.reply_s(bits.size) * fmt.blf_hz / blf * fs)
     if start_sample + n_samples > x.size:
         return None
     return Reply(
         kind=kind, start_sample=start_sample, bits=bits, crc_ok=wd.crc_ok,
         epc_hex=bits_to_hex(bits[16:-16]) if kind == "EPC" and bits.size > 32 else None,
         n_samples=n_samples, fmt=fmt, start_exact=start_exact, blf_hz=blf,
-        amplitude=None if np.isnan(wd.amplitude) else wd.amplitude,
+        amplitude=None if cmath.isnan(wd.amplitude) else wd.amplitude,
         quality=wd.quality,
     )
 

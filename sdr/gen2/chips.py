@@ -54,6 +54,28 @@ def block_any(mask: np.ndarray, d: int) -> np.ndarray:
     return out
 
 
+def order_statistics(a: np.ndarray, ranks: list[int]) -> np.ndarray:
+    """``np.partition(a, ranks)[ranks]`` of a 1-D array: the values of those ranks in sorted order.
+
+    A full partition of a long array is slow, so a sorted strided sample brackets the ranks (4 standard
+    deviations of the sample's rank either side), one pass keeps the values inside the bracket, and only
+    they are partitioned; a bracket that misses falls back to the full partition.
+    """
+    ranks_arr = np.asarray(ranks)
+    sample = np.sort(a[:: max(a.size // 2048, 1)])
+    m = sample.size
+    margin = int(2.0 * np.sqrt(m)) + 2
+    lo = int(ranks_arr.min()) * m // a.size - margin
+    hi = int(ranks_arr.max()) * m // a.size + margin
+    low = sample[lo] if lo > 0 else -np.inf
+    high = sample[hi] if hi < m else np.inf
+    below = int(np.count_nonzero(a < low))
+    inside = a[(a >= low) & (a <= high)]
+    if below > ranks_arr.min() or below + inside.size <= ranks_arr.max():
+        return np.partition(a, ranks_arr)[ranks_arr]
+    return np.partition(inside, ranks_arr - below)[ranks_arr - below]
+
+
 def moving_sum(x: np.ndarray, width: int, *, overwrite: bool = False) -> np.ndarray:
     """Sum over the ``width`` samples ending at each index (shorter at the start), via one cumsum.
 

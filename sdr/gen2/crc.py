@@ -24,7 +24,8 @@ CRC16_RESIDUE = 0x1D0F
 
 def _as_bits(bits: np.ndarray) -> np.ndarray:
     arr = np.asarray(bits, dtype=np.uint8).ravel()
-    if arr.size and int(arr.max()) > 1:
+    # A byte left after deleting the 0s and 1s is a bad bit: cheaper than a reduction on a short array.
+    if arr.tobytes().translate(None, b"\x00\x01"):
         raise ValueError("bits must be 0 or 1")
     return arr
 

@@ -174,10 +174,11 @@ def _bits_to_int_rows(bits: np.ndarray) -> np.ndarray:
 
 
 def _gate_step(
-    g: np.ndarray, template: np.ndarray, polarity: np.ndarray, start: np.ndarray, period: np.ndarray,
-    line: tuple[np.ndarray, ...],
+    chips: np.ndarray, across: np.ndarray, template: np.ndarray, polarity: np.ndarray, start: np.ndarray,
+    period: np.ndarray, line: tuple[np.ndarray, ...],
 ) -> tuple[np.ndarray, np.ndarray]:
-    """One early-late correction of start and chip length from the integrals ``g`` at every half chip.
+    """One early-late correction of start and chip length from the chip integrals ``chips`` (G, n_t) and
+    ``across`` (G, n_t - 1), the integrals from the middle of each chip to the middle of the next.
 
     At an edge between chips k - 1 and k of the template, the integrals over the half chips either side
     measure how late the true edge is: tau = (left x t[k-1] - right x t[k]) / (2 A) = (left + right) x
@@ -186,11 +187,8 @@ def _gate_step(
     """
     edge_sign, k, s0, s1, det = line
     n_t = template.shape[1]
-    # The chip bounds are the even points, each gate's outer points the odd ones either side of its edge.
-    chips = np.diff(g[:, 0::2], axis=1)
     amp = np.maximum(polarity * np.einsum("gt,gt->g", chips, template) / (n_t * period), 1e-300)
-    tau = g[:, 3::2] - g[:, 1:-2:2]
-    tau *= edge_sign
+    tau = across * edge_sign
     tau *= (polarity / (2.0 * amp))[:, None]
     half = 0.5 * period[:, None]
     # Clipped by minimum and maximum: np.clip's wrapper costs more than the two passes here.
@@ -240,6 +238,38 @@ def _amplitudes(
     centred = (model - mean_m[:, None]) * inside
     power = np.maximum(np.einsum("gt,gt->g", centred, centred), 1e-300)
     return np.einsum("gt,gt->g", raw - mean_x[:, None], centred) / power
+
+
+def _preamble_search(
+    c: np.ndarray, energy: np.ndarray, high: np.ndarray, pre: np.ndarray, last: np.ndarray, accept: float,
+    n_lags: int,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The reply's first chip, quality and polarity per row from the chips ``c`` correlated with the preamble
+    ``pre`` at lags 0 .. n_lags - 1, and whether more lags could change them (False where they could).
+
+    The first lag whose normalised correlation reaches ``accept`` opens a look over a quarter preamble for
+    the best one; without such a lag, the best of all. A lag must also hold 0.6 of the row's high chip
+    energy ``high`` (its ``energy`` per lag: the preamble lies inside the reply), so that noise just
+    before the reply cannot match a short (FM0) preamble by chance. ``last``: each row's last lag.
+    """
+    n_pre = pre.size
+    # By FFT, all rows at once ("valid" part only).
+    n_corr = fast_len(n_lags + n_pre - 1)
+    spectrum = sfft.rfft(c[:, : n_lags + n_pre - 1], n_corr, axis=1)
+    spectrum *= np.conj(sfft.rfft(pre.astype(np.float64), n_corr))
+    corr = sfft.irfft(spectrum, n_corr, axis=1)[:, :n_lags]
+    e = energy[:, :n_lags]
+    norm = np.abs(corr) / np.sqrt(np.maximum(e, 1e-300) * n_pre)
+    norm *= np.arange(n_lags)[None, :] <= last[:, None]
+    hits = (norm >= accept) & (e >= 0.6 * high[:, None])
+    found = hits.any(axis=1)
+    k_first = np.where(found, np.argmax(hits, axis=1), np.argmax(norm, axis=1))
+    span = max(n_pre // 4, 1)
+    look = np.minimum(k_first[:, None] + np.arange(span), n_lags - 1)
+    k0 = np.take_along_axis(look, np.argmax(np.take_along_axis(norm, look, axis=1), axis=1)[:, None], axis=1)[:, 0]
+    rows = np.arange(c.shape[0])
+    sure = (found & (k_first + span <= n_lags)) | (n_lags == energy.shape[1])
+    return k0, norm[rows, k0], np.where(corr[rows, k0] >= 0, 1.0, -1.0), sure
 
 
 def _acquire(
@@ -300,28 +330,24 @@ def _decode_pass(
     # of the clock, one chip either side at most).
     n_half = 2 * (total_chips + 4) + 1
     halfgrid = integ.grid(rows, first - period, 0.5 * period, n_half)
-    c = np.diff(halfgrid[:, 2 : 2 * total_chips + 3 : 2], axis=1)
-    c *= np.arange(total_chips)[None, :] < counts[:, None]
-    # Correlation with the preamble template by FFT, all rows at once ("valid" part only).
-    n_corr = fast_len(total_chips + n_pre)
-    corr = sfft.irfft(
-        sfft.rfft(c, n_corr, axis=1) * np.conj(sfft.rfft(pre.astype(np.float64), n_corr)), n_corr, axis=1
-    )[:, : total_chips - n_pre + 1]
+    # Chip integrals of the clock, and the integrals between consecutive chip middles (the early-late
+    # gates), unmasked: the first timing of every decode takes its rows' spans of both.
+    c_all = np.diff(halfgrid[:, 2::2], axis=1)
+    across_all = np.diff(halfgrid[:, 1::2], axis=1)
+    c = c_all[:, :total_chips] * (np.arange(total_chips)[None, :] < counts[:, None])
     cs2 = np.zeros((b, total_chips + 1))
     np.cumsum(c * c, axis=1, out=cs2[:, 1:])
     energy = cs2[:, n_pre:] - cs2[:, :-n_pre]
-    norm = np.abs(corr) / np.sqrt(np.maximum(energy, 1e-300) * n_pre)
-    norm *= np.arange(norm.shape[1])[None, :] <= (counts - n_pre)[:, None]
-    # Also demand 0.6 of the window's high (90th percentile) chip energy (the preamble lies inside the
-    # reply): noise just before the reply must not match a short (FM0) preamble by chance.
-    high = _percentile_rows(energy, 0.9)[:, None]
-    hits = (norm >= accept) & (energy >= 0.6 * high)
-    k_first = np.where(hits.any(axis=1), np.argmax(hits, axis=1), np.argmax(norm, axis=1))
-    span = max(n_pre // 4, 1)
-    look = np.minimum(k_first[:, None] + np.arange(span), norm.shape[1] - 1)
-    k0 = np.take_along_axis(look, np.argmax(np.take_along_axis(norm, look, axis=1), axis=1)[:, None], axis=1)[:, 0]
-    quality = norm[rows, k0]
-    polarity = np.where(corr[rows, k0] >= 0, 1.0, -1.0)
+    high = _percentile_rows(energy, 0.9)
+    # A window follows its detected burst, so its reply starts within its first chips: the lags of two
+    # preambles are searched first, all of them only in the rows without a match there.
+    last = counts - n_pre
+    k0, quality, polarity, sure = _preamble_search(c, energy, high, pre, last, accept, min(2 * n_pre, energy.shape[1]))
+    again = np.flatnonzero(~sure)
+    if again.size:
+        k0[again], quality[again], polarity[again], _ = _preamble_search(
+            c[again], energy[again], high[again], pre, last[again], accept, energy.shape[1]
+        )
     start = first + k0 * period
     chips_per_symbol = 2 * fmt.m
 
@@ -337,14 +363,17 @@ def _decode_pass(
         n_t = n_pre + (n_bits + 1) * chips_per_symbol
         per = period[sel]
         st = first[sel] + k * per
-        g = np.lib.stride_tricks.sliding_window_view(halfgrid, 2 * n_t + 1, axis=1)[sel, 2 * (k + 1)]
-        # The chip bounds of the hard decisions are the even points of the first step's integrals.
-        data = np.diff(g[:, 2 * n_pre : 2 * (n_pre + n_bits * chips_per_symbol) + 1 : 2], axis=1)
-        guess = _hard_rows(_half_sums(pol[:, None] * data, fmt.m), fmt.m)
+        # Chip k + j of the clock is chip j of the reply; the gate across its edge with chip j + 1 is column
+        # k + j + 1 of across_all (whose first column straddles the clock's first edge).
+        at = (sel * c_all.shape[1] + k)[:, None] + np.arange(n_t)
+        chips = c_all.take(at)
+        guess = _hard_rows(_half_sums(pol[:, None] * chips[:, n_pre : n_pre + n_bits * chips_per_symbol], fmt.m), fmt.m)
         template = reply_chips_rows(guess, m=fmt.m, trext=fmt.trext).astype(np.float64)
         line = _edge_fit(template)
-        st, per = _gate_step(g, template, pol, st, per, line)
-        st, per = _gate_step(integ.grid(sel, st, 0.5 * per, 2 * n_t + 1), template, pol, st, per, line)
+        st, per = _gate_step(chips, across_all.take(at[:, 1:]), template, pol, st, per, line)
+        g = integ.grid(sel, st, 0.5 * per, 2 * n_t + 1)
+        # The chip bounds are the even points, each gate's outer points the odd ones either side of its edge.
+        st, per = _gate_step(np.diff(g[:, 0::2], axis=1), g[:, 3::2] - g[:, 1:-2:2], template, pol, st, per, line)
         return st, per, guess
 
     def viterbi_at(

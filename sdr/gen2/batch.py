@@ -121,7 +121,7 @@ def _spectral_clock_rows(r: np.ndarray, valid: np.ndarray, nominal: float, tol: 
     # Centroid of the transitions: the phase of the line is referred to it, which keeps the phase right
     # between FFT bins (the reply need not fill the window).
     centre = (p @ (np.arange(p.shape[1], dtype=np.float32) + 0.5)).astype(np.float64) / weight
-    p -= (weight / np.maximum(dv.sum(axis=1), 1)).astype(np.float32)[:, None]
+    p -= (weight / np.maximum(np.count_nonzero(dv, axis=1), 1)).astype(np.float32)[:, None]
     np.copyto(p, 0, where=off)
     spec = sfft.rfft(padded, axis=1)
     f0 = 1.0 / nominal
@@ -281,22 +281,20 @@ def _acquire(
     b = len(windows)
     symbol_q = fmt.m * 2 * chip_q
     # Single precision up to the projection (memory traffic dominates); running sums in double after it.
-    # Each row less its mean, zeros after it.
+    # Each row less its mean, zeros after it; valid where inside the window and not blanked.
     raw = np.zeros((b, n), dtype=np.complex64)
+    valid = np.zeros((b, n), dtype=bool)
     for i, w in enumerate(windows):
         raw[i, : lengths[i]] = block_mean(w, q)
-    raw -= (raw.sum(axis=1, dtype=np.complex128) / np.maximum(lengths, 1)).astype(np.complex64)[:, None]
-    for i in np.flatnonzero(lengths < n).tolist():
-        raw[i, lengths[i] :] = 0
-    valid = np.arange(n)[None, :] < lengths[:, None]
+        valid[i, : lengths[i]] = True if blank is None else ~block_any(blank[i], q)
+    mean = (raw.sum(axis=1, dtype=np.complex128) / np.maximum(lengths, 1)).astype(np.complex64)
+    for i, row_mean in enumerate(mean):
+        raw[i, : lengths[i]] -= row_mean
     # High-pass over a symbol (Miller, which has no content below the subcarrier) or four (FM0): takes out
     # the carrier (also a slowly rotating one, under CFO), its settling after a command and the slot steps.
     # Blanked samples are zeroed after it: zeroing first would turn the carrier into steps at their edges.
     hp = _highpass_rows(raw, int(round(symbol_q * (1 if fmt.m > 1 else 4))))
     del raw  # large temporaries go as soon as they are used up: their memory is reused, not faulted in anew
-    if blank is not None:
-        for i, mask in enumerate(blank):
-            valid[i, : lengths[i]] &= ~block_any(mask, q)
     np.copyto(hp, 0, where=~valid)
     lag = max(int(round(chip_q)), 1)
     d = hp[:, lag:] - hp[:, :-lag]

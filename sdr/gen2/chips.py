@@ -6,9 +6,12 @@ it), so for integration it stands for the interval [n - 0.5, n + 0.5).
 
 from __future__ import annotations
 
+from functools import cache
+
 import numpy as np
 
 
+@cache
 def fast_len(n: int) -> int:
     """Smallest 2^a 3^b 5^c >= n: an FFT length numpy's pocketfft handles fast."""
     best = 1 << max(int(n - 1).bit_length(), 0)
@@ -48,6 +51,9 @@ def block_any(mask: np.ndarray, d: int) -> np.ndarray:
     n = mask.size // d * d
     if d == 1:
         return mask
+    if d in (2, 4, 8) and mask.itemsize == 1 and mask.flags.c_contiguous:
+        # A block's bytes read as one integer are nonzero where any of them is set: no pass per sample.
+        return mask[:n].view(f"u{d}") != 0
     out = mask[0:n:d].copy()
     for i in range(1, d):
         out |= mask[i:n:d]

@@ -304,7 +304,7 @@ def _acquire(
     hp *= np.exp(-0.5j * np.angle(m2)).astype(np.complex64)[:, None]
     # The projection on the modulation's axis, and the noise power across it.
     r = np.ascontiguousarray(hp.real)
-    noise = np.einsum("ij,ij->i", hp.imag, hp.imag, dtype=np.float64) / np.maximum(lengths, 1)
+    noise = np.square(hp.imag).sum(axis=1, dtype=np.float64) / np.maximum(lengths, 1)
     del hp
     period, first = _spectral_clock_rows(r, valid, chip_q, blf_tolerance)
     return r, noise, period, first

@@ -41,7 +41,11 @@ def block_mean(x: np.ndarray, d: int) -> np.ndarray:
     # Complex sums divided per component (numpy's complex division is slow): the same numbers for d a
     # power of 2, correctly rounded ones otherwise.
     parts = total.view(total.real.dtype) if np.iscomplexobj(total) else total
-    np.true_divide(parts, d, out=parts)
+    if d & (d - 1) == 0:
+        # Times 1/d is exactly the division for a power of 2, and cheaper.
+        np.multiply(parts, 1.0 / d, out=parts)
+    else:
+        np.true_divide(parts, d, out=parts)
     return total
 
 

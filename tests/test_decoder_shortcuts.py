@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from polo.sdr.gen2.batch import decode_windows
-from polo.sdr.gen2.chips import block_any, order_statistics
+from polo.sdr.gen2.chips import block_any, moving_sum, order_statistics
 from polo.sdr.gen2.crc import bits_to_hex, crc16, hex_to_bits, int_to_bits
 from polo.sdr.gen2.tag_encoding import ReplyFormat, reply_waveform
 
@@ -62,3 +62,19 @@ def test_reply_late_in_its_window_is_found() -> None:
     for lead, found in zip((80, 2000), decode_windows(windows, fmt=FMT, sample_rate_hz=FS), strict=True):
         assert found is not None and found.crc_ok and np.array_equal(found.bits, reply)
         assert abs(found.start - lead) < 0.5
+
+
+@pytest.mark.parametrize("width", [1, 2, 3, 16, 17, 100, 5000])
+def test_moving_sum_matches_running_sum(width: int) -> None:
+    rng = np.random.default_rng(width)
+    for x in (rng.standard_normal(1001), rng.standard_normal((300, 3)), rng.standard_normal(7) + 1j):
+        c = np.concatenate([np.zeros((1,) + x.shape[1:], dtype=x.dtype), np.cumsum(x, axis=0)])
+        expected = c[1:] - c[np.maximum(np.arange(1, x.shape[0] + 1) - width, 0)]
+        assert np.allclose(moving_sum(x, width), expected, rtol=0, atol=1e-12)
+        assert np.allclose(moving_sum(x.copy(), width, overwrite=True), expected, rtol=0, atol=1e-12)
+
+
+def test_moving_sum_keeps_small_values_in_single_precision() -> None:
+    # Quiet stretches after loud ones: a running sum in float32 would lose them against its total.
+    x = np.concatenate([np.full(100000, 1e3), np.full(1000, 1e-3)]).astype(np.float32)
+    assert np.allclose(moving_sum(x, 16)[-500:], 16e-3, rtol=1e-5)

@@ -87,16 +87,33 @@ def order_statistics(a: np.ndarray, ranks: list[int]) -> np.ndarray:
 
 
 def moving_sum(x: np.ndarray, width: int, *, overwrite: bool = False) -> np.ndarray:
-    """Sum over the ``width`` samples ending at each index (shorter at the start), via one cumsum.
+    """Sum over the ``width`` samples ending at each index (shorter at the start), along the first axis.
 
-    ``overwrite``: the running sum goes into ``x`` itself (float or complex), saving an array.
+    By doubling: sums over 1, 2, 4, ... samples, each from two of the one before, and those of the set bits
+    of ``width`` put end to end. That is log2(width) passes, and each output rounds as a short sum does,
+    where a running sum less its lagged self loses small values against the large total in single precision.
+    ``overwrite``: ``x`` is a scratch array (its values are lost), saving one.
     """
     width = max(int(width), 1)
-    c = np.cumsum(x, axis=0, out=x if overwrite else None)
-    out = np.empty_like(c)
-    out[:width] = c[:width]
-    np.subtract(c[width:], c[:-width], out=out[width:])
-    return out
+    span = x if overwrite else x.copy()
+    spare = np.empty_like(span)
+    out: np.ndarray | None = None
+    done, size = 0, 1
+    while True:
+        if width & size:
+            # The sums over ``size`` samples ending ``done`` samples back extend the window into the past.
+            if out is None:
+                out = span if size == width else span.copy()
+            else:
+                out[done:] += span[: max(span.shape[0] - done, 0)]
+            done += size
+            if done == width:
+                return out
+        # Into the spare array: in place, numpy would copy the overlapping operand first.
+        spare[:size] = span[:size]
+        np.add(span[size:], span[:-size], out=spare[size:])
+        span, spare = spare, span
+        size *= 2
 
 
 def highpass(x: np.ndarray, width: int) -> np.ndarray:

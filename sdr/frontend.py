@@ -22,6 +22,7 @@ import scipy.fft as sfft
 from scipy import signal
 
 from polo.errors import PoloError
+from polo.peaks import parabolic_offset
 
 
 class NoCarrierError(PoloError):
@@ -87,13 +88,6 @@ class CarrierEstimate:
     iq_cross: float = 0.0
     iq_scale: float = 1.0
     rotating: bool = False
-
-
-def _parabolic_peak(mag2: np.ndarray, k: int) -> float:
-    n = mag2.size
-    a, b, c = np.log(mag2[(k - 1) % n] + 1e-30), np.log(mag2[k] + 1e-30), np.log(mag2[(k + 1) % n] + 1e-30)
-    den = a - 2 * b + c
-    return float(0.5 * (a - c) / den) if den < 0 else 0.0
 
 
 def rotator(n: int, omega: float, start: float = 0) -> np.ndarray:
@@ -166,7 +160,8 @@ class FrontEnd:
             )
         bin_hz = cfg.sample_rate_hz / n_fft
         kk = k if k < n_fft // 2 else k - n_fft
-        coarse_hz = (kk + _parabolic_peak(mag2, k)) * bin_hz
+        line = np.log(mag2[[(k - 1) % n_fft, k, (k + 1) % n_fft]] + 1e-30)
+        coarse_hz = (kk + float(parabolic_offset(*line))) * bin_hz
         cycles = abs(coarse_hz) * x.size / cfg.sample_rate_hz
         rotating = cycles >= 20
         if rotating:

@@ -11,6 +11,7 @@ from typing import Any
 import numpy as np
 
 from polo.errors import PoloError
+from polo.peaks import parabolic_offset
 from polo.sdr.gen2.chips import fast_len
 from polo.sdr.gen2.commands import Query
 from polo.sdr.gen2.pie import ReaderFrame, decode_commands
@@ -45,9 +46,7 @@ def carrier_offset_hz(x: np.ndarray, sample_rate_hz: float, max_offset_hz: float
     freqs = np.fft.fftfreq(n_fft, 1.0 / sample_rate_hz)
     band = np.flatnonzero(np.abs(freqs) <= max_offset_hz)
     k = int(band[np.argmax(mag[band])])
-    a, b, c = np.log(mag[[k - 1, k, (k + 1) % n_fft]] + 1e-30)
-    denom = a - 2 * b + c
-    delta = 0.5 * (a - c) / denom if denom < 0 else 0.0
+    delta = float(parabolic_offset(*np.log(mag[[k - 1, k, (k + 1) % n_fft]] + 1e-30)))
     return float(freqs[k] + delta * sample_rate_hz / n_fft)
 
 

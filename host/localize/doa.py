@@ -20,9 +20,9 @@ from polo.localize.music import (
     find_peaks_1d,
     minimum_subarrays,
     music_spectrum,
-    parabolic_offset,
     smoothed_covariance,
 )
+from polo.peaks import parabolic_offset
 from polo.sdr.snapshot import ChannelSnapshot
 
 # Relative misfit assumed for an array model nobody measured (the nominal array of a baseline).

@@ -30,9 +30,9 @@ from polo.localize.music import (
     eigen_descending,
     find_peaks_1d,
     music_spectrum,
-    parabolic_offset,
     smoothed_covariance,
 )
+from polo.peaks import parabolic_offset
 
 # One sector over the whole calibrated span by default: with multipath arriving from every direction, narrow
 # sectors leak the sources outside them into the virtual data (measured: mean errors of 9-30 deg with 10-20 deg

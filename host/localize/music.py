@@ -75,10 +75,3 @@ def find_peaks_1d(spectrum: np.ndarray, count: int) -> np.ndarray:
         interior = np.array([int(np.argmax(s))])
     return interior[np.argsort(s[interior])[::-1][:count]]
 
-
-def parabolic_offset(y_minus: np.ndarray, y0: np.ndarray, y_plus: np.ndarray) -> np.ndarray:
-    """Vertex offset, in grid steps, of the parabola through three equally spaced samples."""
-    denom = y_minus - 2.0 * y0 + y_plus
-    with np.errstate(divide="ignore", invalid="ignore"):
-        offset = 0.5 * (y_minus - y_plus) / denom
-    return np.where(np.isfinite(offset) & (np.abs(offset) <= 1.0), offset, 0.0)

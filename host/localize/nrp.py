@@ -16,7 +16,7 @@ from polo.array import ArrayDefinition, paper_to_world
 from polo.calibration.model import Calibration, CccReference, CimNear
 from polo.errors import EstimationError
 from polo.localize.doa import projected_beam_power
-from polo.localize.music import parabolic_offset
+from polo.peaks import parabolic_offset
 from polo.sdr.snapshot import ChannelSnapshot
 
 # Directions at which the far-field manifold is tabulated for the multipath cancellation.

@@ -20,6 +20,7 @@ import numpy as np
 import scipy.fft as sfft
 from scipy.ndimage import uniform_filter1d
 
+from polo.peaks import parabolic_offset
 from polo.sdr.gen2.chips import block_any, block_mean, fast_len
 from polo.sdr.gen2.crc import crc16_ok_rows
 from polo.sdr.gen2.tag_encoding import SHORTEST_EPC_BITS, ReplyFormat, preamble_chips, reply_chips_rows
@@ -131,9 +132,7 @@ def _spectral_clock_rows(r: np.ndarray, valid: np.ndarray, nominal: float, tol: 
     mag = np.abs(spec[:, lo - 1 : hi + 2].astype(np.complex128))
     k = lo + np.argmax(mag[:, 1:-1], axis=1)
     rows = np.arange(r.shape[0])
-    a, b, c = (np.log(mag[rows, k - lo + 1 + j] + 1e-300) for j in (-1, 0, 1))
-    denom = a - 2 * b + c
-    delta = np.where(denom < 0, np.clip(0.5 * (a - c) / np.where(denom < 0, denom, -1.0), -0.5, 0.5), 0.0)
+    delta = np.clip(parabolic_offset(*(np.log(mag[rows, k - lo + 1 + j] + 1e-300) for j in (-1, 0, 1))), -0.5, 0.5)
     f = (k + delta) / n_fft
     # DTFT phase at f, with p[n] at time n + 0.5, from the bin at k: shift by the frequency step times
     # the centroid time.

@@ -4,9 +4,11 @@ Samples are processed in blocks (contiguous runs of the stream). A block ends af
 overflow or a gap in the sample count (samples were dropped: the slot grid and the carrier phase must be
 found again), or at the end of the stream. Consecutive blocks of one contiguous run overlap by the longest
 reply, so a reply cut by a block edge is decoded whole in the next block; a reply cut by an overflow is lost
-and counted. Every block gets its own carrier, slot grid and state labels, so the pipeline re-aligns after
-every fault. Problems never become NaNs: they are counted in :class:`ReceiverStatus` and listed in
-``problems`` (and in the snapshots' flags where they touch a snapshot).
+and counted. Every block gets its own carrier, slot grid and state labels: the carrier's frequency and the
+slot grid are refined from the previous block of the same run, and searched afresh after a fault or where
+they are not found again, so the pipeline re-aligns after every fault. Problems never become NaNs: they are
+counted in :class:`ReceiverStatus` and listed in ``problems`` (and in the snapshots' flags where they touch
+a snapshot).
 """
 
 from __future__ import annotations

@@ -3,7 +3,8 @@
 Every slot boundary is a step of the carrier level (opening one element changes the reader's CW reflected by
 the array), so the edge energy ``|mean(right window) - mean(left window)|^2`` is a pulse train at the slot rate.
 Its zoom spectrum gives the slot period (the MCU clock's ppm error) and phase; the edge positions, fitted by
-weighted least squares against the slot number, refine both. The per-slot settled carrier levels, folded
+weighted least squares against the slot number, refine both. In the next block of a stream only that fit runs,
+on the edges near the grid carried over (:func:`track_slot_grid`). The per-slot settled carrier levels, folded
 over the frame, label the slots: with a frame marker (a state the frame repeats, e.g. a double t_0 slot) the
 cyclic shift is the one under which the repeated slots agree; without one the base state t_0 is taken as the
 level closest to all others, which is a guess: the alignment is flagged "frame-unmarked".
@@ -303,10 +304,10 @@ def _slot_grid(x: np.ndarray, busy: np.ndarray, nominal: float, tolerance: float
 def track_slot_grid(x: np.ndarray, busy: np.ndarray, nominal: float,
                     predicted: tuple[float, float]) -> tuple[float, float]:
     """(period, first boundary) refined from a prediction (the previous block's grid carried over: the
-    board's clock is steady): the edge energy is computed only in short windows around the
-    predicted boundaries (a subset of them) and midpoints, and a window that touches the reader's commands
-    is left out, instead of the whole block's edge energy for the periodicity search. Raises :class:`NoSwitchingError`
-    when the edges are not where predicted."""
+    board's clock is steady). The edge energy is computed only in short windows around a subset of the
+    predicted boundaries and midpoints, a window that touches the reader's commands left out, instead of
+    over the whole block for the periodicity search. Raises :class:`NoSwitchingError` when the edges are not
+    where predicted."""
     dec = _edge_decimation(nominal)
     xd = block_mean(x, dec)
     bd = block_any(busy, dec)

@@ -268,6 +268,7 @@ def find_replies(
     blank: np.ndarray | None = None,
     config: DetectorConfig | None = None,
     kinds: tuple[Kind, ...] = ("RN16", "EPC"),
+    until: int | None = None,
 ) -> list[Reply]:
     """Decoded tag replies in ``baseband`` (complex, shape (n,)), in time order.
 
@@ -276,6 +277,8 @@ def find_replies(
     CRC. ``blank`` (bool, shape (n,)) marks samples to ignore, such as the reader's own commands.
     Replies with a bad CRC are returned with ``crc_ok=False`` unless ``epc`` is given. ``kinds`` limits
     the kinds returned; without "RN16", bursts too short to be an EPC reply are not even demodulated.
+    ``until``: replies that start later are not wanted (a streaming caller decodes them with its next
+    chunk), so bursts that begin past it are not demodulated.
     """
     cfg = config or DetectorConfig()
     x = np.asarray(baseband).ravel()
@@ -287,6 +290,11 @@ def find_replies(
         # (the detector's run can end a little early) tells them apart.
         shortest = (fmt.preamble_symbols + 30) * fmt.symbol_s * sample_rate_hz
         bursts = [b for b in bursts if b.end - b.start >= shortest]
+    if until is not None:
+        # A burst's detected start can trail its reply's first edge by a little: the demodulator's own
+        # margin of three symbols before it.
+        latest = until + 3 * fmt.symbol_s * sample_rate_hz
+        bursts = [b for b in bursts if b.start < latest]
     replies = _decode_batched(x, bursts, sample_rate_hz, fmt, expect, cfg, blank, kinds)
     replies = [r for r in replies if r.kind in kinds]
     return select_epc(replies, epc) if epc is not None else replies

@@ -226,7 +226,7 @@ class Receiver:
         limit = block.y.size if final else block.y.size - self.overlap // cfg.frontend.decimation
         kinds = ("RN16", "EPC") if cfg.decode_rn16 else ("EPC",)
         found = self._timed("decoder", self.decoder, block.x, sample_rate_hz=cfg.frontend.output_rate_hz,
-                            fmt=cfg.reply, blank=block.blank, kinds=kinds)
+                            fmt=cfg.reply, blank=block.blank, kinds=kinds, until=limit)
         usable = [reply for reply in found if reply.start_sample < limit and self._count(reply)]
         self._timed("tce", self._fit, usable, block.y, block.alignment, start_sample)
         if final:

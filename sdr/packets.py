@@ -278,7 +278,7 @@ def find_replies(
     Replies with a bad CRC are returned with ``crc_ok=False`` unless ``epc`` is given. ``kinds`` limits
     the kinds returned; without "RN16", bursts too short to be an EPC reply are not even demodulated.
     ``until``: replies that start later are not wanted (a streaming caller decodes them with its next
-    chunk), so bursts that begin past it are not demodulated.
+    chunk), so bursts that begin more than three symbols past it are not demodulated.
     """
     cfg = config or DetectorConfig()
     x = np.asarray(baseband).ravel()

@@ -144,3 +144,17 @@ def test_timing_blf_and_amplitude_are_exact(fmt: ReplyFormat) -> None:
         assert r.start_exact == pytest.approx(3000 - offset, abs=0.3)
         assert r.blf_hz == pytest.approx(blf, rel=5e-3)
         assert abs(r.amplitude - GAIN) < (0.06 if fmt.chip_s * FS < 4 else 0.03) * abs(GAIN)
+
+
+def test_replies_past_until_are_left_for_the_next_chunk() -> None:
+    """A streaming caller keeps only replies that start before ``until``: a reply beyond it (by more than the
+    three symbols a detected burst may trail its reply) is not decoded, the earlier ones are as without it."""
+    fmt = ReplyFormat(250e3, 4, False)
+    rng = np.random.default_rng(21)
+    epcs = ["E2801160600002084F2B7C1D", "300833B2DDD9014000000000", "E20000172211010218905604"]
+    x, starts = stream(fmt, [epc_reply_bits(e) for e in epcs], rng, noise=0.05, blf_error=0.03)
+    every = find_replies(x, sample_rate_hz=FS, fmt=fmt, kinds=("EPC",))
+    assert [r.epc_hex for r in every] == epcs
+    early = find_replies(x, sample_rate_hz=FS, fmt=fmt, kinds=("EPC",), until=(starts[1] + starts[2]) // 2)
+    assert [r.epc_hex for r in early] == epcs[:2]
+    assert [r.start_exact for r in early] == [r.start_exact for r in every[:2]]

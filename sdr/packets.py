@@ -132,10 +132,7 @@ def _detect(x: np.ndarray, fs: float, fmt: ReplyFormat, cfg: DetectorConfig, bla
     # Noise power per raw sample from the median of lag-1 differences on a strided subset (chips span
     # several samples, so most differences hold noise only); block means have 1/d of it.
     every = max((x.size - 1) // 65536, 1)
-    diff_power = _power(x[1::every] - x[0 : x.size - 1 : every])
-    # The median as np.median takes it: the mean of the middle two values (one value twice for an odd count).
-    middle = order_statistics(diff_power, [(diff_power.size - 1) // 2, diff_power.size // 2])
-    noise = float(np.mean(middle)) / (2.0 * np.log(2.0)) / d
+    noise = _percentile(_power(x[1::every] - x[0 : x.size - 1 : every]), 0.5) / (2.0 * np.log(2.0)) / d
     energy = _power(y[lag:] - y[:-lag])
     del y
     if blocked is not None:

@@ -1,8 +1,10 @@
 """The receiver pipeline: source -> front end -> slot alignment -> reply decoding -> TCE -> snapshots.
 
-Samples are processed in blocks (contiguous runs of the stream). A block ends after ``block_s``, at an
-overflow or a gap in the sample count (samples were dropped: the slot grid and the carrier phase must be
-found again), or at the end of the stream. Consecutive blocks of one contiguous run overlap by the longest
+Samples are processed in blocks (contiguous runs of the stream), cut at fixed sample counts whatever the
+source's chunks (so a recording replays exactly as it ran live), and snapshots come out as soon as their
+packets are in (:meth:`Receiver.stream`). A block ends after ``block_s``, at an overflow or a gap in the
+sample count (samples were dropped: the slot grid and the carrier phase must be found again), or at the end
+of the stream. Consecutive blocks of one contiguous run overlap by the longest
 reply, so a reply cut by a block edge is decoded whole in the next block; a reply cut by an overflow is lost
 and counted. Every block gets its own carrier, slot grid and state labels: the carrier's frequency and the
 slot grid are refined from the previous block of the same run, and searched afresh after a fault or where
@@ -14,14 +16,16 @@ a snapshot).
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
-from dataclasses import dataclass, field
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field, replace
 from typing import Any, TypeVar
 
 import numpy as np
 
 from polo.sdr.frontend import CarrierEstimate, FrontEnd, FrontEndConfig, NoCarrierError, rotator
+from polo.sdr.gen2.pie import ReaderFrame, decode_commands
 from polo.sdr.gen2.tag_encoding import ReplyFormat, reply_waveforms
+from polo.sdr.linkparams import reply_format_in, same_link
 from polo.sdr.packets import Reply, find_replies, max_reply_samples
 from polo.sdr.slots import (
     NoSwitchingError,
@@ -32,32 +36,47 @@ from polo.sdr.slots import (
     reader_activity,
 )
 from polo.sdr.snapshot import ChannelSnapshot
-from polo.sdr.sources.base import SampleSource
+from polo.sdr.sources.base import Chunk, SampleSource
 from polo.sdr.tce import TceAccumulator, fit_slots_many, packet_differences
 
 Decoder = Callable[..., list[Reply]]
 T = TypeVar("T")
+DEFAULT_REPLY = ReplyFormat(blf_hz=250e3, m=4, trext=False)
+# How much of every block is searched for a Query once the reply format is known (a Query opens every
+# inventory round; rounds last a few ms to tens of ms).
+LINK_WATCH_S = 0.025
 
 
 @dataclass(frozen=True)
 class ReceiverConfig:
-    """Receiver settings. ``epc``: keep replies of this tag only (hex; None: every tag, one stream each).
+    """Receiver settings. ``epcs``: keep replies of these tags only (hex; empty: every tag, one stream each).
+    ``reply``: the tags' reply format; None learns it from the reader's Queries (DR, M, TRext, TRcal), as a
+    live receiver must, and follows the reader when it changes them; ``frontend`` is then derived from it.
     ``packets``: EPC replies averaged into one snapshot (8: POLO section V-B). ``max_pie_symbol_s``: the
     longest gap between a reader command's low pulses (TRcal is at most 3 RTcal = 225 us at Tari 25 us;
     110 us covers Tari up to 12.5 us). ``block_s``: the length of a processing block (the carrier, slot grid
     and DC/IQ residual are estimated per block). ``decode_rn16``: decode the RN16s too (they carry nothing
-    TCE uses; decoding them only counts them, for debugging a link)."""
+    TCE uses; decoding them only counts them, for debugging a link). ``decode_commands``: decode the reader's
+    commands in every block for the observer (a recording's annotations)."""
 
     sample_rate_hz: float = 4e6
-    frontend: FrontEndConfig = FrontEndConfig.for_reply(4e6, 250e3)
+    frontend: FrontEndConfig | None = None
     plan: SlotPlan = SlotPlan()
-    reply: ReplyFormat = ReplyFormat(blf_hz=250e3, m=4, trext=False)
-    epc: str | None = None
+    reply: ReplyFormat | None = DEFAULT_REPLY
+    epcs: tuple[str, ...] = ()
     packets: int = 8
     block_s: float = 0.25
     max_timeouts: int = 20
     max_pie_symbol_s: float = 110e-6
     decode_rn16: bool = False
+    decode_commands: bool = False
+
+    @property
+    def frontend_config(self) -> FrontEndConfig:
+        """The front end: as given, or sized for the reply format (for a learnt one, from the Query's BLF)."""
+        if self.frontend is not None:
+            return self.frontend
+        return FrontEndConfig.for_reply(self.sample_rate_hz, (self.reply or DEFAULT_REPLY).blf_hz)
 
     @property
     def block_samples(self) -> int:
@@ -75,6 +94,8 @@ class ReceiverStatus:
     timeouts: int = 0
     no_carrier_blocks: int = 0
     no_switching_blocks: int = 0
+    no_query_blocks: int = 0  # blocks before a Query told the reply format (learning receivers only)
+    link_changes: int = 0
     rn16: int = 0  # decoded RN16s (with ReceiverConfig.decode_rn16 only)
     epc_replies: int = 0
     crc_failures: int = 0
@@ -82,6 +103,7 @@ class ReceiverStatus:
     used_replies: int = 0
     carrier_hz: float | None = None
     slot_period_samples: float | None = None
+    reply_format: dict[str, object] | None = None
     problems: list[str] = field(default_factory=list)
 
     def problem(self, text: str) -> None:
@@ -118,20 +140,72 @@ class ReceiverResult:
     replies: tuple[Reply, ...] = ()
 
 
-class Receiver:
-    """One receiver for one capture (holds the per-tag accumulators between blocks)."""
+@dataclass(frozen=True)
+class BlockReport:
+    """What one block held, for observers (a recording's annotations, health lines): its own samples
+    [``start_sample``, ``end_sample``) on the source's clock, the carrier's offset from the centre, the reply
+    format in force, the EPC replies decoded there (``start_sample`` and ``n_samples`` of each on the source's
+    clock) and, with ``ReceiverConfig.decode_commands``, the reader's commands (samples on the source's clock)."""
 
-    def __init__(self, config: ReceiverConfig = ReceiverConfig(), decoder: Decoder = find_replies) -> None:
-        if config.frontend.sample_rate_hz != config.sample_rate_hz:
+    start_sample: int
+    end_sample: int
+    carrier_offset_hz: float | None
+    reply: ReplyFormat | None
+    replies: tuple[Reply, ...]
+    commands: tuple[ReaderFrame, ...] = ()
+
+
+class BlockCutter:
+    """Cuts a chunked stream into the receiver's blocks at fixed sample counts, whatever the chunks' sizes, so
+    a live run and the replay of its recording process the same blocks.
+
+    A block is ``size + overlap`` samples and the next starts ``size`` later; a gap in the sample count or an
+    overflow ends the run (its rest is a final block), as does the end of the stream.
+    """
+
+    def __init__(self, size: int) -> None:
+        self.size = size
+        self._buf = np.zeros(0, dtype=np.complex64)
+        self._start = 0
+        self._expected: int | None = None
+
+    def push(self, chunk: Chunk, overlap: Callable[[], int]) -> Iterator[tuple[np.ndarray, int, bool]]:
+        """(block, first sample index, final) for every block the chunk completes; ``overlap()`` is asked at
+        every cut (a learning receiver knows it once the reply format is known)."""
+        gap = self._expected is not None and chunk.start_sample != self._expected
+        if (chunk.overflow_before or gap) and self._buf.size:
+            yield self._buf, self._start, True
+            self._buf = self._buf[:0]
+        if self._buf.size == 0:
+            self._start = int(chunk.start_sample)
+        self._buf = np.concatenate([self._buf, np.asarray(chunk.samples, dtype=np.complex64)])
+        self._expected = int(chunk.start_sample) + int(chunk.samples.size)
+        while self._buf.size >= self.size + overlap() + 1:
+            yield self._buf[: self.size + overlap()], self._start, False
+            self._buf = self._buf[self.size :]
+            self._start += self.size
+
+    def flush(self) -> Iterator[tuple[np.ndarray, int, bool]]:
+        if self._buf.size:
+            yield self._buf, self._start, True
+        self._buf = self._buf[:0]
+        self._expected = None
+
+
+class Receiver:
+    """One receiver for one stream (holds the per-tag accumulators, the followed carrier and slot grid)."""
+
+    def __init__(self, config: ReceiverConfig = ReceiverConfig(), decoder: Decoder = find_replies, *,
+                 keep_replies: bool = False, observer: Callable[[BlockReport], None] | None = None) -> None:
+        if config.frontend_config.sample_rate_hz != config.sample_rate_hz:
             raise ValueError("frontend.sample_rate_hz must equal sample_rate_hz (use FrontEndConfig.for_reply)")
         self.config = config
-        self.frontend = FrontEnd(config.frontend)
         self.decoder = decoder
+        self.keep_replies = keep_replies
+        self.observer = observer
         self.status = ReceiverStatus()
         self._acc: dict[str, TceAccumulator] = {}
-        self._snapshots: list[ChannelSnapshot] = []
         self._replies: list[Reply] = []
-        self.overlap = max_reply_samples(config.reply, config.sample_rate_hz)
         self._carrier_level = 0.0
         self._carrier: CarrierEstimate | None = None  # followed from block to block
         # The slot grid (period, first boundary in output samples from the stream's start), followed from a
@@ -139,21 +213,39 @@ class Receiver:
         self._grid: tuple[float, float] | None = None
         # Wall time per stage of the pipeline (seconds, summed over blocks).
         self.stage_s: dict[str, float] = {}
+        self._wanted = {epc.upper() for epc in config.epcs}
+        self._next_sample = 0
+        self._center_hz: float | None = None  # the source's centre frequency, when streaming from one
+        self.reply: ReplyFormat | None = None
+        self._use(config.reply, config.frontend_config)
+
+    def _use(self, fmt: ReplyFormat | None, frontend: FrontEndConfig) -> None:
+        """Decode ``fmt`` replies with ``frontend`` from now on (the carrier and grid are searched afresh when the
+        front end's output rate changes)."""
+        current = getattr(self, "frontend", None)
+        if current is None or current.config != frontend:
+            self.frontend = FrontEnd(frontend)
+            self._carrier = None
+            self._grid = None
+        self.reply = fmt
+        self.status.reply_format = None if fmt is None else {"blf_hz": round(fmt.blf_hz, 1), "m": fmt.m,
+                                                              "trext": fmt.trext}
+        # Consecutive blocks overlap by the longest reply, so one cut by a block's end is whole in the next.
+        self.overlap = 0 if fmt is None else max_reply_samples(fmt, self.config.sample_rate_hz)
         # The channel filter spreads a slot's step over its half length before the edge, too.
-        self.tail_samples = -(-(self.frontend.taps.size // 2) // config.frontend.decimation) + 1
+        self.tail_samples = -(-(self.frontend.taps.size // 2) // frontend.decimation) + 1
 
     # -- streaming ------------------------------------------------------------------------------------------
-    def run(self, source: SampleSource, max_samples: int | None = None, keep_replies: bool = False) -> ReceiverResult:
-        """Read ``source`` (a SampleSource) to its end or ``max_samples`` and process everything."""
+    def stream(self, source: SampleSource, *, max_samples: int | None = None,
+               stop: Callable[[], bool] | None = None) -> Iterator[ChannelSnapshot]:
+        """Snapshots as they complete, from ``source`` until it ends, ``max_samples`` were read or ``stop()`` is
+        true. Memory stays bounded over an unbounded stream (a block and the per-tag accumulators)."""
         cfg = self.config
-        buf: list[np.ndarray] = []
-        buf_start = 0
-        buf_len = 0
-        expected: int | None = None
+        cutter = BlockCutter(cfg.block_samples)
+        self._center_hz = float(source.center_freq_hz)
         timeouts = 0
-        read = source.read
-        while max_samples is None or self.status.samples < max_samples:
-            chunk = read(min(65536, cfg.block_samples))
+        while (max_samples is None or self.status.samples < max_samples) and not (stop is not None and stop()):
+            chunk = source.read(min(65536, cfg.block_samples))
             if chunk.timeout:
                 self.status.timeouts += 1
                 timeouts += 1
@@ -162,76 +254,106 @@ class Receiver:
                     break
                 continue
             timeouts = 0
-            n = int(chunk.samples.size)
-            if n == 0:
+            if chunk.samples.size == 0:
                 break
-            gap = expected is not None and chunk.start_sample != expected
-            if chunk.overflow_before or gap:
+            if chunk.overflow_before or (self.status.samples and chunk.start_sample != self._next_sample):
                 self.status.overflows += 1
                 self.status.problem("samples were dropped (overflow): affected packets discarded, re-aligned")
-                if buf_len:
-                    self._block(np.concatenate(buf), buf_start, final=True)
-                buf, buf_len = [], 0
-            if buf_len == 0:
-                buf_start = int(chunk.start_sample)
-            buf.append(np.asarray(chunk.samples, dtype=np.complex64))
-            buf_len += n
-            expected = int(chunk.start_sample) + n
-            self.status.samples += n
+            self._next_sample = chunk.end_sample
+            self.status.samples += int(chunk.samples.size)
+            for block, start, final in cutter.push(chunk, lambda: self.overlap):
+                yield from self._block(block, start, final)
             if chunk.end_of_stream:
                 break
-            if buf_len >= cfg.block_samples + self.overlap:
-                block = np.concatenate(buf)
-                self._block(block, buf_start, final=False)
-                keep = block[-self.overlap :]
-                buf, buf_len, buf_start = [keep], keep.size, buf_start + block.size - keep.size
-        if buf_len:
-            self._block(np.concatenate(buf), buf_start, final=True)
-        return self.finish(keep_replies)
+        for block, start, final in cutter.flush():
+            yield from self._block(block, start, final)
+
+    def run(self, source: SampleSource, max_samples: int | None = None) -> ReceiverResult:
+        """Read ``source`` (a SampleSource) to its end or ``max_samples`` and process everything."""
+        snapshots = tuple(self.stream(source, max_samples=max_samples))
+        return self.finish(snapshots)
 
     def process(self, samples: np.ndarray, start_sample: int = 0) -> ReceiverResult:
         """Process one contiguous array of samples (no faults) and finish."""
+        cutter = BlockCutter(self.config.block_samples)
         self.status.samples += samples.size
-        step = self.config.block_samples
-        pos = 0
-        while samples.size - pos > step + self.overlap:
-            self._block(samples[pos : pos + step + self.overlap], start_sample + pos, final=False)
-            pos += step
-        self._block(samples[pos:], start_sample + pos, final=True)
-        return self.finish()
+        chunk = Chunk(np.asarray(samples, dtype=np.complex64), start_sample, end_of_stream=True)
+        snapshots = [s for block, start, final in cutter.push(chunk, lambda: self.overlap)
+                     for s in self._block(block, start, final)]
+        snapshots += [s for block, start, final in cutter.flush() for s in self._block(block, start, final)]
+        return self.finish(tuple(snapshots))
 
-    def finish(self, keep_replies: bool = False) -> ReceiverResult:
+    def finish(self, snapshots: tuple[ChannelSnapshot, ...] = ()) -> ReceiverResult:
         st = self.status
         if st.blocks and st.no_carrier_blocks == st.blocks:
             st.problem("no reader carrier in the captured band: check the reader is on and the centre frequency")
         elif st.no_carrier_blocks:
             st.problem("the reader's carrier was missing in part of the capture (reader stopped?)")
+        if self.reply is None and st.blocks > st.no_carrier_blocks:
+            st.problem("no Query with a good CRC-5 decoded from the reader: check it inventories (its RF mode "
+                       "and session) and that its carrier is inside the captured band")
         if st.blocks and st.no_switching_blocks == st.blocks - st.no_carrier_blocks and st.no_switching_blocks:
             st.problem("no slot switching in the capture: check the board is started")
         if st.used_replies == 0 and st.blocks > st.no_carrier_blocks + st.no_switching_blocks:
-            want = f" from EPC {self.config.epc}" if self.config.epc else ""
+            want = f" from EPC {', '.join(self.config.epcs)}" if self.config.epcs else ""
             st.problem(f"no tag replies{want} decoded: check the tag is in range and the EPC")
-        return ReceiverResult(tuple(self._snapshots), st, tuple(self._replies) if keep_replies else ())
+        return ReceiverResult(snapshots, st, tuple(self._replies))
 
     def pending(self) -> list[ChannelSnapshot]:
         """Snapshots from the packets of incomplete groups (flagged "partial"), one per tag."""
         return [acc.snapshot(("partial",)) for acc in self._acc.values() if acc.packets]
 
     # -- one block ------------------------------------------------------------------------------------------
-    def _block(self, samples: np.ndarray, start_sample: int, final: bool) -> None:
+    def _block(self, samples: np.ndarray, start_sample: int, final: bool) -> list[ChannelSnapshot]:
         cfg = self.config
+        if cfg.reply is None and not self._follow_link(samples):
+            self.status.blocks += 1
+            self.status.no_query_blocks += 1
+            return []
+        assert self.reply is not None
         block = self.prepare(samples, start_sample)
         if block is None:
-            return
-        limit = block.y.size if final else block.y.size - self.overlap // cfg.frontend.decimation
+            return []
+        d = self.frontend.config.decimation
+        limit = block.y.size if final else block.y.size - self.overlap // d
         kinds = ("RN16", "EPC") if cfg.decode_rn16 else ("EPC",)
-        found = self._timed("decoder", self.decoder, block.x, sample_rate_hz=cfg.frontend.output_rate_hz,
-                            fmt=cfg.reply, blank=block.blank, kinds=kinds, until=limit)
+        found = self._timed("decoder", self.decoder, block.x, sample_rate_hz=self.frontend.config.output_rate_hz,
+                            fmt=self.reply, blank=block.blank, kinds=kinds, until=limit)
         usable = [reply for reply in found if reply.start_sample < limit and self._count(reply)]
-        self._timed("tce", self._fit, usable, block.y, block.alignment, start_sample)
+        done = self._timed("tce", self._fit, usable, block.y, block.alignment, start_sample)
         if final:
             # Samples were dropped or the stream ended: the next block's grid is not this one's.
             self._grid = None
+        if self.observer is not None:
+            self.observer(self._report(block, usable, start_sample, limit * d))
+        return done
+
+    def _follow_link(self, samples: np.ndarray) -> bool:
+        """Read the reply format off the reader's Queries: the whole block until one is found, then the
+        block's first ``LINK_WATCH_S`` (a Query opens every inventory round) to follow a change. Whether a
+        format is known."""
+        fs = self.config.sample_rate_hz
+        watch = samples if self.reply is None else samples[: int(LINK_WATCH_S * fs)]
+        seen = self._timed("link", reply_format_in, watch, fs)
+        if seen is not None and (self.reply is None or not same_link(seen, self.reply)):
+            if self.reply is not None:
+                self.status.link_changes += 1
+                self.status.problem("the reader changed its link parameters (followed)")
+            self._use(seen, FrontEndConfig.for_reply(fs, seen.blf_hz))
+        return self.reply is not None
+
+    def _report(self, block: DecoderInput, replies: list[Reply], start: int, own: int) -> BlockReport:
+        d = self.frontend.config.decimation
+        on_clock = tuple(replace(r, start_sample=start + r.start_sample * d, start_exact=start + r.start_exact * d,
+                                 n_samples=r.n_samples * d) for r in replies)
+        commands: tuple[ReaderFrame, ...] = ()
+        if self.config.decode_commands:
+            fs_out = self.frontend.config.output_rate_hz
+            frames = decode_commands(np.abs(block.y[: own // d]), sample_rate_hz=fs_out)
+            commands = tuple(replace(f, start_sample=start + f.start_sample * d, end_sample=start + f.end_sample * d)
+                             for f in frames)
+        offset = None if self._carrier is None else self._carrier.freq_hz
+        return BlockReport(start, start + own, offset, self.reply, on_clock, commands)
 
     def prepare(self, samples: np.ndarray, start_sample: int) -> DecoderInput | None:
         """One block through the front end and the slot alignment, made ready for the reply decoder; None
@@ -256,10 +378,10 @@ class Receiver:
             return None
         self.status.carrier_hz = carrier.freq_hz
         y = self._timed("front_end", self.frontend.process, samples, start_sample, carrier)
-        fs_out = cfg.frontend.output_rate_hz
+        fs_out = self.frontend.config.output_rate_hz
         busy = self._timed("reader_mask", reader_activity, y, max_gap=int(cfg.max_pie_symbol_s * fs_out),
                            margin=2 * self.tail_samples)
-        d = cfg.frontend.decimation
+        d = self.frontend.config.decimation
         try:
             al = self._timed("slot_alignment", self._align, y, busy, start_sample / d)
         except NoSwitchingError:
@@ -275,8 +397,9 @@ class Receiver:
         omega = 2 * np.pi * carrier.freq_hz / fs_out
         if carrier.rotating:
             # The front end told DC and carrier apart: fit what its DC and IQ estimates left.
-            block = max(2, int(round(2 * fs_out / cfg.reply.blf_hz)))
-            passband = 2 * np.pi * cfg.frontend.bandwidth_hz / fs_out
+            assert self.reply is not None  # _block learns it before preparing
+            block = max(2, int(round(2 * fs_out / self.reply.blf_hz)))
+            passband = 2 * np.pi * self.frontend.config.bandwidth_hz / fs_out
             y -= self._timed("dc_iq", dc_and_image, y, busy, omega, al, self.tail_samples + 2, block, passband)
             al = self._timed("slot_alignment", align_slots, y, cfg.plan, fs_out, busy,
                              tail_samples=self.tail_samples, grid=(al.period_samples, al.first_start))
@@ -291,7 +414,7 @@ class Receiver:
         """The block's slots (``start``: its first output sample in the stream), on the previous block's grid
         refined where there is one, searched afresh where there is none or the slots are not on it."""
         cfg = self.config
-        fs_out = cfg.frontend.output_rate_hz
+        fs_out = self.frontend.config.output_rate_hz
         if self._grid is not None:
             period, first = self._grid
             try:
@@ -318,18 +441,19 @@ class Receiver:
         if not reply.crc_ok or reply.epc_hex is None:
             st.crc_failures += 1
             return False
-        if self.config.epc is not None and reply.epc_hex != self.config.epc.upper():
+        if self.config.epcs and reply.epc_hex not in self._wanted:
             st.other_epcs += 1
             return False
         return True
 
-    def _fit(self, replies: list[Reply], y: np.ndarray, al: SlotAlignment, block_start: int) -> None:
-        """TCE fits of a block's usable replies, in time order into the per-tag accumulators."""
+    def _fit(self, replies: list[Reply], y: np.ndarray, al: SlotAlignment, block_start: int) -> list[ChannelSnapshot]:
+        """TCE fits of a block's usable replies, in time order into the per-tag accumulators; the snapshots
+        they complete."""
         cfg = self.config
         st = self.status
         # Re-encode at the input rate and pass through the front end's own filter and decimation (all the
         # block's replies at once).
-        d = cfg.frontend.decimation
+        d = self.frontend.config.decimation
         fs = cfg.sample_rate_hz
         waves: list[np.ndarray] = [np.zeros(0)] * len(replies)
         for fmt in {reply.fmt for reply in replies}:
@@ -342,21 +466,30 @@ class Receiver:
                 waves[i] = w[: replies[i].n_samples * d]
         filtered = self.frontend.filter_waveforms(waves)
         all_fits = fit_slots_many(y, filtered, [reply.start_sample for reply in replies], al,
-                                  sample_rate_hz=cfg.frontend.output_rate_hz, noise_excess=self.frontend.noise_excess)
+                                  sample_rate_hz=self.frontend.config.output_rate_hz,
+                                  noise_excess=self.frontend.noise_excess)
         diff, var, seen = packet_differences(all_fits, cfg.plan.elements)
+        channel_hz = None
+        if self._center_hz is not None and self._carrier is not None:
+            channel_hz = self._center_hz + self._carrier.freq_hz
+        done: list[ChannelSnapshot] = []
         for i, (reply, fits) in enumerate(zip(replies, all_fits, strict=True)):
             assert reply.epc_hex is not None  # _count kept only replies with a decoded EPC
             if fits.n == 0:
                 continue
             st.used_replies += 1
-            self._replies.append(reply)
+            if self.keep_replies:
+                self._replies.append(reply)
             acc = self._acc.get(reply.epc_hex)
             if acc is None:
                 acc = self._acc[reply.epc_hex] = TceAccumulator(cfg.plan.elements, reply.epc_hex)
-            acc.add_packet(diff[i], var[i], seen[i], fits.time_s + block_start / fs)
+            acc.add_packet(diff[i], var[i], seen[i], fits.time_s + block_start / fs,
+                           end_sample=block_start + (reply.start_sample + reply.n_samples) * d)
             if acc.packets >= cfg.packets:
-                self._snapshots.append(acc.snapshot())
+                done.append(replace(acc.snapshot(), channel_hz=channel_hz))
                 del self._acc[reply.epc_hex]
+        return done
+
 
 
 def dc_and_image(y: np.ndarray, busy: np.ndarray, omega: float, al: SlotAlignment, span: int, block: int,

@@ -355,6 +355,10 @@ def _periodicity(e: np.ndarray, nominal: float, tolerance: float) -> tuple[float
     dec = 4
     n = (e.size // dec) * dec
     ed = e[:n].reshape(-1, dec).sum(axis=1)
+    # A lone step far above the slots' (the carrier jumping at a restart, a reader's power step) would spread
+    # over the whole spectrum and drown the slot rate: the pulse train is capped at its 99.5th percentile
+    # (the slot edges fill about a quarter of it, so they stay whole).
+    np.minimum(ed, np.percentile(ed, 99.5), out=ed)
     ed = ed - ed.mean()
     f0 = dec / nominal
     lo, hi = f0 / (1 + tolerance), f0 / (1 - tolerance)
@@ -442,17 +446,23 @@ def _fold(levels: np.ndarray, valid: np.ndarray, position: np.ndarray, n_frame: 
 
     The spread is measured between consecutive frames (same position, one frame apart), so that the
     background's slow drift (people walking through the reader's field move the carrier over a capture)
-    does not count as noise; with the wrong frame length the pairs mix states and the spread is large.
+    does not count as noise; with the wrong frame length the pairs mix states and the spread is large. It is
+    the median of the squared differences (scaled to their mean for Gaussian noise: an exponential's median
+    is ln 2 of its mean), so the few frames a board restart shifts within the block do not make the
+    switching look like noise.
     """
     w = valid.astype(float)
     mean, cnt = grouped_mean(position, levels, w, n_frame)
     if np.any(cnt == 0):
         raise NoSwitchingError("no clean carrier in some slot positions: capture longer or check the reader")
-    pair = w[n_frame:] * w[:-n_frame]
-    pairs = np.bincount(position[:-n_frame], weights=pair, minlength=n_frame)
-    spread = np.bincount(position[:-n_frame], weights=np.abs(levels[n_frame:] - levels[:-n_frame]) ** 2 * pair,
-                         minlength=n_frame)
-    var = np.where(pairs > 0, spread / (2 * np.maximum(pairs, 1)), np.inf)
+    paired = (w[n_frame:] * w[:-n_frame]) > 0
+    d2 = np.abs(levels[n_frame:] - levels[:-n_frame]) ** 2
+    first = position[:-n_frame]
+    var = np.full(n_frame, np.inf)
+    for p in range(n_frame):
+        at = d2[paired & (first == p)]
+        if at.size:
+            var[p] = np.median(at) / (2 * np.log(2))
     return mean, float(np.sqrt(np.max(var / cnt)))
 
 

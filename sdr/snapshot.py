@@ -13,7 +13,9 @@ class ChannelSnapshot:
 
     ``h`` has shape (N,): h_hat_i = h_hat(t_i) - h_hat(t_0), complex, in the receiver's arbitrary units.
     ``noise_std`` has shape (N,): the estimated standard deviation of each h_hat_i (complex, per
-    component sqrt(1/2) of it), from the scatter over slots and packets.
+    component sqrt(1/2) of it), from the scatter over slots and packets. ``end_sample``: one past the last
+    sample of the last packet on the source's sample clock (None when not measured from a stream);
+    ``channel_hz``: the reader carrier's frequency the packets were received on (None when unknown).
     """
 
     epc: str
@@ -22,6 +24,8 @@ class ChannelSnapshot:
     packets: int
     noise_std: np.ndarray
     flags: tuple[str, ...] = field(default=())
+    end_sample: int | None = None
+    channel_hz: float | None = None
 
     @property
     def snr_db(self) -> np.ndarray:

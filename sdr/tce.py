@@ -188,6 +188,7 @@ class TceAccumulator:
     epc: str
     packets: int = 0
     first_time_s: float | None = None
+    end_sample: int | None = None  # one past the last sample of the last packet, on the source's clock
     _sum: np.ndarray = field(init=False)
     _power: np.ndarray = field(init=False)
     _var: np.ndarray = field(init=False)
@@ -204,12 +205,15 @@ class TceAccumulator:
         diff, var, seen = packet_differences([fits], self.elements)
         self.add_packet(diff[0], var[0], seen[0], fits.time_s)
 
-    def add_packet(self, diff: np.ndarray, var: np.ndarray, seen: np.ndarray, time_s: float) -> None:
-        """One packet's eq. 7 differences (N,), their variances and which elements it saw; a packet that saw
-        none (no t_0 slot fitted) contributes nothing and is not counted either."""
+    def add_packet(self, diff: np.ndarray, var: np.ndarray, seen: np.ndarray, time_s: float,
+                   end_sample: int | None = None) -> None:
+        """One packet's eq. 7 differences (N,), their variances and which elements it saw (``end_sample``: where
+        the packet's reply ends); a packet that saw none (no t_0 slot fitted) contributes nothing and is not
+        counted either."""
         if not seen.any():
             return
         self.packets += 1
+        self.end_sample = end_sample
         if self.first_time_s is None:
             self.first_time_s = time_s
         self._sum[seen] += diff[seen]
@@ -246,4 +250,5 @@ class TceAccumulator:
             packets=self.packets,
             noise_std=noise,
             flags=tuple(flags),
+            end_sample=self.end_sample,
         )

@@ -53,7 +53,8 @@ def _run(physics, *, duration_s=0.05, tags=None, faults=StreamFaults(), corrupt=
     x = apply_impairments(clean.samples * carrier_gain, cfg.impairments, rng, sample_rate_hz=4e6,
                           carrier_power=clean.carrier_power)
     src = EmulatedSource(x, sample_rate_hz=4e6, center_freq_hz=922e6, faults=faults)
-    rx = Receiver(replace(chain.receiver_config, epc=epc, packets=4, block_s=block_s, decode_rn16=decode_rn16))
+    rx = Receiver(replace(chain.receiver_config, epcs=(epc,) if epc else (), packets=4, block_s=block_s,
+                          decode_rn16=decode_rn16))
     sent = sum(1 for r in sched.replies if r.kind == "EPC" and r.tag == 0)
     return rx.run(src), sent
 
@@ -185,7 +186,7 @@ def test_reader_hopping_mid_capture_is_followed(physics) -> None:
     radio = [cfg.impairments.with_(noise_dbc=cfg.noise_dbc(), channel_offset_hz=off) for off in (0.0, 6.0e5)]
     parts = [apply_impairments(clean.samples[a:b], imp, rng, sample_rate_hz=4e6, carrier_power=clean.carrier_power)
              for (a, b), imp in zip(((0, half), (half, clean.samples.size)), radio, strict=True)]
-    rx = Receiver(replace(chain.receiver_config, epc=DEFAULT_EPC, packets=4, block_s=0.01))
+    rx = Receiver(replace(chain.receiver_config, epcs=(DEFAULT_EPC,), packets=4, block_s=0.01))
     result = rx.process(np.concatenate(parts))
     assert result.status.carrier_hz == pytest.approx(6.0e5 + 3.7e3, abs=5.0)
     sent = sum(1 for r in sched.replies if r.kind == "EPC" and r.tag == 0)

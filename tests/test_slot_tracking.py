@@ -31,7 +31,7 @@ def _block(chain: SignalChainTce, seed: int) -> tuple[np.ndarray, np.ndarray, fl
     tag = TagSpec(DEFAULT_EPC, (1.0, 2.8, 0.0), chain.config.tag_blf_error)
     samples = chain.capture((tag,), 0.1, np.random.default_rng(seed))
     y = rx.frontend.process(samples, 0, rx.frontend.estimate_carrier(samples))
-    fs = cfg.frontend.output_rate_hz
+    fs = rx.frontend.config.output_rate_hz
     busy = reader_activity(y, max_gap=int(cfg.max_pie_symbol_s * fs), margin=2 * rx.tail_samples)
     return y, busy, cfg.plan.slot_us * 1e-6 * fs
 

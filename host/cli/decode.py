@@ -96,7 +96,7 @@ def _polo_receiver(meta: dict[str, Any], fs: float, fmt: ReplyFormat) -> Receive
     if "polo:switch_config" not in meta:
         return None
     from polo.array import load_array  # noqa: PLC0415
-    from polo.cli.record import receiver_config_from  # noqa: PLC0415
+    from polo.recording import receiver_config_from  # noqa: PLC0415
     from polo.sdr.frontend import FrontEndConfig  # noqa: PLC0415
 
     config = receiver_config_from(meta, fs, load_array())
@@ -179,8 +179,8 @@ def decode_recording(
         local = decode_commands(np.abs(x), sample_rate_hz=fs)
         prepared = None if receiver is None else receiver.prepare(x, a)
         if receiver is not None and prepared is not None:
-            d = receiver.config.frontend.decimation
-            decoded = find_replies(prepared.x, sample_rate_hz=receiver.config.frontend.output_rate_hz, fmt=fmt,
+            d = receiver.frontend.config.decimation
+            decoded = find_replies(prepared.x, sample_rate_hz=receiver.frontend.config.output_rate_hz, fmt=fmt,
                                    blank=prepared.blank, config=DetectorConfig(demodulator="both"))
             # Back to the recording's samples from the front end's decimated ones.
             found = [replace(r, start_sample=r.start_sample * d, start_exact=r.start_exact * d,

@@ -1,8 +1,9 @@
 """``polo record --out FILE`` (SigMF from the emulator or a USRP) and ``polo replay FILE`` (snapshots, fixes).
 
-A recording is self-describing: besides SigMF's rate and frequency, the global metadata carries the gain,
-the array definition's hash and name, the board's switch configuration and the tag reply format, so
-``polo replay`` rebuilds the same receiver. A truncated or corrupt recording is reported in ``problems`` and
+A recording is self-describing (`polo.recording`): the array definition's hash and name, the board's switch
+configuration and the reply format, so ``polo replay`` rebuilds the same receiver. A recording made by
+`polo run --record` also holds the run's own receiver settings, and ``polo replay --calibration`` then writes
+the very JSON Lines fixes the live run wrote. A truncated or corrupt recording is reported in ``problems`` and
 whatever is readable is still processed.
 """
 
@@ -17,14 +18,12 @@ import numpy as np
 from polo.array import ArrayDefinition
 from polo.cli.common import array_from, check_output_path, emit_json, positive_int, progress
 from polo.cli.main import CommandTree, add_array_option
-from polo.errors import DeviceError, PoloError, RecordingError
-from polo.sdr.gen2.tag_encoding import ReplyFormat
-from polo.sdr.receiver import Receiver, ReceiverConfig, ReceiverResult
-from polo.sdr.slots import SlotPlan
+from polo.cli.usrp_args import add_usrp_arguments, usrp_config_from
+from polo.errors import DeviceError, PoloError
+from polo.link.config import SlotConfig
+from polo.recording import receiver_config_from, recording_metadata
+from polo.sdr.receiver import Receiver
 from polo.sdr.snapshot import ChannelSnapshot
-
-RECORDING_VERSION = 1
-
 
 # Reads that time out in a row before a recording is abandoned (each waits the source's own timeout).
 MAX_CONSECUTIVE_TIMEOUTS = 20
@@ -39,61 +38,20 @@ def register(tree: CommandTree) -> None:
     rec.add_argument("--seed", type=int, default=0, help="emulator: seed of scene, tag placement and noise")
     rec.add_argument("--range-m", type=float, default=3.0, help="emulator: object tag distance")
     rec.add_argument("--theta-deg", type=float, default=20.0, help="emulator: object tag direction")
-    rec.add_argument("--usrp-args", default="", help="usrp: UHD device address")
-    rec.add_argument("--freq-hz", type=float, default=922.5e6, help="usrp: centre frequency")
-    rec.add_argument("--rate-hz", type=float, default=4e6, help="usrp: sample rate")
-    rec.add_argument("--gain-db", type=float, default=20.0, help="usrp: receive gain")
     rec.add_argument("--no-marker", action="store_true", help="the board runs without its frame-marker slot")
+    add_usrp_arguments(rec)
     add_array_option(rec)
     rec.set_defaults(handler=run_record)
-    rep = tree.top.add_parser("replay", help="snapshots (and fixes with --calibration) from a recording")
+    rep = tree.top.add_parser("replay", help="snapshots, or with --calibration the fixes, of a recording")
     rep.add_argument("recording", metavar="FILE")
-    rep.add_argument("--packets", type=positive_int, default=8, help="EPC replies per snapshot")
-    rep.add_argument("--epc", default=None, help="keep only this tag (hex)")
-    rep.add_argument("--calibration", metavar="FILE", default=None, help="calibration file: also give fixes")
-    rep.add_argument("--json", action="store_true", help="print one JSON object")
+    rep.add_argument("--packets", type=positive_int, default=None,
+                     help="EPC replies per snapshot (default: the recorded run's, else 8)")
+    rep.add_argument("--epc", nargs="+", default=None, help="keep only these tags (hex; default: the run's)")
+    rep.add_argument("--calibration", metavar="FILE", default=None,
+                     help="calibration file: write the fixes as JSON Lines, as `polo run` does")
+    rep.add_argument("--json", action="store_true", help="print one JSON object (snapshots, fixes, status)")
     add_array_option(rep)
     rep.set_defaults(handler=run_replay)
-
-
-def recording_metadata(array: ArrayDefinition, plan: SlotPlan, fmt: ReplyFormat, gain_db: float,
-                       source: str) -> dict[str, Any]:
-    """The ``polo:`` global fields of a recording."""
-    return {
-        "polo:version": RECORDING_VERSION,
-        "polo:source": source,
-        "polo:gain_db": float(gain_db),
-        "polo:array_sha256": array.sha256,
-        "polo:array_name": array.name,
-        "polo:switch_config": {
-            "slot_us": plan.slot_us,
-            "count": plan.elements,
-            "order": list(plan.order or range(1, plan.elements + 1)),
-            "marker": plan.marker,
-            "guard_us": 0,
-        },
-        "polo:reply_format": {"blf_hz": fmt.blf_hz, "m": fmt.m, "trext": fmt.trext},
-    }
-
-
-def receiver_config_from(meta: dict[str, Any], rate_hz: float, array: ArrayDefinition) -> ReceiverConfig:
-    """Receiver settings from a recording's metadata (defaults where a field is absent)."""
-    from polo.sdr.frontend import FrontEndConfig
-
-    sw = meta.get("polo:switch_config") or {}
-    rf = meta.get("polo:reply_format") or {}
-    try:
-        count = int(sw.get("count", array.count))
-        order = tuple(int(v) for v in sw.get("order", ()))
-        plan = SlotPlan(elements=count, slot_us=float(sw.get("slot_us", 50.0)),
-                        order=() if order == tuple(range(1, count + 1)) else order,
-                        marker=None if sw.get("marker", True) is None else bool(sw.get("marker", True)))
-        fmt = ReplyFormat(blf_hz=float(rf.get("blf_hz", 250e3)), m=int(rf.get("m", 4)),
-                          trext=bool(rf.get("trext", False)))
-    except (TypeError, ValueError) as exc:
-        raise RecordingError(f"the recording's polo: metadata is malformed ({exc}): re-record it") from None
-    return ReceiverConfig(sample_rate_hz=rate_hz, frontend=FrontEndConfig.for_reply(rate_hz, fmt.blf_hz),
-                          plan=plan, reply=fmt)
 
 
 def run_record(args: argparse.Namespace) -> int:
@@ -113,16 +71,17 @@ def _record_emulator(args: argparse.Namespace, array: ArrayDefinition, writer_cl
     from polo.sdr.emulator.reader import TagSpec
     from polo.sdr.emulator.scene import make_scene
     from polo.sdr.emulator.signal_chain import DEFAULT_EPC, SignalChainConfig, SignalChainTce
+    from polo.session import slot_plan
 
-    plan = SlotPlan(elements=array.count, marker=not args.no_marker)
-    cfg = SignalChainConfig(plan=plan)
+    switch = SlotConfig(count=array.count, marker=not args.no_marker)
+    cfg = SignalChainConfig(plan=slot_plan(switch))
     chain = SignalChainTce(ArrayPhysics.build(array, seed=UNIT_SEED), make_scene(args.scene, seed=args.seed), cfg)
     theta = np.deg2rad(args.theta_deg)
     tag = TagSpec(DEFAULT_EPC, (args.range_m * np.sin(theta), args.range_m * np.cos(theta), 0.0), cfg.tag_blf_error)
     progress(f"rendering {args.duration_s:g} s of emulated IQ ({args.scene})")
     samples = chain.capture((tag,), args.duration_s, np.random.default_rng(args.seed))
     fs = cfg.signal.sample_rate_hz
-    meta = recording_metadata(array, plan, cfg.reader.reply_format, 0.0, "emulator")
+    meta = recording_metadata(array, switch, source="emulator", gain_db=None, reply=cfg.reader.reply_format)
     meta["polo:emulator"] = {"scene": args.scene, "seed": args.seed}
     with writer_cls(args.out, sample_rate_hz=fs, center_freq_hz=array.frequency_hz, extra_global=meta,
                     description="POLO emulated capture") as writer:
@@ -135,11 +94,12 @@ def _record_emulator(args: argparse.Namespace, array: ArrayDefinition, writer_cl
 def _record_usrp(args: argparse.Namespace, array: ArrayDefinition, writer_cls: Any) -> int:
     from polo.sdr.sources import UsrpSource
 
-    plan = SlotPlan(elements=array.count, marker=not args.no_marker)
-    fmt = ReceiverConfig().reply
-    with UsrpSource(args=args.usrp_args, sample_rate_hz=args.rate_hz, center_freq_hz=args.freq_hz,
-                    gain_db=args.gain_db) as src:
-        meta = recording_metadata(array, plan, fmt, args.gain_db, "usrp")
+    switch = SlotConfig(count=array.count, marker=not args.no_marker)
+    with UsrpSource(usrp_config_from(args)) as src:
+        for warning in src.warnings:
+            progress(warning)
+        meta = recording_metadata(array, switch, source="usrp", gain_db=src.metadata["gain_db"], reply=None)
+        meta["core:hw"] = src.metadata["hw"]
         want = int(round(args.duration_s * src.sample_rate_hz))
         got = 0
         with writer_cls(args.out, sample_rate_hz=src.sample_rate_hz, center_freq_hz=src.center_freq_hz,
@@ -149,7 +109,7 @@ def _record_usrp(args: argparse.Namespace, array: ArrayDefinition, writer_cls: A
             while got < want:
                 chunk = src.read(min(65536, want - got))
                 if chunk.samples.size:
-                    writer.write(chunk.samples, overflow_before=chunk.overflow_before)
+                    writer.write(chunk.samples, start_sample=chunk.start_sample, overflow_before=chunk.overflow_before)
                     got += chunk.samples.size
                     silent = 0
                 elif chunk.timeout:
@@ -175,9 +135,9 @@ def _snapshot_json(s: ChannelSnapshot) -> dict[str, Any]:
     }
 
 
-def replay(path: str, array: ArrayDefinition, *, packets: int = 8, epc: str | None = None) -> tuple[
-        ReceiverResult, list[str]]:
-    """Run the receiver over a recording: (result, problems of the file itself)."""
+def replay(path: str, array: ArrayDefinition, *, packets: int | None = None,
+           epcs: tuple[str, ...] | None = None) -> tuple[Any, Receiver, list[str]]:
+    """The recording's source, the receiver it was made for (settings overridable) and the file's problems."""
     from polo.sdr.sources import SigmfSource
 
     src = SigmfSource(path)
@@ -186,25 +146,25 @@ def replay(path: str, array: ArrayDefinition, *, packets: int = 8, epc: str | No
     if meta.get("polo:array_sha256") not in (None, array.sha256):
         problems.append(f"recorded with array '{meta.get('polo:array_name')}', not '{array.name}': "
                         "pass the matching --array")
-    cfg = replace(receiver_config_from(meta, src.sample_rate_hz, array), packets=packets, epc=epc)
-    return Receiver(cfg).run(src), problems
+    cfg = receiver_config_from(meta, src.sample_rate_hz, array)
+    if packets is not None:
+        cfg = replace(cfg, packets=packets)
+    if epcs is not None:
+        cfg = replace(cfg, epcs=tuple(e.upper() for e in epcs))
+    return src, Receiver(cfg), problems
 
 
 def run_replay(args: argparse.Namespace) -> int:
     array = array_from(args)
-    result, problems = replay(args.recording, array, packets=args.packets, epc=args.epc)
+    src, rx, problems = replay(args.recording, array, packets=args.packets,
+                               epcs=None if args.epc is None else tuple(args.epc))
+    if args.calibration is not None and not args.json:
+        return _replay_fixes(args, array, src, rx, problems)
+    result = rx.run(src)
     fixes: list[dict[str, Any]] = []
     if args.calibration is not None:
-        from polo.calibration.fileformat import load_calibration
-        from polo.localize.ssde import Ssde
-
-        cal = load_calibration(args.calibration, array)
-        ssde = Ssde(array, cal.ccc, cal.cim_far)
-        for s in result.snapshots:
-            if s.valid:
-                fix = ssde.estimate(s)
-                fixes.append({"epc": s.epc, "time_s": round(s.time_s, 6),
-                              "theta_deg": round(float(np.rad2deg(fix.theta_rad)), 3), "flags": list(fix.flags)})
+        locator, start = _locator_and_start(args, array, src)
+        fixes = [_fix(locator, s, src.sample_rate_hz, start) for s in result.snapshots if s.valid]
     report = {
         "snapshots": [_snapshot_json(s) for s in result.snapshots],
         "fixes": fixes,
@@ -213,12 +173,43 @@ def run_replay(args: argparse.Namespace) -> int:
     }
     if args.json:
         emit_json(report)
-    else:
-        st = result.status
-        print(f"{len(result.snapshots)} snapshots from {st.samples} samples; EPC replies {st.epc_replies}, "
-              f"CRC failures {st.crc_failures}, overflows {st.overflows}")
-        for f in fixes:
-            print(f"  t={f['time_s']:.3f} s  EPC {f['epc']}  theta {f['theta_deg']:+.2f} deg")
-        for p in report["problems"]:
-            print(f"  problem: {p}")
+        return 0
+    st = result.status
+    print(f"{len(result.snapshots)} snapshots from {st.samples} samples; EPC replies {st.epc_replies}, "
+          f"CRC failures {st.crc_failures}, overflows {st.overflows}")
+    for p in report["problems"]:
+        print(f"  problem: {p}")
+    return 0
+
+
+def _locator_and_start(args: argparse.Namespace, array: ArrayDefinition, src: Any) -> tuple[Any, Any]:
+    from datetime import datetime
+
+    from polo.calibration.fileformat import load_calibration
+    from polo.localize.locator import Locator
+
+    locator = Locator(array, load_calibration(args.calibration, array))
+    start = src.start_utc
+    return locator, None if start is None else datetime.fromisoformat(start.replace("Z", "+00:00"))
+
+
+def _fix(locator: Any, snapshot: ChannelSnapshot, rate_hz: float, start: Any) -> dict[str, Any]:
+    from polo.fixes import fix_record
+
+    return fix_record(locator.locate(snapshot), snapshot, locator, sample_rate_hz=rate_hz, start_utc=start)
+
+
+def _replay_fixes(args: argparse.Namespace, array: ArrayDefinition, src: Any, rx: Receiver,
+                  problems: list[str]) -> int:
+    """The recording's fixes as JSON Lines on stdout, as they come (what `polo run` wrote live)."""
+    from polo.fixes import fix_line
+
+    locator, start = _locator_and_start(args, array, src)
+    for problem in problems:
+        progress(f"problem: {problem}")
+    for snapshot in rx.stream(src):
+        if snapshot.valid:
+            print(fix_line(_fix(locator, snapshot, src.sample_rate_hz, start)), flush=True)
+    for problem in rx.finish().status.problems:
+        progress(f"problem: {problem}")
     return 0

@@ -66,6 +66,7 @@ class BoardLink:
         self.reconnect_s = reconnect_s
         self.retry_count = 0
         self.reconnect_count = 0
+        self.restore_count = 0  # times the host's configuration was restored after a board reset
         self._seq = 0
         self._rx = bytearray()
         self._desired = _Desired()
@@ -174,6 +175,7 @@ class BoardLink:
     # -- transport -------------------------------------------------------------------------------
 
     def _restore(self) -> None:
+        self.restore_count += 1
         desired = self._desired
         if desired.config is not None:
             self._transact(c.Command.CONFIGURE, desired.config.to_bytes(), reconnect=False)

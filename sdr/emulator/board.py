@@ -191,10 +191,13 @@ class EmulatedBoard:
     """The board on a pseudo-terminal: open :attr:`port` with pyserial (or :class:`polo.link.BoardLink`).
 
     ``pace_baud``: hold each reply back for the time its request and reply take on a 9600 baud UART,
-    so round trips look like the LaunchPad's (0 = answer at once).
+    so round trips look like the LaunchPad's (0 = answer at once). ``driven``: the board's clock is the
+    emulated radio's, not the wall clock: it runs only when :meth:`advance` is called (a live emulated
+    session, where the radio may run faster or slower than real time), and a command takes effect at the
+    radio time the board has reached.
     """
 
-    def __init__(self, clock: BoardClock | None = None, *, pace_baud: int = c.BAUD) -> None:
+    def __init__(self, clock: BoardClock | None = None, *, pace_baud: int = c.BAUD, driven: bool = False) -> None:
         self.clock = clock or BoardClock()
         self.pace_baud = pace_baud
         self._core = FirmwareCore()
@@ -206,6 +209,9 @@ class EmulatedBoard:
         self._running = True
         self._tick_debt = 0.0
         self._last_s = time.monotonic()
+        self.driven = driven
+        self._radio_s = 0.0  # driven: the radio time the core has reached
+        self._slot = 0
         self._thread = threading.Thread(target=self._serve, name="polo-emulated-board", daemon=True)
         self._thread.start()
 
@@ -283,6 +289,38 @@ class EmulatedBoard:
             slot_index=np.concatenate([first_slot, slot[keep]]).astype(np.int64),
         )
 
+    def advance(self, duration_s: float) -> SwitchTimeline:
+        """Driven board: run the firmware core over the next ``duration_s`` of radio time; the switch states over
+        that time (on the radio's time axis, ``open`` with one column per configured element)."""
+        if not self.driven:
+            raise DeviceError("advance() drives a board created with driven=True")
+        with self._lock:
+            start = self._radio_s
+            count = self._core.config_bytes()[5]
+            line1, line2 = self._core.lines()
+            self._tick_debt += duration_s * self.clock.mcu_hz
+            ticks = int(self._tick_debt)
+            self._tick_debt -= ticks
+            t, p1, p2, slot = self._core.trace(ticks)
+            self._radio_s = start + duration_s
+            first_slot = self._slot
+            if slot.size:
+                self._slot = int(slot[-1])
+        times = start + t / self.clock.mcu_hz
+        opened = lines_to_open(p1, p2)[:, :count]
+        later = times > start
+        head_open = lines_to_open(np.array([line1]), np.array([line2]))[:, :count]
+        head_slot = np.array([first_slot])
+        if np.any(~later):
+            # Edges at the very start replace the state held before it.
+            last = int(np.flatnonzero(~later)[-1])
+            head_open, head_slot = opened[last : last + 1], slot[last : last + 1].astype(np.int64)
+        return SwitchTimeline(
+            change_times_s=np.concatenate([[start], times[later]]),
+            open=np.concatenate([head_open, opened[later]]),
+            slot_index=np.concatenate([head_slot, slot[later]]).astype(np.int64),
+        )
+
     def _advance_to_now(self) -> None:
         now = time.monotonic()
         self._tick_debt += (now - self._last_s) * self.clock.mcu_hz
@@ -294,8 +332,9 @@ class EmulatedBoard:
     def _serve(self) -> None:
         while self._running:
             readable, _, _ = select.select([self._master, self._wake_r], [], [], 0.02)
-            with self._lock:
-                self._advance_to_now()
+            if not self.driven:
+                with self._lock:
+                    self._advance_to_now()
             if self._master not in readable:
                 continue
             try:

@@ -119,11 +119,12 @@ class ChannelLevelTce:
         return float(abs(self.illumination(pos[None, :], scene)[0])
                      * abs(self.physics.received(pos, scene, self.states[:1])[0]))
 
-    def chip_power_dbm(self, tag_positions_m: np.ndarray) -> np.ndarray:
-        """Reader power reaching each tag's chip (B,), from the reference budget and the scene's field."""
+    def chip_power_dbm(self, tag_positions_m: np.ndarray, scene: Scene | None = None) -> np.ndarray:
+        """Reader power reaching each tag's chip (B,), from the reference budget and the field of ``scene``
+        (this measurement's unless given)."""
         pos = _as_points(tag_positions_m)
         return self.config.chip_power_ref_dbm + 20.0 * np.log10(
-            np.abs(self.illumination(pos, self.scene)) / self._illumination_ref)
+            np.abs(self.illumination(pos, self.scene if scene is None else scene)) / self._illumination_ref)
 
     def illumination(self, tag_positions_m: np.ndarray, scene: Scene) -> np.ndarray:
         """Reader field at each tag (B,), with the reader antenna's pattern: the tag's amplitude scales with it.

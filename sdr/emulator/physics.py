@@ -58,6 +58,8 @@ class ArrayPhysics:
         self.structure = structure
         self.nport = nport
         self._weights_cache: dict[bytes, np.ndarray] = {}
+        # The static field on the wires per (source, scene): a stream renders the same scene block after block.
+        self._field_cache: dict[tuple[bytes, Scene], np.ndarray] = {}
 
     @classmethod
     def build(cls, array: ArrayDefinition, *, seed: int = 0, spread: bool = True) -> ArrayPhysics:
@@ -152,6 +154,26 @@ class ArrayPhysics:
             per_person = fields @ g.T                                         # (B, P, Q, S)
             phase = np.exp(1j * omega[..., None] * np.asarray(offsets_s, dtype=float))
             out += np.sum(per_person * phase, axis=2)
+        return out
+
+    def received_grid(self, source_m: np.ndarray, scene: Scene, open_states: np.ndarray,
+                      times_s: np.ndarray) -> np.ndarray:
+        """Receiver voltage (T, S) from one source (3,) for every state (S, N) at every time (T,): the people's
+        paths are evaluated once per time and shared by the states (the static field is kept per scene)."""
+        src = np.asarray(source_m, dtype=float).reshape(1, 3)
+        g = self.state_weights(open_states)                                   # (S, M)
+        key = (src.tobytes(), scene)
+        static = self._field_cache.get(key)
+        if static is None:
+            if len(self._field_cache) > 64:
+                self._field_cache.clear()
+            static = self._field_cache[key] = self.applied_field(src, scene)[0]
+        t = np.atleast_1d(np.asarray(times_s, dtype=float))
+        out = np.broadcast_to(static @ g.T, (t.size, g.shape[0])).copy()
+        if scene.people:
+            fields, _ = scene.drift_field(src, self.structure.segment_centers_m, self.array.wavenumber_rad_m,
+                                          t[None, :])                         # (1, T, Q, M)
+            out += fields[0].sum(axis=1) @ g.T
         return out
 
     def received(self, tag_position_m: np.ndarray, scene: Scene, open_states: np.ndarray,

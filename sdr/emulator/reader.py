@@ -10,6 +10,7 @@ it, with GEN2's encoders (`pie_envelope`, `reply_waveform`) producing the wavefo
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -63,7 +64,7 @@ class TagSpec:
     position_m: tuple[float, float, float]
     blf_error: float = 0.0
 
-    @property
+    @cached_property
     def reply_bits(self) -> np.ndarray:
         """PC + EPC + CRC-16 (PC: EPC length in words, no user memory indicator, no XPC, no UMI)."""
         epc = hex_to_bits(self.epc_hex)
@@ -77,6 +78,7 @@ class CommandEvent:
     start_s: float
     bits: np.ndarray
     query: bool
+    duration_s: float
 
 
 @dataclass(frozen=True)
@@ -122,14 +124,16 @@ def inventory(
     replies: list[ReplyEvent] = []
     t = start_s
     n_slots = 1 << cfg.q
+    # The round's commands are the same bits every time: encoded and timed once.
+    query_bits, rep_bits = cfg.query.to_bits(), QueryRep(session=cfg.query.session).to_bits()
+    query_s, rep_s = _command_s(query_bits, timing, True), _command_s(rep_bits, timing, False)
     while True:
         counters = rng.integers(0, n_slots, size=len(tags))
         for slot in range(n_slots):
-            cmd_bits = cfg.query.to_bits() if slot == 0 else QueryRep(session=cfg.query.session).to_bits()
-            length = _command_s(cmd_bits, timing, slot == 0)
+            cmd_bits, length = (query_bits, query_s) if slot == 0 else (rep_bits, rep_s)
             if t + length + t1 + 2 * fmt.reply_s(128) + 2 * t1 + 2 * t2 > end:
                 return ReaderSchedule(tuple(commands), tuple(replies), duration_s)
-            commands.append(CommandEvent(t, cmd_bits, slot == 0))
+            commands.append(CommandEvent(t, cmd_bits, slot == 0, length))
             t += length + t1
             answering = np.flatnonzero(counters == slot)
             rn16s = [rng.integers(0, 2, 16).astype(np.uint8) for _ in answering]
@@ -142,8 +146,9 @@ def inventory(
             if answering.size > 1:
                 continue
             ack = Ack(rn16=int("".join(map(str, rn16s[0].tolist())), 2)).to_bits()
-            commands.append(CommandEvent(t, ack, False))
-            t += _command_s(ack, timing, False) + t1
+            ack_s = _command_s(ack, timing, False)
+            commands.append(CommandEvent(t, ack, False, ack_s))
+            t += ack_s + t1
             tag = int(answering[0])
             bits = tags[tag].reply_bits
             replies.append(ReplyEvent(t, tag, "EPC", bits))

@@ -20,7 +20,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import signal
 
 from polo.sdr.emulator.measure import MeasurementConfig
 from polo.sdr.emulator.physics import ArrayPhysics
@@ -54,15 +53,15 @@ def channel_per_change(
     drift_step_s: float,
 ) -> np.ndarray:
     """Received phasor for every timeline row (K,), with the background drift sampled at the row times."""
-    unique, inverse = np.unique(timeline.open, axis=0, return_inverse=True)
-    inverse = inverse.ravel()
+    # Rows as integer codes (one bit per element): np.unique on integers, not on (K, N) rows.
+    codes = timeline.open.astype(np.int64) @ (np.int64(1) << np.arange(timeline.open.shape[1], dtype=np.int64))
+    _, first, inverse = np.unique(codes, return_index=True, return_inverse=True)
+    unique = timeline.open[first]
     t = timeline.change_times_s
     grid = np.arange(max(t[0], 0.0), max(t[-1], 0.0) + 2 * drift_step_s, drift_step_s)
     if not scene.people:
         grid = grid[:1]
-    states = np.tile(unique, (grid.size, 1))
-    times = np.repeat(grid, unique.shape[0])
-    values = physics.received(np.asarray(source_m, float), scene, states, times).reshape(grid.size, -1)
+    values = physics.received_grid(np.asarray(source_m, float), scene, unique, grid)    # (T, U)
     if grid.size == 1:
         return values[0, inverse]
     pos = np.clip((t - grid[0]) / drift_step_s, 0, grid.size - 1.000001)
@@ -71,19 +70,51 @@ def channel_per_change(
     return values[i0, inverse] * (1 - frac) + values[i0 + 1, inverse] * frac
 
 
-def _settle(per_sample: np.ndarray, tau_samples: float) -> np.ndarray:
-    if tau_samples <= 0:
-        return per_sample
-    alpha = 1.0 - np.exp(-1.0 / tau_samples)
-    zi = np.array([(1 - alpha) * per_sample[0]])
-    return signal.lfilter([alpha], [1.0, -(1.0 - alpha)], per_sample, zi=zi)[0]
+def settle(rows: np.ndarray, idx: np.ndarray, tau_samples: float, before: complex | None = None) -> np.ndarray:
+    """The per-sample values ``rows[idx]`` (a piecewise-constant switch state) through the switches' first-order
+    settling y[n] = x[n] + r (y[n - 1] - x[n]), r = exp(-1 / tau), starting from ``before`` (the value settled
+    to before the first sample; default: ``rows[idx[0]]``, i.e. settled).
+
+    The input is constant between state changes, so after a change of d the output is the new value plus
+    d r^(m + 1) at m samples past it: the recursion solved in closed form over a few time constants after
+    each change (state changes are slots apart, hundreds of time constants), equal to the recursion to 1e-9.
+    """
+    y = rows[idx].astype(np.complex64)
+    if tau_samples <= 0 or y.size == 0:
+        return y
+    r = np.exp(-1.0 / tau_samples)
+    change = np.flatnonzero(idx[1:] != idx[:-1]) + 1
+    jump = rows[idx[change - 1]] - rows[idx[change]]
+    if before is not None:
+        change = np.concatenate([[0], change])
+        jump = np.concatenate([[before - rows[idx[0]]], jump])
+    if change.size == 0:
+        return y
+    span = int(np.ceil(9 * np.log(10) * tau_samples))  # r^span < 1e-9
+    gaps = np.diff(np.concatenate([change, [y.size]]))
+    span = max(1, min(span, int(gaps.min())))
+    at = change[:, None] + np.arange(span)
+    inside = at < y.size
+    y[at[inside]] += (jump[:, None] * r ** np.arange(1, span + 1))[inside].astype(np.complex64)
+    return y
+
+
+def overlay(dst: np.ndarray, i0: int, wave: np.ndarray) -> None:
+    """Write ``wave`` into ``dst`` from index ``i0`` (which may be negative or run past the end: an event that
+    began in an earlier block of a stream or ends in a later one)."""
+    a, b = max(i0, 0), min(i0 + wave.size, dst.size)
+    if b > a:
+        dst[a:b] = wave[a - i0 : b - i0]
 
 
 def reader_envelope(cfg: ReaderConfig, schedule: ReaderSchedule, n: int, fs: float, t0_s: float = 0.0) -> np.ndarray:
     """The reader's amplitude over the capture: 1 (CW) with the PIE commands' low pulses."""
     env = np.ones(n, dtype=np.float32)
     timing = cfg.timing
+    t1_s = t0_s + n / fs
     for cmd in schedule.commands:
+        if cmd.start_s >= t1_s or cmd.start_s + cmd.duration_s < t0_s:
+            continue
         start = (cmd.start_s - t0_s) * fs
         i0 = int(np.floor(start))
         e = pie_envelope(
@@ -95,19 +126,20 @@ def reader_envelope(cfg: ReaderConfig, schedule: ReaderSchedule, n: int, fs: flo
             depth=cfg.depth,
             time_offset_s=-(start - i0) / fs,
         )
-        seg = env[i0 : i0 + e.size]
-        seg[:] = e[: seg.size]
+        overlay(env, i0, e)
     return env
 
 
 @dataclass(frozen=True)
 class CleanCapture:
     """The clean baseband and its levels: ``carrier_power`` = |CW in t_0|^2, ``reference_tag_power`` the
-    SNR reference (the tag's power at the budget's reference point)."""
+    SNR reference (the tag's power at the budget's reference point); ``settled``: the switched channels'
+    values at the last sample (``"cw"`` and each tag's EPC), where the next block of a stream goes on from."""
 
     samples: np.ndarray
     carrier_power: float
     reference_tag_power: float
+    settled: dict[str, complex]
 
 
 def render(
@@ -124,48 +156,56 @@ def render(
     reference_tag: float,
     t0_s: float = 0.0,
     reader_on_until_s: float | None = None,
+    settled: dict[str, complex] | None = None,
 ) -> CleanCapture:
     """Clean complex baseband (``n_samples`` from time ``t0_s``) at the receiver port.
 
     ``tag_amplitudes[j]``: the reader's field at tag j; ``reference_tag``: |tag signal| in t_0 at the budget's
-    reference point, which the carrier level and the SNR refer to.
+    reference point, which the carrier level and the SNR refer to. Events of ``schedule`` that begin before
+    ``t0_s`` or end after the block are cut at its edges, and ``settled`` (the previous block's
+    :attr:`CleanCapture.settled`) carries the switches' settling across, so consecutive blocks render one
+    continuous stream.
     """
     fs = config.sample_rate_hz
     t = t0_s + np.arange(n_samples) / fs
+    t1_s = t0_s + n_samples / fs
     idx = np.clip(timeline.states_at(t), 0, None)
     tau = config.switch_tau_us * 1e-6 * fs
     reader_pos = np.asarray(config.reader_position_m, float)
     ref_tag = float(reference_tag)
+    start = settled or {}
     cw_rows = channel_per_change(physics, scene, reader_pos, timeline, config.drift_step_s)
     base = np.zeros((1, physics.array.count), dtype=bool)
-    cw0 = abs(physics.reader_cw(reader_pos, scene, base)[0])
+    cw0 = abs(physics.received_grid(reader_pos, scene, base, np.zeros(1))[0, 0])
     cw_scale = ref_tag * 10 ** (config.cw_over_reference_tag_db / 20) / max(cw0, 1e-300)
-    cw = _settle(cw_scale * cw_rows[idx], tau)
+    cw = settle(cw_scale * cw_rows, idx, tau, start.get("cw"))
+    end = {"cw": complex(cw[-1])} if n_samples else {}
     env = reader_envelope(reader, schedule, n_samples, fs, t0_s)
     if reader_on_until_s is not None:
         env[t >= reader_on_until_s] = 0.0
     y = cw * env
     for j, tag in enumerate(tags):
         pos = np.asarray(tag.position_m, float)
-        amp = tag_amplitudes[j]
-        mod = np.zeros(n_samples)
+        mod = np.zeros(n_samples, dtype=np.float32)
         blf = reader.blf_hz * (1.0 + tag.blf_error)
         for rep in schedule.replies:
-            if rep.tag != j:
+            if rep.tag != j or rep.start_s >= t1_s or rep.start_s + reader.reply_format.reply_s(rep.bits.size) < t0_s:
                 continue
-            start = (rep.start_s - t0_s) * fs
-            i0 = int(np.ceil(start))
+            first = (rep.start_s - t0_s) * fs
+            i0 = int(np.ceil(first))
             w = reply_waveform(
                 rep.bits, blf_hz=blf, m=reader.m, trext=reader.trext, sample_rate_hz=fs,
-                time_offset_s=(i0 - start) / fs,
+                time_offset_s=(i0 - first) / fs,
             )
-            seg = mod[i0 : i0 + w.size]
-            seg[:] = w[: seg.size]
-        if not np.any(mod):
-            continue
-        h = _settle(channel_per_change(physics, scene, pos, timeline, config.drift_step_s)[idx], tau)
-        y = y + amp * mod * h * env
-    return CleanCapture(samples=y, carrier_power=float((cw_scale * cw0) ** 2), reference_tag_power=ref_tag**2)
+            overlay(mod, i0, w)
+        h = settle(channel_per_change(physics, scene, pos, timeline, config.drift_step_s), idx, tau,
+                   start.get(tag.epc_hex))
+        if n_samples:
+            end[tag.epc_hex] = complex(h[-1])
+        if np.any(mod):
+            y += np.complex64(tag_amplitudes[j]) * mod * h * env
+    return CleanCapture(samples=y, carrier_power=float((cw_scale * cw0) ** 2), reference_tag_power=ref_tag**2,
+                        settled=end)
 
 
 def frame_timeline(

@@ -142,7 +142,7 @@ class SignalChainTce:
         tag = TagSpec(epc, (pos[0], pos[1], pos[2]), self.config.tag_blf_error)
         duration = (packets + 1.5) * self.packet_s() + 2e-3
         samples = self.capture((tag, *self.config.extra_tags), duration, rng, time_s)
-        rx = Receiver(replace(self.receiver_config, epc=epc, packets=packets))
+        rx = Receiver(replace(self.receiver_config, epcs=(epc,), packets=packets))
         result = rx.process(samples)
         self.last_result = result
         if result.snapshots:

@@ -24,6 +24,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from polo.errors import PoloError
+from polo.sdr.frontend import rotator
 
 if TYPE_CHECKING:
     from polo.sdr.sources import Chunk
@@ -50,6 +51,61 @@ class UsrpImpairments:
         return replace(self, **changes)  # type: ignore[arg-type]
 
 
+class ImpairedReceiver:
+    """The USRP's impairments applied to a stream, block after block: the carrier offset's phase and the phase
+    noise's random walk go on from one block to the next, so consecutive blocks are one continuous capture.
+
+    ``carrier_power`` is the reference of the dBc figures (the clean carrier's power).
+    """
+
+    def __init__(self, imp: UsrpImpairments, rng: np.random.Generator, *, sample_rate_hz: float,
+                 carrier_power: float) -> None:
+        if carrier_power <= 0:
+            raise PoloError("the emulated capture holds no carrier: place a reader in the scene")
+        self.imp = imp
+        self.rng = rng
+        self.fs = float(sample_rate_hz)
+        self.amp = float(np.sqrt(carrier_power))
+        self._phase = float(rng.uniform(0, 2 * np.pi)) if imp.linewidth_hz > 0 else 0.0
+        self._next = 0
+
+    def apply(self, clean: np.ndarray) -> np.ndarray:
+        """The samples the USRP delivers (complex64, sc16-quantised to [-1, 1)) for the next block of ``clean``."""
+        imp, rng, n = self.imp, self.rng, clean.size
+        rot = rotator(n, 2 * np.pi * (imp.cfo_hz + imp.channel_offset_hz) / self.fs, start=self._next)
+        if imp.linewidth_hz > 0:
+            step_std = np.float32(np.sqrt(2 * np.pi * imp.linewidth_hz / self.fs))
+            walk = self._phase + np.cumsum(rng.standard_normal(n, dtype=np.float32) * step_std, dtype=np.float64)
+            if n:
+                self._phase = float(walk[-1])
+            w = np.mod(walk, 2 * np.pi).astype(np.float32)
+            wander = np.empty(n, dtype=np.complex64)
+            wander.real = np.cos(w)
+            wander.imag = np.sin(w)
+            rot *= wander
+        self._next += n
+        y = np.asarray(clean, dtype=np.complex64) * rot
+        y += np.complex64(self.amp * 10 ** (imp.dc_dbc / 20) * np.exp(1j * 0.7))
+        g = np.float32(10 ** (imp.iq_gain_db / 20))
+        phi = np.deg2rad(imp.iq_phase_deg)
+        sigma = np.float32(self.amp * 10 ** (imp.noise_dbc / 20) / np.sqrt(2))
+        noise = rng.standard_normal((n, 2), dtype=np.float32)
+        noise *= sigma
+        # Receiver IQ imbalance: the Q branch has gain g and a phase error phi.
+        iq = np.empty((n, 2), dtype=np.float32)
+        iq[:, 0] = y.real
+        iq[:, 1] = y.imag
+        iq[:, 1] *= np.float32(g * np.cos(phi))
+        iq[:, 1] += np.float32(g * np.sin(phi)) * iq[:, 0]
+        iq += noise
+        if imp.quantise:
+            iq *= np.float32(32767.0 * 10 ** (-imp.full_scale_dbc / 20) / self.amp)
+            np.rint(iq, out=iq)
+            np.clip(iq, -32768, 32767, out=iq)
+            iq *= np.float32(1 / 32768.0)
+        return iq.view(np.complex64)[:, 0]
+
+
 def apply_impairments(
     clean: np.ndarray,
     imp: UsrpImpairments,
@@ -58,33 +114,12 @@ def apply_impairments(
     sample_rate_hz: float,
     carrier_power: float | None = None,
 ) -> np.ndarray:
-    """The samples the USRP delivers (complex64, sc16-quantised to [-1, 1)) for a clean baseband.
+    """The samples the USRP delivers (complex64, sc16-quantised to [-1, 1)) for a clean baseband capture.
 
     ``carrier_power``: reference for the dBc figures (default: the mean power of ``clean``).
     """
-    n = clean.size
     p_ref = float(np.mean(np.abs(clean) ** 2)) if carrier_power is None else carrier_power
-    if p_ref <= 0:
-        raise PoloError("the emulated capture holds no carrier: place a reader in the scene")
-    t = np.arange(n) / sample_rate_hz
-    phase = 2 * np.pi * (imp.cfo_hz + imp.channel_offset_hz) * t
-    if imp.linewidth_hz > 0:
-        steps = rng.standard_normal(n) * np.sqrt(2 * np.pi * imp.linewidth_hz / sample_rate_hz)
-        phase = phase + np.cumsum(steps) + rng.uniform(0, 2 * np.pi)
-    y = clean * np.exp(1j * phase)
-    amp = np.sqrt(p_ref)
-    y = y + amp * 10 ** (imp.dc_dbc / 20) * np.exp(1j * 0.7)
-    g = 10 ** (imp.iq_gain_db / 20)
-    phi = np.deg2rad(imp.iq_phase_deg)
-    # Receiver IQ imbalance: the Q branch has gain g and a phase error phi.
-    y = y.real + 1j * g * (np.sin(phi) * y.real + np.cos(phi) * y.imag)
-    sigma = amp * 10 ** (imp.noise_dbc / 20) / np.sqrt(2)
-    y = y + sigma * (rng.standard_normal(n) + 1j * rng.standard_normal(n))
-    if not imp.quantise:
-        return y.astype(np.complex64)
-    scale = 32767.0 * 10 ** (-imp.full_scale_dbc / 20) / amp
-    iq = np.clip(np.round(np.stack([y.real, y.imag], axis=-1) * scale), -32768, 32767).astype(np.int16)
-    return (iq.astype(np.float32) / 32768.0).view(np.complex64)[..., 0]
+    return ImpairedReceiver(imp, rng, sample_rate_hz=sample_rate_hz, carrier_power=p_ref).apply(clean)
 
 
 @dataclass(frozen=True)

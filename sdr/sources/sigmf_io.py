@@ -78,6 +78,7 @@ class SigmfSource:
         captures = self._sigmf.get_captures()
         self._freq = float(captures[0].get("core:frequency", 0.0)) if captures else 0.0
         self._global = dict(glob)
+        self._captures = [dict(cap) for cap in captures]
         self.problems: list[str] = []
         sample_bytes = 2 * self._component.itemsize
         # core:offset only labels the first index; a capture's core:header_bytes is a real byte skip.
@@ -102,11 +103,16 @@ class SigmfSource:
             if self._n
             else np.zeros(0, dtype=self._component)
         )
+        # Capture segments map file positions to the recorder's sample clock (``core:global_index`` jumps where
+        # samples were dropped): a segment's start is a gap, like a recorded ``overflow`` annotation.
+        self._segments = np.array(sorted((int(cap.get("core:sample_start", 0)),
+                                          int(cap.get("core:global_index", cap.get("core:sample_start", 0))))
+                                         for cap in captures) or [(0, 0)], dtype=np.int64)
         self._overflows = np.array(
             sorted(
-                int(a.get("core:sample_start", 0))
-                for a in self._sigmf.get_annotations()
-                if a.get("core:label") == OVERFLOW_LABEL
+                {int(a.get("core:sample_start", 0)) for a in self._sigmf.get_annotations()
+                 if a.get("core:label") == OVERFLOW_LABEL}
+                | {int(start) for start in self._segments[1:, 0]}
             ),
             dtype=np.int64,
         )
@@ -159,15 +165,31 @@ class SigmfSource:
         overflow = bool(np.any(self._overflows == a)) and a > 0
         self._pos = b
         return Chunk(
-            samples=self._convert(a, b), start_sample=a, overflow_before=overflow, end_of_stream=b >= self._n
+            samples=self._convert(a, b), start_sample=self.global_index(a), overflow_before=overflow,
+            end_of_stream=b >= self._n,
         )
+
+    def global_index(self, position: int) -> int:
+        """The recorder's sample index of the file's sample ``position`` (they differ after dropped samples)."""
+        k = int(np.searchsorted(self._segments[:, 0], position, side="right")) - 1
+        start, index = self._segments[max(k, 0)]
+        return int(index + position - start)
+
+    @property
+    def start_utc(self) -> str | None:
+        """``core:datetime`` of the first capture segment (ISO 8601 UTC), when the recording has it."""
+        value = self._captures[0].get("core:datetime") if self._captures else None
+        return value if isinstance(value, str) else None
 
 
 class SigmfWriter:
     """Streams complex64 chunks into a SigMF recording, written atomically on :meth:`close`.
 
-    Data go to a temporary file beside the target; ``close`` writes the metadata (with SHA-512 and
-    ``polo:sample_count``) and moves both into place with ``os.replace``.
+    Data go to a temporary file beside the target, annotations to another (memory stays bounded over a long
+    run); ``close`` writes the metadata (with SHA-512 and ``polo:sample_count``) and moves both into place
+    with ``os.replace``. A chunk whose ``start_sample`` is not the one after the previous (samples were
+    dropped) opens a new capture segment with its ``core:global_index``. Interrupting a recording (Ctrl-C)
+    keeps what was recorded, as a valid shorter recording; any other error discards it.
     """
 
     def __init__(
@@ -178,44 +200,83 @@ class SigmfWriter:
         center_freq_hz: float,
         extra_global: dict[str, Any] | None = None,
         description: str = "",
+        start_utc: str | None = None,
     ) -> None:
         self.meta_path, self.data_path = recording_paths(path)
         self._tmp_data = self.data_path.with_name(self.data_path.name + ".part")
+        self._tmp_notes = self.meta_path.with_name(self.meta_path.name + ".annotations.part")
         self._fh = self._tmp_data.open("wb")
+        self._notes = self._tmp_notes.open("w")
         self._hash = hashlib.sha512()
         self._count = 0
-        self._overflows: list[int] = []
+        self._next: int | None = None
+        self._freq = float(center_freq_hz)
+        self._captures: list[dict[str, Any]] = []
+        self._start_utc = start_utc
         self._global: dict[str, Any] = {
             "core:datatype": "cf32_le",
             "core:sample_rate": float(sample_rate_hz),
             "core:version": "1.0.0",
             "core:num_channels": 1,
             "core:recorder": "polo",
+            "core:extensions": [{"name": "polo", "version": "1.0.0", "optional": True}],
         }
         if description:
             self._global["core:description"] = description
         self._global.update(extra_global or {})
-        self._freq = float(center_freq_hz)
 
-    def write(self, samples: np.ndarray, *, overflow_before: bool = False) -> None:
-        if overflow_before and self._count:
-            self._overflows.append(self._count)
+    @property
+    def sample_count(self) -> int:
+        return self._count
+
+    def update_global(self, fields: dict[str, Any]) -> None:
+        """Global fields known only as the recording goes (the reader's link parameters, the final status)."""
+        self._global.update(fields)
+
+    def write(self, samples: np.ndarray, *, overflow_before: bool = False, start_sample: int | None = None) -> None:
+        """Append ``samples``; ``start_sample`` is their index on the source's clock (a jump opens a segment),
+        ``overflow_before`` marks samples lost just before them when the clock does not show it."""
+        index = self._count if start_sample is None else int(start_sample)
+        if not self._captures or (self._next is not None and index != self._next):
+            capture: dict[str, Any] = {"core:sample_start": self._count, "core:global_index": index,
+                                       "core:frequency": self._freq}
+            if not self._captures and self._start_utc is not None:
+                capture["core:datetime"] = self._start_utc
+            self._captures.append(capture)
+        elif overflow_before and self._count:
+            self.annotate(self._count, 0, OVERFLOW_LABEL)
         data = np.ascontiguousarray(samples, dtype=np.complex64).tobytes()
         self._fh.write(data)
         self._hash.update(data)
-        self._count += int(np.asarray(samples).size)
+        n = int(np.asarray(samples).size)
+        self._count += n
+        self._next = index + n
+
+    def annotate(self, sample_start: int, sample_count: int, label: str, **fields: Any) -> None:
+        """An annotation over file samples [sample_start, sample_start + sample_count)."""
+        note = {"core:sample_start": int(sample_start), "core:sample_count": int(sample_count), "core:label": label}
+        note.update(fields)
+        self._notes.write(json.dumps(note) + "\n")
+
+    def file_position(self, start_sample: int) -> int:
+        """The file position of sample ``start_sample`` of the source's clock (in the current segment)."""
+        if not self._captures:
+            return int(start_sample)
+        last = self._captures[-1]
+        return int(last["core:sample_start"] + start_sample - last["core:global_index"])
 
     def close(self) -> None:
         self._fh.flush()
         os.fsync(self._fh.fileno())
         self._fh.close()
+        self._notes.close()
+        with open(self._tmp_notes) as fh:
+            notes = [json.loads(line) for line in fh if line.strip()]
+        notes.sort(key=lambda a: a["core:sample_start"])
         meta = {
             "global": {**self._global, "core:sha512": self._hash.hexdigest(), "polo:sample_count": self._count},
-            "captures": [{"core:sample_start": 0, "core:frequency": self._freq}],
-            "annotations": [
-                {"core:sample_start": k, "core:sample_count": 0, "core:label": OVERFLOW_LABEL}
-                for k in self._overflows
-            ],
+            "captures": self._captures or [{"core:sample_start": 0, "core:frequency": self._freq}],
+            "annotations": notes,
         }
         tmp_meta = self.meta_path.with_name(self.meta_path.name + ".part")
         with open(tmp_meta, "w") as f:
@@ -224,13 +285,20 @@ class SigmfWriter:
             os.fsync(f.fileno())
         os.replace(self._tmp_data, self.data_path)
         os.replace(tmp_meta, self.meta_path)
+        self._tmp_notes.unlink(missing_ok=True)
+
+    def discard(self) -> None:
+        """Drop the recording (nothing replaces an older one at the path)."""
+        self._fh.close()
+        self._notes.close()
+        self._tmp_data.unlink(missing_ok=True)
+        self._tmp_notes.unlink(missing_ok=True)
 
     def __enter__(self) -> SigmfWriter:
         return self
 
-    def __exit__(self, exc_type: object, *exc: object) -> None:
-        if exc_type is None:
+    def __exit__(self, exc_type: type[BaseException] | None, *exc: object) -> None:
+        if exc_type is None or issubclass(exc_type, KeyboardInterrupt):
             self.close()
         else:
-            self._fh.close()
-            self._tmp_data.unlink(missing_ok=True)
+            self.discard()

@@ -1,0 +1,222 @@
+"""``polo run``: live localization, from the board, the USRP and the reader (or their emulation) to fixes.
+
+Fixes go out as JSON Lines on stdout (`polo.fixes`), health lines on stderr; when stdout is a terminal a live
+view takes the place of the JSON. ``--record FILE`` keeps the SigMF capture of the run, which
+``polo replay FILE --calibration CAL`` turns into the same JSON Lines.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from collections.abc import Callable
+from typing import Any
+
+from polo.array import ArrayDefinition
+from polo.calibration.model import Calibration
+from polo.cli.common import array_from, check_output_path, positive_int, progress
+from polo.cli.main import CommandTree, add_array_option
+from polo.cli.usrp_args import add_usrp_arguments, usrp_config_from
+from polo.errors import CalibrationError, PoloError
+from polo.link.config import SlotConfig
+
+DEFAULT_EPC = "E2000000000000000000000A"
+
+
+def register(tree: CommandTree) -> None:
+    p = tree.top.add_parser("run", help="live fixes from the board, the USRP and the reader (or --emulated)")
+    where = p.add_argument_group("hardware or emulator")
+    where.add_argument("--port", default=None, help="the board's serial port (e.g. /dev/ttyACM0)")
+    where.add_argument("--emulated", metavar="SCENE", default=None,
+                       help="run on the emulator instead: the board on a pseudo-terminal, the signal-level world")
+    where.add_argument("--fast", action="store_true", help="emulated: as fast as processed, not in real time")
+    where.add_argument("--seed", type=int, default=0, help="emulated: seed of the scene and the noise")
+    where.add_argument("--object-m", metavar="X,Y", action="append", default=None,
+                       help="emulated: a tagged object at array-frame (x, y) in metres (repeat for more tags; "
+                            "default one at 1.0,2.8)")
+    p.add_argument("--calibration", metavar="FILE", default=None,
+                   help="calibration file (`polo calibrate`); emulated runs calibrate on the emulator without one")
+    p.add_argument("--epc", nargs="+", default=None, help="follow only these tags (hex; default every tag)")
+    p.add_argument("--packets", type=positive_int, default=8, help="EPC replies per fix (POLO: 8)")
+    p.add_argument("--duration-s", type=float, default=None, help="stop after this much capture time")
+    p.add_argument("--fixes", type=positive_int, default=None, help="stop after this many fixes")
+    p.add_argument("--record", metavar="FILE", default=None, help="keep the run's SigMF capture")
+    add_usrp_arguments(p)
+    add_array_option(p)
+    p.set_defaults(handler=run)
+
+
+def _objects(args: argparse.Namespace) -> tuple[tuple[str, tuple[float, float, float]], ...]:
+    out = []
+    for k, text in enumerate(args.object_m or ["1.0,2.8"]):
+        try:
+            x, y = (float(v) for v in text.split(","))
+        except ValueError:
+            raise PoloError(f"--object-m {text!r} must be X,Y in metres, e.g. 1.0,2.8") from None
+        out.append((f"{int(DEFAULT_EPC, 16) + k:024X}", (x, y, 0.0)))
+    return tuple(out)
+
+
+def _calibration(args: argparse.Namespace, array: ArrayDefinition) -> Calibration:
+    from polo.calibration.fileformat import load_calibration
+
+    if args.calibration is not None:
+        return load_calibration(args.calibration, array)
+    if args.emulated is None:
+        raise CalibrationError("polo run needs --calibration FILE: calibrate the array outdoors once with "
+                               "`polo calibrate` (see docs/hardware.md)")
+    from polo.evaluation import prepare
+
+    progress("no --calibration: calibrating on the emulated outdoor scene first (channel level)")
+    return prepare(array, "outdoor", args.seed).calibration
+
+
+def switch_for(calibration: Calibration, array: ArrayDefinition) -> SlotConfig:
+    """The board configuration of a run: the calibration's, with the frame marker the receiver aligns on."""
+    sw = getattr(calibration.metadata, "switch", None)
+    if sw is None:
+        return SlotConfig(count=array.count, marker=True)
+    return SlotConfig(slot_us=sw.slot_us, guard_us=sw.guard_us, count=sw.count, order=sw.order, marker=True,
+                      open_high=sw.open_high)
+
+
+def run(args: argparse.Namespace) -> int:
+    from polo.localize.locator import Locator
+    from polo.session import LiveSession, SessionConfig
+
+    if (args.port is None) == (args.emulated is None):
+        raise PoloError("give the board's serial port (--port /dev/ttyACM0) or --emulated SCENE")
+    if args.duration_s is not None and not 0 < args.duration_s < 1e7:
+        raise PoloError(f"--duration-s {args.duration_s} must be a positive number of seconds")
+    if args.record is not None:
+        check_output_path(args.record)
+    array = array_from(args)
+    calibration = _calibration(args, array)
+    locator = Locator(array, calibration)
+    config = SessionConfig(switch=switch_for(calibration, array), epcs=tuple(e.upper() for e in args.epc or ()),
+                           packets=args.packets, decode_commands=args.record is not None)
+    view = TerminalView() if sys.stdout.isatty() else None
+    health = view.health if view is not None else _health_line
+    if args.emulated is not None:
+        session = LiveSession.emulated(array, args.emulated, config, seed=args.seed, tags=_objects(args),
+                                       realtime=not args.fast, health=health)
+    else:
+        session = LiveSession.hardware(args.port, usrp_config_from(args), array, config, health=health)
+    with session:
+        progress(f"board configured ({session.board_config.frame_slots} slots of {session.board_config.slot_us} us, "
+                 f"marker on) and started; receiving at {session.radio.sample_rate_hz / 1e6:g} MS/s")
+        if args.record is None:
+            return _loop(args, session, locator, view)
+
+        with _writer(args.record, session, array) as writer:
+            session.record(writer)
+            try:
+                return _loop(args, session, locator, view)
+            finally:
+                _finish_recording(writer, session)
+
+
+def _health_line(text: str) -> None:
+    print(f"polo: health: {text}", file=sys.stderr, flush=True)
+
+
+def _loop(args: argparse.Namespace, session: Any, locator: Any, view: TerminalView | None) -> int:
+    from polo.fixes import fix_line, fix_record
+
+    fs = session.radio.sample_rate_hz
+    limit = None if args.duration_s is None else args.duration_s * fs
+    count = 0
+
+    def enough_capture() -> bool:
+        # Checked before every read: what was read is still processed, so a replay of the recording ends alike.
+        return limit is not None and session.receiver.status.samples >= limit
+
+    for snapshot in session.snapshots(stop=enough_capture):
+        if not snapshot.valid:
+            continue
+        record = fix_record(locator.locate(snapshot), snapshot, locator, sample_rate_hz=fs,
+                            start_utc=session.start_utc)
+        count += 1
+        if view is not None:
+            view.fix(record)
+        else:
+            print(fix_line(record), flush=True)
+        if args.fixes is not None and count >= args.fixes:
+            break
+    for problem in session.receiver.finish().status.problems:
+        _health_line(problem)
+    return 0
+
+
+def _writer(path: str, session: Any, array: ArrayDefinition) -> Any:
+    from polo.fixes import utc_text
+    from polo.recording import recording_metadata
+    from polo.sdr.sources import SigmfWriter
+
+    source = session.radio.metadata
+    cfg = session.receiver.config
+    meta = recording_metadata(array, session.board_config, source=source.get("source", "usrp"),
+                              gain_db=source.get("gain_db"), reply=None,
+                              run={"packets": cfg.packets, "epcs": list(cfg.epcs), "block_s": cfg.block_s,
+                                   "reply_learned": True})
+    info = session.link.info
+    meta["core:hw"] = (f"{source.get('hw', 'USRP')}; POLO board firmware {info.firmware_version} (protocol "
+                       f"v{info.protocol_version}, definition {info.definition_hash:08x})")
+    return SigmfWriter(path, sample_rate_hz=session.radio.sample_rate_hz, center_freq_hz=session.radio.center_freq_hz,
+                       extra_global=meta, description="POLO live run", start_utc=utc_text(session.start_utc))
+
+
+def _finish_recording(writer: Any, session: Any) -> None:
+    status = session.receiver.status
+    writer.update_global({"polo:reader": status.reply_format, "polo:status": status.as_dict()})
+    progress(f"recorded {writer.sample_count} samples to {writer.meta_path}")
+
+
+class TerminalView:
+    """The live view on a terminal: one row per tag (its latest fix, rate and uncertainty) and the health."""
+
+    def __init__(self, clock: Callable[[], float] = time.monotonic) -> None:
+        from rich.console import Console
+        from rich.live import Live
+
+        self._clock = clock
+        self._rows: dict[str, dict[str, Any]] = {}
+        self._counts: dict[str, list[float]] = {}
+        self._health: list[str] = []
+        self._live = Live(self._table(), console=Console(), refresh_per_second=8, transient=False)
+        self._live.start()
+
+    def fix(self, record: dict[str, Any]) -> None:
+        epc = record["epc"]
+        self._rows[epc] = record
+        times = self._counts.setdefault(epc, [])
+        times.append(self._clock())
+        del times[:-50]
+        self._live.update(self._table())
+
+    def health(self, text: str) -> None:
+        self._health = [*self._health[-4:], text]
+        self._live.update(self._table())
+
+    def _table(self) -> Any:
+        from rich.table import Table
+
+        table = Table(title="POLO live fixes (array frame: x along the array, y broadside)")
+        for name in ("EPC", "mode", "fix", "std", "fixes/s", "packets", "flags"):
+            table.add_column(name)
+        for epc, r in self._rows.items():
+            times = self._counts.get(epc, [])
+            rate = (len(times) - 1) / (times[-1] - times[0]) if len(times) > 1 and times[-1] > times[0] else 0.0
+            if r["mode"] == "far":
+                where, std = f"{r['theta_deg']:+7.2f} deg", f"{r['theta_std_deg']:.2f} deg"
+            else:
+                where = f"x {r['x_m']:+.3f} m, y {r['y_m']:.3f} m"
+                std = f"{100 * max(r['cov_m2'][0][0], r['cov_m2'][1][1]) ** 0.5:.1f} cm"
+            table.add_row(epc, r["mode"], where, std, f"{rate:.1f}", str(r["packets"]), ",".join(r["flags"]))
+        for line in self._health:
+            table.caption = (table.caption + "\n" if table.caption else "") + f"health: {line}"
+        return table
+
+    def close(self) -> None:
+        self._live.stop()

@@ -1,0 +1,74 @@
+"""Health lines of a live run: what is wrong with the board, the radio, the reader or the tag, as it happens.
+
+Each condition is judged on the stream's own time (so a replay judges alike) from the receiver's per-block
+reports and counters, and from the session's board watchdog. A line is written when a condition starts
+("polo: health: ...") and when it clears ("polo: health: ok: ..."), not on every block.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Callable
+
+from polo.sdr.receiver import BlockReport, ReceiverStatus
+
+# Judged over the last WINDOW_S of stream time: long enough for a few inventory rounds at any read rate.
+WINDOW_S = 2.0
+MIN_DECODE_RATE = 0.8
+
+
+class HealthMonitor:
+    """Turns the receiver's reports into health lines (``emit`` gets one line of text each)."""
+
+    def __init__(self, emit: Callable[[str], None], *, epcs: tuple[str, ...] = ()) -> None:
+        self.emit = emit
+        self.epcs = tuple(e.upper() for e in epcs)
+        self.active: dict[str, str] = {}
+        # Per block over the last WINDOW_S: (end time, EPC replies, CRC failures, wanted replies used).
+        self._window: deque[tuple[float, int, int, int]] = deque()
+        self._last: dict[str, int] = {}
+        self._seen_epcs: dict[str, float] = {}
+
+    def set(self, key: str, message: str | None) -> None:
+        """Condition ``key`` holds with ``message`` (None: it does not hold)."""
+        if message is not None:
+            if key not in self.active:
+                self.emit(message)
+            self.active[key] = message
+        elif key in self.active:
+            del self.active[key]
+            self.emit(f"ok: {key} recovered")
+
+    def grew(self, name: str, value: int) -> int:
+        """How much counter ``name`` grew since the last call with it."""
+        grew = value - self._last.get(name, 0)
+        self._last[name] = value
+        return grew
+
+    def block(self, report: BlockReport, status: ReceiverStatus, sample_rate_hz: float) -> None:
+        """One processed block: its replies and the receiver's counters after it."""
+        end_s = report.end_sample / sample_rate_hz
+        for r in report.replies:
+            if r.epc_hex is not None:
+                self._seen_epcs[r.epc_hex] = end_s
+        self._window.append((end_s, self.grew("epc", status.epc_replies), self.grew("crc", status.crc_failures),
+                             len(report.replies)))
+        while self._window and self._window[0][0] < end_s - WINDOW_S:
+            self._window.popleft()
+        self.set("carrier", "no reader carrier in the captured band: check the reader is on and --freq"
+                 if self.grew("no_carrier", status.no_carrier_blocks) else None)
+        self.set("switching", "no slot switching: check the board is started and wired (polo board status)"
+                 if self.grew("no_switching", status.no_switching_blocks) else None)
+        full = self._window[-1][0] - self._window[0][0] >= WINDOW_S - 0.5
+        seen = sum(b[1] for b in self._window)
+        bad = sum(b[2] for b in self._window)
+        wanted = sum(b[3] for b in self._window)
+        who = ", ".join(self.epcs) if self.epcs else "any tag"
+        self.set("packets", f"no packets from {who} for {WINDOW_S:g} s: is the tag in the reader's field?"
+                 if full and wanted == 0 else None)
+        rate = (seen - bad) / seen if seen >= 10 else None
+        self.set("decode", f"decode rate {100 * rate:.0f} % over the last {WINDOW_S:g} s: weak tag or interference"
+                 if rate is not None and rate < MIN_DECODE_RATE else None)
+        for epc, last_s in self._seen_epcs.items():
+            self.set(f"tag {epc}", f"tag {epc} lost: no replies for {end_s - last_s:.1f} s"
+                     if end_s - last_s > WINDOW_S else None)

@@ -1,0 +1,285 @@
+"""One live session: the board over its serial link, the radio on its own thread, the streaming receiver.
+
+`polo run` and the calibration procedure run on it. It is the only place that knows whether the board and the
+radio are real (a LaunchPad on a serial port, a USRP through UHD) or emulated (the firmware core on a
+pseudo-terminal, the signal-level world); everything after it sees a serial port and a sample stream.
+
+Opening it: the link's VERSION handshake checks the firmware's protocol version and definition hash; the
+board is configured from the array and the calibration's switch configuration (frame marker on), the
+configuration is read back and the receiver is given the slot plan the board REPORTS; the reader's link
+parameters are read off its Queries by the receiver. A watchdog polls the board: a reset is seen (the link
+restores the configuration and restarts the sequence; the receiver searches the slot grid again) and a board
+that stops answering is reported. Closing it stops the sequencer and the radio, Ctrl-C included.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from typing import Any
+
+import numpy as np
+
+from polo.array import ArrayDefinition
+from polo.errors import DeviceError
+from polo.health import HealthMonitor
+from polo.link.client import BoardLink
+from polo.link.config import SlotConfig
+from polo.sdr.receiver import BlockReport, Receiver, ReceiverConfig
+from polo.sdr.slots import SlotPlan
+from polo.sdr.snapshot import ChannelSnapshot
+from polo.sdr.sources.base import Chunk, SampleSource
+from polo.sdr.sources.sigmf_io import SigmfWriter
+from polo.sdr.sources.threaded import ThreadedSource
+
+# The receiver drops this much of every slot after its start beyond the firmware's own guard: the switch
+# settles within about 1 us and the channel filter's half length adds 4 us (SlotPlan.guard_us).
+RECEIVER_GUARD_US = 5.0
+
+
+@dataclass(frozen=True)
+class SessionConfig:
+    """How a session runs. ``switch``: the board configuration it sets (the calibration's, frame marker on);
+    ``epcs``: the tags to follow (empty: every tag that answers); ``packets``: EPC replies per snapshot;
+    ``queue_s``: radio samples queued before the oldest are dropped; ``watch_s``: board status poll period;
+    ``decode_commands``: decode every reader command too (a recording's annotations)."""
+
+    switch: SlotConfig = field(default_factory=lambda: SlotConfig(marker=True))
+    epcs: tuple[str, ...] = ()
+    packets: int = 8
+    block_s: float = 0.25
+    queue_s: float = 1.0
+    watch_s: float = 1.0
+    decode_commands: bool = False
+
+
+def slot_plan(config: SlotConfig) -> SlotPlan:
+    """The receiver's slot plan from the configuration the board reports."""
+    order = config.element_order
+    return SlotPlan(elements=config.count, slot_us=float(config.slot_us),
+                    order=() if order == tuple(range(1, config.count + 1)) else order, marker=config.marker,
+                    guard_us=RECEIVER_GUARD_US + config.guard_us)
+
+
+class _Tee:
+    """The receiver's source, every chunk it reads also written to a recording (the samples it processed, with
+    the gaps it saw)."""
+
+    def __init__(self, source: SampleSource, writer: SigmfWriter) -> None:
+        self.source, self.writer = source, writer
+
+    @property
+    def sample_rate_hz(self) -> float:
+        return self.source.sample_rate_hz
+
+    @property
+    def center_freq_hz(self) -> float:
+        return self.source.center_freq_hz
+
+    @property
+    def metadata(self) -> dict[str, Any]:
+        return self.source.metadata
+
+    def read(self, n: int) -> Chunk:
+        chunk = self.source.read(n)
+        if chunk.samples.size:
+            self.writer.write(chunk.samples, start_sample=chunk.start_sample, overflow_before=chunk.overflow_before)
+        return chunk
+
+
+class LiveSession:
+    """A started board, a streaming radio and the receiver. Build with :meth:`hardware` or :meth:`emulated`.
+
+    ``health`` gets one line per health event; ``emulator`` holds the emulated world's handles (the board and
+    the world) for the emulator's own drivers (the robot's approach, fault injection), None on hardware.
+    """
+
+    def __init__(self, link: BoardLink, radio: SampleSource, array: ArrayDefinition, config: SessionConfig, *,
+                 health: Callable[[str], None] | None = None, emulator: Any = None) -> None:
+        self.link = link
+        self.radio = radio
+        self.array = array
+        self.config = config
+        self.emulator = emulator
+        self.health = HealthMonitor(health or (lambda _line: None), epcs=config.epcs)
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._closed = False
+        self.board_config = self._configure()
+        self.start_utc = datetime.now(UTC)
+        self.queue = ThreadedSource(radio, queue_s=config.queue_s)
+        self.receiver = Receiver(
+            ReceiverConfig(sample_rate_hz=radio.sample_rate_hz, plan=slot_plan(self.board_config), reply=None,
+                           epcs=config.epcs, packets=config.packets, block_s=config.block_s,
+                           decode_commands=config.decode_commands),
+            observer=self._observe,
+        )
+        self.recorder: SigmfWriter | None = None
+        self._watchdog = threading.Thread(target=self._watch, name="polo-board-watchdog", daemon=True)
+        self._watchdog.start()
+
+    # -- construction ---------------------------------------------------------------------------------------
+    @classmethod
+    def hardware(cls, port: str, usrp: Any, array: ArrayDefinition, config: SessionConfig, *,
+                 health: Callable[[str], None] | None = None) -> LiveSession:
+        """The LaunchPad on ``port`` and a USRP (``usrp``: a :class:`polo.sdr.sources.usrp.UsrpConfig`)."""
+        from polo.sdr.sources.usrp import UsrpSource
+
+        link = BoardLink(port)
+        try:
+            radio = UsrpSource(usrp)
+        except BaseException:
+            link.close()
+            raise
+        for warning in radio.warnings:
+            (health or (lambda _line: None))(warning)
+        try:
+            return cls(link, radio, array, config, health=health)
+        except BaseException:
+            radio.close()
+            link.close()
+            raise
+
+    @classmethod
+    def emulated(cls, array: ArrayDefinition, scene: str, config: SessionConfig, *, seed: int = 0,
+                 tags: tuple[tuple[str, tuple[float, float, float]], ...] = (), realtime: bool = True,
+                 health: Callable[[str], None] | None = None, **radio_options: Any) -> LiveSession:
+        """The emulated board on its pseudo-terminal and the signal-level world of ``scene`` with ``tags``
+        (EPC, world position) in it; ``realtime=False`` delivers samples as fast as they are processed."""
+        from polo.sdr.emulator.board import BoardClock, EmulatedBoard
+        from polo.sdr.emulator.live import EmulatedRadio, EmulatedWorld
+        from polo.sdr.emulator.physics import UNIT_SEED, ArrayPhysics
+        from polo.sdr.emulator.scene import make_scene
+        from polo.sdr.emulator.signal_chain import SignalChainConfig
+
+        chain = SignalChainConfig()
+        physics = ArrayPhysics.build(array, seed=UNIT_SEED)
+        world = EmulatedWorld(make_scene(scene, seed=seed))
+        for epc, position in tags:
+            world.place_tag(epc, position, chain.tag_blf_error)
+        board = EmulatedBoard(BoardClock(ppm=chain.clock_ppm), driven=True)
+        radio = EmulatedRadio(physics, world, board, np.random.default_rng([seed, 11]), chain, realtime=realtime,
+                              **radio_options)
+        try:
+            link = BoardLink(board.port)
+        except BaseException:
+            board.close()
+            raise
+        emulator = EmulatedHandles(board=board, world=world, radio=radio, physics=physics)
+        try:
+            return cls(link, radio, array, config, health=health, emulator=emulator)
+        except BaseException:
+            link.close()
+            board.close()
+            raise
+
+    def _configure(self) -> SlotConfig:
+        """Configure and start the board; the configuration it reports back."""
+        want = self.config.switch
+        if want.count != self.array.count:
+            raise DeviceError(f"the switch configuration drives {want.count} elements but array '{self.array.name}' "
+                              f"has {self.array.count}: use the calibration made for this array")
+        with self._lock:
+            self.link.stop()
+            self.link.configure(want)
+            reported = self.link.status().config
+            if reported != want:
+                raise DeviceError(f"the board reports configuration {reported} after being set to {want}: "
+                                  "reflash it with `polo flash`")
+            self.link.start()
+        return reported
+
+    # -- running --------------------------------------------------------------------------------------------
+    def record(self, writer: SigmfWriter) -> None:
+        """Write every sample the receiver processes, and an annotation per reader command and tag reply."""
+        self.recorder = writer
+
+    def snapshots(self, stop: Callable[[], bool] | None = None) -> Iterator[ChannelSnapshot]:
+        """Snapshots as they complete, until the radio ends, ``stop()`` is true or the session is closed."""
+        source: SampleSource = self.queue if self.recorder is None else _Tee(self.queue, self.recorder)
+
+        def stopped() -> bool:
+            return self._stop.is_set() or (stop is not None and stop())
+
+        yield from self.receiver.stream(source, stop=stopped)
+
+    def _observe(self, report: BlockReport) -> None:
+        fs = self.radio.sample_rate_hz
+        self.health.block(report, self.receiver.status, fs)
+        counters = self.queue.counters
+        radio = getattr(self.radio, "counters", {})
+        dropped = radio.get("dropped_samples", 0) + counters["queue_dropped_samples"]
+        self.health.set("overflow", f"samples dropped: {dropped} so far (radio {radio.get('overflow', 0)} overflows, "
+                        f"{counters['queue_drops']} chunks at the processing queue): frames re-aligned"
+                        if self.health.grew("dropped", dropped) else None)
+        level = getattr(self.radio, "level_report", None)
+        if callable(level):
+            self.health.set("gain", level())
+        if self.recorder is not None:
+            self._annotate(self.recorder, report)
+
+    @staticmethod
+    def _annotate(writer: SigmfWriter, report: BlockReport) -> None:
+        for frame in report.commands:
+            writer.annotate(writer.file_position(int(frame.start_sample)), int(frame.end_sample - frame.start_sample),
+                            f"reader {frame.name}", **{"polo:crc_ok": frame.crc_ok})
+        for reply in report.replies:
+            writer.annotate(writer.file_position(reply.start_sample), reply.n_samples, "tag EPC",
+                            **{"polo:epc": reply.epc_hex, "polo:crc_ok": reply.crc_ok})
+
+    def _watch(self) -> None:
+        """Poll the board: a reset is restored by the link (configuration, then START); silence is reported."""
+        restores = self.link.restore_count
+        while not self._stop.wait(self.config.watch_s):
+            try:
+                with self._lock:
+                    if self._stop.is_set():
+                        return
+                    self.link.status()
+            except DeviceError as exc:
+                self.health.set("board", f"board not answering on {self.link.port}: {exc}")
+                continue
+            if self.link.restore_count != restores:
+                restores = self.link.restore_count
+                self.health.emit("board reset seen: configuration restored and sequence restarted")
+            self.health.set("board", None)
+
+    def close(self) -> None:
+        """Stop the board's sequencer and the radio, close the link (safe to call twice)."""
+        if self._closed:
+            return
+        self._closed = True
+        self._stop.set()
+        self._watchdog.join(timeout=5.0)
+        self.queue.close()
+        close = getattr(self.radio, "close", None)
+        if callable(close):
+            close()
+        try:
+            with self._lock:
+                self.link.stop()
+        except DeviceError:
+            pass  # the board is gone: nothing left to stop
+        finally:
+            self.link.close()
+            if self.emulator is not None:
+                self.emulator.board.close()
+
+    def __enter__(self) -> LiveSession:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+@dataclass(frozen=True)
+class EmulatedHandles:
+    """The emulated world behind an emulated session (only the emulator's drivers and evaluations use it)."""
+
+    board: Any
+    world: Any
+    radio: Any
+    physics: Any
+

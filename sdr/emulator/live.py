@@ -1,0 +1,204 @@
+"""The emulated world as a live radio: a USRP stream rendered block after block, for `polo run --emulated`.
+
+The same physics, reader and radio models as the one-shot signal chain (`polo.sdr.emulator.signal_chain`),
+rendered as an unbounded stream: the board is an :class:`EmulatedBoard` driven on the radio's clock (the
+host configures and starts it over its pseudo-terminal, exactly as a LaunchPad, and a reset or a new
+configuration takes effect where the radio has got to); the reader inventories whatever object tags are in
+the world, scheduled one segment ahead; the robot (the locator's pose) and the tags can move between blocks;
+the USRP's carrier offset, phase noise, DC, IQ imbalance, noise and sc16 quantisation go on from block to
+block. The stream is paced in real time, or delivered as fast as it is read (``realtime=False``).
+
+Only the emulator and the evaluations read :class:`EmulatedWorld`; the receiver sees samples.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import numpy as np
+
+from polo.sdr.emulator.board import EmulatedBoard
+from polo.sdr.emulator.physics import ArrayPhysics
+from polo.sdr.emulator.reader import ReaderConfig, ReaderSchedule, TagSpec, inventory
+from polo.sdr.emulator.robot import scene_seen_from
+from polo.sdr.emulator.scene import Scene
+from polo.sdr.emulator.signal import render
+from polo.sdr.emulator.signal_chain import SignalChainConfig
+from polo.sdr.emulator.usrp import ImpairedReceiver
+from polo.sdr.sources.base import Chunk
+
+
+@dataclass
+class EmulatedWorld:
+    """What stands around the locator: the scene (defined around the robot's start), the object tags (world
+    positions), the robot's position and the reader's settings. Changes take effect at the next block; the
+    tags and the reader's link settings at the next inventory segment."""
+
+    scene: Scene
+    tags: dict[str, TagSpec] = field(default_factory=dict)
+    robot_xy_m: tuple[float, float] = (0.0, 0.0)
+    reader: ReaderConfig = field(default_factory=ReaderConfig)
+    lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
+
+    def place_tag(self, epc_hex: str, position_m: tuple[float, float, float], blf_error: float = 0.02) -> None:
+        with self.lock:
+            self.tags[epc_hex] = TagSpec(epc_hex, position_m, blf_error)
+
+    def remove_tag(self, epc_hex: str) -> None:
+        with self.lock:
+            self.tags.pop(epc_hex, None)
+
+    def move_robot(self, xy_m: tuple[float, float]) -> None:
+        with self.lock:
+            self.robot_xy_m = (float(xy_m[0]), float(xy_m[1]))
+
+
+@dataclass(frozen=True)
+class _Segment:
+    """Inventory rounds over [start, end) with one set of tags (positions relative to the robot)."""
+
+    end_s: float
+    schedule: ReaderSchedule
+    tags: tuple[TagSpec, ...]
+    reader: ReaderConfig
+
+
+class EmulatedRadio:
+    """A :class:`polo.sdr.sources.SampleSource` receiving the emulated world through a driven board.
+
+    ``chunk_s``: samples rendered per read (UHD-like chunks; the robot's pose is held over one);
+    ``segment_s``: inventory scheduled ahead with a fixed set of tags (rounded to whole chunks; a round that
+    would not end before a segment's end waits for the next, as a reader's gap between inventory cycles);
+    ``drop_at_s``: inject radio overflows (``drop_samples`` lost before the chunk at each time).
+    """
+
+    def __init__(self, physics: ArrayPhysics, world: EmulatedWorld, board: EmulatedBoard, rng: np.random.Generator,
+                 config: SignalChainConfig = SignalChainConfig(), *, center_freq_hz: float | None = None,
+                 realtime: bool = True, chunk_s: float = 0.02, segment_s: float = 0.2,
+                 drop_at_s: tuple[float, ...] = (), drop_samples: int = 20000) -> None:
+        from polo.sdr.emulator.measure import ChannelLevelTce
+
+        if not board.driven:
+            raise ValueError("the emulated radio drives the board's clock: create it with driven=True")
+        self.physics = physics
+        self.world = world
+        self.board = board
+        self.rng = rng
+        self.config = config
+        self.realtime = realtime
+        fs = config.signal.sample_rate_hz
+        self._fs = fs
+        self._fc = float(physics.array.frequency_hz if center_freq_hz is None else center_freq_hz)
+        self._chunk = max(1, int(round(chunk_s * fs)))
+        self._segment_chunks = max(1, int(round(segment_s / chunk_s)))
+        self.levels = ChannelLevelTce(physics, world.scene, config.measurement)
+        imp = config.impairments.with_(noise_dbc=config.noise_dbc() if config.measurement.noise else -300.0)
+        self._imp = imp
+        self._receiver: ImpairedReceiver | None = None
+        self._settled: dict[str, complex] = {}
+        self._segment: _Segment | None = None
+        self._chunks = 0
+        self._next = 0  # next sample index on the radio's clock
+        self._pending = np.zeros(0, dtype=np.complex64)
+        self._pending_start = 0
+        self._drops = sorted(int(round(t * fs)) for t in drop_at_s)
+        self._drop_samples = int(drop_samples)
+        self._overflow = False
+        self._wall0: float | None = None
+        self.counters = {"overflow": 0, "dropped_samples": 0, "clipped_samples": 0, "late_s": 0.0}
+
+    @property
+    def sample_rate_hz(self) -> float:
+        return self._fs
+
+    @property
+    def center_freq_hz(self) -> float:
+        return self._fc
+
+    @property
+    def metadata(self) -> dict[str, Any]:
+        return {"source": "emulator", "hw": "POLO emulator (signal level)", "counters": dict(self.counters)}
+
+    @property
+    def time_s(self) -> float:
+        """Radio time reached (seconds since the stream began)."""
+        return self._next / self._fs
+
+    def read(self, n: int) -> Chunk:
+        """Up to ``n`` samples (one rendered chunk at most)."""
+        if self._pending.size == 0:
+            self._pending_start = self._next
+            self._pending = self._render_chunk()
+        take = self._pending[:n]
+        chunk = Chunk(take, self._pending_start, overflow_before=self._overflow)
+        self._overflow = False
+        self._pending = self._pending[n:]
+        self._pending_start += take.size
+        return chunk
+
+    def _render_chunk(self) -> np.ndarray:
+        while self._drops and self._drops[0] <= self._next:
+            self._drops.pop(0)
+            lost = self._drop_samples
+            self._next_block(lost)  # rendered, never delivered: the world goes on while the host misses it
+            self._pending_start = self._next
+            self.counters["overflow"] += 1
+            self.counters["dropped_samples"] += lost
+            self._overflow = True
+        x = self._next_block(self._chunk)
+        self.counters["clipped_samples"] += int(np.count_nonzero(np.abs(x.view(np.float32)) >= 0.999))
+        if self.realtime:
+            if self._wall0 is None:
+                self._wall0 = time.monotonic() - self._next / self._fs
+            wait = self._wall0 + self._next / self._fs - time.monotonic()
+            if wait > 0:
+                time.sleep(wait)
+            else:
+                self.counters["late_s"] = max(self.counters["late_s"], -wait)
+        return x
+
+    def _next_block(self, n: int) -> np.ndarray:
+        cfg = self.config
+        t0 = self._next / self._fs
+        duration = n / self._fs
+        if self._segment is None or t0 >= self._segment.end_s - 0.5 / self._fs:
+            self._segment = self._plan_segment(t0)
+        timeline = self.board.advance(duration)
+        with self.world.lock:
+            robot = np.array(self.world.robot_xy_m, dtype=float)
+        scene = scene_seen_from(self.world.scene, robot)
+        seg = self._segment
+        pos = np.array([t.position_m for t in seg.tags], dtype=float).reshape(-1, 3)
+        amps = tuple(complex(a) for a in self.levels.illumination(pos, scene)) if seg.tags else ()
+        clean = render(self.physics, scene, timeline, seg.reader, seg.schedule, seg.tags, cfg.signal, n_samples=n,
+                       tag_amplitudes=amps, reference_tag=self.levels.reference_amplitude, t0_s=t0,
+                       settled=self._settled)
+        self._settled = clean.settled
+        if self._receiver is None:
+            self._receiver = ImpairedReceiver(self._imp, self.rng, sample_rate_hz=self._fs,
+                                              carrier_power=clean.carrier_power)
+        self._next += n
+        self._chunks += 1
+        return self._receiver.apply(clean.samples)
+
+    def _plan_segment(self, t0: float) -> _Segment:
+        """The reader's inventory rounds over the next segment, with the tags the reader powers now."""
+        with self.world.lock:
+            robot = np.array([*self.world.robot_xy_m, 0.0], dtype=float)
+            tags = tuple(replace(t, position_m=tuple(float(v) for v in np.asarray(t.position_m) - robot))
+                         for t in self.world.tags.values())
+            reader = self.world.reader
+        end = t0 + self._segment_chunks * self._chunk / self._fs
+        if tags and self.config.measurement.drop_unpowered:
+            scene = scene_seen_from(self.world.scene, robot[:2])
+            chip = self.levels.chip_power_dbm(np.array([t.position_m for t in tags]), scene)
+            tags = tuple(t for t, p in zip(tags, chip, strict=True)
+                         if p >= self.config.measurement.tag_sensitivity_dbm)
+        # A reader's Q algorithm (Gen2 Annex D) settles where the rounds have about one slot per tag: with Q = 0
+        # two tags would collide in every round.
+        reader = replace(reader, q=max(reader.q, int(np.ceil(np.log2(max(len(tags), 1))))))
+        schedule = inventory(reader, tags, end, self.rng, start_s=t0 + reader.round_gap_s)
+        return _Segment(end, schedule, tags, reader)

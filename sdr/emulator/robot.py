@@ -1,12 +1,21 @@
 """The robot's motion in the emulator: scenes are defined around the array, so moving the robot moves the
-world the other way. Translation only (the array keeps its heading)."""
+world the other way. Translation only: the array keeps its heading (a holonomic base, or the array on a turret
+held to the base's heading), so the true heading is always 0 and `scene_seen_from` only shifts the world.
+
+`EmulatedRobot` drives the array centre (the robot's reference point) by commands, at a fixed speed, stopping
+short of the scene's walls, and reports wheel odometry with the errors of a real base: a per-run scale error,
+Gaussian per-step noise, and a heading that drifts although the robot never turns (wheel slip on a holonomic
+base integrates into the believed heading). The believed heading turns every bearing the robot converts to
+the world and every displacement it integrates. Only the evaluation reads the true pose.
+"""
 
 from __future__ import annotations
 
-from dataclasses import replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from polo.errors import PoloError
 from polo.sdr.emulator.scene import Scene
 
 
@@ -26,3 +35,119 @@ def scene_seen_from(scene: Scene, robot_xy_m: np.ndarray) -> Scene:
         people=tuple(replace(p, start_m=_shift(p.start_m, offset)) for p in scene.people),
         bounds_m=((x0 - offset[0], x1 - offset[0]), (y0 - offset[1], y1 - offset[1])),
     )
+
+
+@dataclass(frozen=True)
+class RobotConfig:
+    """Motion and odometry error of the emulated base.
+
+    Speed: 0.4 m/s, the cruise speed of indoor service bases (TurtleBot 2 0.7 m/s max, Pioneer 3-DX 1.2 m/s
+    max, both run at 0.3-0.5 m/s among people and furniture).
+    Scale error: wheel-diameter and wheelbase uncertainty make systematic odometry errors of 1-5 % of the
+    distance travelled on uncalibrated bases (Borenstein & Feng, UMBmark, IEEE T-RA 12(6), 1996); 2 % std
+    per run here, drawn once. Random part: wheel slip and floor roughness, independent per step, a 1 cm/sqrt(m)
+    random walk in position. Heading: a systematic rate (std 1 deg per metre, the order UMBmark reports for
+    uncalibrated bases, a few degrees over a 4 m square) plus a 0.5 deg/sqrt(m) random walk.
+    Clearance: the array centre stays this far from every wall (the array is the robot's front face; the
+    emulator does not model the rest of the body).
+    """
+
+    speed_m_s: float = 0.4
+    scale_std: float = 0.02
+    step_noise_m_per_sqrt_m: float = 0.01
+    heading_rate_std_rad_per_m: float = float(np.deg2rad(1.0))
+    heading_walk_rad_per_sqrt_m: float = float(np.deg2rad(0.5))
+    clearance_m: float = 0.15
+    integration_step_m: float = 0.05
+
+
+@dataclass(frozen=True)
+class Odometry:
+    """What the base reports: believed pose of the array centre and its covariance from the error model."""
+
+    xy_m: np.ndarray          # (2,) world x, y
+    heading_rad: float        # believed heading (world bearing of broadside); truly 0
+    cov_m2: np.ndarray        # (2, 2)
+    heading_std_rad: float
+    travelled_m: float
+
+
+@dataclass(frozen=True)
+class Move:
+    """One executed command: how far the robot really went (less if a wall stopped it) and how long it took."""
+
+    distance_m: float
+    duration_s: float
+    blocked: bool
+
+
+@dataclass
+class EmulatedRobot:
+    """A robot in ``scene`` starting at the origin; ``rng`` draws its odometry errors."""
+
+    scene: Scene
+    rng: np.random.Generator
+    config: RobotConfig = RobotConfig()
+    true_xy_m: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    _odo_xy: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    _odo_heading: float = 0.0
+    _travelled: float = 0.0
+    _displacement_var: float = 0.0
+    _scale: float = field(init=False)
+    _heading_rate: float = field(init=False)
+
+    def __post_init__(self) -> None:
+        if not self.scene.inside(self.true_xy_m):
+            raise PoloError("the robot must start inside the scene")
+        self._scale = float(self.rng.normal(0.0, self.config.scale_std))
+        self._heading_rate = float(self.rng.normal(0.0, self.config.heading_rate_std_rad_per_m))
+
+    def view(self) -> Scene:
+        """The scene as the array sees it from where the robot truly is."""
+        return scene_seen_from(self.scene, self.true_xy_m)
+
+    def reach_m(self, direction_rad: float) -> float:
+        """How far the robot can go along a true-frame bearing before the wall clearance stops it."""
+        u = np.array([np.sin(direction_rad), np.cos(direction_rad)])
+        c = self.config.clearance_m
+        limit = np.inf
+        for axis, (lo, hi) in enumerate(self.scene.bounds_m):
+            if u[axis] > 1e-12:
+                limit = min(limit, (hi - c - self.true_xy_m[axis]) / u[axis])
+            elif u[axis] < -1e-12:
+                limit = min(limit, (lo + c - self.true_xy_m[axis]) / u[axis])
+        return max(float(limit), 0.0)
+
+    def drive(self, body_direction_rad: float, distance_m: float) -> Move:
+        """Drive ``distance_m`` along ``body_direction_rad`` (bearing in the robot's frame, from broadside
+        towards +x); the true heading is 0, so this is also the true world bearing."""
+        if distance_m < 0:
+            raise PoloError(f"a move must be forward along its direction, got {distance_m} m")
+        reach = self.reach_m(body_direction_rad)
+        go = min(distance_m, reach)
+        u = np.array([np.sin(body_direction_rad), np.cos(body_direction_rad)])
+        cfg = self.config
+        steps = int(np.ceil(go / cfg.integration_step_m)) if go > 0 else 0
+        for _ in range(steps):
+            d = go / steps
+            self.true_xy_m = self.true_xy_m + d * u
+            c, s = np.cos(self._odo_heading), np.sin(self._odo_heading)
+            believed = (1.0 + self._scale) * d * np.array([c * u[0] + s * u[1], -s * u[0] + c * u[1]])
+            self._odo_xy = self._odo_xy + believed + cfg.step_noise_m_per_sqrt_m * np.sqrt(d) * self.rng.normal(size=2)
+            self._odo_heading += self._heading_rate * d + cfg.heading_walk_rad_per_sqrt_m * np.sqrt(d) * float(
+                self.rng.normal())
+            self._travelled += d
+            self._displacement_var += cfg.step_noise_m_per_sqrt_m**2 * d
+        return Move(float(go), float(go / cfg.speed_m_s), bool(go < distance_m - 1e-9))
+
+    def odometry(self) -> Odometry:
+        """The believed pose with the covariance the error model implies (scale and heading errors act on the
+        displacement from the start, the random walk on the distance travelled)."""
+        cfg = self.config
+        s = self._travelled
+        heading_var = (cfg.heading_rate_std_rad_per_m * s) ** 2 + cfg.heading_walk_rad_per_sqrt_m**2 * s
+        d = self._odo_xy
+        across = np.array([d[1], -d[0]])
+        cov = cfg.scale_std**2 * np.outer(d, d) + heading_var * np.outer(across, across) \
+            + self._displacement_var * np.eye(2)
+        return Odometry(self._odo_xy.copy(), float(self._odo_heading), cov, float(np.sqrt(heading_var)), float(s))

@@ -1,0 +1,417 @@
+"""The robot's approach to an object (POLO III-E3, III-G, Fig. 3 and Fig. 24), and its scenario runner on
+the emulator.
+
+`ApproachController` turns each fix (from `Locator.locate`, live or emulated) and the robot's odometry into
+the next move; it never sees where the object is. Far: it drives along the object's direction in steps,
+weaving +-``weave_rad`` off it so the rays from successive poses cross (bearing-only range is unobservable
+along a straight line), and uses the fused position (`polo.localize.fusion`) once the rays pin it down, else
+the single-shot bearing. The bearing of each fix is the path recognised as LOS over the recent fixes
+(`polo.localize.losnlos.recognise_los`); while only a reflection is seen it is followed (POLO Fig. 24), and
+once the LOS path appears the fusion rejects the earlier NLOS bearings as inconsistent. Near (the locator's
+near/far decision, III-G): NRP's position, paper frame converted to the world (x = y_paper, y = x_paper),
+brings the robot to a probe point ``probe_m`` in front of the object, centred on it; from there the last
+NRP fix is taken and the robot drives blind (odometry) to ``standoff_m`` in front of it and stops.
+
+"Reached": the array centre (the robot's reference point) within 10 cm of the tag in the plane, with the tag
+in front of the array line (the robot did not run through it). `evaluate_approach` is the only code that
+compares with the truth.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from polo.array import ArrayDefinition, load_array
+from polo.calibration.model import Calibration
+from polo.errors import PoloError
+from polo.evaluation import EvaluationSetup, channel_meter, place_far_objects, prepare
+from polo.localize.doa import DirectionFix
+from polo.localize.fusion import Bearing, FusedPosition, FusionConfig, fuse_bearings
+from polo.localize.locator import Fix, Locator
+from polo.localize.losnlos import recognise_los
+from polo.localize.nrp import LocationFix
+from polo.localize.uncertainty import direction_std_rad, location_cov_m2
+from polo.sdr.emulator.physics import MIN_SOURCE_DISTANCE_M
+from polo.sdr.emulator.robot import EmulatedRobot, RobotConfig
+from polo.sdr.snapshot import ChannelSnapshot
+
+REACHED_M = 0.10
+FAR_RANGE_M = 2.0  # the far-range accuracy figures count poses at least this far from the object (POLO: 2-6 m)
+
+
+class OdometryPose(Protocol):
+    """What the controller needs from the base's odometry (world = the odometry frame)."""
+
+    @property
+    def xy_m(self) -> np.ndarray: ...  # (2,) array centre
+
+    @property
+    def heading_rad(self) -> float: ...  # world bearing of the array's broadside
+
+    @property
+    def cov_m2(self) -> np.ndarray: ...  # (2, 2)
+
+    @property
+    def heading_std_rad(self) -> float: ...
+
+
+def _rotation(heading_rad: float) -> np.ndarray:
+    """Body -> world for bearings measured from +y towards +x: world bearing = body bearing + heading."""
+    c, s = np.cos(heading_rad), np.sin(heading_rad)
+    return np.array([[c, s], [-s, c]])
+
+
+@dataclass(frozen=True)
+class ApproachConfig:
+    """Controller parameters (metres, radians).
+
+    ``far_step_m``: far-range move between fixes while the range is unknown, short enough that an object
+    the near/far decision missed still lands inside NRP's model (0.1-1 m) at some pose; with a fused range
+    the step is range - ``handover_m``, within [``min_step_m``, ``far_step_max_m``]. ``weave_rad``:
+    offset of far moves from the bearing while the fused position is not yet usable, its side switched every
+    ``weave_period`` far moves and whenever a move was blocked (a wall): the rays need a sideways baseline
+    (bearing-only range along a straight line is unobservable); it costs 1 - cos(weave) of path, 6 % at 20 deg.
+    Beyond ``steep_rad`` off broadside the weave goes outwards, bringing the object in front of the array.
+    Once the fused position is usable the robot heads for the hand-over point ``handover_m`` in front of it.
+    ``fused_max_relative_std``: the fused position steers only when its major-axis std is below this share of
+    its range (early bearing-only fits are biased short). ``los_window``: recent far fixes over which the LOS
+    path is recognised; ``fusion_window``: recent bearings fused (old ones carry the most odometry drift).
+    Near: ``nrp_min_peak`` / ``nrp_sure_peak`` / ``nrp_bearing_gate_rad``: an NRP fix on a snapshot the
+    near/far rule called far is taken as near only with a clean spectrum peak and, below the sure peak, a
+    bearing matching SSDE's (measured on seed 1: NRP's peak is 0.98-1.00 for tags 0.2-0.5 m away, 0.86-0.98
+    for tags 2-4 m away); ``near_gate_m``: successive
+    near estimates (world frame) must agree this well, else the near hypothesis is dropped; ``probe_m``:
+    where the last NRP fix is taken in front of the tag, within ``probe_tolerance_m`` and ``lateral_max_m``;
+    ``standoff_m``: where the array centre stops in front of the tag.
+    """
+
+    far_step_m: float = 0.4
+    far_step_max_m: float = 0.6
+    handover_m: float = 0.7
+    min_step_m: float = 0.15
+    weave_rad: float = float(np.deg2rad(20.0))
+    weave_period: int = 3
+    steep_rad: float = float(np.deg2rad(25.0))
+    fused_max_relative_std: float = 0.35
+    los_window: int = 6
+    fusion_window: int = 8
+    nrp_min_peak: float = 0.95
+    nrp_bearing_gate_rad: float = float(np.deg2rad(10.0))
+    near_gate_m: float = 0.25
+    nrp_sure_peak: float = 0.985
+    probe_m: float = 0.25
+    probe_tolerance_m: float = 0.08
+    lateral_max_m: float = 0.08
+    standoff_m: float = 0.05
+    fusion: FusionConfig = FusionConfig()
+
+
+@dataclass(frozen=True)
+class ApproachCommand:
+    """The next move, in the odometry (world) frame: drive ``distance_m`` along world bearing ``direction_rad``
+    (0 = measure again here). ``done``: make this move, then stop (the object is reached).
+    ``phase``: "far", "near", "final" or "no-reply". ``estimate_m`` / ``estimate_cov_m2``: the object's current
+    world estimate (fused far position or NRP), None while only a bearing is known; ``bearing_rad``: the far
+    fix's world bearing used (the path recognised as LOS); ``fused``: the latest bearing fusion."""
+
+    direction_rad: float
+    distance_m: float
+    done: bool
+    phase: str
+    estimate_m: np.ndarray | None = None
+    estimate_cov_m2: np.ndarray | None = None
+    bearing_rad: float | None = None
+    fused: FusedPosition | None = None
+
+    def body_direction_rad(self, heading_rad: float) -> float:
+        """The move's bearing in the robot's own frame, for a base commanded in body coordinates."""
+        return float(self.direction_rad - heading_rad)
+
+
+class ApproachController:
+    """The approach, step by step; feed it every fix (None when the tag did not answer) with the snapshot it
+    came from and the odometry pose it was measured at, then execute the returned command."""
+
+    def __init__(self, locator: Locator, config: ApproachConfig = ApproachConfig()) -> None:
+        self.locator = locator
+        self.config = config
+        self.far_fixes: list[DirectionFix] = []
+        self.far_headings: list[float] = []
+        self.bearings: list[Bearing] = []
+        self.fused: FusedPosition | None = None
+        self.near_m: np.ndarray | None = None
+        self.near_cov_m2: np.ndarray | None = None
+        self._weave = 1.0
+        self._far_moves = 0
+        self._last_bearing: float | None = None
+        self._last_move: tuple[np.ndarray, float] | None = None  # (odometry xy, commanded distance)
+
+    def update(self, fix: Fix | None, snapshot: ChannelSnapshot | None, odometry: OdometryPose) -> ApproachCommand:
+        """One step: the fix of ``snapshot`` (from ``Locator.locate``) measured at ``odometry``.
+
+        Near range is entered when the locator's near/far rule says so (POLO III-G), or when NRP on a snapshot
+        the rule called far has a clean peak in its model whose bearing matches SSDE's (measured: the rule
+        misses most objects closer than 0.4 m and, in the corridor, most at 0.5-0.8 m, where NRP is within
+        1-5 cm); it is kept while successive NRP estimates agree (hysteresis), and dropped when they do not.
+        """
+        command = self._decide(fix, snapshot, odometry)
+        self._last_move = (np.asarray(odometry.xy_m, dtype=float).copy(), command.distance_m)
+        return command
+
+    def _decide(self, fix: Fix | None, snapshot: ChannelSnapshot | None, odometry: OdometryPose) -> ApproachCommand:
+        if fix is None or snapshot is None:
+            return self._no_reply(odometry)
+        location = fix.location if fix.near and fix.location is not None else self.locator.nrp.estimate(snapshot)
+        if self._acceptable_near(location, fix):
+            command = self._near(location, snapshot, odometry)
+            if command is not None:
+                return command
+        direction = fix.direction if fix.direction is not None else self.locator.ssde.estimate(snapshot)
+        return self._far(direction, snapshot, odometry)
+
+    def _acceptable_near(self, location: LocationFix, fix: Fix) -> bool:
+        """Whether an NRP fix may steer. Once near, any fix inside NRP's model does (`_near` then checks it
+        against the previous estimate). To enter the near range: the near/far rule's near with a clean fix, or,
+        on a snapshot the rule called far, a clean fix with a peak of at least ``nrp_sure_peak``, or of
+        ``nrp_min_peak`` with a bearing matching one of SSDE's paths."""
+        cfg = self.config
+        if "outside_near_model" in location.flags:
+            return False
+        if self.near_m is not None:
+            return True
+        if location.flags or location.peak < cfg.nrp_min_peak:
+            return False
+        if fix.near or location.peak >= cfg.nrp_sure_peak:
+            return True
+        if fix.direction is None:
+            return False
+        nrp_bearing = np.arctan2(location.y_m, location.x_m)  # paper frame: y along the array, x away from it
+        return bool(np.min(np.abs(fix.direction.paths_theta_rad - nrp_bearing)) < cfg.nrp_bearing_gate_rad)
+
+    def los_bearing_rad(self) -> float:
+        """World bearing of the latest far fix's path recognised as LOS over the recent fixes (the strongest
+        path while there is only one fix, or when the LOS track was not seen in the latest fix)."""
+        w = self.config.los_window
+        fixes, headings = self.far_fixes[-w:], np.array(self.far_headings[-w:])
+        strongest = fixes[-1].theta_rad + headings[-1]
+        if len(fixes) < 2:
+            return float(strongest)
+        track = recognise_los(fixes, headings)
+        bearings = track.tracks[track.los].bearings_rad
+        return float(bearings[-1]) if np.isfinite(bearings[-1]) else float(strongest)
+
+    def _far(self, direction: DirectionFix, snapshot: ChannelSnapshot, odo: OdometryPose) -> ApproachCommand:
+        cfg = self.config
+        xy = np.asarray(odo.xy_m, dtype=float)
+        self.far_fixes.append(direction)
+        self.far_headings.append(float(odo.heading_rad))
+        bearing = self.los_bearing_rad()
+        self._last_bearing = bearing
+        self.bearings.append(Bearing(xy.copy(), np.asarray(odo.cov_m2, dtype=float), bearing,
+                                     direction_std_rad(self.locator, snapshot, direction), float(odo.heading_std_rad)))
+        self.fused = fuse_bearings(self.bearings[-cfg.fusion_window:], cfg.fusion)
+        estimate = cov = None
+        if self.fused.observable:
+            estimate, cov = self.fused.position_m, self.fused.cov_m2
+        if self.fused_usable(xy):
+            assert estimate is not None
+            # Aim at the hand-over point straight in front of the object, so that NRP's model (+-0.5 m along
+            # the array) covers it when the robot gets there.
+            goal = estimate - _rotation(float(odo.heading_rad)) @ np.array([0.0, cfg.handover_m]) - xy
+            step = float(np.clip(np.hypot(*goal), cfg.min_step_m, cfg.far_step_max_m))
+            return ApproachCommand(float(np.arctan2(goal[0], goal[1])), step, False, "far", estimate, cov, bearing,
+                                   self.fused)
+        if self._last_move is not None and self._last_move[1] > 0 and \
+                np.hypot(*(xy - self._last_move[0])) < 0.5 * self._last_move[1]:
+            self._weave = -self._weave  # blocked by a wall: weave to the other side
+            self._far_moves = 0
+        elif abs(bearing - odo.heading_rad) > cfg.steep_rad:
+            # Off to the side: weave outwards, which turns the object towards broadside as the robot nears it.
+            self._weave = float(np.sign(bearing - odo.heading_rad))
+        elif self._far_moves and self._far_moves % cfg.weave_period == 0:
+            self._weave = -self._weave
+        self._far_moves += 1
+        return ApproachCommand(bearing + self._weave * cfg.weave_rad, cfg.far_step_m, False, "far", estimate, cov,
+                               bearing, self.fused)
+
+    def fused_usable(self, xy_m: np.ndarray) -> bool:
+        """Whether the fused position is tight enough (relative to its range from ``xy_m``) to steer by."""
+        if self.fused is None or not self.fused.observable:
+            return False
+        distance = float(np.hypot(*(self.fused.position_m - np.asarray(xy_m, dtype=float))))
+        major = float(np.sqrt(np.max(np.linalg.eigvalsh(self.fused.cov_m2))))
+        return major < self.config.fused_max_relative_std * distance
+
+    def _near(self, location: LocationFix, snapshot: ChannelSnapshot, odo: OdometryPose) -> ApproachCommand | None:
+        """Towards the probe point, then the final blind move; None if this estimate contradicts the last."""
+        cfg = self.config
+        rot = _rotation(float(odo.heading_rad))
+        rel_body = np.array([location.y_m, location.x_m])  # paper -> world: x = y_paper, y = x_paper
+        xy = np.asarray(odo.xy_m, dtype=float)
+        estimate = xy + rot @ rel_body
+        if self.near_m is not None and np.hypot(*(estimate - self.near_m)) > cfg.near_gate_m:
+            self.near_m = self.near_cov_m2 = None
+            return None
+        cov_body = location_cov_m2(self.locator, snapshot, location)
+        self.near_m = estimate
+        self.near_cov_m2 = rot @ cov_body @ rot.T + np.asarray(odo.cov_m2, dtype=float)
+        at_probe = abs(rel_body[0]) <= cfg.lateral_max_m and abs(rel_body[1] - cfg.probe_m) <= cfg.probe_tolerance_m
+        goal = rot @ (rel_body - np.array([0.0, cfg.standoff_m if at_probe else cfg.probe_m]))
+        return ApproachCommand(float(np.arctan2(goal[0], goal[1])), float(np.hypot(*goal)), at_probe,
+                               "final" if at_probe else "near", self.near_m, self.near_cov_m2, None, self.fused)
+
+    def _no_reply(self, odo: OdometryPose) -> ApproachCommand:
+        """The tag did not answer (out of the reader's reach or shadowed): creep towards the last estimate, or
+        go on along the last bearing."""
+        cfg = self.config
+        xy = np.asarray(odo.xy_m, dtype=float)
+        target = self.near_m if self.near_m is not None else (
+            self.fused.position_m if self.fused is not None and self.fused.observable else None)
+        if target is not None:
+            d = target - xy
+            return ApproachCommand(float(np.arctan2(d[0], d[1])), min(cfg.min_step_m, float(np.hypot(*d))), False,
+                                   "no-reply", target, None, None, self.fused)
+        heading = self._last_bearing if self._last_bearing is not None else float(odo.heading_rad)
+        return ApproachCommand(heading, cfg.far_step_m, False, "no-reply", None, None, None, self.fused)
+
+
+# ---- the scenario runner on the emulator (evaluation code: it alone knows where the object is) ----
+
+Progress = Callable[[str], None]
+
+
+@dataclass(frozen=True)
+class TrialResult:
+    success: bool
+    final_error_m: float
+    time_s: float
+    path_m: float
+    straight_m: float
+    steps: int
+    single_shot_errors_rad: tuple[float, ...] = field(default=())
+    fused_errors_rad: tuple[float, ...] = field(default=())
+    fused_steered: tuple[bool, ...] = field(default=())  # whether the controller steered by the fusion there
+    rejected: int = 0
+
+
+def _wrap(a: float) -> float:
+    return float((a + np.pi) % (2 * np.pi) - np.pi)
+
+
+def run_trial(setup: EvaluationSetup, locator: Locator, object_xy_m: np.ndarray, rng: np.random.Generator, *,
+              packets: int = 8, max_steps: int = 100, max_time_s: float = 180.0,
+              config: ApproachConfig = ApproachConfig(), robot_config: RobotConfig = RobotConfig()) -> TrialResult:
+    """One approach from the origin to a tag at ``object_xy_m`` in ``setup``'s scene, at channel level."""
+    robot = EmulatedRobot(setup.scene, rng, robot_config)
+    controller = ApproachController(locator, config)
+    meter = channel_meter(setup.physics, setup.scene)
+    measure_s = packets / meter.config.read_rate_hz
+    obj = np.asarray(object_xy_m, dtype=float)
+    wires = setup.physics.structure.segment_centers_m
+    t, path = 0.0, 0.0
+    single: list[float] = []
+    fused: list[float] = []
+    steered: list[bool] = []
+    done = False
+    steps = 0
+    while steps < max_steps and t <= max_time_s:
+        steps += 1
+        rel = obj - robot.true_xy_m
+        if np.min(np.linalg.norm(wires - np.r_[rel, 0.0], axis=-1)) < MIN_SOURCE_DISTANCE_M:
+            break  # the array ran into the tag without having stopped: a failed trial
+        meter = channel_meter(setup.physics, robot.view())
+        snap = meter.snapshot(np.r_[rel, 0.0], packets, rng, time_s=t)
+        t += measure_s
+        fix = locator.locate(snap) if snap.valid else None
+        odo = robot.odometry()
+        cmd = controller.update(fix, snap if snap.valid else None, odo)
+        if cmd.phase == "far" and fix is not None and fix.direction is not None and cmd.fused is not None \
+                and cmd.fused.observable and np.hypot(*rel) >= FAR_RANGE_M:
+            truth = float(np.arctan2(rel[0], rel[1]))  # true heading is 0: body bearing = world bearing
+            single.append(abs(_wrap(fix.direction.theta_rad - truth)))
+            fused.append(abs(_wrap(cmd.fused.bearing_from(odo.xy_m) - odo.heading_rad - truth)))
+            steered.append(controller.fused_usable(odo.xy_m))
+        move = robot.drive(cmd.body_direction_rad(odo.heading_rad), cmd.distance_m)
+        t += move.duration_s
+        path += move.distance_m
+        if cmd.done:
+            done = True
+            break
+    rel = obj - robot.true_xy_m
+    error = float(np.hypot(*rel))
+    rejected = len(controller.fused.rejected) if controller.fused is not None else 0
+    return TrialResult(bool(done and error < REACHED_M and rel[1] > 0), error, t, path, float(np.hypot(*obj)), steps,
+                       tuple(single), tuple(fused), tuple(steered), rejected)
+
+
+def place_objects(setup: EvaluationSetup, rng: np.random.Generator, count: int, packets: int = 8,
+                  config: ApproachConfig = ApproachConfig(), robot_config: RobotConfig = RobotConfig()) -> np.ndarray:
+    """Objects (count, 2) 2-6 m from the origin (`place_far_objects`) that the tag answers from the start and
+    where the robot can stop in front of them (its clearance from the walls leaves room for the standoff)."""
+    c = robot_config.clearance_m
+    (x0, x1), (y0, y1) = setup.scene.bounds_m
+    out: list[np.ndarray] = []
+    for _ in range(100 * count):
+        theta, dist = place_far_objects(setup.scene, rng, 1)
+        xy = np.array([dist[0] * np.sin(theta[0]), dist[0] * np.cos(theta[0])])
+        stop = xy - np.array([0.0, config.standoff_m])
+        if not (x0 + c <= stop[0] <= x1 - c and y0 + c <= stop[1] <= y1 - c):
+            continue
+        if not setup.meter.snapshot(np.r_[xy, 0.0], packets, rng).valid:
+            continue
+        out.append(xy)
+        if len(out) == count:
+            return np.array(out)
+    raise PoloError(f"scene '{setup.scene.name}' has no reachable objects that answer")
+
+
+def evaluate_approach(scene: str, trials: int, seed: int, *, array: ArrayDefinition | None = None,
+                      calibration: Calibration | None = None, packets: int = 8, max_steps: int = 60,
+                      max_time_s: float = 120.0, config: ApproachConfig = ApproachConfig(),
+                      progress: Progress | None = None) -> dict:
+    """Approach trials in ``scene``: objects at random 2-6 m away, the robot starting at the origin, the
+    calibration made once outdoors. Success: the robot stopped by itself with the array centre within
+    ``REACHED_M`` of the tag and the tag in front. Times are emulated: driving at the robot's speed plus
+    ``packets`` / read rate per snapshot. The far-error figures compare, at the same far poses (those where
+    the fusion was observable), the single-shot SSDE bearing and the fused position's bearing from the robot's
+    believed pose (both in the robot's frame) with the true direction."""
+    setup = prepare(array if array is not None else load_array(), scene, seed, calibration=calibration,
+                    progress=progress)
+    locator = Locator(setup.array, setup.calibration)
+    rng = np.random.default_rng([seed, 9])
+    objects = place_objects(setup, rng, trials, packets, config)
+    if progress:
+        progress(f"approach: {trials} trials in '{scene}'")
+    results = [run_trial(setup, locator, obj, rng, packets=packets, max_steps=max_steps, max_time_s=max_time_s,
+                         config=config) for obj in objects]
+    errors = np.array([r.final_error_m for r in results])
+    single = np.concatenate([np.array(r.single_shot_errors_rad) for r in results])
+    fused = np.concatenate([np.array(r.fused_errors_rad) for r in results])
+    steered = np.concatenate([np.array(r.fused_steered, dtype=bool) for r in results])
+
+    def mean_deg(x: np.ndarray) -> float | None:
+        return float(np.rad2deg(np.mean(x))) if x.size else None
+
+    single_deg, fused_deg = mean_deg(single), mean_deg(fused)
+    return {
+        "n": len(results), "scene": scene, "seed": seed, "array": setup.array.name, "packets": packets,
+        "success_rate": float(np.mean([r.success for r in results])),
+        "final_error_m": {"mean": float(np.mean(errors)), "median": float(np.median(errors)),
+                          "all": [round(float(e), 4) for e in errors]},
+        "median_time_s": float(np.median([r.time_s for r in results])),
+        "path_ratio": float(np.median([r.path_m / r.straight_m for r in results])),
+        "median_steps": float(np.median([r.steps for r in results])),
+        "single_shot_far_error_deg": single_deg,
+        "fused_far_error_deg": fused_deg,
+        "fused_over_single_shot": fused_deg / single_deg if fused_deg is not None and single_deg else None,
+        "far_poses_compared": int(single.size),
+        "steered_single_shot_far_error_deg": mean_deg(single[steered]),
+        "steered_fused_far_error_deg": mean_deg(fused[steered]),
+        "far_poses_steered": int(np.count_nonzero(steered)),
+        "rejected_bearings_last_fusion": int(sum(r.rejected for r in results)),
+        "reached_m": REACHED_M,
+    }

@@ -1,0 +1,81 @@
+"""The emulated robot (motion, walls, odometry drift) and the approach controller on the emulator."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from polo.approach import ApproachCommand, ApproachController, evaluate_approach
+from polo.array import load_array
+from polo.errors import PoloError
+from polo.evaluation import prepare
+from polo.localize.locator import Locator
+from polo.sdr.emulator.robot import EmulatedRobot, RobotConfig, scene_seen_from
+from polo.sdr.emulator.scene import make_scene
+
+
+def test_robot_moves_at_its_speed_and_stops_short_of_a_wall() -> None:
+    scene = make_scene("corridor", seed=0)  # walls at x = +-1.2
+    robot = EmulatedRobot(scene, np.random.default_rng(0))
+    move = robot.drive(0.0, 2.0)
+    assert move.distance_m == pytest.approx(2.0) and move.duration_s == pytest.approx(2.0 / 0.4)
+    assert not move.blocked
+    move = robot.drive(np.pi / 2, 3.0)  # sideways into the wall
+    assert move.blocked
+    assert robot.true_xy_m[0] == pytest.approx(1.2 - RobotConfig().clearance_m)
+    assert robot.drive(np.pi / 2, 1.0).distance_m == pytest.approx(0.0)
+    with pytest.raises(PoloError):
+        robot.drive(0.0, -1.0)
+    # the array sees the world shifted by the true pose
+    seen = scene_seen_from(scene, robot.true_xy_m)
+    assert seen.bounds_m[0][1] == pytest.approx(RobotConfig().clearance_m)
+
+
+def test_odometry_drift_statistics() -> None:
+    """Over 4 m straight ahead the believed position errs by a few percent, as the error model's
+    covariance says, and the heading drifts although the robot never turns."""
+    scene = make_scene("room", seed=0)
+    errors, heading, predicted = [], [], []
+    for k in range(300):
+        robot = EmulatedRobot(scene, np.random.default_rng([7, k]))
+        for _ in range(10):
+            robot.drive(0.0, 0.4)
+        odo = robot.odometry()
+        errors.append(odo.xy_m - robot.true_xy_m)
+        heading.append(odo.heading_rad)
+        predicted.append(odo.cov_m2)
+        assert odo.travelled_m == pytest.approx(4.0)
+    err = np.array(errors)
+    along, across = np.std(err[:, 1]), np.std(err[:, 0])
+    assert 0.01 * 4.0 < along < 0.04 * 4.0  # scale error of 2 % plus the random walk
+    assert 0.005 < across < 0.2  # heading drift turns the path
+    assert np.abs(np.mean(err, axis=0)).max() < 0.03  # no bias over many runs
+    assert np.deg2rad(2.0) < np.std(heading) < np.deg2rad(8.0)
+    cov = np.mean(predicted, axis=0)
+    assert np.sqrt(cov[1, 1]) == pytest.approx(along, rel=0.35)
+
+
+def test_command_frames() -> None:
+    cmd = ApproachCommand(np.deg2rad(30.0), 0.5, False, "far")
+    assert cmd.body_direction_rad(np.deg2rad(10.0)) == pytest.approx(np.deg2rad(20.0))
+
+
+def test_controller_follows_a_far_fix_without_ground_truth() -> None:
+    setup = prepare(load_array(), "room", 2)
+    locator = Locator(setup.array, setup.calibration)
+    controller = ApproachController(locator)
+    robot = EmulatedRobot(setup.scene, np.random.default_rng(3))
+    snap = setup.meter.snapshot(np.array([2.0, 3.0, 0.0]), 8, np.random.default_rng(4))
+    cmd = controller.update(locator.locate(snap), snap, robot.odometry())
+    assert cmd.phase == "far" and not cmd.done and cmd.distance_m > 0
+    assert abs(cmd.bearing_rad - np.arctan2(2.0, 3.0)) < np.deg2rad(5.0)
+    assert controller.update(None, None, robot.odometry()).phase == "no-reply"
+
+
+def test_short_approach_in_the_room_reaches_the_objects() -> None:
+    report = evaluate_approach("room", 3, 5)
+    assert report["n"] == 3
+    assert report["success_rate"] == 1.0
+    assert report["final_error_m"]["mean"] < 0.10
+    assert 1.0 <= report["path_ratio"] < 1.5
+    assert report["median_time_s"] > 0

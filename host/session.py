@@ -131,7 +131,7 @@ class LiveSession:
         try:
             radio = UsrpSource(usrp)
         except BaseException:
-            link.close()
+            _stop_and_close(link)
             raise
         for warning in radio.warnings:
             (health or (lambda _line: None))(warning)
@@ -139,7 +139,7 @@ class LiveSession:
             return cls(link, radio, array, config, health=health)
         except BaseException:
             radio.close()
-            link.close()
+            _stop_and_close(link)
             raise
 
     @classmethod
@@ -257,21 +257,26 @@ class LiveSession:
         close = getattr(self.radio, "close", None)
         if callable(close):
             close()
-        try:
-            with self._lock:
-                self.link.stop()
-        except DeviceError:
-            pass  # the board is gone: nothing left to stop
-        finally:
-            self.link.close()
-            if self.emulator is not None:
-                self.emulator.board.close()
+        with self._lock:
+            _stop_and_close(self.link)
+        if self.emulator is not None:
+            self.emulator.board.close()
 
     def __enter__(self) -> LiveSession:
         return self
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def _stop_and_close(link: BoardLink) -> None:
+    """Leave the board's sequencer stopped (best effort: a board that is gone has nothing to stop)."""
+    try:
+        link.stop()
+    except DeviceError:
+        pass
+    finally:
+        link.close()
 
 
 @dataclass(frozen=True)

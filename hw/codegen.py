@@ -263,7 +263,8 @@ def _parts(d: Definition) -> list[_Part]:
         parts += [
             _Part(f"Q{i}", "BF1101WR", "Package_TO_SOT_SMD:SOT-343R", f"RF switch across element {i}'s feed"),
             _Part(f"R{i + 1}", "1k", "Resistor_SMD:R_0603_1608Metric", f"gate resistor, element {i}"),
-            _Part(f"AE{i}", "tag dipole 12cm", "POLO:TagElement_Feed_2pad", f"tag element {i}: dipole + chip"),
+            _Part(f"AE{i}", "tag element", "POLO:TagElement_Feed_2pad",
+                  f"tag element {i}: dipole + chip, length per hw/arrays/*.toml"),
         ]
     return parts
 

@@ -2,7 +2,6 @@
 finds the boundaries the search finds, gives the model's channel in every block, and gives way to the search
 when the board's slots move."""
 
-from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -81,17 +80,33 @@ def test_every_block_of_a_long_capture_gives_the_model_channel(physics: ArrayPhy
 
 
 def test_a_board_restart_mid_capture_is_searched_again(physics: ArrayPhysics) -> None:
-    """Two captures spliced into one stream at a block boundary, the board's frames shifted by a third of a
-    slot there (the board restarted): the blocks after it are aligned afresh and their replies are used."""
-    base = SignalChainTce(physics, make_scene("room", seed=0))
-    shifted = SignalChainTce(physics, base.scene,
-                             replace(base.config, board_start_s=base.config.board_start_s + 17e-6))
-    tag = TagSpec(DEFAULT_EPC, (1.0, 2.8, 0.0), base.config.tag_blf_error)
-    block_s = base.receiver_config.block_s
-    parts = [chain.capture((tag,), duration_s, np.random.default_rng(7))
-             for chain, duration_s in ((base, block_s), (shifted, 2 * block_s))]
-    used = [Receiver(base.receiver_config).process(p).status.used_replies for p in parts]
-    spliced = Receiver(base.receiver_config).process(np.concatenate(parts)).status
-    assert spliced.no_switching_blocks == 0
-    # At most the replies the splice cuts are lost.
-    assert spliced.used_replies >= sum(used) - 2
+    """One continuous radio stream in which the board restarts its sequence (a START over its link) at a block
+    boundary, so its frames jump to a new phase there: the blocks after it are aligned afresh, no block is
+    lost, and the replies after the restart are used at the rate before it."""
+    from polo.link.client import BoardLink
+    from polo.link.config import SlotConfig
+    from polo.sdr.emulator.board import BoardClock, EmulatedBoard
+    from polo.sdr.emulator.live import EmulatedRadio, EmulatedWorld
+    from polo.sdr.receiver import ReceiverConfig
+    from polo.sdr.slots import SlotPlan
+
+    world = EmulatedWorld(make_scene("room", seed=0))
+    world.place_tag(DEFAULT_EPC, (1.0, 2.8, 0.0))
+    chain = SignalChainConfig()
+    with EmulatedBoard(BoardClock(ppm=chain.clock_ppm), pace_baud=0, driven=True) as board, \
+            BoardLink(board.port) as link:
+        link.configure(SlotConfig(marker=True))
+        link.start()
+        radio = EmulatedRadio(physics, world, board, np.random.default_rng(7), chain, realtime=False, chunk_s=0.01)
+        fs = radio.sample_rate_hz
+        rx = Receiver(ReceiverConfig(plan=SlotPlan(marker=True)))
+        block = rx.config.block_samples
+        first = np.concatenate([radio.read(block).samples for _ in range(int(round(rx.config.block_s * fs / 40000)))])
+        link.start()  # the frame restarts at t_0 wherever the old frame was
+        second = np.concatenate([radio.read(block).samples for _ in range(int(np.ceil(0.5 * fs / 40000)))])
+    samples = np.concatenate([first, second])
+    status = rx.process(samples).status
+    assert status.no_switching_blocks == 0 and status.blocks >= 3
+    restart_s = first.size / fs
+    rate_before = Receiver(ReceiverConfig(plan=SlotPlan(marker=True))).process(first).status.used_replies / restart_s
+    assert status.used_replies >= 0.95 * rate_before * samples.size / fs

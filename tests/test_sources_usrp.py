@@ -441,10 +441,10 @@ def test_level_hint_is_quiet_at_a_good_level() -> None:
 def test_cli_flags_build_the_config() -> None:
     parser = argparse.ArgumentParser()
     add_usrp_arguments(parser)
-    assert usrp_config_from(parser.parse_args([])) == UsrpConfig()
+    assert usrp_config_from(parser.parse_args([]), UsrpConfig().center_freq_hz) == UsrpConfig()
     args = parser.parse_args(["--args", "addr=192.168.10.2", "--freq", "915e6", "--rate", "3.125e6", "--gain", "12",
                               "--ant", "TX/RX", "--subdev", "A:0", "--lo-offset=-2e6", "--wire-format", "sc8"])
-    assert usrp_config_from(args) == UsrpConfig(args="addr=192.168.10.2", center_freq_hz=915e6,
+    assert usrp_config_from(args, 922e6) == UsrpConfig(args="addr=192.168.10.2", center_freq_hz=915e6,
                                                 sample_rate_hz=3.125e6, gain_db=12.0, antenna="TX/RX",
                                                 subdev="A:0", lo_offset_hz=-2e6, wire_format="sc8")
     assert "even decimation" in parser.format_help()

@@ -109,7 +109,8 @@ def register(tree: CommandTree) -> None:
     parser = tree.top.add_parser("flash", help="build and flash the firmware onto a LaunchPad")
     parser.add_argument("--tool", choices=("mspdebug", "pio"), default="mspdebug",
                         help="mspdebug (offline zig build, default) or PlatformIO's build and upload")
-    parser.add_argument("--driver", default="rf2500", help="mspdebug driver (rf2500 = LaunchPad eZ-FET lite)")
+    parser.add_argument("--driver", default="rf2500",
+                        help="mspdebug driver (rf2500: the MSP-EXP430G2 LaunchPad's on-board debugger, USB 0451:f432)")
     parser.add_argument("--elf", default=None, help="flash this ELF instead of building")
     parser.set_defaults(handler=_flash)
 

@@ -95,7 +95,7 @@ def _record_usrp(args: argparse.Namespace, array: ArrayDefinition, writer_cls: A
     from polo.sdr.sources import UsrpSource
 
     switch = SlotConfig(count=array.count, marker=not args.no_marker)
-    with UsrpSource(usrp_config_from(args)) as src:
+    with UsrpSource(usrp_config_from(args, array.frequency_hz)) as src:
         for warning in src.warnings:
             progress(warning)
         meta = recording_metadata(array, switch, source="usrp", gain_db=src.metadata["gain_db"], reply=None)

@@ -34,7 +34,7 @@ def register(tree: CommandTree) -> None:
     where.add_argument("--seed", type=int, default=0, help="emulated: seed of the scene and the noise")
     where.add_argument("--object-m", metavar="X,Y", action="append", default=None,
                        help="emulated: a tagged object at array-frame (x, y) in metres (repeat for more tags; "
-                            "default one at 1.0,2.8)")
+                            "default one at 1.0,2.8; write a negative x as --object-m=-1.2,3.1)")
     p.add_argument("--calibration", metavar="FILE", default=None,
                    help="calibration file (`polo calibrate`); emulated runs calibrate on the emulator without one")
     p.add_argument("--epc", nargs="+", default=None, help="follow only these tags (hex; default every tag)")
@@ -45,6 +45,7 @@ def register(tree: CommandTree) -> None:
     add_usrp_arguments(p)
     add_array_option(p)
     p.set_defaults(handler=run)
+    register_bench(tree)
 
 
 def _objects(args: argparse.Namespace) -> tuple[tuple[str, tuple[float, float, float]], ...]:
@@ -102,7 +103,8 @@ def run(args: argparse.Namespace) -> int:
         session = LiveSession.emulated(array, args.emulated, config, seed=args.seed, tags=_objects(args),
                                        realtime=not args.fast, health=health)
     else:
-        session = LiveSession.hardware(args.port, usrp_config_from(args), array, config, health=health)
+        usrp = usrp_config_from(args, array.frequency_hz)
+        session = LiveSession.hardware(args.port, usrp, array, config, health=health)
     with session:
         progress(f"board configured ({session.board_config.frame_slots} slots of {session.board_config.slot_us} us, "
                  f"marker on) and started; receiving at {session.radio.sample_rate_hz / 1e6:g} MS/s")
@@ -220,3 +222,88 @@ class TerminalView:
 
     def close(self) -> None:
         self._live.stop()
+
+
+def register_bench(tree: CommandTree) -> None:
+    b = tree.bench.add_parser("e2e", help="fix latency and rate of the live pipeline on an emulated capture")
+    b.add_argument("--seconds", type=float, default=4.0, help="length of the emulated capture")
+    b.add_argument("--scene", default="room", help="emulated scene")
+    b.add_argument("--seed", type=int, default=0)
+    b.add_argument("--block-s", type=float, default=0.25, help="the receiver's processing block")
+    b.add_argument("--json", action="store_true", help="print one JSON object")
+    add_array_option(b)
+    b.set_defaults(handler=run_bench_e2e)
+
+
+def run_bench_e2e(args: argparse.Namespace) -> int:
+    """The capture is rendered first (not timed), then delivered at the radio's pace through the same radio
+    thread, queue, streaming receiver, locator and JSON Lines writer as `polo run`; a fix's latency runs from
+    the arrival of the last sample of its last packet to the line written."""
+    import io
+
+    import numpy as np
+
+    from polo.cli.common import emit_report
+    from polo.evaluation import prepare
+    from polo.fixes import fix_line, fix_record
+    from polo.link.client import BoardLink
+    from polo.localize.locator import Locator
+    from polo.sdr.emulator.board import BoardClock, EmulatedBoard
+    from polo.sdr.emulator.live import EmulatedRadio, EmulatedWorld
+    from polo.sdr.emulator.physics import UNIT_SEED, ArrayPhysics
+    from polo.sdr.emulator.scene import make_scene
+    from polo.sdr.emulator.signal_chain import SignalChainConfig
+    from polo.sdr.emulator.usrp import EmulatedSource
+    from polo.sdr.receiver import Receiver, ReceiverConfig
+    from polo.sdr.sources.threaded import ThreadedSource
+    from polo.session import slot_plan
+
+    if not 0.5 <= args.seconds <= 600 or not 0.004 <= args.block_s <= 2:
+        raise PoloError("--seconds must be 0.5-600 and --block-s 0.004-2")
+    array = array_from(args)
+    progress("calibrating (channel level, emulated outdoor scene; not timed)")
+    locator = Locator(array, prepare(array, "outdoor", args.seed).calibration)
+    chain = SignalChainConfig()
+    switch = SlotConfig(count=array.count, marker=True)
+    world = EmulatedWorld(make_scene(args.scene, seed=args.seed))
+    world.place_tag(DEFAULT_EPC, (1.0, 2.8, 0.0), chain.tag_blf_error)
+    progress(f"rendering {args.seconds:g} s of emulated IQ (not timed)")
+    with EmulatedBoard(BoardClock(ppm=chain.clock_ppm), pace_baud=0, driven=True) as board, \
+            BoardLink(board.port) as link:
+        link.configure(switch)
+        link.start()
+        radio = EmulatedRadio(ArrayPhysics.build(array, seed=UNIT_SEED), world, board,
+                              np.random.default_rng([args.seed, 11]), chain, realtime=False)
+        fs = radio.sample_rate_hz
+        samples = np.concatenate([radio.read(1 << 20).samples for _ in range(int(np.ceil(args.seconds / 0.02)))])
+    progress("delivering it at the radio's pace through the live pipeline")
+    receiver = Receiver(ReceiverConfig(sample_rate_hz=fs, plan=slot_plan(switch), reply=None, epcs=(DEFAULT_EPC,),
+                                       block_s=args.block_s))
+    sink = io.StringIO()
+    latencies: list[float] = []
+    with ThreadedSource(EmulatedSource(samples, sample_rate_hz=fs, center_freq_hz=radio.center_freq_hz,
+                                       chunk_samples=2040, realtime=True)) as source:
+        for snapshot in receiver.stream(source):
+            if not snapshot.valid or snapshot.end_sample is None:
+                continue
+            record = fix_record(locator.locate(snapshot), snapshot, locator, sample_rate_hz=fs, start_utc=None)
+            sink.write(fix_line(record) + "\n")
+            arrived = source.arrival_s(snapshot.end_sample - 1)
+            if arrived is not None:
+                latencies.append(time.perf_counter() - arrived)
+        drops = dict(source.counters)
+    seconds = samples.size / fs
+    lat = np.array(latencies) * 1e3
+    report = {
+        "fix_latency_ms": float(np.median(lat)) if lat.size else None,
+        "fix_latency_p99_ms": float(np.percentile(lat, 99)) if lat.size else None,
+        "fixes_per_s": lat.size / seconds,
+        "reads_per_s": receiver.status.used_replies / seconds,
+        "packets_per_fix": receiver.config.packets,
+        "fixes": int(lat.size),
+        "seconds": seconds,
+        "block_s": args.block_s,
+        "queue_drops": drops["queue_drops"],
+    }
+    emit_report(report, args.json)
+    return 0

@@ -17,8 +17,9 @@ def add_usrp_arguments(parser: argparse.ArgumentParser) -> None:
     group = parser.add_argument_group("USRP")
     group.add_argument("--args", default=_DEFAULT.args, metavar="ARGS",
                        help='UHD device address, e.g. "addr=192.168.10.2" for an N210 (default: the first found)')
-    group.add_argument("--freq", type=float, default=_DEFAULT.center_freq_hz, metavar="HZ",
-                       help=f"centre frequency in Hz (default {eng(_DEFAULT.center_freq_hz)})")
+    group.add_argument("--freq", type=float, default=None, metavar="HZ",
+                       help="centre frequency in Hz: the reader's channel (default: the array's carrier frequency, "
+                            "carrier.frequency_hz of the array definition, which the calibration was made at)")
     group.add_argument("--rate", type=float, default=_DEFAULT.sample_rate_hz, metavar="SPS",
                        help=f"sample rate in S/s (default {eng(_DEFAULT.sample_rate_hz)}: 100 MHz / 20 on an N210, an "
                             "even decimation, so the DDC's halfband filters run; 3.125e6 and 25e6 are even too, "
@@ -39,12 +40,13 @@ def add_usrp_arguments(parser: argparse.ArgumentParser) -> None:
                             "bandwidth for high rates at the cost of dynamic range)")
 
 
-def usrp_config_from(args: argparse.Namespace) -> UsrpConfig:
-    """The :class:`UsrpConfig` of parsed options (validated there; a bad value is one PoloError line)."""
+def usrp_config_from(args: argparse.Namespace, default_freq_hz: float) -> UsrpConfig:
+    """The :class:`UsrpConfig` of parsed options (validated there; a bad value is one PoloError line);
+    ``default_freq_hz`` is the centre frequency when ``--freq`` is not given (the array's carrier)."""
     return UsrpConfig(
         args=args.args,
         sample_rate_hz=args.rate,
-        center_freq_hz=args.freq,
+        center_freq_hz=default_freq_hz if args.freq is None else args.freq,
         gain_db=args.gain,
         antenna=args.ant,
         subdev=args.subdev,

@@ -18,6 +18,7 @@ Defaults, with their reasoning (each can be switched off with :meth:`UsrpImpairm
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
@@ -137,6 +138,7 @@ class StreamFaults:
 class EmulatedSource:
     """An emulated USRP stream over pre-rendered samples: the `polo.sdr.sources.SampleSource` protocol.
 
+    ``realtime``: each chunk is delivered at the wall time its last sample would reach the host.
     ``read(n)`` delivers at most ``min(n, chunk_samples)`` samples like UHD's ``recv()`` (one packet's
     worth), with the injected faults of ``faults``: at an overflow the source skips ``drop`` samples and
     flags the next chunk; a late start begins the stream at sample ``late_start``; listed reads time out.
@@ -151,6 +153,7 @@ class EmulatedSource:
         faults: StreamFaults = StreamFaults(),
         chunk_samples: int = 2040,
         metadata: dict[str, object] | None = None,
+        realtime: bool = False,
     ) -> None:
         self._x = np.asarray(samples, dtype=np.complex64)
         self._fs = float(sample_rate_hz)
@@ -162,6 +165,8 @@ class EmulatedSource:
         self._pending_overflow = False
         self._overflows = sorted(o for o in faults.overflow_at if o >= self._pos)
         self._meta = dict(metadata or {})
+        self._realtime = realtime
+        self._wall0: float | None = None
 
     @property
     def sample_rate_hz(self) -> float:
@@ -194,4 +199,11 @@ class EmulatedSource:
                       dropped=self._faults.drop if self._pending_overflow else 0)
         self._pending_overflow = False
         self._pos = end
+        if self._realtime:
+            # Delivered when a radio would have it: at the wall time of its last sample.
+            if self._wall0 is None:
+                self._wall0 = time.monotonic() - chunk.start_sample / self._fs
+            wait = self._wall0 + end / self._fs - time.monotonic()
+            if wait > 0:
+                time.sleep(wait)
         return chunk

@@ -43,6 +43,7 @@ class ThreadedSource:
         self._thread = threading.Thread(target=self._loop, name="polo-radio", daemon=True)
         self._dropping = False
         self._ended = False
+        self._started = False
         self.counters = {"queue_drops": 0, "queue_dropped_samples": 0}
         self._arrivals: collections.deque[tuple[int, float]] = collections.deque(maxlen=self.ARRIVALS)
 
@@ -59,7 +60,8 @@ class ThreadedSource:
         return {**self.source.metadata, "queue": dict(self.counters)}
 
     def start(self) -> ThreadedSource:
-        if not self._thread.is_alive() and not self._stop.is_set():
+        if not self._started and not self._stop.is_set():
+            self._started = True
             self._thread.start()
         return self
 

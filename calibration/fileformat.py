@@ -26,11 +26,14 @@ from polo.calibration.model import (
     CimFar,
     CimNear,
     NearFarRule,
+    SwitchConfiguration,
 )
 from polo.errors import CalibrationError
 
 FORMAT_NAME = "polo-calibration"
-FORMAT_VERSION = 1
+# Version 2: the board's switch configuration and the firmware protocol hash in the metadata, and a
+# geometry-free (plane-wave) far model. Version 1 files are refused: their far model holds the 3 m wavefront.
+FORMAT_VERSION = 2
 
 
 def _arrays(cal: Calibration) -> dict[str, np.ndarray]:
@@ -45,6 +48,12 @@ def _arrays(cal: Calibration) -> dict[str, np.ndarray]:
     }
 
 
+def _metadata_json(md: CalibrationMetadata) -> dict:
+    d = dataclasses.asdict(md)
+    d["switch"]["order"] = list(md.switch.order)
+    return d
+
+
 def _digest(a: np.ndarray) -> str:
     return hashlib.sha256(np.ascontiguousarray(a).tobytes()).hexdigest()
 
@@ -56,9 +65,10 @@ def save_calibration(cal: Calibration, path: str | Path) -> Path:
     meta = {
         "format": FORMAT_NAME,
         "version": FORMAT_VERSION,
-        "metadata": dataclasses.asdict(cal.metadata),
+        "metadata": _metadata_json(cal.metadata),
         "ccc_distance_m": cal.ccc.distance_m,
-        "far_distance_m": cal.cim_far.distance_m,
+        # JSON has no infinity: a plane-wave far model is written as null.
+        "far_distance_m": cal.cim_far.distance_m if np.isfinite(cal.cim_far.distance_m) else None,
         "near_far": dataclasses.asdict(cal.near_far),
         "sha256": {name: _digest(a) for name, a in arrays.items()},
         "shapes": {name: list(a.shape) for name, a in arrays.items()},
@@ -99,18 +109,22 @@ def load_calibration(path: str | Path, array: ArrayDefinition | None = None) -> 
     if meta.get("version") != FORMAT_VERSION:
         raise CalibrationError(
             f"{path} has calibration format version {meta.get('version')}, this software reads "
-            f"{FORMAT_VERSION}; {redo}"
+            f"{FORMAT_VERSION}; recalibrate: {redo}"
         )
     for name, digest in meta.get("sha256", {}).items():
         if name not in contents or _digest(contents[name]) != digest:
             raise CalibrationError(f"{path}: entry '{name}' is missing or damaged; {redo}")
     try:
-        md = CalibrationMetadata(**meta["metadata"])
+        fields = dict(meta["metadata"])
+        fields["switch"] = SwitchConfiguration.from_dict(fields["switch"])
+        md = CalibrationMetadata(**fields)
+        far_distance = meta["far_distance_m"]
         cal = Calibration(
             metadata=md,
             ccc=CccReference(h0=contents["ccc_h0"], distance_m=float(meta["ccc_distance_m"])),
             cim_far=CimFar(
-                theta_rad=contents["far_theta_rad"], h=contents["far_h"], distance_m=float(meta["far_distance_m"])
+                theta_rad=contents["far_theta_rad"], h=contents["far_h"],
+                distance_m=np.inf if far_distance is None else float(far_distance)
             ),
             cim_near=CimNear(
                 x_m=contents["near_x_m"],
@@ -120,8 +134,8 @@ def load_calibration(path: str | Path, array: ArrayDefinition | None = None) -> 
             ),
             near_far=NearFarRule(**meta["near_far"]),
         )
-    except (KeyError, TypeError) as exc:
-        raise CalibrationError(f"{path}: incomplete calibration ({exc}); {redo}") from None
+    except (KeyError, TypeError, ValueError) as exc:
+        raise CalibrationError(f"{path}: incomplete calibration ({exc!r}); {redo}") from None
     n = md.n_elements
     shapes_ok = (cal.ccc.h0.shape == (n,) and cal.cim_far.h.shape == (cal.cim_far.theta_rad.size, n)
                  and cal.cim_near.h.shape == (cal.cim_near.x_m.size, cal.cim_near.y_m.size, n)
@@ -134,3 +148,14 @@ def load_calibration(path: str | Path, array: ArrayDefinition | None = None) -> 
             f"({array.sha256[:12]}); pass the matching --array or run `polo calibrate --array ...`"
         )
     return cal
+
+
+def check_switch_configuration(cal: Calibration, switch: SwitchConfiguration, protocol_definition_hash: str) -> None:
+    """Refuse a calibration measured with another board configuration or firmware protocol than the session's."""
+    md = cal.metadata
+    if md.protocol_definition_hash != protocol_definition_hash:
+        raise CalibrationError(f"the calibration was made with firmware protocol {md.protocol_definition_hash}, the "
+                               f"board runs {protocol_definition_hash}; run `polo calibrate` again with this board")
+    if md.switch != switch:
+        raise CalibrationError(f"the calibration was made with {md.switch.describe()}, the board runs "
+                               f"{switch.describe()}; configure the board as calibrated or run `polo calibrate` again")

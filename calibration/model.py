@@ -10,9 +10,32 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from polo.array import paper_to_world
+from polo.array import ArrayDefinition, paper_to_world
 from polo.errors import EstimationError
+from polo.link import constants
+from polo.link.config import SlotConfig
 from polo.sdr.snapshot import ChannelSnapshot
+
+
+def wavefront(array: ArrayDefinition, position_m: np.ndarray) -> np.ndarray:
+    """Spherical-wave phasors from ``position_m`` (..., 3) to every element, relative to the array centre's
+    (..., N): the geometry a calibrated channel carries on top of the coupling."""
+    pos = np.asarray(position_m, dtype=float)
+    centre = np.linalg.norm(pos, axis=-1)
+    return array.ideal_channel(pos) * np.exp(1j * array.wavenumber_rad_m * centre)[..., None]
+
+
+def plane_wave(array: ArrayDefinition, theta_rad: np.ndarray) -> np.ndarray:
+    """Plane-wave phasors exp(j k x_i sin theta) (..., N) of a far object at ``theta_rad``, centre-referenced."""
+    theta = np.asarray(theta_rad, dtype=float)
+    return np.exp(1j * array.wavenumber_rad_m * np.sin(theta)[..., None] * array.element_x_m)
+
+
+# The range whose wavefront SSDE's far manifold is given, whatever range the far arc was measured at. POLO eq. 12
+# assumes a plane wave, but at 2-6 m the 0.8 m aperture sees up to 0.8 rad of curvature at its edges. Measured on
+# the emulated outdoor scene (100 objects per range, 8 packets), 3 m gives the lowest SSDE error at every range
+# from 2 to 6 m; 3.6 m, 4.5 m and the plane wave are 2-30 % worse.
+FAR_DESIGN_DISTANCE_M = 3.0
 
 
 @dataclass(frozen=True)
@@ -52,7 +75,12 @@ class CccReference:
 
 @dataclass(frozen=True)
 class CimFar:
-    """Far-range coupling impact model h_cm^alpha(i, theta_l) (POLO III-D2), CCC-calibrated."""
+    """Far-range coupling impact model h_cm^alpha(i, theta_l) (POLO III-D2), CCC-calibrated.
+
+    ``distance_m`` is the range whose wavefront the model holds: ``math.inf`` for a geometry-free model (the
+    plane wave over the CCC reference's broadside wavefront), which is what :mod:`polo.calibration.procedure`
+    stores; :meth:`with_wavefront` gives it a range again.
+    """
 
     theta_rad: np.ndarray  # (L,), increasing
     h: np.ndarray  # (L, N) complex
@@ -61,6 +89,18 @@ class CimFar:
     @property
     def phase_rad(self) -> np.ndarray:
         return np.angle(self.h)
+
+    def with_wavefront(self, array: ArrayDefinition, ccc: CccReference,
+                       distance_m: float = FAR_DESIGN_DISTANCE_M) -> CimFar:
+        """The model as a tag at ``distance_m`` sees it through ``ccc`` (eq. 10 divides by the reference's own
+        wavefront): a geometry-free model's plane wave replaced by that range's spherical wave. A model that
+        already holds a wavefront is returned as it is."""
+        if np.isfinite(self.distance_m):
+            return self
+        pos = distance_m * np.stack([np.sin(self.theta_rad), np.cos(self.theta_rad), 0 * self.theta_rad], axis=-1)
+        ref = wavefront(array, np.array([0.0, ccc.distance_m, 0.0]))
+        geometry = wavefront(array, pos) / ref / plane_wave(array, self.theta_rad)
+        return CimFar(self.theta_rad, self.h * geometry, distance_m)
 
 
 @dataclass(frozen=True)
@@ -96,9 +136,49 @@ class NearFarRule:
         return bool(np.count_nonzero(gamma > self.gamma_level) > self.count_threshold)
 
 
+def protocol_hash_text(value: int = constants.DEFINITION_HASH) -> str:
+    """The firmware protocol definition hash as it is written in journals and calibration files."""
+    return f"{value:#010x}"
+
+
+@dataclass(frozen=True)
+class SwitchConfiguration:
+    """The board's TCE switching (slot length, guard, element count and order, marker) a calibration was
+    measured with: the coupling and the CCC reference depend on it, so a session running another one must
+    not use the calibration."""
+
+    slot_us: int
+    guard_us: int
+    count: int
+    order: tuple[int, ...]
+    marker: bool
+    open_high: bool
+
+    @classmethod
+    def from_slot_config(cls, config: SlotConfig) -> SwitchConfiguration:
+        return cls(config.slot_us, config.guard_us, config.count, config.element_order, config.marker,
+                   config.open_high)
+
+    @classmethod
+    def default(cls, elements: int = constants.DEFAULT_COUNT) -> SwitchConfiguration:
+        """What a live session sets on a board driving ``elements``: the firmware's slot defaults with the frame
+        marker on (the receiver aligns its slots on it)."""
+        return cls.from_slot_config(SlotConfig(count=elements, marker=True))
+
+    @classmethod
+    def from_dict(cls, d: dict) -> SwitchConfiguration:
+        return cls(int(d["slot_us"]), int(d["guard_us"]), int(d["count"]), tuple(int(e) for e in d["order"]),
+                   bool(d["marker"]), bool(d["open_high"]))
+
+    def describe(self) -> str:
+        order = ",".join(str(e) for e in self.order)
+        return (f"slot {self.slot_us} us, guard {self.guard_us} us, {self.count} elements in order {order}, "
+                f"marker {'on' if self.marker else 'off'}")
+
+
 @dataclass(frozen=True)
 class CalibrationMetadata:
-    """What a calibration file says about itself."""
+    """What a calibration file says about itself, including the board configuration it was measured with."""
 
     array_name: str
     array_sha256: str
@@ -109,6 +189,8 @@ class CalibrationMetadata:
     software_version: str
     scene: str
     method: str
+    switch: SwitchConfiguration = SwitchConfiguration.default()
+    protocol_definition_hash: str = protocol_hash_text()
 
 
 @dataclass(frozen=True)

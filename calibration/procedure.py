@@ -1,85 +1,62 @@
 """The one-time outdoor calibration (POLO III-C, III-D2): CCC reference, CIM far and near models, and the
 labelled measurements that set the near/far threshold.
 
-The procedure only needs something that measures channel snapshots of a tag placed at known positions: the
-emulator at channel level (:class:`polo.sdr.emulator.measure.ChannelLevelTce`), the emulator through the
-full signal chain, or, on hardware, an operator placing the tag and the receiver measuring it.
+The procedure walks the plan (:mod:`polo.calibration.plan`): a :class:`~polo.calibration.positioner.Positioner`
+puts the tag at each placement, a :class:`~polo.calibration.meter.Meter` measures it, the live check
+(:mod:`polo.calibration.checks`) accepts it or has it measured again, and every accepted placement is journaled
+(:mod:`polo.calibration.journal`) before the next one, so an interrupted calibration resumes where it stopped.
+The measurement noise of placement ``i``, attempt ``a`` comes from ``default_rng([seed, i, a])``: a resumed run
+gives exactly the models of an uninterrupted one.
+
+The far model is stored geometry-free: every far placement is divided by the known spherical wavefront of its
+position and multiplied by the plane wave of its direction, so the stored coupling does not depend on the 3 m
+it was measured at (inside the 0.8 m aperture's Fraunhofer distance, 2 D^2 / lambda = 3.9 m); the CCC reference
+stays as measured (eq. 9), so every calibrated channel keeps dividing out its broadside wavefront.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from dataclasses import dataclass
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
 from datetime import UTC, datetime
-from typing import Protocol
+from pathlib import Path
+from typing import TextIO
 
 import numpy as np
 
 from polo import __version__
-from polo.array import ArrayDefinition, paper_to_world
+from polo.array import ArrayDefinition
+from polo.calibration.checks import QualityLimits, assess, correlation, phase_disagreement_rad
+from polo.calibration.journal import Identity, Journal, Record
+from polo.calibration.meter import Meter, SnapshotMeter, SnapshotMeterAdapter
 from polo.calibration.model import (
     Calibration,
     CalibrationMetadata,
     CccReference,
     CimFar,
     CimNear,
+    plane_wave,
+    wavefront,
 )
+from polo.calibration.plan import (
+    STEPS,
+    CalibrationPlan,
+    Placement,
+    far_position_m,
+    make_plan,
+    near_position_m,
+)
+from polo.calibration.positioner import AutomaticPositioner, Positioner
 from polo.errors import CalibrationError
 from polo.localize.nearfar import choose_rule
 from polo.localize.nrp import Nrp, NrpConfig
-from polo.sdr.snapshot import ChannelSnapshot
 
+__all__ = ["CalibrationPlan", "SnapshotMeter", "far_position_m", "near_position_m", "run_calibration",
+           "sample_far_points", "sample_near_points", "build_calibration", "Session"]
 
-class SnapshotMeter(Protocol):
-    """Measures TCE snapshots of a tag at known world positions (P, 3)."""
-
-    def snapshots(self, tag_positions_m: np.ndarray, packets: int, rng: np.random.Generator) -> list[ChannelSnapshot]:
-        ...
-
-
-@dataclass(frozen=True)
-class CalibrationPlan:
-    """Where the operator puts the tag. Defaults follow POLO III-C and III-D2 (Fig. 9, Fig. 11)."""
-
-    # 3 m: the farthest distance at which the reader's 66-degree panel still powers the tag out to +-75 deg
-    # (at 3.5 m the emulated tag stops answering beyond about +-71 deg).
-    ccc_distance_m: float = 3.0
-    far_theta_min_deg: float = -75.0
-    far_theta_max_deg: float = 75.0
-    far_theta_step_deg: float = 1.0
-    far_distance_m: float = 3.0
-    near_x_max_m: float = 1.0
-    near_y_half_m: float = 0.5
-    near_step_m: float = 0.05
-    # Reference points closer than this to the array line are not measured: there the tag's own dipole
-    # overlaps the elements' near fields and it becomes one more element of the array.
-    near_min_x_m: float = 0.10
-    packets: int = 200  # a one-time measurement: 1.3 s per placement at 150 reads/s
-    near_far_training_points: int = 80
-    # The near/far rule judges operating snapshots, so it is trained on snapshots of the same quality.
-    near_far_training_packets: int = 8
-
-    def far_theta_rad(self) -> np.ndarray:
-        n = int(round((self.far_theta_max_deg - self.far_theta_min_deg) / self.far_theta_step_deg)) + 1
-        return np.deg2rad(np.linspace(self.far_theta_min_deg, self.far_theta_max_deg, n))
-
-    def near_axes_m(self) -> tuple[np.ndarray, np.ndarray]:
-        nx = int(round(self.near_x_max_m / self.near_step_m)) + 1
-        ny = int(round(2 * self.near_y_half_m / self.near_step_m)) + 1
-        return np.linspace(0.0, self.near_x_max_m, nx), np.linspace(-self.near_y_half_m, self.near_y_half_m, ny)
-
-
-def far_position_m(theta_rad: np.ndarray, distance_m: np.ndarray | float) -> np.ndarray:
-    """World positions (..., 3) of objects at direction theta and distance L from the array centre."""
-    theta = np.asarray(theta_rad, dtype=float)
-    dist = np.broadcast_to(np.asarray(distance_m, dtype=float), theta.shape)
-    return np.stack([dist * np.sin(theta), dist * np.cos(theta), np.zeros_like(theta)], axis=-1)
-
-
-def near_position_m(x_m: np.ndarray, y_m: np.ndarray) -> np.ndarray:
-    """World positions (..., 3) of paper-frame near-range points."""
-    xy = paper_to_world(x_m, y_m)
-    return np.concatenate([xy, np.zeros(xy.shape[:-1] + (1,))], axis=-1)
+Progress = Callable[[str], None]
+STEP_NAMES = {"ccc": "CCC reference", "far": "far arc", "near": "near grid", "nearfar": "near/far training"}
 
 
 def sample_near_points(rng: np.random.Generator, count: int, min_m: float = 0.4, max_m: float = 1.0,
@@ -100,7 +77,220 @@ def sample_far_points(rng: np.random.Generator, count: int, theta_max_deg: float
     return (np.deg2rad(rng.uniform(-theta_max_deg, theta_max_deg, count)), rng.uniform(min_m, max_m, count))
 
 
-Progress = Callable[[str], None]
+class MemoryJournal:
+    """Keeps the records in memory, for calibrations nobody has to resume (evaluations)."""
+
+    def __init__(self) -> None:
+        self.records: dict[int, Record] = {}
+
+    def add(self, record: Record) -> None:
+        self.records[record.index] = record
+
+
+class ProgressBar:
+    """One status line with the time left: redrawn in place on a terminal, every 5 % otherwise."""
+
+    def __init__(self, total: int, done: int, stream: TextIO | None, redraw: bool | None = None) -> None:
+        self.total, self.done, self.stream = total, done, stream
+        self.redraw = bool(stream is not None and stream.isatty()) if redraw is None else redraw
+        self.started = time.monotonic()
+        self.measured = 0
+        self.every = max(1, total // 20)
+
+    def update(self, placement: Placement, note: str = "") -> None:
+        self.done += 1
+        self.measured += 1
+        if self.stream is None:
+            return
+        per = (time.monotonic() - self.started) / self.measured
+        left = per * (self.total - self.done)
+        width = 30
+        fill = int(width * self.done / self.total)
+        line = (f"polo: [{'#' * fill}{'.' * (width - fill)}] {self.done}/{self.total} "
+                f"{STEP_NAMES[placement.step]}, {int(left // 60)} min {int(left % 60):02d} s left {note}").rstrip()
+        if self.redraw:
+            self.stream.write("\r" + line.ljust(110) + ("\n" if self.done == self.total else ""))
+        elif note or self.done % self.every == 0 or self.done == self.total:
+            self.stream.write(line + "\n")
+        self.stream.flush()
+
+    def message(self, text: str) -> None:
+        if self.stream is not None:
+            self.stream.write(("\n" if self.redraw else "") + f"polo: {text}\n")
+            self.stream.flush()
+
+
+def _coupling(array: ArrayDefinition, h0: np.ndarray | None, record_h: np.ndarray,
+              placement: Placement) -> np.ndarray | None:
+    """CCC-calibrated channel without its position's wavefront (the coupling), or None before the CCC."""
+    if h0 is None:
+        return None
+    return record_h / h0 / wavefront(array, placement.position)
+
+
+@dataclass(frozen=True)
+class Session:
+    """One calibration run over a journal: measure the chosen steps, then build the file."""
+
+    array: ArrayDefinition
+    identity: Identity
+    meter: Meter
+    positioner: Positioner = field(default_factory=AutomaticPositioner)
+    limits: QualityLimits = QualityLimits()
+    progress: Progress | None = None
+    bar_stream: TextIO | None = None
+    redraw: bool | None = None  # redraw the bar in place (default: on a terminal); off between operator prompts
+
+    @property
+    def placements(self) -> list[Placement]:
+        return make_plan(self.identity.plan)
+
+    def _say(self, msg: str) -> None:
+        if self.progress is not None:
+            self.progress(msg)
+
+    def measure(self, journal: Journal | MemoryJournal, records: dict[int, Record],
+                steps: Iterable[str] = STEPS) -> dict[int, Record]:
+        """Measure every placement of ``steps`` not yet in ``records``, journaling each as it is accepted."""
+        placements = self.placements
+        wanted = [p for p in placements if p.step in set(steps) and p.index not in records]
+        ccc = next((records[p.index] for p in placements if p.step == "ccc" and p.index in records), None)
+        if wanted and wanted[0].step != "ccc" and ccc is None:
+            raise CalibrationError("measure the CCC reference first (`polo calibrate ccc`): every other placement "
+                                   "is checked against it")
+        bar = ProgressBar(len(placements), len(records), self.bar_stream, self.redraw)
+        h0 = None if ccc is None else ccc.snapshot.h
+        retried = 0
+        for p in wanted:
+            self.positioner.move_to(p, len(placements))
+            neighbour = self._neighbour(p, placements, records, h0)
+            previous: np.ndarray | None = None  # coupling of the last attempt, when only the neighbour objected
+            for attempt in range(self.limits.max_attempts):
+                if previous is not None:
+                    self.positioner.move_to(p, len(placements))  # placed again: a repeat must not be the same slip
+                rng = np.random.default_rng([self.identity.seed, p.index, attempt])
+                m = self.meter.measure(p.position, p.packets, rng)
+                training = p.step == "nearfar"
+                coupling = _coupling(self.array, h0, m.snapshot.h, p) if m.snapshot.valid else None
+                q = assess(m, p.packets, self.limits, check_snr=not training, coupling=coupling,
+                           neighbour=neighbour)
+                silent = training and not m.snapshot.valid
+                confirmed = (q.only_neighbour and previous is not None and coupling is not None
+                             and float(phase_disagreement_rad(coupling, previous)) <= self.limits.max_repeat_rad)
+                if q.ok or silent or confirmed:
+                    quality = {**q.as_dict(), "confirmed_by_repeat": confirmed}
+                    rec = Record(p.index, p.step, "silent" if silent else "ok", attempt + 1, m.snapshot, quality)
+                    journal.add(rec)
+                    records[p.index] = rec
+                    break
+                retried += 1
+                previous = coupling if q.only_neighbour else None
+                bar.message(f"placement {p.index + 1} ({p.describe()}): {'; '.join(q.problems)}; measuring again")
+            else:
+                raise CalibrationError(
+                    f"placement {p.index + 1} of {len(placements)} ({STEP_NAMES[p.step]}, {p.describe()}) failed "
+                    f"{self.limits.max_attempts} times: {'; '.join(q.problems)}; check the tag, reader and "
+                    "antenna, then continue with --resume (the journal keeps the rest)")
+            if p.step == "ccc":
+                h0 = records[p.index].snapshot.h
+            bar.update(p, "" if attempt == 0 else f"(accepted after {attempt + 1} attempts)")
+        if wanted:
+            self._say(f"measured {len(wanted)} placements ({retried} measured again), "
+                      f"{len(records)} of {len(placements)} in the journal")
+        return records
+
+    def _neighbour(self, p: Placement, placements: list[Placement], records: dict[int, Record],
+                   h0: np.ndarray | None) -> np.ndarray | None:
+        """The coupling of the adjacent placement already accepted: the plan's order puts it just before."""
+        if p.step not in ("far", "near") or h0 is None:
+            return None
+        for j in (p.index - 1, p.index + 1):
+            if 0 <= j < len(placements) and placements[j].step == p.step and j in records:
+                if max(abs(a - b) for a, b in zip(p.grid, placements[j].grid, strict=True)) <= 1:
+                    return _coupling(self.array, h0, records[j].snapshot.h, placements[j])
+        return None
+
+
+def build_calibration(array: ArrayDefinition, identity: Identity, records: dict[int, Record], *,
+                      limits: QualityLimits = QualityLimits(), created_utc: str | None = None) -> Calibration:
+    """The models from a complete set of records, validated: coverage complete, models smooth, CCC consistent."""
+    plan = identity.plan
+    placements = make_plan(plan)
+    missing = [p for p in placements if p.index not in records]
+    if missing:
+        steps = sorted({p.step for p in missing}, key=STEPS.index)
+        raise CalibrationError(f"the calibration is incomplete: {len(missing)} of {len(placements)} placements "
+                               f"({', '.join(STEP_NAMES[s] for s in steps)}) are not measured; continue with --resume")
+    by_step: dict[str, list[Placement]] = {s: [p for p in placements if p.step == s] for s in STEPS}
+    ccc = CccReference(h0=records[0].snapshot.h, distance_m=plan.ccc_distance_m)
+
+    far = by_step["far"]
+    theta = np.deg2rad(np.array([p.theta_deg for p in far], dtype=float))
+    h_far = ccc.apply(np.stack([records[p.index].snapshot.h for p in far]))
+    # h^c carries the placement's wavefront over the CCC reference's: both are known, and replaced by a plane wave.
+    geometry = np.stack([wavefront(array, p.position) for p in far]) / wavefront(array, placements[0].position)
+    cim_far = CimFar(theta, h_far / geometry * plane_wave(array, theta), np.inf)
+
+    xs, ys = plan.near_axes_m()
+    valid = plan.near_valid()
+    h_near = np.ones(valid.shape + (array.count,), dtype=complex)
+    for p in by_step["near"]:
+        h_near[p.grid] = ccc.apply(records[p.index].snapshot.h)
+    cim_near = CimNear(xs, ys, h_near, valid)
+    _validate(array, ccc, cim_far, cim_near, limits)
+
+    nrp = Nrp(array, ccc, cim_near, NrpConfig(cancel_paths=0))
+    train = [(p, records[p.index]) for p in by_step["nearfar"] if records[p.index].status == "ok"]
+    near_h = [ccc.apply(r.snapshot.h) for p, r in train if p.role == "near"]
+    far_h = [ccc.apply(r.snapshot.h) for p, r in train if p.role == "far"]
+    if not near_h or not far_h:
+        raise CalibrationError("no near or no far training placement answered the reader; check the reader and "
+                               "the tag")
+    rule = choose_rule([nrp.similarity(h) for h in near_h], [nrp.similarity(h) for h in far_h])
+    metadata = CalibrationMetadata(
+        array_name=array.name,
+        array_sha256=array.sha256,
+        frequency_hz=identity.frequency_hz,
+        n_elements=array.count,
+        packets=plan.packets,
+        created_utc=created_utc or datetime.now(UTC).isoformat(timespec="seconds"),
+        software_version=__version__,
+        scene=identity.scene,
+        method=identity.method,
+        switch=identity.switch,
+        protocol_definition_hash=identity.protocol_definition_hash,
+    )
+    return Calibration(metadata, ccc, cim_far, cim_near, rule)
+
+
+def _validate(array: ArrayDefinition, ccc: CccReference, far: CimFar, near: CimNear, limits: QualityLimits) -> None:
+    redo = "check the set-up (reflectors, tag orientation) and calibrate again"
+    if not (np.all(np.isfinite(ccc.h0)) and np.all(np.abs(ccc.h0) > 0)):
+        raise CalibrationError(f"the CCC reference has a silent or invalid element; {redo}")
+    models = [far.h, near.h[near.valid]]
+    if not all(np.all(np.isfinite(h)) for h in models):
+        raise CalibrationError(f"a model holds NaN or inf; {redo}")
+    far_corr = correlation(far.h[1:], far.h[:-1])
+    if far_corr.size and float(far_corr.min()) < limits.min_model_correlation:
+        lo, hi = np.rad2deg(far.theta_rad[int(np.argmin(far_corr)) + np.array([0, 1])])
+        raise CalibrationError(f"the far model changes abruptly between {lo:+.0f} and {hi:+.0f} deg (correlation "
+                               f"{far_corr.min():.2f}); {redo}")
+    coupling = near.h * np.conj(array.ideal_channel(near.points_world_m))
+    for axis in (0, 1):
+        a = np.moveaxis(coupling, axis, 0)
+        ok = np.moveaxis(near.valid, axis, 0)
+        both = ok[1:] & ok[:-1]
+        corr = correlation(a[1:][both], a[:-1][both])
+        if corr.size and float(corr.min()) < limits.min_model_correlation:
+            raise CalibrationError(f"the near model changes abruptly between adjacent reference points "
+                                   f"(correlation {corr.min():.2f}); {redo}")
+    # The far arc passes 0 deg: geometry-free, its coupling there must be the CCC reference's, i.e. all ones.
+    zero = int(np.argmin(np.abs(far.theta_rad)))
+    if abs(far.theta_rad[zero]) < np.deg2rad(1.5):
+        g = far.h[zero] / np.mean(far.h[zero])
+        if float(np.max(np.abs(np.angle(g)))) > 0.3 or float(np.max(np.abs(np.abs(g) - 1.0))) > 0.3:
+            raise CalibrationError("the far arc at 0 deg disagrees with the CCC reference (the tag moved, or the "
+                                   f"reference was measured elsewhere); {redo}")
 
 
 def run_calibration(
@@ -113,62 +303,14 @@ def run_calibration(
     method: str = "channel-level emulator",
     progress: Progress | None = None,
 ) -> Calibration:
-    """Measure the CCC reference, CIM far and near models and the near/far rule, in that order."""
-    say = progress or (lambda _msg: None)
+    """The whole calibration on an emulator, unattended and without a journal (evaluations, the demo)."""
+    seed = int(rng.integers(2**62))
+    identity = Identity.make(array, plan, seed=seed, method=method, scene=scene)
+    session = Session(array, identity, SnapshotMeterAdapter(meter), progress=progress)
+    records = session.measure(MemoryJournal(), {})
+    return build_calibration(array, identity, records, limits=session.limits)
 
-    def measure(positions: np.ndarray, *, skip_silent: bool = False, packets: int = plan.packets) -> np.ndarray:
-        pts = positions.reshape(-1, 3)
-        snaps = meter.snapshots(pts, packets, rng)
-        silent = [p for p, s in zip(pts, snaps, strict=True) if not s.valid]
-        if skip_silent:
-            answered = [s.h for s in snaps if s.valid]
-            if not answered:
-                raise CalibrationError("no training placement answered the reader; check the reader and the tag")
-            return np.stack(answered)
-        if silent:
-            where = ", ".join(f"({p[0]:+.2f}, {p[1]:.2f}) m" for p in silent[:3])
-            raise CalibrationError(
-                f"the tag did not answer at {len(silent)} of {len(snaps)} calibration placements (e.g. {where}); "
-                "bring it closer to the reader or raise the reader's power, then calibrate again"
-            )
-        return np.stack([s.h for s in snaps])
 
-    say("CCC: tag at 0 deg, far")
-    h0 = measure(far_position_m(np.array([0.0]), plan.ccc_distance_m))[0]
-    ccc = CccReference(h0=h0, distance_m=plan.ccc_distance_m)
-
-    theta = plan.far_theta_rad()
-    say(f"CIM far: {theta.size} directions at {plan.far_distance_m} m")
-    cim_far = CimFar(theta, ccc.apply(measure(far_position_m(theta, plan.far_distance_m))), plan.far_distance_m)
-
-    xs, ys = plan.near_axes_m()
-    xx, yy = np.meshgrid(xs, ys, indexing="ij")
-    valid = xx >= plan.near_min_x_m - 1e-9
-    say(f"CIM near: {int(valid.sum())} reference points on a {xs.size} x {ys.size} grid")
-    h_near = np.ones(xx.shape + (array.count,), dtype=complex)
-    h_near[valid] = ccc.apply(measure(near_position_m(xx[valid], yy[valid])))
-    cim_near = CimNear(xs, ys, h_near, valid)
-
-    say(f"near/far rule: {plan.near_far_training_points} near and far training placements")
-    nrp = Nrp(array, ccc, cim_near, NrpConfig(cancel_paths=0))
-    near_pts = sample_near_points(rng, plan.near_far_training_points)
-    far_theta, far_dist = sample_far_points(rng, plan.near_far_training_points)
-    # Training placements are random; one the reader cannot power simply gives no reads and is left out.
-    packets = plan.near_far_training_packets
-    h_train_near = ccc.apply(measure(near_position_m(near_pts[:, 0], near_pts[:, 1]), skip_silent=True,
-                                     packets=packets))
-    h_train_far = ccc.apply(measure(far_position_m(far_theta, far_dist), skip_silent=True, packets=packets))
-    rule = choose_rule([nrp.similarity(h) for h in h_train_near], [nrp.similarity(h) for h in h_train_far])
-
-    metadata = CalibrationMetadata(
-        array_name=array.name,
-        array_sha256=array.sha256,
-        frequency_hz=array.frequency_hz,
-        n_elements=array.count,
-        packets=plan.packets,
-        created_utc=datetime.now(UTC).isoformat(timespec="seconds"),
-        software_version=__version__,
-        scene=scene,
-        method=method,
-    )
-    return Calibration(metadata, ccc, cim_far, cim_near, rule)
+def journal_path_for(out: Path) -> Path:
+    """Where the journal of the calibration file ``out`` lives."""
+    return out.with_name(out.name + ".journal.jsonl")

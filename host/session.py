@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import threading
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from datetime import UTC, datetime
 from typing import Any
 
@@ -109,7 +109,8 @@ class LiveSession:
         self._closed = False
         self.board_config = self._configure()
         self.start_utc = datetime.now(UTC)
-        self.queue = ThreadedSource(radio, queue_s=config.queue_s)
+        # A radio with no real-time pace (the emulator as fast as processed) waits for the processing instead.
+        self.queue = ThreadedSource(radio, queue_s=config.queue_s, lossless=not getattr(radio, "realtime", True))
         self.receiver = Receiver(
             ReceiverConfig(sample_rate_hz=radio.sample_rate_hz, plan=slot_plan(self.board_config), reply=None,
                            epcs=config.epcs, packets=config.packets, block_s=config.block_s,
@@ -288,3 +289,54 @@ class EmulatedHandles:
     radio: Any
     physics: Any
 
+
+
+class SessionMeter:
+    """The calibration's :class:`polo.calibration.meter.Meter` on a live session: the tag is wherever the
+    positioner put it; a measurement is the first snapshot of ``packets`` packets that all came after it was
+    asked for (the queue's backlog, from before the tag moved, is skipped)."""
+
+    def __init__(self, session: LiveSession, timeout_s: float = 30.0) -> None:
+        self.session = session
+        self.timeout_s = timeout_s
+
+    def close(self) -> None:
+        self.session.close()
+
+    def measure(self, position_m: np.ndarray, packets: int, rng: np.random.Generator) -> Any:
+        from polo.calibration.meter import Measurement
+
+        s = self.session
+        fs = s.radio.sample_rate_hz
+        rx = s.receiver
+        rx.config = replace(rx.config, packets=packets)
+        rx.reset_accumulators()
+        status = rx.status
+        start_s = status.samples / fs + s.config.queue_s
+        seen, bad = status.epc_replies, status.crc_failures
+
+        def too_long() -> bool:
+            return status.samples / fs > start_s + self.timeout_s
+
+        snap = next((x for x in s.snapshots(stop=too_long) if x.valid and x.time_s >= start_s), None)
+        if snap is None:
+            raise DeviceError(f"no snapshot of the tag within {self.timeout_s:g} s: is it in the reader's field "
+                              "(and --epc right)? The journal keeps every placement measured so far")
+        replies = status.epc_replies - seen
+        return Measurement(snap, (replies - (status.crc_failures - bad)) / replies if replies else None)
+
+
+def calibration_meter(array: ArrayDefinition, args: Any) -> tuple[SessionMeter, Any, str]:
+    """`polo calibrate --live`: a session on the board at ``args.port`` and the USRP of the USRP options; the
+    meter, the board's configuration as the calibration records it, and the firmware's definition hash."""
+    from polo.calibration.model import SwitchConfiguration, protocol_hash_text
+    from polo.cli.usrp_args import usrp_config_from
+
+    if not getattr(args, "port", None):
+        raise DeviceError("polo calibrate --live needs the board's serial port: --port /dev/ttyACM0")
+    config = SessionConfig(switch=SlotConfig(count=array.count, marker=True),
+                           epcs=tuple(e.upper() for e in (args.epc or ())))
+    session = LiveSession.hardware(args.port, usrp_config_from(args, array.frequency_hz), array, config,
+                                   health=lambda line: print(f"polo: health: {line}", flush=True))
+    return (SessionMeter(session), SwitchConfiguration.from_slot_config(session.board_config),
+            protocol_hash_text(session.link.info.definition_hash))

@@ -299,6 +299,10 @@ class Receiver:
             st.problem(f"no tag replies{want} decoded: check the tag is in range and the EPC")
         return ReceiverResult(snapshots, st, tuple(self._replies))
 
+    def reset_accumulators(self) -> None:
+        """Drop the packets of incomplete snapshots (the tag moved: they belong to its old place)."""
+        self._acc.clear()
+
     def pending(self) -> list[ChannelSnapshot]:
         """Snapshots from the packets of incomplete groups (flagged "partial"), one per tag."""
         return [acc.snapshot(("partial",)) for acc in self._acc.values() if acc.packets]

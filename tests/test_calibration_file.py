@@ -114,3 +114,23 @@ def test_pickled_content_is_not_loaded(tmp_path: Path) -> None:
 def test_metadata_is_complete() -> None:
     fields = {f.name for f in dataclasses.fields(CalibrationMetadata)}
     assert {"array_sha256", "frequency_hz", "packets", "created_utc", "software_version"} <= fields
+
+
+def test_version_1_files_are_refused_with_recalibrate(tmp_path: Path) -> None:
+    import json
+
+    path = save_calibration(small_calibration(), tmp_path / "cal.npz")
+    with np.load(path, allow_pickle=False) as npz:
+        contents = {name: npz[name] for name in npz.files}
+    meta = json.loads(bytes(contents.pop("meta")).decode())
+    meta["version"] = 1
+    np.savez(path, meta=np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8), **contents)
+    with pytest.raises(CalibrationError, match="version 1.*recalibrate"):
+        load_calibration(path)
+
+
+def test_plane_wave_far_model_round_trips(tmp_path: Path) -> None:
+    cal = small_calibration()
+    plane = dataclasses.replace(cal, cim_far=dataclasses.replace(cal.cim_far, distance_m=np.inf))
+    back = load_calibration(save_calibration(plane, tmp_path / "cal.npz"))
+    assert back.cim_far.distance_m == np.inf and back.metadata.switch == cal.metadata.switch

@@ -85,9 +85,17 @@ def test_other_array_definition_works_end_to_end(tmp_path: Path) -> None:
     assert report["array"] == "eight" and report["mean_error_deg"] < 10.0
 
 
-def test_demo_prints_fixes_beside_truth() -> None:
-    out = run("demo", "--objects", "2")
+def test_demo_locates_and_approaches_the_object() -> None:
+    """The demo's live fixes are within a few degrees of the truth it prints beside them, and the approach ends
+    with the array centre within 10 cm of the object (the errors are computed here from the printed truth)."""
+    out = run("demo", "--fixes", "4")
     assert out.returncode == 0, out.stderr
-    lines = [ln for ln in out.stdout.splitlines() if ln.strip()]
-    assert len(lines) == 5  # header + 2 far + 2 near
-    assert sum("far:" in ln for ln in lines) >= 1 and sum("near:" in ln for ln in lines) >= 1
+    lines = out.stdout.splitlines()
+    head = next(ln for ln in lines if ln.startswith("object "))
+    truth_deg = float(head.split(":")[1].split("deg")[0])
+    fixes = [ln.split() for ln in lines[: lines.index(next(ln for ln in lines if ln.startswith("approach:")))]
+             if ln.split()[:1] in (["1"], ["2"], ["3"], ["4"])]
+    assert len(fixes) == 4 and all(f[2] == "far" for f in fixes)
+    assert all(abs(float(f[3]) - truth_deg) < 3.0 for f in fixes)
+    final = lines[-1]
+    assert final.startswith("reached:") and float(final.split()[3]) < 10.0

@@ -170,3 +170,23 @@ def test_a_missing_radio_is_one_line_and_the_board_is_left_stopped(calibration_f
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and "no USRP found" in err[0]
         assert board.mode == c.Mode.STOPPED
+
+
+def test_the_calibration_meter_on_a_live_session_measures_the_tag_where_it_was_moved() -> None:
+    """`polo calibrate --live`'s meter: each measurement is of the placement it was asked for (packets from
+    before the move are skipped) with the packets asked for, and matches the physics there."""
+    from polo.session import SessionMeter
+
+    first, second = np.array([0.0, 1.0, 0.0]), np.array([0.6, 0.8, 0.0])
+    with _session(((EPC_A, tuple(first)),), scene="outdoor") as s:
+        meter = SessionMeter(s)
+        n = ARRAY.count
+        states = np.vstack([np.zeros(n, dtype=bool), np.eye(n, dtype=bool)])
+        for pos, packets in ((first, 20), (second, 12)):
+            s.emulator.world.place_tag(EPC_A, tuple(pos))
+            m = meter.measure(pos, packets, np.random.default_rng(0))
+            assert m.snapshot.packets == packets and m.decode_rate == 1.0
+            rx = s.emulator.physics.received(pos, s.emulator.world.scene, states)
+            ratio = m.snapshot.h / (rx[1:] - rx[0])
+            ratio /= np.mean(ratio)
+            assert np.max(np.abs(np.angle(ratio))) < 0.05

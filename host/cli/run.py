@@ -14,7 +14,8 @@ from collections.abc import Callable
 from typing import Any
 
 from polo.array import ArrayDefinition
-from polo.calibration.model import Calibration
+from polo.calibration.fileformat import check_switch_configuration
+from polo.calibration.model import Calibration, SwitchConfiguration, protocol_hash_text
 from polo.cli.common import array_from, check_output_path, positive_int, progress
 from polo.cli.main import CommandTree, add_array_option
 from polo.cli.usrp_args import add_usrp_arguments, usrp_config_from
@@ -73,12 +74,10 @@ def _calibration(args: argparse.Namespace, array: ArrayDefinition) -> Calibratio
     return prepare(array, "outdoor", args.seed).calibration
 
 
-def switch_for(calibration: Calibration, array: ArrayDefinition) -> SlotConfig:
-    """The board configuration of a run: the calibration's, with the frame marker the receiver aligns on."""
-    sw = getattr(calibration.metadata, "switch", None)
-    if sw is None:
-        return SlotConfig(count=array.count, marker=True)
-    return SlotConfig(slot_us=sw.slot_us, guard_us=sw.guard_us, count=sw.count, order=sw.order, marker=True,
+def switch_for(calibration: Calibration) -> SlotConfig:
+    """The board configuration of a run: the one the calibration was measured with."""
+    sw = calibration.metadata.switch
+    return SlotConfig(slot_us=sw.slot_us, guard_us=sw.guard_us, count=sw.count, order=sw.order, marker=sw.marker,
                       open_high=sw.open_high)
 
 
@@ -95,7 +94,7 @@ def run(args: argparse.Namespace) -> int:
     array = array_from(args)
     calibration = _calibration(args, array)
     locator = Locator(array, calibration)
-    config = SessionConfig(switch=switch_for(calibration, array), epcs=tuple(e.upper() for e in args.epc or ()),
+    config = SessionConfig(switch=switch_for(calibration), epcs=tuple(e.upper() for e in args.epc or ()),
                            packets=args.packets, decode_commands=args.record is not None)
     view = TerminalView() if sys.stdout.isatty() else None
     health = view.health if view is not None else _health_line
@@ -106,8 +105,10 @@ def run(args: argparse.Namespace) -> int:
         usrp = usrp_config_from(args, array.frequency_hz)
         session = LiveSession.hardware(args.port, usrp, array, config, health=health)
     with session:
-        progress(f"board configured ({session.board_config.frame_slots} slots of {session.board_config.slot_us} us, "
-                 f"marker on) and started; receiving at {session.radio.sample_rate_hz / 1e6:g} MS/s")
+        check_switch_configuration(calibration, SwitchConfiguration.from_slot_config(session.board_config),
+                                   protocol_hash_text(session.link.info.definition_hash))
+        progress(f"board configured ({session.board_config.frame_slots} slots of {session.board_config.slot_us} us) "
+                 "and started; receiving at {session.radio.sample_rate_hz / 1e6:g} MS/s")
         if args.record is None:
             return _loop(args, session, locator, view)
 

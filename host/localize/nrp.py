@@ -115,7 +115,7 @@ class Nrp:
         """NRP with everything a calibration provides, the far manifold for multipath cancellation included."""
         from polo.localize.equivalent_array import CalibratedManifold, EquivalentArray
 
-        far = calibration.cim_far
+        far = calibration.cim_far.with_wavefront(array, calibration.ccc)  # as SSDE sees it, on h^c's scale
         manifold = CalibratedManifold.fit(far, EquivalentArray.fit(far, array.wavelength_m, array.spacing_m))
         return cls(array, calibration.ccc, calibration.cim_near, config, far_manifold=manifold.vectors)
 

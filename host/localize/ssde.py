@@ -30,6 +30,8 @@ class Ssde:
     def __init__(self, array: ArrayDefinition, ccc: CccReference, cim_far: CimFar, config: SsdeConfig = SsdeConfig()):
         if config.mode not in MODES:
             raise EstimationError(f"unknown SSDE mode '{config.mode}'; choose one of {', '.join(MODES)}")
+        # A geometry-free (plane-wave) far model is given the wavefront of the range SSDE is designed for.
+        cim_far = cim_far.with_wavefront(array, ccc)
         # Search only where the array was calibrated: beyond, the model is extrapolated.
         config = replace(
             config,

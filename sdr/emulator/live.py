@@ -167,13 +167,16 @@ class EmulatedRadio:
         if self._segment is None or t0 >= self._segment.end_s - 0.5 / self._fs:
             self._segment = self._plan_segment(t0)
         timeline = self.board.advance(duration)
+        seg = self._segment
         with self.world.lock:
             robot = np.array(self.world.robot_xy_m, dtype=float)
+            # The segment's tags answer where they are now, seen from where the robot is now.
+            tags = tuple(replace(t, position_m=_relative(self.world.tags.get(t.epc_hex, t).position_m, robot))
+                         for t in seg.tags)
         scene = scene_seen_from(self.world.scene, robot)
-        seg = self._segment
-        pos = np.array([t.position_m for t in seg.tags], dtype=float).reshape(-1, 3)
-        amps = tuple(complex(a) for a in self.levels.illumination(pos, scene)) if seg.tags else ()
-        clean = render(self.physics, scene, timeline, seg.reader, seg.schedule, seg.tags, cfg.signal, n_samples=n,
+        pos = np.array([t.position_m for t in tags], dtype=float).reshape(-1, 3)
+        amps = tuple(complex(a) for a in self.levels.illumination(pos, scene)) if tags else ()
+        clean = render(self.physics, scene, timeline, seg.reader, seg.schedule, tags, cfg.signal, n_samples=n,
                        tag_amplitudes=amps, reference_tag=self.levels.reference_amplitude, t0_s=t0,
                        settled=self._settled)
         self._settled = clean.settled
@@ -187,13 +190,12 @@ class EmulatedRadio:
     def _plan_segment(self, t0: float) -> _Segment:
         """The reader's inventory rounds over the next segment, with the tags the reader powers now."""
         with self.world.lock:
-            robot = np.array([*self.world.robot_xy_m, 0.0], dtype=float)
-            tags = tuple(replace(t, position_m=tuple(float(v) for v in np.asarray(t.position_m) - robot))
-                         for t in self.world.tags.values())
+            robot = np.array(self.world.robot_xy_m, dtype=float)
+            tags = tuple(replace(t, position_m=_relative(t.position_m, robot)) for t in self.world.tags.values())
             reader = self.world.reader
         end = t0 + self._segment_chunks * self._chunk / self._fs
         if tags and self.config.measurement.drop_unpowered:
-            scene = scene_seen_from(self.world.scene, robot[:2])
+            scene = scene_seen_from(self.world.scene, robot)
             chip = self.levels.chip_power_dbm(np.array([t.position_m for t in tags]), scene)
             tags = tuple(t for t, p in zip(tags, chip, strict=True)
                          if p >= self.config.measurement.tag_sensitivity_dbm)
@@ -202,3 +204,8 @@ class EmulatedRadio:
         reader = replace(reader, q=max(reader.q, int(np.ceil(np.log2(max(len(tags), 1))))))
         schedule = inventory(reader, tags, end, self.rng, start_s=t0 + reader.round_gap_s)
         return _Segment(end, schedule, tags, reader)
+
+
+def _relative(position_m: tuple[float, float, float], robot_xy_m: np.ndarray) -> tuple[float, float, float]:
+    """A world position seen from the robot (the array's frame moves with it; translation only)."""
+    return (float(position_m[0] - robot_xy_m[0]), float(position_m[1] - robot_xy_m[1]), float(position_m[2]))

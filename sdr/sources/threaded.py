@@ -25,7 +25,9 @@ from polo.sdr.sources.base import Chunk, SampleSource
 class ThreadedSource:
     """``source`` read on a thread in chunks of ``read_samples``; at most ``queue_s`` seconds are queued.
 
-    The wall time each chunk arrived is kept for the last ``ARRIVALS`` chunks (:meth:`arrival_s`: latency
+    ``lossless``: block the radio thread instead of dropping when the queue is full (a source with no real-time
+    pace, such as the emulator delivering as fast as it is processed). The wall time each chunk arrived is kept
+    for the last ``ARRIVALS`` chunks (:meth:`arrival_s`: latency
     from a sample's arrival to a fix). Errors raised by the source's ``read`` reach the consumer's
     :meth:`read`. Use as a context manager, or call :meth:`start` and :meth:`close`.
     """
@@ -33,13 +35,14 @@ class ThreadedSource:
     ARRIVALS = 4096
 
     def __init__(self, source: SampleSource, *, read_samples: int = 16384, queue_s: float = 1.0,
-                 poll_s: float = 0.5) -> None:
+                 poll_s: float = 0.5, lossless: bool = False) -> None:
         self.source = source
         self.read_samples = int(read_samples)
         slots = max(2, int(np.ceil(queue_s * source.sample_rate_hz / self.read_samples)))
         self._queue: queue.Queue[Chunk | BaseException | None] = queue.Queue(maxsize=slots)
         self._stop = threading.Event()
         self._poll_s = poll_s
+        self._lossless = lossless
         self._thread = threading.Thread(target=self._loop, name="polo-radio", daemon=True)
         self._dropping = False
         self._ended = False
@@ -104,6 +107,9 @@ class ThreadedSource:
         self._put_blocking(None)
 
     def _put(self, chunk: Chunk) -> None:
+        if self._lossless:
+            self._put_blocking(chunk)
+            return
         if self._dropping and chunk.samples.size:
             chunk = replace(chunk, overflow_before=True)
         try:

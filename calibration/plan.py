@@ -1,0 +1,217 @@
+"""Where the tag goes during the calibration (POLO III-C, III-D2, Fig. 9, Fig. 11), in the order a person walks.
+
+The plan is fixed by its parameters alone: the CCC reference, a monotone sweep of the far arc, a serpentine
+over the near grid (each placement next to the previous one), and the near/far training placements on a
+regular layout a person with a tag on a pole can reproduce.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import io
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from polo.array import ArrayDefinition, paper_to_world
+
+STEPS = ("ccc", "far", "near", "nearfar")
+
+
+@dataclass(frozen=True)
+class CalibrationPlan:
+    """The calibration's parameters. Defaults follow POLO III-C and III-D2 (Fig. 9, Fig. 11)."""
+
+    # 3 m: the farthest distance at which the reader's 66-degree panel still powers the tag out to +-75 deg
+    # (at 3.5 m the emulated tag stops answering beyond about +-71 deg).
+    ccc_distance_m: float = 3.0
+    far_theta_min_deg: float = -75.0
+    far_theta_max_deg: float = 75.0
+    far_theta_step_deg: float = 1.0
+    far_distance_m: float = 3.0
+    near_x_max_m: float = 1.0
+    near_y_half_m: float = 0.5
+    near_step_m: float = 0.05
+    # Reference points closer than this to the array line are not measured: there the tag's own dipole
+    # overlaps the elements' near fields and it becomes one more element of the array.
+    near_min_x_m: float = 0.10
+    packets: int = 200  # a one-time measurement: 1.3 s per placement at 150 reads/s
+    # Near/far training: a square lattice over the near area 0.4-1 m from the array centre, offset by half a
+    # reference cell so that no training point sits on a reference point, and a polar grid over the far range
+    # the localizers serve (2-6 m, +-70 deg).
+    near_far_near_step_m: float = 0.10
+    near_far_near_min_m: float = 0.4
+    near_far_near_max_m: float = 1.0
+    near_far_far_theta_max_deg: float = 70.0
+    near_far_far_theta_step_deg: float = 10.0
+    near_far_far_distances_m: tuple[float, ...] = (2.0, 3.0, 4.0, 5.0, 6.0)
+    # The near/far rule judges operating snapshots, so it is trained on snapshots of the same quality.
+    near_far_training_packets: int = 8
+    frequency_hz: float | None = None  # the reader's channel; None: the array definition's frequency
+
+    def far_theta_rad(self) -> np.ndarray:
+        n = int(round((self.far_theta_max_deg - self.far_theta_min_deg) / self.far_theta_step_deg)) + 1
+        return np.deg2rad(np.linspace(self.far_theta_min_deg, self.far_theta_max_deg, n))
+
+    def near_axes_m(self) -> tuple[np.ndarray, np.ndarray]:
+        nx = int(round(self.near_x_max_m / self.near_step_m)) + 1
+        ny = int(round(2 * self.near_y_half_m / self.near_step_m)) + 1
+        return np.linspace(0.0, self.near_x_max_m, nx), np.linspace(-self.near_y_half_m, self.near_y_half_m, ny)
+
+    def near_valid(self) -> np.ndarray:
+        """(Gx, Gy) mask of the reference points that are measured."""
+        xs, ys = self.near_axes_m()
+        return np.repeat((xs >= self.near_min_x_m - 1e-9)[:, None], ys.size, axis=1)
+
+    def as_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["near_far_far_distances_m"] = list(self.near_far_far_distances_m)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> CalibrationPlan:
+        d = dict(d)
+        d["near_far_far_distances_m"] = tuple(d["near_far_far_distances_m"])
+        return cls(**d)
+
+
+@dataclass(frozen=True)
+class Placement:
+    """One position of the tag: ``step`` is one of STEPS; ``role`` says which range a near/far training
+    placement stands for ("near", "far"), empty otherwise; ``grid`` indexes the model it feeds: (l,) on the
+    far arc, (ix, iy) on the near grid."""
+
+    index: int
+    step: str
+    role: str
+    position_m: tuple[float, float, float]
+    packets: int
+    theta_deg: float | None = None
+    distance_m: float | None = None
+    near_x_m: float | None = None
+    near_y_m: float | None = None
+    grid: tuple[int, ...] = ()
+
+    @property
+    def position(self) -> np.ndarray:
+        return np.array(self.position_m)
+
+    def describe(self) -> str:
+        """Where to put the tag, in the operator's words and the paper's frames (degrees, metres)."""
+        if self.theta_deg is not None:
+            return f"θ = {self.theta_deg:+.1f}°, {self.distance_m:.2f} m from the array centre"
+        return f"x = {self.near_x_m:.3f} m out from the array, y = {self.near_y_m:+.3f} m along it"
+
+
+def far_position_m(theta_rad: np.ndarray, distance_m: np.ndarray | float) -> np.ndarray:
+    """World positions (..., 3) of objects at direction theta and distance L from the array centre."""
+    theta = np.asarray(theta_rad, dtype=float)
+    dist = np.broadcast_to(np.asarray(distance_m, dtype=float), theta.shape)
+    return np.stack([dist * np.sin(theta), dist * np.cos(theta), np.zeros_like(theta)], axis=-1)
+
+
+def near_position_m(x_m: np.ndarray, y_m: np.ndarray) -> np.ndarray:
+    """World positions (..., 3) of paper-frame near-range points."""
+    xy = paper_to_world(x_m, y_m)
+    return np.concatenate([xy, np.zeros(xy.shape[:-1] + (1,))], axis=-1)
+
+
+def _far(index: int, step: str, role: str, theta_deg: float, distance_m: float, packets: int,
+         grid: tuple[int, ...] = ()) -> Placement:
+    pos = far_position_m(np.deg2rad(theta_deg), distance_m)
+    return Placement(index, step, role, (float(pos[0]), float(pos[1]), 0.0), packets, float(theta_deg),
+                     float(distance_m), grid=grid)
+
+
+def _near(index: int, step: str, role: str, x_m: float, y_m: float, packets: int,
+          grid: tuple[int, ...] = ()) -> Placement:
+    pos = near_position_m(np.asarray(x_m), np.asarray(y_m))
+    return Placement(index, step, role, (float(pos[0]), float(pos[1]), 0.0), packets, near_x_m=float(x_m),
+                     near_y_m=float(y_m), grid=grid)
+
+
+def serpentine(rows: int, cols: int) -> list[tuple[int, int]]:
+    """(row, col) pairs row by row, every other row backwards: each one next to the one before."""
+    return [(r, c if r % 2 == 0 else cols - 1 - c) for r in range(rows) for c in range(cols)]
+
+
+def near_far_training_points(plan: CalibrationPlan) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The reproducible near/far training layout: paper-frame near points (K, 2) in walking order, and far
+    directions (rad) and distances (m), ring by ring with the sweep direction alternating."""
+    half = plan.near_step_m / 2.0
+    step = plan.near_far_near_step_m
+    xs = np.arange(plan.near_min_x_m + half, plan.near_far_near_max_m, step)
+    ys = np.arange(-plan.near_y_half_m + half, plan.near_y_half_m, step)
+    near = []
+    for i, j in serpentine(xs.size, ys.size):
+        r = np.hypot(xs[i], ys[j])
+        if plan.near_far_near_min_m - 1e-9 <= r <= plan.near_far_near_max_m + 1e-9:
+            near.append((xs[i], ys[j]))
+    t_max, t_step = plan.near_far_far_theta_max_deg, plan.near_far_far_theta_step_deg
+    thetas = np.deg2rad(np.linspace(-t_max, t_max, int(round(2 * t_max / t_step)) + 1))
+    dists = np.asarray(plan.near_far_far_distances_m, dtype=float)
+    order = serpentine(dists.size, thetas.size)
+    return (np.array(near).reshape(-1, 2), np.array([thetas[c] for _, c in order]),
+            np.array([dists[r] for r, _ in order]))
+
+
+def make_plan(plan: CalibrationPlan) -> list[Placement]:
+    """Every placement of the calibration, in measuring order: CCC, far arc, near grid, near/far training."""
+    out: list[Placement] = [_far(0, "ccc", "", 0.0, plan.ccc_distance_m, plan.packets)]
+    for k, theta in enumerate(np.rad2deg(plan.far_theta_rad())):
+        out.append(_far(len(out), "far", "", float(theta), plan.far_distance_m, plan.packets, (k,)))
+    xs, ys = plan.near_axes_m()
+    valid = plan.near_valid()
+    for ix, iy in serpentine(xs.size, ys.size):
+        if valid[ix, iy]:
+            out.append(_near(len(out), "near", "", float(xs[ix]), float(ys[iy]), plan.packets, (ix, iy)))
+    near_pts, far_theta, far_dist = near_far_training_points(plan)
+    packets = plan.near_far_training_packets
+    for x, y in near_pts:
+        out.append(_near(len(out), "nearfar", "near", float(x), float(y), packets))
+    for theta, dist in zip(np.rad2deg(far_theta), far_dist, strict=True):
+        out.append(_far(len(out), "nearfar", "far", float(theta), float(dist), packets))
+    return out
+
+
+CSV_FIELDS = ("index", "step", "role", "x_m", "y_m", "z_m", "theta_deg", "distance_m", "near_x_m", "near_y_m",
+              "packets")
+
+
+def plan_csv(placements: list[Placement]) -> str:
+    """The plan as CSV: world position (x along the array, y broadside), and the paper's coordinates."""
+    buffer = io.StringIO()
+    writer = csv.writer(buffer, lineterminator="\n")
+    writer.writerow(CSV_FIELDS)
+
+    def fmt(v: float | None) -> str:
+        return "" if v is None else f"{v:.4f}"
+
+    for p in placements:
+        writer.writerow([p.index, p.step, p.role, *(f"{v:.4f}" for v in p.position_m), fmt(p.theta_deg),
+                         fmt(p.distance_m), fmt(p.near_x_m), fmt(p.near_y_m), p.packets])
+    return buffer.getvalue()
+
+
+def write_text_atomically(path: str | Path, text: str) -> Path:
+    """Write ``text`` to ``path`` through a temporary file in the same folder and a rename."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def channel_frequency_hz(plan: CalibrationPlan, array: ArrayDefinition) -> float:
+    return array.frequency_hz if plan.frequency_hz is None else float(plan.frequency_hz)

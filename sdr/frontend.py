@@ -36,9 +36,11 @@ class FrontEndConfig:
     ``bandwidth_hz``: one-sided passband of the channel filter around the carrier; it must hold the tag's
     reply (FM0/Miller energy lies within about 2 BLF of the carrier). ``decimation``: output rate = input rate /
     decimation, after the filter. ``min_carrier_db``: the carrier-to-noise ratio per sample a reader's carrier
-    reaches at least (its leakage into the USRP is about 50 dB over the floor; a DC offset alone, -40 dBc of
-    that carrier, stays near 15 dB). ``track_samples``: samples the carrier is followed on from one block to
-    the next (:meth:`FrontEnd.track_carrier`).
+    reaches at least (its leakage into the USRP is about 50 dB over the floor; a tag 0.2 m from the array
+    backscatters about as much as the leakage and its switched sidebands lift the floor to 29 dB below the
+    carrier; a DC offset alone, -40 dBc of that carrier, stays near 15 dB, and is told apart again by the slot
+    alignment: it neither switches nor carries reader commands). ``track_samples``: samples the carrier is
+    followed on from one block to the next (:meth:`FrontEnd.track_carrier`).
     """
 
     @property
@@ -62,7 +64,7 @@ class FrontEndConfig:
     decimation: int = 1
     filter_taps: int = 33
     fft_size: int = 1 << 15
-    min_carrier_db: float = 30.0
+    min_carrier_db: float = 22.0
     fine_lag_samples: int = 2048
     fine_max_samples: int = 1 << 19
     track_samples: int = 1 << 17

@@ -38,8 +38,11 @@ class ThreadedSource:
                  poll_s: float = 0.5, lossless: bool = False) -> None:
         self.source = source
         self.read_samples = int(read_samples)
-        slots = max(2, int(np.ceil(queue_s * source.sample_rate_hz / self.read_samples)))
-        self._queue: queue.Queue[Chunk | BaseException | None] = queue.Queue(maxsize=slots)
+        # Bounded in samples, whatever the sizes of the chunks the source delivers.
+        self._max_samples = max(2 * self.read_samples, int(queue_s * source.sample_rate_hz))
+        self._queued = 0
+        self._count_lock = threading.Lock()
+        self._queue: queue.Queue[Chunk | BaseException | None] = queue.Queue()
         self._stop = threading.Event()
         self._poll_s = poll_s
         self._lossless = lossless
@@ -87,6 +90,8 @@ class ThreadedSource:
             try:
                 self._queue.get_nowait()
             except queue.Empty:
+                with self._count_lock:
+                    self._queued = 0
                 return
 
     def _loop(self) -> None:
@@ -107,30 +112,24 @@ class ThreadedSource:
         self._put_blocking(None)
 
     def _put(self, chunk: Chunk) -> None:
-        if self._lossless:
-            self._put_blocking(chunk)
-            return
-        if self._dropping and chunk.samples.size:
+        n = int(chunk.samples.size)
+        while self._lossless and not self._stop.is_set() and self._queued + n > self._max_samples:
+            time.sleep(0.002)
+        if self._dropping and n:
             chunk = replace(chunk, overflow_before=True)
-        try:
-            self._queue.put_nowait(chunk)
-            if chunk.samples.size:
-                self._dropping = False
-        except queue.Full:
-            if chunk.end_of_stream:
-                self._put_blocking(chunk)
+        with self._count_lock:
+            if self._queued + n > self._max_samples and not chunk.end_of_stream:
+                self.counters["queue_drops"] += 1
+                self.counters["queue_dropped_samples"] += n
+                self._dropping = True
                 return
-            self.counters["queue_drops"] += 1
-            self.counters["queue_dropped_samples"] += int(chunk.samples.size)
-            self._dropping = True
+            self._queued += n
+        self._queue.put(chunk)
+        if n:
+            self._dropping = False
 
     def _put_blocking(self, item: Chunk | BaseException | None) -> None:
-        while not self._stop.is_set():
-            try:
-                self._queue.put(item, timeout=0.1)
-                return
-            except queue.Full:
-                continue
+        self._queue.put(item)
 
     def read(self, n: int) -> Chunk:
         """The next chunk the radio delivered (its own size, not ``n``); a timeout chunk if none came within
@@ -142,6 +141,9 @@ class ThreadedSource:
             item = self._queue.get(timeout=self._poll_s)
         except queue.Empty:
             return Chunk(np.zeros(0, np.complex64), 0, timeout=True)
+        if isinstance(item, Chunk):
+            with self._count_lock:
+                self._queued -= int(item.samples.size)
         if isinstance(item, BaseException):
             self._ended = True
             raise item

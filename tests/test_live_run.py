@@ -190,3 +190,19 @@ def test_the_calibration_meter_on_a_live_session_measures_the_tag_where_it_was_m
             ratio = m.snapshot.h / (rx[1:] - rx[0])
             ratio /= np.mean(ratio)
             assert np.max(np.abs(np.angle(ratio))) < 0.05
+
+
+def test_a_calibration_of_another_firmware_is_refused_in_one_line(calibration_file: str, tmp_path: Path,
+                                                                   capsys: pytest.CaptureFixture[str]) -> None:
+    from polo.calibration.fileformat import load_calibration
+
+    cal = load_calibration(calibration_file, ARRAY)
+    other = replace(cal, metadata=replace(cal.metadata, protocol_definition_hash="0x00000001"))
+    path = tmp_path / "other-firmware.npz"
+    save_calibration(other, path)
+    record = tmp_path / "never"
+    assert main(["run", "--emulated", "room", "--fast", "--duration-s", "0.5", "--calibration", str(path),
+                 "--record", str(record)]) == 2
+    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("polo: error")]
+    assert len(err) == 1 and "firmware protocol 0x00000001" in err[0]
+    assert not list(tmp_path.glob("never*"))

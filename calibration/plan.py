@@ -10,10 +10,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import io
-import os
-import tempfile
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
@@ -195,22 +192,6 @@ def plan_csv(placements: list[Placement]) -> str:
         writer.writerow([p.index, p.step, p.role, *(f"{v:.4f}" for v in p.position_m), fmt(p.theta_deg),
                          fmt(p.distance_m), fmt(p.near_x_m), fmt(p.near_y_m), p.packets])
     return buffer.getvalue()
-
-
-def write_text_atomically(path: str | Path, text: str) -> Path:
-    """Write ``text`` to ``path`` through a temporary file in the same folder and a rename."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
 
 
 def channel_frequency_hz(plan: CalibrationPlan, array: ArrayDefinition) -> float:

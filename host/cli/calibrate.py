@@ -17,11 +17,11 @@ from pathlib import Path
 import numpy as np
 
 from polo.array import ArrayDefinition
-from polo.calibration.fileformat import load_calibration, save_calibration
+from polo.calibration.fileformat import load_calibration, save_calibration, write_atomically
 from polo.calibration.journal import Identity, Journal, JournalContents, read_journal
 from polo.calibration.meter import Meter, SnapshotMeterAdapter
 from polo.calibration.model import SwitchConfiguration, protocol_hash_text
-from polo.calibration.plan import STEPS, CalibrationPlan, make_plan, plan_csv, write_text_atomically
+from polo.calibration.plan import STEPS, CalibrationPlan, make_plan, plan_csv
 from polo.calibration.positioner import AutomaticPositioner, CommandPositioner, OperatorPositioner, Positioner
 from polo.calibration.procedure import STEP_NAMES, Session, build_calibration, journal_path_for
 from polo.cli.common import array_from, check_output_path, emit_report, positive_int, progress
@@ -176,7 +176,7 @@ def run(args: argparse.Namespace) -> int:
         progress("plan: " + ", ".join(f"{counts[s]} {STEP_NAMES[s]}" for s in STEPS) + f" ({len(placements)} "
                  "placements)")
         if args.plan_only:
-            path = write_text_atomically(check_output_path(args.plan_only), plan_csv(placements))
+            path = write_atomically(check_output_path(args.plan_only), plan_csv(placements).encode())
             progress(f"wrote the plan to {path}")
         return 0
     out, journal_path = _paths(args)

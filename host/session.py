@@ -215,6 +215,9 @@ class LiveSession:
         self.health.set("overflow", f"samples dropped: {dropped} so far (radio {radio.get('overflow', 0)} overflows, "
                         f"{counters['queue_drops']} chunks at the processing queue): frames re-aligned"
                         if self.health.grew("dropped", dropped) else None)
+        late = float(radio.get("late_s", 0.0))
+        self.health.set("pace", f"the emulator renders slower than real time ({late:.1f} s behind): use --fast"
+                        if late > 1.0 else None)
         level = getattr(self.radio, "level_report", None)
         if callable(level):
             self.health.set("gain", level())

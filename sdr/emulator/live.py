@@ -154,10 +154,10 @@ class EmulatedRadio:
             if self._wall0 is None:
                 self._wall0 = time.monotonic() - self._next / self._fs
             wait = self._wall0 + self._next / self._fs - time.monotonic()
+            # How far behind real time the rendering is now (0 when it keeps up).
+            self.counters["late_s"] = max(0.0, -wait)
             if wait > 0:
                 time.sleep(wait)
-            else:
-                self.counters["late_s"] = max(self.counters["late_s"], -wait)
         return x
 
     def _next_block(self, n: int) -> np.ndarray:

@@ -12,8 +12,10 @@ import hashlib
 import io
 import json
 import os
+import re
 import tempfile
 import zipfile
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -29,11 +31,18 @@ from polo.calibration.model import (
     SwitchConfiguration,
 )
 from polo.errors import CalibrationError
+from polo.link.config import SlotConfigError
 
 FORMAT_NAME = "polo-calibration"
 # Version 2: the board's switch configuration and the firmware protocol hash in the metadata, and a
 # geometry-free (plane-wave) far model. Version 1 files are refused: their far model holds the 3 m wavefront.
-FORMAT_VERSION = 2
+# Version 3: the integrity hash covers the metadata too (``meta_sha256``). Version 2 files are still read: every
+# array must carry its digest and every value is range-checked, but their metadata has no hash of its own.
+FORMAT_VERSION = 3
+READABLE_VERSIONS = (2, 3)
+ARRAY_NAMES = ("ccc_h0", "far_theta_rad", "far_h", "near_x_m", "near_y_m", "near_h", "near_valid")
+_NPY_MAGIC = b"\x93NUMPY"
+_ZIP_MAGIC = b"PK\x03\x04"
 
 
 def _arrays(cal: Calibration) -> dict[str, np.ndarray]:
@@ -58,6 +67,13 @@ def _digest(a: np.ndarray) -> str:
     return hashlib.sha256(np.ascontiguousarray(a).tobytes()).hexdigest()
 
 
+def _meta_digest(meta: dict) -> str:
+    """SHA-256 of the metadata itself (every entry but this digest), canonical JSON: editing a threshold, a
+    distance or the arrays' digests, or removing an entry, changes it."""
+    body = {k: v for k, v in meta.items() if k != "meta_sha256"}
+    return hashlib.sha256(json.dumps(body, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+
+
 def save_calibration(cal: Calibration, path: str | Path) -> Path:
     """Write ``cal`` to ``path`` atomically (temporary file in the same folder, then rename)."""
     path = Path(path)
@@ -73,19 +89,28 @@ def save_calibration(cal: Calibration, path: str | Path) -> Path:
         "sha256": {name: _digest(a) for name, a in arrays.items()},
         "shapes": {name: list(a.shape) for name, a in arrays.items()},
     }
+    meta["meta_sha256"] = _meta_digest(meta)
     buffer = io.BytesIO()
     np.savez_compressed(buffer, meta=np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8), **arrays)
     path.parent.mkdir(parents=True, exist_ok=True)
     return write_atomically(path, buffer.getvalue())
 
 
+def _umask() -> int:
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
 def write_atomically(path: str | Path, data: bytes) -> Path:
     """Write ``data`` to ``path`` through a temporary file in the same folder, fsynced, and a rename: a reader
-    sees the old file or the new one, never part of it."""
+    sees the old file or the new one, never part of it. The file gets the permissions the umask gives a new
+    file (``mkstemp`` alone would make it 0600)."""
     path = Path(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as f:
+            os.fchmod(f.fileno(), 0o666 & ~_umask())
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
@@ -96,53 +121,187 @@ def write_atomically(path: str | Path, data: bytes) -> Path:
     return path
 
 
+class _Bad(ValueError):
+    """A metadata value of the wrong type or out of range (the message names it)."""
+
+
+def _number(value: object, name: str, low: float, high: float) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise _Bad(f"'{name}' is {type(value).__name__}, not a number")
+    if not (np.isfinite(value) and low <= value <= high):
+        raise _Bad(f"'{name}' = {value!r} is outside {low:g}..{high:g}")
+    return float(value)
+
+
+def _whole(value: object, name: str, low: int, high: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise _Bad(f"'{name}' is {value!r}, not a whole number")
+    if not low <= value <= high:
+        raise _Bad(f"'{name}' = {value} is outside {low}..{high}")
+    return value
+
+
+def _text(value: object, name: str, pattern: str | None = None) -> str:
+    if not isinstance(value, str):
+        raise _Bad(f"'{name}' is {type(value).__name__}, not text")
+    if pattern is not None and re.fullmatch(pattern, value) is None:
+        raise _Bad(f"'{name}' = {value!r} is not of the form {pattern}")
+    return value
+
+
+def _table(value: object, name: str, keys: set[str]) -> dict:
+    if not isinstance(value, dict):
+        raise _Bad(f"'{name}' is {type(value).__name__}, not a table")
+    missing = sorted(keys - set(value))
+    if missing:
+        raise _Bad(f"'{name}' lacks {', '.join(missing)}")
+    unknown = sorted(set(value) - keys)
+    if unknown:
+        raise _Bad(f"'{name}' has unknown entries {', '.join(unknown)}")
+    return value
+
+
+_METADATA_KEYS = {f.name for f in dataclasses.fields(CalibrationMetadata)}
+_SWITCH_KEYS = {f.name for f in dataclasses.fields(SwitchConfiguration)}
+_RULE_KEYS = {f.name for f in dataclasses.fields(NearFarRule)}
+
+
+def _metadata_from(value: object) -> CalibrationMetadata:
+    d = _table(value, "metadata", _METADATA_KEYS)
+    sw = _table(d["switch"], "metadata.switch", _SWITCH_KEYS)
+    order = sw["order"]
+    if not isinstance(order, list) or not order:
+        raise _Bad(f"'metadata.switch.order' is {order!r}, not a list of element numbers")
+    try:
+        switch = SwitchConfiguration.from_dict(sw)
+    except (TypeError, ValueError, SlotConfigError) as exc:
+        raise _Bad(f"'metadata.switch' is not a board configuration ({exc})") from None
+    return CalibrationMetadata(
+        array_name=_text(d["array_name"], "metadata.array_name"),
+        array_sha256=_text(d["array_sha256"], "metadata.array_sha256", "[0-9a-f]{64}"),
+        frequency_hz=_number(d["frequency_hz"], "metadata.frequency_hz", 1e8, 6e9),
+        n_elements=_whole(d["n_elements"], "metadata.n_elements", 3, 32),
+        packets=_whole(d["packets"], "metadata.packets", 1, 10**9),
+        created_utc=_text(d["created_utc"], "metadata.created_utc"),
+        software_version=_text(d["software_version"], "metadata.software_version"),
+        scene=_text(d["scene"], "metadata.scene"),
+        method=_text(d["method"], "metadata.method"),
+        switch=switch,
+        protocol_definition_hash=_text(d["protocol_definition_hash"], "metadata.protocol_definition_hash",
+                                       "0x[0-9a-fA-F]{8}"),
+    )
+
+
+def _rule_from(value: object) -> NearFarRule:
+    d = _table(value, "near_far", _RULE_KEYS)
+    return NearFarRule(
+        gamma_level=_number(d["gamma_level"], "near_far.gamma_level", 0.0, 1.0),
+        # the chosen cut lies half a count below the smallest training count, so it can be -0.5
+        count_threshold=_number(d["count_threshold"], "near_far.count_threshold", -1.0, 1e9),
+        training_accuracy=_number(d["training_accuracy"], "near_far.training_accuracy", 0.0, 1.0),
+    )
+
+
+def _check_arrays(contents: dict[str, np.ndarray]) -> None:
+    kinds = {"ccc_h0": "c", "far_h": "c", "near_h": "c", "far_theta_rad": "f", "near_x_m": "f", "near_y_m": "f",
+             "near_valid": "b"}
+    for name, kind in kinds.items():
+        a = contents[name]
+        if a.dtype.kind != kind:
+            wanted = {"c": "complex", "f": "float", "b": "bool"}[kind]
+            raise _Bad(f"entry '{name}' holds {a.dtype}, not {wanted}")
+        if kind != "b" and not np.all(np.isfinite(a)):
+            raise _Bad(f"entry '{name}' holds NaN or inf")
+    if not np.all(np.abs(contents["ccc_h0"]) > 0):
+        raise _Bad("entry 'ccc_h0' holds a zero reference (the calibration divides by it)")
+    for name in ("far_theta_rad", "near_x_m", "near_y_m"):
+        a = contents[name]
+        if a.ndim != 1 or a.size == 0 or np.any(np.diff(a) <= 0):
+            raise _Bad(f"entry '{name}' is not an increasing grid")
+    if np.any(np.abs(contents["far_theta_rad"]) > np.pi / 2):
+        raise _Bad("entry 'far_theta_rad' holds directions beyond +-90 degrees")
+
+
+def _read_head(path: Path, redo: str) -> bytes:
+    """The file's first bytes, or a one-line refusal of what is not a readable file."""
+    if path.is_dir():
+        raise CalibrationError(f"{path} is a folder, not a calibration file; give the .npz file inside it")
+    if not path.exists():
+        raise CalibrationError(f"calibration file {path} not found; {redo}")
+    if not path.is_file():
+        raise CalibrationError(f"{path} is not a regular file (a FIFO or a device?); give the .npz calibration file")
+    try:
+        with path.open("rb") as f:
+            return f.read(8)
+    except PermissionError:
+        raise CalibrationError(f"calibration file {path} cannot be read (permission denied); "
+                               "check its permissions or run as its owner") from None
+    except OSError as exc:
+        raise CalibrationError(f"calibration file {path} cannot be read ({exc.strerror or exc}); "
+                               "check the disk and the path") from None
+
+
 def load_calibration(path: str | Path, array: ArrayDefinition | None = None) -> Calibration:
     """Read a calibration file; with ``array``, refuse a file made for another array definition."""
     path = Path(path)
     redo = "run `polo calibrate` again to make a new one"
-    if not path.exists():
-        raise CalibrationError(f"calibration file {path} not found; {redo}")
+    head = _read_head(path, redo)
+    if not head:
+        raise CalibrationError(f"{path} is empty; {redo}")
+    if head.startswith(_NPY_MAGIC):
+        raise CalibrationError(f"{path} is a single NumPy array (.npy), not a POLO calibration file (.npz); "
+                               f"give the file `polo calibrate --out` wrote")
+    if not head.startswith(_ZIP_MAGIC):
+        raise CalibrationError(f"{path} is not a POLO calibration file (not an .npz archive); "
+                               f"give the file `polo calibrate --out` wrote")
     try:
         with np.load(path, allow_pickle=False) as npz:
             contents = {name: npz[name] for name in npz.files}
-    except (zipfile.BadZipFile, ValueError, OSError, EOFError, KeyError) as exc:
+    except (zipfile.BadZipFile, ValueError, OSError, EOFError, KeyError, zlib.error) as exc:
         raise CalibrationError(f"{path} is corrupt or truncated ({exc.__class__.__name__}); {redo}") from None
     try:
         meta = json.loads(bytes(contents.pop("meta")).decode())
-    except (KeyError, UnicodeDecodeError, json.JSONDecodeError):
+    except (KeyError, UnicodeDecodeError, json.JSONDecodeError, ValueError, TypeError):
         raise CalibrationError(f"{path} is not a POLO calibration file (no readable metadata); {redo}") from None
+    if not isinstance(meta, dict):
+        raise CalibrationError(f"{path} is not a POLO calibration file (its metadata is not a table); {redo}")
     if meta.get("format") != FORMAT_NAME:
         raise CalibrationError(f"{path} is not a POLO calibration file; {redo}")
-    if meta.get("version") != FORMAT_VERSION:
+    version = meta.get("version")
+    if isinstance(version, bool) or version not in READABLE_VERSIONS:
         raise CalibrationError(
-            f"{path} has calibration format version {meta.get('version')}, this software reads "
-            f"{FORMAT_VERSION}; recalibrate: {redo}"
+            f"{path} has calibration format version {version!r}, this software reads "
+            f"{', '.join(map(str, READABLE_VERSIONS))}; recalibrate: {redo}"
         )
-    for name, digest in meta.get("sha256", {}).items():
+    if version >= 3 and meta.get("meta_sha256") != _meta_digest(meta):
+        raise CalibrationError(f"{path}: the metadata is damaged or was edited (its SHA-256 does not match); {redo}")
+    digests = meta.get("sha256")
+    if not isinstance(digests, dict) or set(digests) != set(ARRAY_NAMES):
+        raise CalibrationError(f"{path}: the arrays' SHA-256 list is missing or incomplete; {redo}")
+    for name, digest in digests.items():
         if name not in contents or _digest(contents[name]) != digest:
             raise CalibrationError(f"{path}: entry '{name}' is missing or damaged; {redo}")
     try:
-        fields = dict(meta["metadata"])
-        fields["switch"] = SwitchConfiguration.from_dict(fields["switch"])
-        md = CalibrationMetadata(**fields)
-        far_distance = meta["far_distance_m"]
-        cal = Calibration(
-            metadata=md,
-            ccc=CccReference(h0=contents["ccc_h0"], distance_m=float(meta["ccc_distance_m"])),
-            cim_far=CimFar(
-                theta_rad=contents["far_theta_rad"], h=contents["far_h"],
-                distance_m=np.inf if far_distance is None else float(far_distance)
-            ),
-            cim_near=CimNear(
-                x_m=contents["near_x_m"],
-                y_m=contents["near_y_m"],
-                h=contents["near_h"],
-                valid=contents["near_valid"],
-            ),
-            near_far=NearFarRule(**meta["near_far"]),
-        )
-    except (KeyError, TypeError, ValueError) as exc:
-        raise CalibrationError(f"{path}: incomplete calibration ({exc!r}); {redo}") from None
+        md = _metadata_from(meta.get("metadata"))
+        rule = _rule_from(meta.get("near_far"))
+        ccc_distance = _number(meta.get("ccc_distance_m"), "ccc_distance_m", 0.1, 1000.0)
+        far_distance = meta.get("far_distance_m")
+        far_distance_m = np.inf if far_distance is None else _number(far_distance, "far_distance_m", 0.1, 1000.0)
+        _check_arrays(contents)
+    except _Bad as exc:
+        raise CalibrationError(f"{path}: {exc}; {redo}") from None
+    cal = Calibration(
+        metadata=md,
+        ccc=CccReference(h0=contents["ccc_h0"], distance_m=ccc_distance),
+        cim_far=CimFar(theta_rad=contents["far_theta_rad"], h=contents["far_h"], distance_m=far_distance_m),
+        cim_near=CimNear(
+            x_m=contents["near_x_m"],
+            y_m=contents["near_y_m"],
+            h=contents["near_h"],
+            valid=contents["near_valid"],
+        ),
+        near_far=rule,
+    )
     n = md.n_elements
     shapes_ok = (cal.ccc.h0.shape == (n,) and cal.cim_far.h.shape == (cal.cim_far.theta_rad.size, n)
                  and cal.cim_near.h.shape == (cal.cim_near.x_m.size, cal.cim_near.y_m.size, n)

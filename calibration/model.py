@@ -167,8 +167,25 @@ class SwitchConfiguration:
 
     @classmethod
     def from_dict(cls, d: dict) -> SwitchConfiguration:
-        return cls(int(d["slot_us"]), int(d["guard_us"]), int(d["count"]), tuple(int(e) for e in d["order"]),
-                   bool(d["marker"]), bool(d["open_high"]))
+        """From a file's table: whole numbers and booleans of the right type only, within the board's limits
+        (raises ``TypeError``, ``KeyError`` or :class:`~polo.link.config.SlotConfigError`)."""
+        def whole(value: object, name: str) -> int:
+            if isinstance(value, bool) or not isinstance(value, int):
+                raise TypeError(f"{name} {value!r} is not a whole number")
+            return value
+
+        def flag(value: object, name: str) -> bool:
+            if not isinstance(value, bool):
+                raise TypeError(f"{name} {value!r} is not true or false")
+            return value
+
+        order = d["order"]
+        if not isinstance(order, list | tuple):
+            raise TypeError(f"order {order!r} is not a list")
+        config = SlotConfig(slot_us=whole(d["slot_us"], "slot_us"), guard_us=whole(d["guard_us"], "guard_us"),
+                            count=whole(d["count"], "count"), order=tuple(whole(e, "order entry") for e in order),
+                            marker=flag(d["marker"], "marker"), open_high=flag(d["open_high"], "open_high"))
+        return cls.from_slot_config(config)
 
     def describe(self) -> str:
         order = ",".join(str(e) for e in self.order)

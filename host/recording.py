@@ -9,6 +9,7 @@ the tags followed, the processing block). The fields are declared as the ``polo`
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 from polo.array import ArrayDefinition
@@ -57,14 +58,38 @@ def switch_config_from(meta: dict[str, Any], array: ArrayDefinition) -> SlotConf
     if sw is None:
         return SlotConfig(count=array.count, marker=True)
     if not isinstance(sw, dict):
-        raise RecordingError("the recording's polo:switch_config is not a table: re-record it")
+        raise RecordingError(f"the recording's polo:switch_config is {type(sw).__name__}, not a table: "
+                             "fix the metadata or re-record it")
     try:
-        count = int(sw.get("count", array.count))
-        order = tuple(int(v) for v in sw.get("order", range(1, count + 1)))
-        return SlotConfig(slot_us=int(sw.get("slot_us", 50)), guard_us=int(sw.get("guard_us", 0)), count=count,
-                          order=order, marker=bool(sw.get("marker", True)), open_high=bool(sw.get("open_high", False)))
+        count = _whole(sw.get("count", array.count), "count")
+        order = sw.get("order", list(range(1, count + 1)))
+        if not isinstance(order, list):
+            raise TypeError(f"order {order!r} is not a list")
+        return SlotConfig(slot_us=_whole(sw.get("slot_us", 50), "slot_us"),
+                          guard_us=_whole(sw.get("guard_us", 0), "guard_us"), count=count,
+                          order=tuple(_whole(v, "order entry") for v in order),
+                          marker=_flag(sw.get("marker", True), "marker"),
+                          open_high=_flag(sw.get("open_high", False), "open_high"))
     except (TypeError, ValueError, SlotConfigError) as exc:
         raise RecordingError(f"the recording's polo:switch_config is malformed ({exc}): re-record it") from None
+
+
+def _whole(value: object, name: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise TypeError(f"{name} {value!r} is not a whole number")
+    return value
+
+
+def _flag(value: object, name: str) -> bool:
+    if not isinstance(value, bool):
+        raise TypeError(f"{name} {value!r} is not true or false")
+    return value
+
+
+def _positive(value: object, name: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float) or not (math.isfinite(value) and value > 0):
+        raise ValueError(f"{name} {value!r} is not a positive number")
+    return float(value)
 
 
 def receiver_config_from(meta: dict[str, Any], rate_hz: float, array: ArrayDefinition) -> ReceiverConfig:
@@ -73,12 +98,19 @@ def receiver_config_from(meta: dict[str, Any], rate_hz: float, array: ArrayDefin
     rf = meta.get("polo:reply_format") or {}
     run = meta.get("polo:run") or {}
     try:
-        learn = bool(run.get("reply_learned", not rf))
-        fmt = None if learn else ReplyFormat(blf_hz=float(rf["blf_hz"]), m=int(rf.get("m", 4)),
-                                              trext=bool(rf.get("trext", False)))
-        return ReceiverConfig(sample_rate_hz=rate_hz, plan=plan, reply=fmt,
-                              packets=int(run.get("packets", ReceiverConfig.packets)),
-                              epcs=tuple(str(e).upper() for e in run.get("epcs", ())),
-                              block_s=float(run.get("block_s", ReceiverConfig.block_s)))
+        if not isinstance(rf, dict) or not isinstance(run, dict):
+            raise TypeError("polo:reply_format and polo:run must be tables")
+        learn = _flag(run.get("reply_learned", not rf), "reply_learned")
+        fmt = None if learn else ReplyFormat(blf_hz=_positive(rf["blf_hz"], "blf_hz"), m=_whole(rf.get("m", 4), "m"),
+                                              trext=_flag(rf.get("trext", False), "trext"))
+        packets = _whole(run.get("packets", ReceiverConfig.packets), "packets")
+        if packets < 1:
+            raise ValueError(f"packets {packets} is below 1")
+        epcs = run.get("epcs", [])
+        if not isinstance(epcs, list) or not all(isinstance(e, str) for e in epcs):
+            raise TypeError(f"epcs {epcs!r} is not a list of hex EPCs")
+        return ReceiverConfig(sample_rate_hz=rate_hz, plan=plan, reply=fmt, packets=packets,
+                              epcs=tuple(e.upper() for e in epcs),
+                              block_s=_positive(run.get("block_s", ReceiverConfig.block_s), "block_s"))
     except (TypeError, ValueError, KeyError, AttributeError, TagEncodingError) as exc:
         raise RecordingError(f"the recording's polo: metadata is malformed ({exc}): re-record it") from None

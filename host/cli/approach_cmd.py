@@ -5,7 +5,15 @@ from __future__ import annotations
 import argparse
 
 from polo.approach import evaluate_approach
-from polo.cli.common import add_calibration_option, array_from, calibration_from, emit_report, positive_int, progress
+from polo.cli.common import (
+    add_calibration_option,
+    array_from,
+    calibration_from,
+    emit_report,
+    non_negative_int,
+    positive_int,
+    progress,
+)
 from polo.cli.main import CommandTree, add_array_option
 
 
@@ -13,7 +21,8 @@ def register(tree: CommandTree) -> None:
     parser = tree.eval.add_parser("approach", help="robot approach trials: success within 10 cm, time, path ratio")
     parser.add_argument("--scene", choices=("room", "corridor", "nlos"), default="room", help="emulated scene")
     parser.add_argument("--trials", type=positive_int, default=20, help="number of approach trials")
-    parser.add_argument("--seed", type=int, default=0, help="seed of object placement, scene, noise and odometry")
+    parser.add_argument("--seed", type=non_negative_int, default=0,
+                        help="seed of object placement, scene, noise and odometry")
     parser.add_argument("--packets", type=positive_int, default=8, help="packets averaged by TCE per fix")
     parser.add_argument("--max-steps", type=positive_int, default=100, help="fixes allowed per trial")
     parser.add_argument("--json", action="store_true", help="print one JSON object")

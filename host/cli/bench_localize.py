@@ -9,7 +9,7 @@ from collections.abc import Callable
 import numpy as np
 
 from polo.calibration.procedure import far_position_m, near_position_m
-from polo.cli.common import array_from, emit_report, progress
+from polo.cli.common import array_from, emit_report, positive_int, progress
 from polo.cli.main import CommandTree, add_array_option
 from polo.evaluation import measure_answering, place_far_objects, place_near_objects, prepare
 from polo.localize.nrp import Nrp
@@ -19,7 +19,7 @@ from polo.sdr.snapshot import ChannelSnapshot
 
 def register(tree: CommandTree) -> None:
     p = tree.bench.add_parser("localize", help="time of one SSDE and one NRP fix")
-    p.add_argument("--repeats", type=int, default=200, help="fixes timed per estimator")
+    p.add_argument("--repeats", type=positive_int, default=200, help="fixes timed per estimator")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     add_array_option(p)
     p.set_defaults(handler=run)

@@ -14,6 +14,7 @@ import statistics
 import time
 from collections.abc import Callable, Iterator
 
+from polo.cli.common import element_order, non_negative_int, positive_int
 from polo.cli.main import CommandTree, add_array_option
 from polo.errors import PoloError
 from polo.link import BoardLink, BoardStatus, SlotConfig
@@ -164,17 +165,17 @@ def register(tree: CommandTree) -> None:
     add("save-defaults", "store the configuration as power-on default (board stopped)", _simple("save_defaults"))
     add("clear-defaults", "forget the stored default", _simple("clear_defaults"))
     hold = add("hold", "freeze one state: 0 = t_0, i = element i open, count + 1 = all open", _hold)
-    hold.add_argument("state", type=int)
+    hold.add_argument("state", type=non_negative_int)
     cfg = add("configure", "set slot length, guard, element count and order", _configure)
-    cfg.add_argument("--slot-us", type=int, default=c.DEFAULT_SLOT_US)
-    cfg.add_argument("--guard-us", type=int, default=c.DEFAULT_GUARD_US)
-    cfg.add_argument("--count", type=int, default=None, help="elements (default: the array definition's N)")
-    cfg.add_argument("--order", default=None, help="element order, e.g. 1,3,2 (default 1..N)")
+    cfg.add_argument("--slot-us", type=positive_int, default=c.DEFAULT_SLOT_US)
+    cfg.add_argument("--guard-us", type=non_negative_int, default=c.DEFAULT_GUARD_US)
+    cfg.add_argument("--count", type=positive_int, default=None, help="elements (default: the array definition's N)")
+    cfg.add_argument("--order", type=element_order, default=None, help="element order, e.g. 1,3,2 (default 1..N)")
     cfg.add_argument("--marker", action="store_true", help="append the all-open frame-marker slot")
     cfg.add_argument("--save", action="store_true", help="also store it as the power-on default")
     add_array_option(cfg)
 
     bench = tree.bench.add_parser("link", help="command round trip on the emulated board")
     bench.add_argument("--json", action="store_true", help="one JSON object on stdout")
-    bench.add_argument("--count", type=int, default=30, help="STATUS round trips per run")
+    bench.add_argument("--count", type=positive_int, default=30, help="STATUS round trips per run")
     bench.set_defaults(handler=_bench_link)

@@ -24,7 +24,15 @@ from polo.calibration.model import SwitchConfiguration, protocol_hash_text
 from polo.calibration.plan import STEPS, CalibrationPlan, make_plan, plan_csv
 from polo.calibration.positioner import AutomaticPositioner, CommandPositioner, OperatorPositioner, Positioner
 from polo.calibration.procedure import STEP_NAMES, Session, build_calibration, journal_path_for
-from polo.cli.common import array_from, check_output_path, emit_report, positive_int, progress
+from polo.cli.common import (
+    array_from,
+    check_output_path,
+    emit_report,
+    non_negative_int,
+    positive_float,
+    positive_int,
+    progress,
+)
 from polo.cli.main import CommandTree, add_array_option
 from polo.cli.usrp_args import add_usrp_arguments
 from polo.errors import CalibrationError, DeviceError, PoloError
@@ -46,8 +54,9 @@ def _options(p: argparse.ArgumentParser, suppress: bool) -> None:
     p.add_argument("--packets", type=positive_int, default=d(CalibrationPlan().packets), help="packets per point")
     p.add_argument("--training-packets", type=positive_int, default=d(CalibrationPlan().near_far_training_packets),
                    help="packets per near/far training placement")
-    p.add_argument("--seed", type=int, default=d(0), help="seed of the emulated scene and measurement noise")
-    p.add_argument("--channel-mhz", type=float, default=d(None),
+    p.add_argument("--seed", type=non_negative_int, default=d(0),
+                   help="seed of the emulated scene and measurement noise")
+    p.add_argument("--channel-mhz", type=positive_float, default=d(None),
                    help="the reader channel the calibration is for (default: the array definition's frequency)")
     p.add_argument("--emulated", action="store_true", default=d(False),
                    help="measure on the emulated outdoor scene through the signal chain (board, IQ, receiver)")
@@ -57,7 +66,7 @@ def _options(p: argparse.ArgumentParser, suppress: bool) -> None:
     p.add_argument("--operator", action="store_true", default=d(False), help="prompt a person for each placement")
     p.add_argument("--positioner", metavar="CMD", default=d(None),
                    help="command that moves the tag (args: STEP INDEX X_M Y_M Z_M; POLO_* environment)")
-    p.add_argument("--positioner-timeout-s", type=float, default=d(120.0), help="time limit of one move")
+    p.add_argument("--positioner-timeout-s", type=positive_float, default=d(120.0), help="time limit of one move")
     p.add_argument("--plan-only", metavar="CSV", default=d(None), help="write the plan as CSV and stop")
     p.add_argument("--port", default=d(None), help="--live: the board's serial port (e.g. /dev/ttyACM0)")
     p.add_argument("--epc", nargs="+", default=d(None), help="--live: the calibration tag's EPC (hex)")
@@ -78,7 +87,7 @@ def register(tree: CommandTree) -> None:
     check = steps.add_parser("check", help="re-measure a few positions (emulated) against a calibration file")
     check.add_argument("file", metavar="FILE")
     check.add_argument("--points", type=positive_int, default=5, help="far directions and near points to measure")
-    check.add_argument("--seed", type=int, default=argparse.SUPPRESS)
+    check.add_argument("--seed", type=non_negative_int, default=argparse.SUPPRESS)
     check.add_argument("--signal", action="store_true", help="measure through the signal chain")
     check.add_argument("--json", action="store_true", help="print one JSON object")
     check.add_argument("--array", metavar="FILE", default=argparse.SUPPRESS)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 from pathlib import Path
@@ -70,3 +71,80 @@ def positive_int(text: str) -> int:
     if value < 1:
         raise argparse.ArgumentTypeError(f"{value} must be at least 1")
     return value
+
+
+def _float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"'{text}' is not a number") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"'{text}' is not a finite number; give e.g. 1.5")
+    return value
+
+
+def finite_float(text: str) -> float:
+    """An argparse type: any finite number (NaN and infinity refused)."""
+    return _float(text)
+
+
+def positive_float(text: str) -> float:
+    """An argparse type: a finite number above zero (durations, rates, distances)."""
+    value = _float(text)
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"{text} must be above zero")
+    return value
+
+
+def non_negative_float(text: str) -> float:
+    """An argparse type: a finite number of zero or more."""
+    value = _float(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"{text} must not be negative")
+    return value
+
+
+# The shortest capture a duration may ask for: below it not one reader command fits (a Query alone is ~1 ms).
+MIN_DURATION_S = 1e-3
+
+
+def duration_s(text: str) -> float:
+    """An argparse type: a finite duration in seconds, at least :data:`MIN_DURATION_S`."""
+    value = _float(text)
+    if value < MIN_DURATION_S:
+        raise argparse.ArgumentTypeError(f"{text} s is too short; give at least {MIN_DURATION_S:g} s")
+    return value
+
+
+def non_negative_int(text: str) -> int:
+    """An argparse type: a whole number of zero or more (seeds, states, guards)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"'{text}' is not a whole number") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"{value} must not be negative")
+    return value
+
+
+def element_order(text: str) -> str:
+    """An argparse type: comma-separated element numbers (1, 2, ...), e.g. ``1,3,2``; returned as given."""
+    parts = [p.strip() for p in text.split(",")]
+    if not all(p.isdigit() and int(p) >= 1 for p in parts):
+        raise argparse.ArgumentTypeError(f"'{text}' must be comma-separated element numbers from 1, e.g. 1,3,2")
+    return text
+
+
+def finite_floats(text: str) -> str:
+    """An argparse type: comma-separated finite numbers (e.g. ``-50,0,50`` or an ``X,Y`` pair); returned as
+    given, for the command to split."""
+    for part in text.split(","):
+        if not part.strip():
+            continue
+        try:
+            value = float(part)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"'{text}' must be comma-separated numbers, e.g. 1.1,3.4") from None
+        if not math.isfinite(value):
+            raise argparse.ArgumentTypeError(f"'{text}' holds {part.strip()}; give finite numbers")
+    return text

@@ -10,6 +10,7 @@ from typing import Any
 
 import numpy as np
 
+from polo.cli.common import duration_s, finite_float, non_negative_int, positive_float, positive_int
 from polo.errors import PoloError
 from polo.peaks import parabolic_offset
 from polo.sdr.gen2.chips import fast_len
@@ -293,22 +294,23 @@ def _bench(args: argparse.Namespace) -> int:
 def register(tree: Any) -> None:
     bench = tree.bench.add_parser("decode", help="tag-reply decoder throughput on a dense synthetic inventory")
     bench.add_argument("--json", action="store_true", help="print one JSON object")
-    bench.add_argument("--sample-rate-hz", type=float, default=2e6, help="decoder input rate (after decimation)")
-    bench.add_argument("--blf-hz", type=float, default=250e3)
+    bench.add_argument("--sample-rate-hz", type=positive_float, default=2e6,
+                       help="decoder input rate (after decimation)")
+    bench.add_argument("--blf-hz", type=positive_float, default=250e3)
     bench.add_argument("--m", type=int, choices=(1, 2, 4, 8), default=4)
-    bench.add_argument("--reads-per-s", type=float, default=150.0, help="RN16 + EPC reply pairs per second")
-    bench.add_argument("--seconds", type=float, default=1.0)
-    bench.add_argument("--snr-db", type=float, default=3.0, help="per-sample modulation SNR")
+    bench.add_argument("--reads-per-s", type=positive_float, default=150.0, help="RN16 + EPC reply pairs per second")
+    bench.add_argument("--seconds", type=duration_s, default=1.0)
+    bench.add_argument("--snr-db", type=finite_float, default=3.0, help="per-sample modulation SNR")
     bench.add_argument("--epc-only", action="store_true", help="decode EPC replies only (as the receiver does)")
-    bench.add_argument("--repeat", type=int, default=3, help="best of this many runs")
-    bench.add_argument("--seed", type=int, default=0)
+    bench.add_argument("--repeat", type=positive_int, default=3, help="best of this many runs")
+    bench.add_argument("--seed", type=non_negative_int, default=0)
     bench.set_defaults(handler=_bench)
 
     parser = tree.top.add_parser("decode", help="list the reader commands and tag replies in a SigMF recording")
     parser.add_argument("recording", help="SigMF recording (.sigmf-meta or .sigmf-data or base name)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
-    parser.add_argument("--resample-hz", type=float, default=None, help="decode after resampling to this rate")
-    parser.add_argument("--blf-hz", type=float, default=None, help="tag BLF when the recording has no Query")
+    parser.add_argument("--resample-hz", type=positive_float, default=None, help="decode after resampling to this rate")
+    parser.add_argument("--blf-hz", type=positive_float, default=None, help="tag BLF when the recording has no Query")
     parser.add_argument("--m", type=int, choices=(1, 2, 4, 8), default=None, help="tag encoding (1 = FM0)")
     parser.add_argument("--trext", action="store_true", help="tag replies carry the pilot tone")
     parser.set_defaults(handler=_run)

@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from polo.cli.common import array_from, positive_int, progress
+from polo.cli.common import array_from, finite_floats, non_negative_int, positive_int, progress
 from polo.cli.main import CommandTree, add_array_option
 
 EPC = "E2000000000000000000000A"
@@ -28,11 +28,11 @@ MAX_WAIT_S = 1.0
 def register(tree: CommandTree) -> None:
     p = tree.top.add_parser("demo", help="calibrate outdoors, then locate and approach an object in a room (emulated)")
     p.add_argument("--scene", default="room", help="emulated scene to locate the object in")
-    p.add_argument("--object-m", default="1.1,3.4", metavar="X,Y",
+    p.add_argument("--object-m", type=finite_floats, default="1.1,3.4", metavar="X,Y",
                    help="where the object is, array frame (x along the array, y broadside), metres")
     p.add_argument("--fixes", type=positive_int, default=5, help="live fixes printed before the approach")
     p.add_argument("--steps", type=positive_int, default=40, help="most approach steps")
-    p.add_argument("--seed", type=int, default=2024, help="seed of the scene, the radio and the robot")
+    p.add_argument("--seed", type=non_negative_int, default=2024, help="seed of the scene, the radio and the robot")
     add_array_option(p)
     p.set_defaults(handler=run)
 

@@ -13,6 +13,8 @@ from polo.cli.common import (
     array_from,
     calibration_from,
     emit_report,
+    non_negative_int,
+    positive_float,
     positive_int,
     progress,
 )
@@ -33,7 +35,7 @@ from polo.localize.ssde import MODES
 def _common(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scene", default="room", help="emulated scene: room, corridor, outdoor, nlos")
     parser.add_argument("--points", type=positive_int, default=100, help="number of objects")
-    parser.add_argument("--seed", type=int, default=0, help="seed of object placement, scene and noise")
+    parser.add_argument("--seed", type=non_negative_int, default=0, help="seed of object placement, scene and noise")
     parser.add_argument("--packets", type=positive_int, default=8, help="packets averaged by TCE per fix")
     parser.add_argument("--signal", action="store_true", help="measure through the IQ signal chain")
     parser.add_argument("--plot", metavar="DIR", default=None, help="write the paper's figures as PNG here")
@@ -53,7 +55,7 @@ def register(tree: CommandTree) -> None:
     los = tree.eval.add_parser("los", help="LOS/NLOS recognition on robot runs towards far objects")
     _common(los)
     los.add_argument("--steps", type=positive_int, default=6, help="fixes per run")
-    los.add_argument("--step-m", type=float, default=0.12, help="robot advance between fixes (m)")
+    los.add_argument("--step-m", type=positive_float, default=0.12, help="robot advance between fixes (m)")
     los.set_defaults(handler=run_los)
 
 

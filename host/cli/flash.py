@@ -10,6 +10,7 @@ import subprocess
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from polo.cli.common import positive_int
 from polo.cli.main import CommandTree
 from polo.errors import DeviceError, PoloError
 from polo.firmware import build as firmware_build
@@ -116,5 +117,5 @@ def register(tree: CommandTree) -> None:
 
     bench = tree.bench.add_parser("firmware", help="flash/RAM use and slot timing of the ELF in mspdebug sim")
     bench.add_argument("--json", action="store_true", help="one JSON object on stdout")
-    bench.add_argument("--steps", type=int, default=400_000, help="simulated instructions")
+    bench.add_argument("--steps", type=positive_int, default=400_000, help="simulated instructions")
     bench.set_defaults(handler=_bench_firmware)

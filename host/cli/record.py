@@ -16,7 +16,17 @@ from typing import Any
 import numpy as np
 
 from polo.array import ArrayDefinition
-from polo.cli.common import array_from, check_output_path, emit_json, positive_int, progress
+from polo.cli.common import (
+    array_from,
+    check_output_path,
+    duration_s,
+    emit_json,
+    finite_float,
+    non_negative_int,
+    positive_float,
+    positive_int,
+    progress,
+)
 from polo.cli.main import CommandTree, add_array_option
 from polo.cli.usrp_args import add_usrp_arguments, usrp_config_from
 from polo.errors import DeviceError, PoloError
@@ -33,11 +43,12 @@ def register(tree: CommandTree) -> None:
     rec = tree.top.add_parser("record", help="record IQ to SigMF (emulator or USRP) with the receiver's metadata")
     rec.add_argument("--out", required=True, metavar="FILE", help="recording path (.sigmf-meta/.sigmf-data)")
     rec.add_argument("--source", choices=("emulator", "usrp"), default="emulator")
-    rec.add_argument("--duration-s", type=float, default=0.2, help="seconds to record")
+    rec.add_argument("--duration-s", type=duration_s, default=0.2, help="seconds to record")
     rec.add_argument("--scene", default="room", help="emulator: scene name")
-    rec.add_argument("--seed", type=int, default=0, help="emulator: seed of scene, tag placement and noise")
-    rec.add_argument("--range-m", type=float, default=3.0, help="emulator: object tag distance")
-    rec.add_argument("--theta-deg", type=float, default=20.0, help="emulator: object tag direction")
+    rec.add_argument("--seed", type=non_negative_int, default=0,
+                     help="emulator: seed of scene, tag placement and noise")
+    rec.add_argument("--range-m", type=positive_float, default=3.0, help="emulator: object tag distance")
+    rec.add_argument("--theta-deg", type=finite_float, default=20.0, help="emulator: object tag direction")
     rec.add_argument("--no-marker", action="store_true", help="the board runs without its frame-marker slot")
     add_usrp_arguments(rec)
     add_array_option(rec)

@@ -16,7 +16,15 @@ from typing import Any
 from polo.array import ArrayDefinition
 from polo.calibration.fileformat import check_switch_configuration
 from polo.calibration.model import Calibration, SwitchConfiguration, protocol_hash_text
-from polo.cli.common import array_from, check_output_path, positive_int, progress
+from polo.cli.common import (
+    array_from,
+    check_output_path,
+    duration_s,
+    finite_floats,
+    non_negative_int,
+    positive_int,
+    progress,
+)
 from polo.cli.main import CommandTree, add_array_option
 from polo.cli.usrp_args import add_usrp_arguments, usrp_config_from
 from polo.errors import CalibrationError, PoloError
@@ -32,15 +40,15 @@ def register(tree: CommandTree) -> None:
     where.add_argument("--emulated", metavar="SCENE", default=None,
                        help="run on the emulator instead: the board on a pseudo-terminal, the signal-level world")
     where.add_argument("--fast", action="store_true", help="emulated: as fast as processed, not in real time")
-    where.add_argument("--seed", type=int, default=0, help="emulated: seed of the scene and the noise")
-    where.add_argument("--object-m", metavar="X,Y", action="append", default=None,
+    where.add_argument("--seed", type=non_negative_int, default=0, help="emulated: seed of the scene and the noise")
+    where.add_argument("--object-m", metavar="X,Y", type=finite_floats, action="append", default=None,
                        help="emulated: a tagged object at array-frame (x, y) in metres (repeat for more tags; "
                             "default one at 1.0,2.8; write a negative x as --object-m=-1.2,3.1)")
     p.add_argument("--calibration", metavar="FILE", default=None,
                    help="calibration file (`polo calibrate`); emulated runs calibrate on the emulator without one")
     p.add_argument("--epc", nargs="+", default=None, help="follow only these tags (hex; default every tag)")
     p.add_argument("--packets", type=positive_int, default=8, help="EPC replies per fix (POLO: 8)")
-    p.add_argument("--duration-s", type=float, default=None, help="stop after this much capture time")
+    p.add_argument("--duration-s", type=duration_s, default=None, help="stop after this much capture time")
     p.add_argument("--fixes", type=positive_int, default=None, help="stop after this many fixes")
     p.add_argument("--record", metavar="FILE", default=None, help="keep the run's SigMF capture")
     add_usrp_arguments(p)
@@ -227,10 +235,10 @@ class TerminalView:
 
 def register_bench(tree: CommandTree) -> None:
     b = tree.bench.add_parser("e2e", help="fix latency and rate of the live pipeline on an emulated capture")
-    b.add_argument("--seconds", type=float, default=4.0, help="length of the emulated capture")
+    b.add_argument("--seconds", type=duration_s, default=4.0, help="length of the emulated capture")
     b.add_argument("--scene", default="room", help="emulated scene")
-    b.add_argument("--seed", type=int, default=0)
-    b.add_argument("--block-s", type=float, default=0.25, help="the receiver's processing block")
+    b.add_argument("--seed", type=non_negative_int, default=0)
+    b.add_argument("--block-s", type=duration_s, default=0.25, help="the receiver's processing block")
     b.add_argument("--json", action="store_true", help="print one JSON object")
     add_array_option(b)
     b.set_defaults(handler=run_bench_e2e)

@@ -8,7 +8,16 @@ from typing import Any
 
 import numpy as np
 
-from polo.cli.common import array_from, emit_report, positive_int, progress
+from polo.cli.common import (
+    array_from,
+    duration_s,
+    emit_report,
+    finite_floats,
+    non_negative_int,
+    positive_float,
+    positive_int,
+    progress,
+)
 from polo.cli.main import CommandTree, add_array_option
 
 
@@ -16,20 +25,21 @@ def register(tree: CommandTree) -> None:
     ev = tree.eval.add_parser("tce", help="TCE phase and angular noise, decode success, via the signal chain")
     ev.add_argument("--packets", type=positive_int, default=8, help="EPC replies averaged per estimate")
     ev.add_argument("--scene", default="outdoor", help="emulated scene")
-    ev.add_argument("--seed", type=int, default=0, help="seed of scene and noise")
+    ev.add_argument("--seed", type=non_negative_int, default=0, help="seed of scene and noise")
     ev.add_argument("--repeats", type=positive_int, default=10, help="estimates per direction")
-    ev.add_argument("--distance-m", type=float, default=1.0,
+    ev.add_argument("--distance-m", type=positive_float, default=1.0,
                     help="object tag distance (default: the link budget's reference point, where the per-sample "
                          "SNR is the emulator's default)")
-    ev.add_argument("--directions-deg", default="-50,-25,0,25,50", help="comma-separated directions")
+    ev.add_argument("--directions-deg", type=finite_floats, default="-50,-25,0,25,50",
+                    help="comma-separated directions")
     ev.add_argument("--json", action="store_true", help="print one JSON object")
     add_array_option(ev)
     ev.set_defaults(handler=run_eval_tce)
     b = tree.bench.add_parser("rx", help="receiver throughput (front end, decoding, TCE) on one core")
-    b.add_argument("--seconds", type=float, default=1.0, help="length of the emulated capture")
-    b.add_argument("--sample-rate-hz", type=float, default=4e6,
+    b.add_argument("--seconds", type=duration_s, default=1.0, help="length of the emulated capture")
+    b.add_argument("--sample-rate-hz", type=positive_float, default=4e6,
                    help="capture rate (POLO's 4 MS/s; 25e6 is the N210's top rate over gigabit Ethernet)")
-    b.add_argument("--seed", type=int, default=0)
+    b.add_argument("--seed", type=non_negative_int, default=0)
     b.add_argument("--repeats", type=positive_int, default=3,
                    help="timed runs of the receiver over the same capture; the fastest is reported")
     b.add_argument("--json", action="store_true", help="print one JSON object")

@@ -32,6 +32,9 @@ _DATATYPES: dict[str, tuple[str, float]] = {
     "ci8": ("i1", 1.0 / 128.0),
 }
 _HASH_LIMIT_BYTES = 512 * 1024 * 1024
+# The sample rates a recording may declare: below, not one reader command fits a sample; above, no SDR.
+MIN_SAMPLE_RATE_HZ = 1e3
+MAX_SAMPLE_RATE_HZ = 1e9
 OVERFLOW_LABEL = "overflow"
 
 
@@ -40,6 +43,67 @@ def recording_paths(path: str | os.PathLike[str]) -> tuple[Path, Path]:
     p = Path(path)
     base = p.with_suffix("") if p.suffix in (".sigmf-meta", ".sigmf-data", ".sigmf") else p
     return base.with_suffix(".sigmf-meta"), base.with_suffix(".sigmf-data")
+
+
+def _check_whole(name: str, what: str, value: object) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+        raise RecordingError(f"{name}: {what} is {value!r}, not a whole number of zero or more; fix the metadata "
+                             "or re-record it")
+    return value
+
+
+def _check_capture(name: str, k: int, cap: dict) -> None:
+    """Refuse a capture segment whose fields the reader would misuse (negative skips, non-numbers)."""
+    for key in ("core:sample_start", "core:global_index", "core:header_bytes"):
+        if key in cap:
+            _check_whole(name, f"capture {k}'s {key}", cap[key])
+    freq = cap.get("core:frequency", 0.0)
+    if isinstance(freq, bool) or not isinstance(freq, int | float) or not np.isfinite(freq):
+        raise RecordingError(f"{name}: capture {k}'s core:frequency is {freq!r}, not a finite number in Hz; fix "
+                             "the metadata or re-record it")
+
+
+def _precheck(meta_path: Path) -> None:
+    """Refuse, in one line, the metadata values the sigmf package or the reader would trip over: the file must be
+    a JSON table, the datatype one we read, one channel, a plausible rate, whole non-negative sample positions."""
+    name = meta_path.name
+    text = meta_path.read_bytes()
+    if not text.strip():
+        raise RecordingError(f"{name} is empty: give the recording's .sigmf-meta file or re-record it")
+    try:
+        raw = json.loads(text)
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise RecordingError(f"{name} is not valid SigMF metadata (not JSON: {exc.__class__.__name__}): give the "
+                             "recording's .sigmf-meta file or re-record it") from None
+    glob = raw.get("global") if isinstance(raw, dict) else None
+    if not isinstance(glob, dict):
+        raise RecordingError(f"{name} has no 'global' table: it is not SigMF metadata; give the .sigmf-meta file")
+    datatype = glob.get("core:datatype")
+    if datatype not in _DATATYPES:
+        raise RecordingError(f"{name}: datatype {datatype!r} is not supported: use one of {', '.join(_DATATYPES)}")
+    channels = glob.get("core:num_channels", 1)
+    if channels != 1 or isinstance(channels, bool):
+        raise RecordingError(f"{name}: core:num_channels is {channels!r}; only single-channel recordings are "
+                             "supported, record one channel")
+    rate = glob.get("core:sample_rate")
+    if isinstance(rate, bool) or not isinstance(rate, int | float):
+        raise RecordingError(f"{name}: core:sample_rate is missing or not a number; write the capture's rate in "
+                             "S/s into the metadata or re-record it")
+    if not MIN_SAMPLE_RATE_HZ <= rate <= MAX_SAMPLE_RATE_HZ:  # also refuses NaN
+        raise RecordingError(f"{name}: core:sample_rate {rate:g} S/s is outside {MIN_SAMPLE_RATE_HZ:g}.."
+                             f"{MAX_SAMPLE_RATE_HZ:g} S/s; fix the metadata or re-record it")
+    captures = raw.get("captures", [])
+    annotations = raw.get("annotations", [])
+    if not isinstance(captures, list) or not all(isinstance(c, dict) for c in captures):
+        raise RecordingError(f"{name}: 'captures' is not a list of tables; fix the metadata or re-record it")
+    if not isinstance(annotations, list) or not all(isinstance(a, dict) for a in annotations):
+        raise RecordingError(f"{name}: 'annotations' is not a list of tables; fix the metadata or re-record it")
+    for k, cap in enumerate(captures):
+        _check_capture(name, k, cap)
+    for a in annotations:
+        for key in ("core:sample_start", "core:sample_count"):
+            if key in a:
+                _check_whole(name, f"an annotation's {key}", a[key])
 
 
 class SigmfSource:
@@ -53,6 +117,7 @@ class SigmfSource:
             raise RecordingError(f"recording metadata {meta_path} not found: give the .sigmf-meta file")
         if not data_path.is_file():
             raise RecordingError(f"recording data {data_path} not found: it must sit beside {meta_path.name}")
+        _precheck(meta_path)
         try:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
@@ -63,15 +128,7 @@ class SigmfSource:
             raise RecordingError(f"{meta_path.name} is not a usable SigMF recording ({exc})") from exc
         glob = self._sigmf.get_global_info()
         datatype = str(glob.get("core:datatype", ""))
-        if datatype not in _DATATYPES:
-            raise RecordingError(
-                f"{meta_path.name}: datatype {datatype!r} is not supported: use one of {', '.join(_DATATYPES)}"
-            )
-        if int(glob.get("core:num_channels", 1)) != 1:
-            raise RecordingError(f"{meta_path.name}: only single-channel recordings are supported")
-        rate = glob.get("core:sample_rate")
-        if not isinstance(rate, int | float) or rate <= 0:
-            raise RecordingError(f"{meta_path.name}: core:sample_rate is missing or not positive")
+        rate = glob["core:sample_rate"]
         component, self._scale = _DATATYPES[datatype]
         self._component = np.dtype(component)
         self._rate = float(rate)
@@ -84,12 +141,19 @@ class SigmfSource:
         # core:offset only labels the first index; a capture's core:header_bytes is a real byte skip.
         offset = int(captures[0].get("core:header_bytes", 0)) if captures else 0
         size = data_path.stat().st_size
+        if offset > size:
+            raise RecordingError(f"{meta_path.name}: core:header_bytes {offset} lies beyond the {size}-byte data "
+                                 "file; fix the capture's core:header_bytes or give the matching .sigmf-data")
         self._n = (size - offset) // sample_bytes
         if (size - offset) % sample_bytes:
             self.problems.append(f"truncated: partial last sample, {self._n} whole samples readable")
         declared = glob.get("polo:sample_count")
-        if isinstance(declared, int) and declared > self._n:
-            self.problems.append(f"truncated: {self._n} of {declared} samples present")
+        if isinstance(declared, int) and not isinstance(declared, bool):
+            if declared > self._n:
+                self.problems.append(f"truncated: {self._n} of {declared} samples present")
+            elif declared < self._n:
+                self.problems.append(f"longer than declared: {self._n} samples present, {declared} declared "
+                                     "(polo:sample_count); data was appended after the recording closed")
         sha = glob.get("core:sha512")
         if verify_checksum and isinstance(sha, str) and size <= _HASH_LIMIT_BYTES:
             digest = hashlib.sha512()

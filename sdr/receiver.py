@@ -165,30 +165,40 @@ class BlockCutter:
 
     def __init__(self, size: int) -> None:
         self.size = size
-        self._buf = np.zeros(0, dtype=np.complex64)
+        # Chunks held since the last cut (joined once per block, not once per chunk: a radio's chunks are a
+        # few thousand samples against a block's million).
+        self._parts: list[np.ndarray] = []
+        self._held = 0
         self._start = 0
         self._expected: int | None = None
+
+    def _joined(self) -> np.ndarray:
+        if len(self._parts) != 1:
+            self._parts = [np.concatenate(self._parts) if self._parts else np.zeros(0, dtype=np.complex64)]
+        return self._parts[0]
 
     def push(self, chunk: Chunk, overlap: Callable[[], int]) -> Iterator[tuple[np.ndarray, int, bool]]:
         """(block, first sample index, final) for every block the chunk completes; ``overlap()`` is asked at
         every cut (a learning receiver knows it once the reply format is known)."""
         gap = self._expected is not None and chunk.start_sample != self._expected
-        if (chunk.overflow_before or gap) and self._buf.size:
-            yield self._buf, self._start, True
-            self._buf = self._buf[:0]
-        if self._buf.size == 0:
+        if (chunk.overflow_before or gap) and self._held:
+            yield from self.flush()
+        if self._held == 0:
             self._start = int(chunk.start_sample)
-        self._buf = np.concatenate([self._buf, np.asarray(chunk.samples, dtype=np.complex64)])
+        self._parts.append(np.asarray(chunk.samples, dtype=np.complex64))
+        self._held += int(chunk.samples.size)
         self._expected = int(chunk.start_sample) + int(chunk.samples.size)
-        while self._buf.size >= self.size + overlap() + 1:
-            yield self._buf[: self.size + overlap()], self._start, False
-            self._buf = self._buf[self.size :]
+        while self._held >= self.size + overlap() + 1:
+            buf = self._joined()
+            yield buf[: self.size + overlap()], self._start, False
+            self._parts = [buf[self.size :]]
+            self._held -= self.size
             self._start += self.size
 
     def flush(self) -> Iterator[tuple[np.ndarray, int, bool]]:
-        if self._buf.size:
-            yield self._buf, self._start, True
-        self._buf = self._buf[:0]
+        if self._held:
+            yield self._joined(), self._start, True
+        self._parts, self._held = [], 0
         self._expected = None
 
 

@@ -206,3 +206,10 @@ def test_a_calibration_of_another_firmware_is_refused_in_one_line(calibration_fi
     err = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("polo: error")]
     assert len(err) == 1 and "firmware protocol 0x00000001" in err[0]
     assert not list(tmp_path.glob("never*"))
+
+
+def test_bench_e2e_reports_latency_and_rate(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["bench", "e2e", "--seconds", "1", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert {"fix_latency_ms", "fix_latency_p99_ms", "fixes_per_s", "reads_per_s", "queue_drops"} <= set(out)
+    assert out["fixes"] >= 10 and out["fix_latency_ms"] > 0 and out["fix_latency_p99_ms"] >= out["fix_latency_ms"]

@@ -291,7 +291,7 @@ def run_bench_e2e(args: argparse.Namespace) -> int:
     sink = io.StringIO()
     latencies: list[float] = []
     with ThreadedSource(EmulatedSource(samples, sample_rate_hz=fs, center_freq_hz=radio.center_freq_hz,
-                                       chunk_samples=2040, realtime=True)) as source:
+                                       chunk_samples=16384, realtime=True)) as source:
         for snapshot in receiver.stream(source):
             if not snapshot.valid or snapshot.end_sample is None:
                 continue

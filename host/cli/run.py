@@ -91,7 +91,7 @@ def switch_for(calibration: Calibration) -> SlotConfig:
 
 def run(args: argparse.Namespace) -> int:
     from polo.localize.locator import Locator
-    from polo.session import LiveSession, SessionConfig
+    from polo.session import SessionConfig
 
     if (args.port is None) == (args.emulated is None):
         raise PoloError("give the board's serial port (--port /dev/ttyACM0) or --emulated SCENE")
@@ -105,6 +105,17 @@ def run(args: argparse.Namespace) -> int:
     config = SessionConfig(switch=switch_for(calibration), epcs=tuple(e.upper() for e in args.epc or ()),
                            packets=args.packets, decode_commands=args.record is not None)
     view = TerminalView() if sys.stdout.isatty() else None
+    try:
+        return _run(args, array, calibration, locator, config, view)
+    finally:
+        if view is not None:
+            view.close()
+
+
+def _run(args: argparse.Namespace, array: ArrayDefinition, calibration: Calibration, locator: Any, config: Any,
+         view: TerminalView | None) -> int:
+    from polo.session import LiveSession
+
     health = view.health if view is not None else _health_line
     if args.emulated is not None:
         session = LiveSession.emulated(array, args.emulated, config, seed=args.seed, tags=_objects(args),

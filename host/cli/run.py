@@ -127,7 +127,7 @@ def _run(args: argparse.Namespace, array: ArrayDefinition, calibration: Calibrat
         check_switch_configuration(calibration, SwitchConfiguration.from_slot_config(session.board_config),
                                    protocol_hash_text(session.link.info.definition_hash))
         progress(f"board configured ({session.board_config.frame_slots} slots of {session.board_config.slot_us} us) "
-                 "and started; receiving at {session.radio.sample_rate_hz / 1e6:g} MS/s")
+                 f"and started; receiving at {session.radio.sample_rate_hz / 1e6:g} MS/s")
         if args.record is None:
             return _loop(args, session, locator, view)
 

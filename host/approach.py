@@ -78,7 +78,10 @@ class ApproachConfig:
     Beyond ``steep_rad`` off broadside the weave goes outwards, bringing the object in front of the array.
     Once the fused position is usable the robot heads for the hand-over point ``handover_m`` in front of it.
     ``fused_max_relative_std``: the fused position steers only when its major-axis std is below this share of
-    its range (early bearing-only fits are biased short). ``los_window``: recent far fixes over which the LOS
+    its range (early bearing-only fits are biased short). ``cap_step_by_fused``: while the fused position is
+    observable but not tight enough to steer by, the weave step is still cut to its range - ``handover_m``
+    (at least ``min_step_m``): measured, without it the robot sometimes drove a full step through an object
+    0.4-0.5 m ahead that the near/far decision had not flagged. ``los_window``: recent far fixes over which the LOS
     path is recognised; ``fusion_window``: recent bearings fused (old ones carry the most odometry drift).
     Near: ``nrp_min_peak`` / ``nrp_sure_peak`` / ``nrp_bearing_gate_rad``: an NRP fix on a snapshot the
     near/far rule called far is taken as near only with a clean spectrum peak and, below the sure peak, a
@@ -107,6 +110,7 @@ class ApproachConfig:
     probe_tolerance_m: float = 0.08
     lateral_max_m: float = 0.08
     standoff_m: float = 0.05
+    cap_step_by_fused: bool = True
     fusion: FusionConfig = FusionConfig()
 
 
@@ -235,7 +239,12 @@ class ApproachController:
         elif self._far_moves and self._far_moves % cfg.weave_period == 0:
             self._weave = -self._weave
         self._far_moves += 1
-        return ApproachCommand(bearing + self._weave * cfg.weave_rad, cfg.far_step_m, False, "far", estimate, cov,
+        step = cfg.far_step_m
+        if estimate is not None and cfg.cap_step_by_fused:
+            # Not tight enough to steer by, but a fused position this close says the object may be within a
+            # step: creep, so that the near range is not driven through.
+            step = float(np.clip(np.hypot(*(estimate - xy)) - cfg.handover_m, cfg.min_step_m, cfg.far_step_m))
+        return ApproachCommand(bearing + self._weave * cfg.weave_rad, step, False, "far", estimate, cov,
                                bearing, self.fused)
 
     def fused_usable(self, xy_m: np.ndarray) -> bool:
@@ -378,7 +387,8 @@ def evaluate_approach(scene: str, trials: int, seed: int, *, array: ArrayDefinit
     ``REACHED_M`` of the tag and the tag in front. Times are emulated: driving at the robot's speed plus
     ``packets`` / read rate per snapshot. The far-error figures compare, at the same far poses (those where
     the fusion was observable), the single-shot SSDE bearing and the fused position's bearing from the robot's
-    believed pose (both in the robot's frame) with the true direction."""
+    believed pose (both in the robot's frame) with the true direction; means and medians (a few gross
+    wrong-path errors set the means)."""
     setup = prepare(array if array is not None else load_array(), scene, seed, calibration=calibration,
                     progress=progress)
     locator = Locator(setup.array, setup.calibration)
@@ -396,6 +406,9 @@ def evaluate_approach(scene: str, trials: int, seed: int, *, array: ArrayDefinit
     def mean_deg(x: np.ndarray) -> float | None:
         return float(np.rad2deg(np.mean(x))) if x.size else None
 
+    def median_deg(x: np.ndarray) -> float | None:
+        return float(np.rad2deg(np.median(x))) if x.size else None
+
     single_deg, fused_deg = mean_deg(single), mean_deg(fused)
     return {
         "n": len(results), "scene": scene, "seed": seed, "array": setup.array.name, "packets": packets,
@@ -408,6 +421,8 @@ def evaluate_approach(scene: str, trials: int, seed: int, *, array: ArrayDefinit
         "single_shot_far_error_deg": single_deg,
         "fused_far_error_deg": fused_deg,
         "fused_over_single_shot": fused_deg / single_deg if fused_deg is not None and single_deg else None,
+        "single_shot_far_error_median_deg": median_deg(single),
+        "fused_far_error_median_deg": median_deg(fused),
         "far_poses_compared": int(single.size),
         "steered_single_shot_far_error_deg": mean_deg(single[steered]),
         "steered_fused_far_error_deg": mean_deg(fused[steered]),

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from polo.approach import ApproachCommand, ApproachController, evaluate_approach
+from polo.approach import ApproachCommand, ApproachConfig, ApproachController, evaluate_approach
 from polo.array import load_array
 from polo.errors import PoloError
 from polo.evaluation import prepare
@@ -79,3 +79,30 @@ def test_short_approach_in_the_room_reaches_the_objects() -> None:
     assert report["final_error_m"]["mean"] < 0.10
     assert 1.0 <= report["path_ratio"] < 1.5
     assert report["median_time_s"] > 0
+
+
+def test_far_step_is_cut_when_the_fused_position_is_close() -> None:
+    """A weave step never runs a full far step past a fused position that is observable but too loose to
+    steer by: an object the near/far decision missed 0.4 m ahead is not driven through."""
+    from polo.localize.doa import DirectionFix
+    from polo.localize.fusion import FusedPosition
+    from polo.sdr.emulator.robot import Odometry
+
+    controller = ApproachController(None)  # type: ignore[arg-type]  # no locator: the fusion is stubbed below
+    theta = np.deg2rad(5.0)
+    fix = DirectionFix(theta, np.array([theta]), np.array([1.0 + 0j]), np.zeros(1), np.zeros(1), np.zeros(1))
+    odo = Odometry(np.zeros(2), 0.0, np.eye(2) * 1e-4, 0.0, 0.0)
+    loose = FusedPosition(np.array([0.03, 0.4]), np.eye(2) * 0.3**2, (0, 1), (), 2, True)
+    import polo.approach as approach
+
+    original_fuse, original_std = approach.fuse_bearings, approach.direction_std_rad
+    try:
+        approach.fuse_bearings = lambda bearings, config: loose  # type: ignore[assignment]
+        approach.direction_std_rad = lambda locator, snapshot, direction: 0.03  # type: ignore[assignment]
+        cmd = controller._far(fix, None, odo)  # type: ignore[arg-type]
+        assert not controller.fused_usable(odo.xy_m)
+        assert cmd.distance_m == pytest.approx(ApproachConfig().min_step_m)
+        far = ApproachController(None, ApproachConfig(cap_step_by_fused=False))  # type: ignore[arg-type]
+        assert far._far(fix, None, odo).distance_m == pytest.approx(ApproachConfig().far_step_m)  # type: ignore[arg-type]
+    finally:
+        approach.fuse_bearings, approach.direction_std_rad = original_fuse, original_std  # type: ignore[assignment]

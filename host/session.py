@@ -43,13 +43,15 @@ RECEIVER_GUARD_US = 5.0
 class SessionConfig:
     """How a session runs. ``switch``: the board configuration it sets (the calibration's, frame marker on);
     ``epcs``: the tags to follow (empty: every tag that answers); ``packets``: EPC replies per snapshot;
-    ``queue_s``: radio samples queued before the oldest are dropped; ``watch_s``: board status poll period;
+    ``block_s``: the receiver's processing block (a packet waits half a block on average before it is
+    processed: 0.1 s halves the fix latency of 0.25 s for about a fifth more CPU, measured with `polo bench
+    e2e`); ``queue_s``: radio samples queued before the oldest are dropped; ``watch_s``: board status poll period;
     ``decode_commands``: decode every reader command too (a recording's annotations)."""
 
     switch: SlotConfig = field(default_factory=lambda: SlotConfig(marker=True))
     epcs: tuple[str, ...] = ()
     packets: int = 8
-    block_s: float = 0.25
+    block_s: float = 0.1
     queue_s: float = 1.0
     watch_s: float = 1.0
     decode_commands: bool = False

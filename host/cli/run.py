@@ -249,7 +249,8 @@ def register_bench(tree: CommandTree) -> None:
     b.add_argument("--seconds", type=duration_s, default=4.0, help="length of the emulated capture")
     b.add_argument("--scene", default="room", help="emulated scene")
     b.add_argument("--seed", type=non_negative_int, default=0)
-    b.add_argument("--block-s", type=duration_s, default=0.25, help="the receiver's processing block")
+    b.add_argument("--block-s", type=duration_s, default=None,
+                   help="the receiver's processing block (default: a live session's, SessionConfig.block_s)")
     b.add_argument("--json", action="store_true", help="print one JSON object")
     add_array_option(b)
     b.set_defaults(handler=run_bench_e2e)
@@ -276,9 +277,10 @@ def run_bench_e2e(args: argparse.Namespace) -> int:
     from polo.sdr.emulator.usrp import EmulatedSource
     from polo.sdr.receiver import Receiver, ReceiverConfig
     from polo.sdr.sources.threaded import ThreadedSource
-    from polo.session import slot_plan
+    from polo.session import SessionConfig, slot_plan
 
-    if not 0.5 <= args.seconds <= 600 or not 0.004 <= args.block_s <= 2:
+    block_s = SessionConfig().block_s if args.block_s is None else args.block_s
+    if not 0.5 <= args.seconds <= 600 or not 0.004 <= block_s <= 2:
         raise PoloError("--seconds must be 0.5-600 and --block-s 0.004-2")
     array = array_from(args)
     progress("calibrating (channel level, emulated outdoor scene; not timed)")
@@ -298,7 +300,7 @@ def run_bench_e2e(args: argparse.Namespace) -> int:
         samples = np.concatenate([radio.read(1 << 20).samples for _ in range(int(np.ceil(args.seconds / 0.02)))])
     progress("delivering it at the radio's pace through the live pipeline")
     receiver = Receiver(ReceiverConfig(sample_rate_hz=fs, plan=slot_plan(switch), reply=None, epcs=(DEFAULT_EPC,),
-                                       block_s=args.block_s))
+                                       block_s=block_s))
     sink = io.StringIO()
     latencies: list[float] = []
     with ThreadedSource(EmulatedSource(samples, sample_rate_hz=fs, center_freq_hz=radio.center_freq_hz,
@@ -322,7 +324,7 @@ def run_bench_e2e(args: argparse.Namespace) -> int:
         "packets_per_fix": receiver.config.packets,
         "fixes": int(lat.size),
         "seconds": seconds,
-        "block_s": args.block_s,
+        "block_s": block_s,
         "queue_drops": drops["queue_drops"],
     }
     emit_report(report, args.json)

@@ -23,6 +23,9 @@ from polo.cli.main import CommandTree, add_array_option
 EPC = "E2000000000000000000000A"
 # Stream time the robot waits at a pose for its tag's next snapshot before it counts as no reply.
 MAX_WAIT_S = 1.0
+# How far past what the receiver has read a move is applied: beyond the session's queue (0.1 s) and the
+# radio's block (20 ms).
+MOVE_AHEAD_S = 0.2
 
 
 def register(tree: CommandTree) -> None:
@@ -91,8 +94,10 @@ def run(args: argparse.Namespace) -> int:
             print(f"          {step:>4} {where[0]:+7.2f} {where[1]:+7.2f} {cmd.phase:>8} {seen:>28} "
                   f"{np.hypot(*(obj - where)):7.2f} m")
             move = robot.drive(cmd.body_direction_rad(odometry.heading_rad), cmd.distance_m)
-            world.move_robot(tuple(robot.true_xy_m))
-            moved_s = session.radio.time_s
+            # At a stream time the radio cannot have rendered yet (it runs at most its queue and a block
+            # ahead of the receiver), so the run is the same however the threads interleave.
+            moved_s = session.receiver.status.samples / session.radio.sample_rate_hz + MOVE_AHEAD_S
+            world.move_robot(tuple(robot.true_xy_m), at_s=moved_s)
             elapsed += move.duration_s + (0.0 if snap is None else snap.packets / 150.0)
             if cmd.done:
                 break

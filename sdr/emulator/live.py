@@ -41,6 +41,7 @@ class EmulatedWorld:
     tags: dict[str, TagSpec] = field(default_factory=dict)
     robot_xy_m: tuple[float, float] = (0.0, 0.0)
     reader: ReaderConfig = field(default_factory=ReaderConfig)
+    moves: list[tuple[float, tuple[float, float]]] = field(default_factory=list)  # (stream time, robot xy)
     lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
 
     def place_tag(self, epc_hex: str, position_m: tuple[float, float, float], blf_error: float = 0.02) -> None:
@@ -51,9 +52,23 @@ class EmulatedWorld:
         with self.lock:
             self.tags.pop(epc_hex, None)
 
-    def move_robot(self, xy_m: tuple[float, float]) -> None:
+    def move_robot(self, xy_m: tuple[float, float], at_s: float | None = None) -> None:
+        """Put the robot at ``xy_m``: from the next block, or from the first block that starts at stream time
+        ``at_s`` or later (a change at a stated stream time renders the same stream however far ahead the
+        radio runs)."""
         with self.lock:
-            self.robot_xy_m = (float(xy_m[0]), float(xy_m[1]))
+            if at_s is None:
+                self.robot_xy_m = (float(xy_m[0]), float(xy_m[1]))
+            else:
+                self.moves.append((float(at_s), (float(xy_m[0]), float(xy_m[1]))))
+
+    def apply_due(self, time_s: float) -> None:
+        """Carry out the moves due by stream time ``time_s`` (the radio calls this at every block)."""
+        with self.lock:
+            due = [m for m in self.moves if m[0] <= time_s]
+            if due:
+                self.robot_xy_m = due[-1][1]
+                self.moves = [m for m in self.moves if m[0] > time_s]
 
 
 @dataclass(frozen=True)
@@ -167,6 +182,7 @@ class EmulatedRadio:
         if self._segment is None or t0 >= self._segment.end_s - 0.5 / self._fs:
             self._segment = self._plan_segment(t0)
         timeline = self.board.advance(duration)
+        self.world.apply_due(t0)
         seg = self._segment
         with self.world.lock:
             robot = np.array(self.world.robot_xy_m, dtype=float)

@@ -110,7 +110,7 @@ class LiveSession:
         self._stop = threading.Event()
         self._closed = False
         self.board_config = self._configure()
-        self.start_utc = datetime.now(UTC)
+        self._opened_utc = datetime.now(UTC)
         # A radio with no real-time pace (the emulator as fast as processed) waits for the processing instead.
         self.queue = ThreadedSource(radio, queue_s=config.queue_s, lossless=not getattr(radio, "realtime", True))
         self.receiver = Receiver(
@@ -122,6 +122,11 @@ class LiveSession:
         self.recorder: SigmfWriter | None = None
         self._watchdog = threading.Thread(target=self._watch, name="polo-board-watchdog", daemon=True)
         self._watchdog.start()
+
+    @property
+    def start_utc(self) -> datetime:
+        """UTC of the stream's first sample (until it arrives, of the session's opening)."""
+        return self.queue.first_sample_utc or self._opened_utc
 
     # -- construction ---------------------------------------------------------------------------------------
     @classmethod

@@ -186,7 +186,8 @@ def _writer(path: str, session: Any, array: ArrayDefinition) -> Any:
     meta["core:hw"] = (f"{source.get('hw', 'USRP')}; POLO board firmware {info.firmware_version} (protocol "
                        f"v{info.protocol_version}, definition {info.definition_hash:08x})")
     return SigmfWriter(path, sample_rate_hz=session.radio.sample_rate_hz, center_freq_hz=session.radio.center_freq_hz,
-                       extra_global=meta, description="POLO live run", start_utc=utc_text(session.start_utc))
+                       extra_global=meta, description="POLO live run",
+                       start_utc=lambda: utc_text(session.start_utc))
 
 
 def _finish_recording(writer: Any, session: Any) -> None:

@@ -16,6 +16,7 @@ import hashlib
 import json
 import os
 import warnings
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -264,7 +265,7 @@ class SigmfWriter:
         center_freq_hz: float,
         extra_global: dict[str, Any] | None = None,
         description: str = "",
-        start_utc: str | None = None,
+        start_utc: str | Callable[[], str] | None = None,
     ) -> None:
         self.meta_path, self.data_path = recording_paths(path)
         self._tmp_data = self.data_path.with_name(self.data_path.name + ".part")
@@ -305,7 +306,9 @@ class SigmfWriter:
             capture: dict[str, Any] = {"core:sample_start": self._count, "core:global_index": index,
                                        "core:frequency": self._freq}
             if not self._captures and self._start_utc is not None:
-                capture["core:datetime"] = self._start_utc
+                # A callable is asked at the first write: a live stream's first sample time is known by then.
+                start = self._start_utc
+                capture["core:datetime"] = start() if callable(start) else start
             self._captures.append(capture)
         elif overflow_before and self._count:
             self.annotate(self._count, 0, OVERFLOW_LABEL)

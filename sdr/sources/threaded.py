@@ -15,6 +15,7 @@ import queue
 import threading
 import time
 from dataclasses import replace
+from datetime import UTC, datetime, timedelta
 from typing import Any
 
 import numpy as np
@@ -51,6 +52,8 @@ class ThreadedSource:
         self._ended = False
         self._started = False
         self.counters = {"queue_drops": 0, "queue_dropped_samples": 0}
+        # UTC of the stream's first sample: the first chunk's arrival less its own length.
+        self.first_sample_utc: datetime | None = None
         self._arrivals: collections.deque[tuple[int, float]] = collections.deque(maxlen=self.ARRIVALS)
 
     @property
@@ -100,6 +103,9 @@ class ThreadedSource:
                 chunk = self.source.read(self.read_samples)
                 if chunk.samples.size:
                     self._arrivals.append((chunk.end_sample, time.perf_counter()))
+                    if self.first_sample_utc is None:
+                        self.first_sample_utc = datetime.now(UTC) - timedelta(
+                            seconds=chunk.samples.size / self.source.sample_rate_hz)
                 if chunk.samples.size == 0 and not chunk.end_of_stream:
                     self._put(chunk)  # a timeout: the consumer counts it
                     continue

@@ -18,8 +18,8 @@ import polo.sdr.sources.usrp as usrp_module
 from polo.array import load_array
 from polo.calibration.fileformat import save_calibration
 from polo.cli.main import main
-from polo.link import constants as c
 from polo.evaluation import prepare
+from polo.link import constants as c
 from polo.sdr.emulator.board import BoardClock, EmulatedBoard
 from polo.sdr.emulator.live import EmulatedRadio, EmulatedWorld
 from polo.sdr.emulator.physics import UNIT_SEED, ArrayPhysics

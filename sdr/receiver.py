@@ -33,6 +33,7 @@ from polo.sdr.slots import (
     SlotPlan,
     align_slots,
     carrier_model,
+    grid_moved,
     reader_activity,
 )
 from polo.sdr.snapshot import ChannelSnapshot
@@ -329,6 +330,17 @@ class Receiver:
         if block is None:
             return []
         d = self.frontend.config.decimation
+        if not self._grid_holds(block):
+            # The board restarted within the block: its frames jumped, so one grid cannot hold both sides.
+            # Each half is aligned on its own (and halved again while a jump is in it); what is too short to
+            # align is left out.
+            self.status.problem("the board's frames jumped within a block (it restarted): aligned in parts")
+            self._grid = None
+            half = (block.y.size // 2) * d
+            if half < 8 * len(cfg.plan.frame) * cfg.plan.slot_us * 1e-6 * cfg.sample_rate_hz:
+                return []
+            return self._block(samples[:half], start_sample, True) + self._block(samples[half:],
+                                                                              start_sample + half, final)
         limit = block.y.size if final else block.y.size - self.overlap // d
         kinds = ("RN16", "EPC") if cfg.decode_rn16 else ("EPC",)
         found = self._timed("decoder", self.decoder, block.x, sample_rate_hz=self.frontend.config.output_rate_hz,
@@ -423,6 +435,19 @@ class Receiver:
             self.status.problem(f"slot alignment: {flag} (enable the firmware's frame marker)")
         x, blank = self._timed("decoder_input", decoder_baseband, y, al, busy, self.tail_samples + 2)
         return DecoderInput(x=x, blank=blank, y=y, alignment=al)
+
+    def _grid_holds(self, block: DecoderInput) -> bool:
+        """Whether the block's slot grid holds at both its ends, an eighth of the block each (a board restart
+        moves the edges off it: the grid fitted over the whole block is then a compromise that fits neither)."""
+        al = block.alignment
+        nominal = self.config.plan.slot_us * 1e-6 * self.frontend.config.output_rate_hz
+        end = block.y.size // 8
+        for a in (0, block.y.size - end):
+            first = float(np.mod(al.first_start - a, al.period_samples))
+            if self._timed("slot_alignment", grid_moved, block.y[a : a + end], block.blank[a : a + end], nominal,
+                           (al.period_samples, first)):
+                return False
+        return True
 
     def _align(self, y: np.ndarray, busy: np.ndarray, start: float) -> SlotAlignment:
         """The block's slots (``start``: its first output sample in the stream), on the previous block's grid

@@ -308,6 +308,33 @@ def track_slot_grid(x: np.ndarray, busy: np.ndarray, nominal: float,
     predicted boundaries and midpoints, a window that touches the reader's commands left out, instead of
     over the whole block for the periodicity search. Raises :class:`NoSwitchingError` when the edges are not
     where predicted."""
+    period, first, contrast = _track(x, busy, nominal, predicted)
+    # A steady clock stays within a small fraction of a sample of its prediction, with the windows on the
+    # edges (the search's peak stands 6 times over the spectrum's median; edges 4 times over the midpoints
+    # here); otherwise (the board restarted, its clock changed) the slots are searched for again.
+    if contrast < 4.0 or _moved(period, first, predicted):
+        raise NoSwitchingError("the slots moved from the previous block's grid: searching again")
+    return period, first
+
+
+def grid_moved(x: np.ndarray, busy: np.ndarray, nominal: float, predicted: tuple[float, float]) -> bool:
+    """Whether the slot edges in ``x`` stand clear (as :func:`track_slot_grid` wants them) but off the
+    predicted grid: the board restarted. Edges a strong tag's modulation blurs, or too few to fit (the reader
+    stopped), do not count as moved."""
+    try:
+        period, first, contrast = _track(x, busy, nominal, predicted)
+    except NoSwitchingError:
+        return False
+    return contrast >= 4.0 and _moved(period, first, predicted)
+
+
+def _moved(period: float, first: float, predicted: tuple[float, float]) -> bool:
+    return abs(period - predicted[0]) > 1e-3 * predicted[0] or abs(first - predicted[1]) > 1.0
+
+
+def _track(x: np.ndarray, busy: np.ndarray, nominal: float,
+           predicted: tuple[float, float]) -> tuple[float, float, float]:
+    """(period, first boundary, edge contrast) refined from a prediction."""
     dec = _edge_decimation(nominal)
     xd = block_mean(x, dec)
     bd = block_any(busy, dec)
@@ -336,13 +363,7 @@ def track_slot_grid(x: np.ndarray, busy: np.ndarray, nominal: float,
     # A thousand edges pin the grid far below a sample; the search's own fit uses all of them.
     period, first, contrast = _refine_edges(energy, n, period, first, width,
                                             every=max(1, int(n / period) // 1024))
-    period, first = period * dec, first * dec - 0.5 * (dec > 1)
-    # A steady clock stays within a small fraction of a sample of its prediction, with the windows on the
-    # edges (the search's peak stands 6 times over the spectrum's median; edges 4 times over the midpoints
-    # here); otherwise (the board restarted, its clock changed) the slots are searched for again.
-    if contrast < 4.0 or abs(period - predicted[0]) > 1e-3 * predicted[0] or abs(first - predicted[1]) > 1.0:
-        raise NoSwitchingError("the slots moved from the previous block's grid: searching again")
-    return period, first
+    return period * dec, first * dec - 0.5 * (dec > 1), contrast
 
 
 @lru_cache(maxsize=8)

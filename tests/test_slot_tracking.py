@@ -110,3 +110,38 @@ def test_a_board_restart_mid_capture_is_searched_again(physics: ArrayPhysics) ->
     restart_s = first.size / fs
     rate_before = Receiver(ReceiverConfig(plan=SlotPlan(marker=True))).process(first).status.used_replies / restart_s
     assert status.used_replies >= 0.95 * rate_before * samples.size / fs
+
+
+def test_a_board_restart_within_a_block_gives_no_wrong_channels(physics: ArrayPhysics) -> None:
+    """The board restarts its sequence in the middle of a block (0.37 s into a stream of 0.25 s blocks): the
+    block's one grid would fit neither side, so the receiver aligns the parts on their own, and every
+    snapshot still matches the physics (before, 16 of the block's snapshots were 3 rad off, unflagged)."""
+    from polo.link.client import BoardLink
+    from polo.link.config import SlotConfig
+    from polo.sdr.emulator.board import BoardClock, EmulatedBoard
+    from polo.sdr.emulator.live import EmulatedRadio, EmulatedWorld
+    from polo.sdr.receiver import ReceiverConfig
+    from polo.sdr.slots import SlotPlan
+
+    pos = np.array([0.3, 1.0, 0.0])
+    world = EmulatedWorld(make_scene("outdoor", seed=0))
+    world.place_tag(DEFAULT_EPC, (0.3, 1.0, 0.0))
+    chain = SignalChainConfig()
+    with EmulatedBoard(BoardClock(ppm=chain.clock_ppm), pace_baud=0, driven=True) as board, \
+            BoardLink(board.port) as link:
+        link.configure(SlotConfig(marker=True))
+        link.start()
+        radio = EmulatedRadio(physics, world, board, np.random.default_rng(7), chain, realtime=False, chunk_s=0.01)
+        first = np.concatenate([radio.read(40000).samples for _ in range(37)])
+        link.start()
+        second = np.concatenate([radio.read(40000).samples for _ in range(50)])
+    rx = Receiver(ReceiverConfig(plan=SlotPlan(marker=True), packets=4))
+    result = rx.process(np.concatenate([first, second]))
+    assert any("frames jumped" in p for p in result.status.problems)
+    n = physics.array.count
+    received = physics.received(pos, world.scene, np.vstack([np.zeros(n, dtype=bool), np.eye(n, dtype=bool)]))
+    assert len(result.snapshots) >= 45
+    for snap in result.snapshots:
+        ratio = snap.h / (received[1:] - received[0])
+        ratio /= np.mean(ratio)
+        assert np.max(np.abs(np.angle(ratio))) < 0.15

@@ -79,31 +79,41 @@ def test_every_block_of_a_long_capture_gives_the_model_channel(physics: ArrayPhy
         assert np.max(np.abs(np.abs(ratio) - 1)) < 0.01
 
 
-def test_a_board_restart_mid_capture_is_searched_again(physics: ArrayPhysics) -> None:
-    """One continuous radio stream in which the board restarts its sequence (a START over its link) at a block
-    boundary, so its frames jump to a new phase there: the blocks after it are aligned afresh, no block is
-    lost, and the replies after the restart are used at the rate before it."""
+def _restarted_stream(physics: ArrayPhysics, scene: str, tag_m: tuple[float, float, float], before: int,
+                      after: int) -> tuple[np.ndarray, np.ndarray, Scene]:
+    """One continuous emulated stream, 10 ms reads, in which the board restarts its sequence (a START over its
+    link) after ``before`` reads: the frame restarts at t_0 wherever the old frame was. The samples before and
+    after the restart, and the scene."""
     from polo.link.client import BoardLink
     from polo.link.config import SlotConfig
     from polo.sdr.emulator.board import BoardClock, EmulatedBoard
     from polo.sdr.emulator.live import EmulatedRadio, EmulatedWorld
-    from polo.sdr.receiver import ReceiverConfig
-    from polo.sdr.slots import SlotPlan
 
-    world = EmulatedWorld(make_scene("room", seed=0))
-    world.place_tag(DEFAULT_EPC, (1.0, 2.8, 0.0))
+    world = EmulatedWorld(make_scene(scene, seed=0))
+    world.place_tag(DEFAULT_EPC, tag_m)
     chain = SignalChainConfig()
     with EmulatedBoard(BoardClock(ppm=chain.clock_ppm), pace_baud=0, driven=True) as board, \
             BoardLink(board.port) as link:
         link.configure(SlotConfig(marker=True))
         link.start()
         radio = EmulatedRadio(physics, world, board, np.random.default_rng(7), chain, realtime=False, chunk_s=0.01)
-        fs = radio.sample_rate_hz
-        rx = Receiver(ReceiverConfig(plan=SlotPlan(marker=True)))
-        block = rx.config.block_samples
-        first = np.concatenate([radio.read(block).samples for _ in range(int(round(rx.config.block_s * fs / 40000)))])
-        link.start()  # the frame restarts at t_0 wherever the old frame was
-        second = np.concatenate([radio.read(block).samples for _ in range(int(np.ceil(0.5 * fs / 40000)))])
+        first = np.concatenate([radio.read(40000).samples for _ in range(before)])
+        link.start()
+        second = np.concatenate([radio.read(40000).samples for _ in range(after)])
+    return first, second, world.scene
+
+
+def test_a_board_restart_mid_capture_is_searched_again(physics: ArrayPhysics) -> None:
+    """One continuous radio stream in which the board restarts its sequence (a START over its link) at a block
+    boundary, so its frames jump to a new phase there: the blocks after it are aligned afresh, no block is
+    lost, and the replies after the restart are used at the rate before it."""
+    from polo.sdr.receiver import ReceiverConfig
+    from polo.sdr.slots import SlotPlan
+
+    rx = Receiver(ReceiverConfig(plan=SlotPlan(marker=True)))
+    fs = rx.config.sample_rate_hz
+    first, second, _ = _restarted_stream(physics, "room", (1.0, 2.8, 0.0), int(round(rx.config.block_s * fs / 40000)),
+                                         int(np.ceil(0.5 * fs / 40000)))
     samples = np.concatenate([first, second])
     status = rx.process(samples).status
     assert status.no_switching_blocks == 0 and status.blocks >= 3
@@ -116,30 +126,16 @@ def test_a_board_restart_within_a_block_gives_no_wrong_channels(physics: ArrayPh
     """The board restarts its sequence in the middle of a block (0.37 s into a stream of 0.25 s blocks): the
     block's one grid would fit neither side, so the receiver aligns the parts on their own, and every
     snapshot still matches the physics (before, 16 of the block's snapshots were 3 rad off, unflagged)."""
-    from polo.link.client import BoardLink
-    from polo.link.config import SlotConfig
-    from polo.sdr.emulator.board import BoardClock, EmulatedBoard
-    from polo.sdr.emulator.live import EmulatedRadio, EmulatedWorld
     from polo.sdr.receiver import ReceiverConfig
     from polo.sdr.slots import SlotPlan
 
     pos = np.array([0.3, 1.0, 0.0])
-    world = EmulatedWorld(make_scene("outdoor", seed=0))
-    world.place_tag(DEFAULT_EPC, (0.3, 1.0, 0.0))
-    chain = SignalChainConfig()
-    with EmulatedBoard(BoardClock(ppm=chain.clock_ppm), pace_baud=0, driven=True) as board, \
-            BoardLink(board.port) as link:
-        link.configure(SlotConfig(marker=True))
-        link.start()
-        radio = EmulatedRadio(physics, world, board, np.random.default_rng(7), chain, realtime=False, chunk_s=0.01)
-        first = np.concatenate([radio.read(40000).samples for _ in range(37)])
-        link.start()
-        second = np.concatenate([radio.read(40000).samples for _ in range(50)])
+    first, second, scene = _restarted_stream(physics, "outdoor", (0.3, 1.0, 0.0), 37, 50)
     rx = Receiver(ReceiverConfig(plan=SlotPlan(marker=True), packets=4))
     result = rx.process(np.concatenate([first, second]))
     assert any("frames jumped" in p for p in result.status.problems)
     n = physics.array.count
-    received = physics.received(pos, world.scene, np.vstack([np.zeros(n, dtype=bool), np.eye(n, dtype=bool)]))
+    received = physics.received(pos, scene, np.vstack([np.zeros(n, dtype=bool), np.eye(n, dtype=bool)]))
     assert len(result.snapshots) >= 45
     for snap in result.snapshots:
         ratio = snap.h / (received[1:] - received[0])

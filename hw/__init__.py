@@ -19,3 +19,8 @@ def shipped_arrays() -> list[str]:
     """Names of the array definitions shipped with the package."""
     folder = resources.files(__name__).joinpath("arrays")
     return sorted(p.name.removesuffix(".toml") for p in folder.iterdir() if p.name.endswith(".toml"))
+
+
+def data_path(name: str) -> Path:
+    """Path of a shipped data table in this package (``regions.toml``, ``reader_modes.toml``)."""
+    return Path(str(resources.files(__name__).joinpath(name)))

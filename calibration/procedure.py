@@ -16,7 +16,6 @@ stays as measured (eq. 9), so every calibrated channel keeps dividing out its br
 
 from __future__ import annotations
 
-import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
@@ -51,6 +50,7 @@ from polo.calibration.positioner import AutomaticPositioner, Positioner
 from polo.errors import CalibrationError
 from polo.localize.nearfar import choose_rule
 from polo.localize.nrp import Nrp, NrpConfig
+from polo.progress import TaskProgress
 
 __all__ = ["CalibrationPlan", "SnapshotMeter", "far_position_m", "near_position_m", "run_calibration",
            "sample_far_points", "sample_near_points", "build_calibration", "Session"]
@@ -87,39 +87,6 @@ class MemoryJournal:
         self.records[record.index] = record
 
 
-class ProgressBar:
-    """One status line with the time left: redrawn in place on a terminal, every 5 % otherwise."""
-
-    def __init__(self, total: int, done: int, stream: TextIO | None, redraw: bool | None = None) -> None:
-        self.total, self.done, self.stream = total, done, stream
-        self.redraw = bool(stream is not None and stream.isatty()) if redraw is None else redraw
-        self.started = time.monotonic()
-        self.measured = 0
-        self.every = max(1, total // 20)
-
-    def update(self, placement: Placement, note: str = "") -> None:
-        self.done += 1
-        self.measured += 1
-        if self.stream is None:
-            return
-        per = (time.monotonic() - self.started) / self.measured
-        left = per * (self.total - self.done)
-        width = 30
-        fill = int(width * self.done / self.total)
-        line = (f"polo: [{'#' * fill}{'.' * (width - fill)}] {self.done}/{self.total} "
-                f"{STEP_NAMES[placement.step]}, {int(left // 60)} min {int(left % 60):02d} s left {note}").rstrip()
-        if self.redraw:
-            self.stream.write("\r" + line.ljust(110) + ("\n" if self.done == self.total else ""))
-        elif note or self.done % self.every == 0 or self.done == self.total:
-            self.stream.write(line + "\n")
-        self.stream.flush()
-
-    def message(self, text: str) -> None:
-        if self.stream is not None:
-            self.stream.write(("\n" if self.redraw else "") + f"polo: {text}\n")
-            self.stream.flush()
-
-
 def _coupling(array: ArrayDefinition, h0: np.ndarray | None, record_h: np.ndarray,
               placement: Placement) -> np.ndarray | None:
     """CCC-calibrated channel without its position's wavefront (the coupling), or None before the CCC."""
@@ -139,7 +106,7 @@ class Session:
     limits: QualityLimits = QualityLimits()
     progress: Progress | None = None
     bar_stream: TextIO | None = None
-    redraw: bool | None = None  # redraw the bar in place (default: on a terminal); off between operator prompts
+    bar_mode: str | None = None  # polo.progress's live / lines / quiet (default: live on a terminal, else quiet)
 
     @property
     def placements(self) -> list[Placement]:
@@ -158,7 +125,8 @@ class Session:
         if wanted and wanted[0].step != "ccc" and ccc is None:
             raise CalibrationError("measure the CCC reference first (`polo calibrate ccc`): every other placement "
                                    "is checked against it")
-        bar = ProgressBar(len(placements), len(records), self.bar_stream, self.redraw)
+        bar = TaskProgress("calibration", len(placements), done=len(records), stream=self.bar_stream,
+                           mode=self.bar_mode if self.bar_stream is not None else "quiet")
         h0 = None if ccc is None else ccc.snapshot.h
         retried = 0
         for p in wanted:
@@ -193,7 +161,9 @@ class Session:
                     "antenna, then continue with --resume (the journal keeps the rest)")
             if p.step == "ccc":
                 h0 = records[p.index].snapshot.h
-            bar.update(p, "" if attempt == 0 else f"(accepted after {attempt + 1} attempts)")
+            bar.advance("" if attempt == 0 else f"(accepted after {attempt + 1} attempts)",
+                        description=STEP_NAMES[p.step])
+        bar.close()
         if wanted:
             self._say(f"measured {len(wanted)} placements ({retried} measured again), "
                       f"{len(records)} of {len(placements)} in the journal")

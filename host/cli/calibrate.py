@@ -197,8 +197,9 @@ def run(args: argparse.Namespace) -> int:
                  "the board and radio)")
     steps = STEPS if args.action is None else (args.action,)
     journal, contents = _open_journal(journal_path, identity, args.resume, args.action)
-    redraw = False if isinstance(positioner, OperatorPositioner) else None
-    session = Session(array, identity, meter, positioner, progress=progress, bar_stream=sys.stderr, redraw=redraw)
+    bar_mode = "lines" if isinstance(positioner, OperatorPositioner) else None
+    session = Session(array, identity, meter, positioner, progress=progress, bar_stream=sys.stderr,
+                      bar_mode=bar_mode)
     try:
         session.measure(journal, dict(contents.records) if contents else {}, steps)
     except KeyboardInterrupt:

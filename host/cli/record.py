@@ -37,6 +37,9 @@ from polo.sdr.snapshot import ChannelSnapshot
 
 # Reads that time out in a row before a recording is abandoned (each waits the source's own timeout).
 MAX_CONSECUTIVE_TIMEOUTS = 20
+# The emulator renders a recording in memory (about 40 bytes per sample at its peak): longer runs go through
+# the streaming live session (`polo run --emulated --record`).
+MAX_EMULATED_RECORDING_S = 30.0
 
 
 def register(tree: CommandTree) -> None:
@@ -82,10 +85,16 @@ def _record_emulator(args: argparse.Namespace, array: ArrayDefinition, writer_cl
     from polo.sdr.emulator.reader import TagSpec
     from polo.sdr.emulator.scene import make_scene
     from polo.sdr.emulator.signal_chain import DEFAULT_EPC, SignalChainConfig, SignalChainTce
+    from polo.sdr.sources.sigmf_io import require_free_space
     from polo.session import slot_plan
 
+    if args.duration_s > MAX_EMULATED_RECORDING_S:
+        raise PoloError(f"--duration-s {args.duration_s:g}: an emulated recording is rendered in memory, at most "
+                        f"{MAX_EMULATED_RECORDING_S:g} s; for a longer one use `polo run --emulated SCENE --record "
+                        "FILE`, which streams")
     switch = SlotConfig(count=array.count, marker=not args.no_marker)
     cfg = SignalChainConfig(plan=slot_plan(switch))
+    require_free_space(check_output_path(args.out).parent, int(args.duration_s * cfg.signal.sample_rate_hz))
     chain = SignalChainTce(ArrayPhysics.build(array, seed=UNIT_SEED), make_scene(args.scene, seed=args.seed), cfg)
     theta = np.deg2rad(args.theta_deg)
     tag = TagSpec(DEFAULT_EPC, (args.range_m * np.sin(theta), args.range_m * np.cos(theta), 0.0), cfg.tag_blf_error)
@@ -114,7 +123,7 @@ def _record_usrp(args: argparse.Namespace, array: ArrayDefinition, writer_cls: A
         want = int(round(args.duration_s * src.sample_rate_hz))
         got = 0
         with writer_cls(args.out, sample_rate_hz=src.sample_rate_hz, center_freq_hz=src.center_freq_hz,
-                        extra_global=meta, description="POLO USRP capture") as writer:
+                        extra_global=meta, description="POLO USRP capture", expected_samples=want) as writer:
             src.start()
             silent = 0
             while got < want:

@@ -15,6 +15,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import shutil
 import warnings
 from collections.abc import Callable
 from pathlib import Path
@@ -37,13 +38,37 @@ _HASH_LIMIT_BYTES = 512 * 1024 * 1024
 MIN_SAMPLE_RATE_HZ = 1e3
 MAX_SAMPLE_RATE_HZ = 1e9
 OVERFLOW_LABEL = "overflow"
+BYTES_PER_SAMPLE = 8  # cf32_le, what the writer stores
+# Free space a recording leaves on its disk: below it, the writer stops and keeps what it has.
+DISK_RESERVE_BYTES = 64 * 1024 * 1024
+_DISK_CHECK_BYTES = 256 * 1024 * 1024  # how often (in bytes written) a long recording looks at the free space
+
+
+class DiskFullError(RecordingError):
+    """The recording's disk is (nearly) full: what was written so far is kept as a valid recording."""
+
+
+def _gib(n: float) -> str:
+    return f"{n / 2**30:.2f} GiB"
+
+
+def require_free_space(folder: Path, samples: int) -> None:
+    """Refuse, before anything is recorded, a recording of ``samples`` that its disk cannot hold."""
+    need = samples * BYTES_PER_SAMPLE + DISK_RESERVE_BYTES
+    free = shutil.disk_usage(folder).free
+    if free < need:
+        raise RecordingError(f"{samples} samples need {_gib(need)} at {folder} but only {_gib(free)} is free: free "
+                             "some space, record to another disk or record less")
 
 
 def recording_paths(path: str | os.PathLike[str]) -> tuple[Path, Path]:
-    """(meta, data) paths of a recording given either file or the common base name."""
+    """(meta, data) paths of a recording given either file or the common base name.
+
+    Only SigMF's own suffixes are replaced: ``run.1`` and ``run.2`` are two recordings, not one.
+    """
     p = Path(path)
     base = p.with_suffix("") if p.suffix in (".sigmf-meta", ".sigmf-data", ".sigmf") else p
-    return base.with_suffix(".sigmf-meta"), base.with_suffix(".sigmf-data")
+    return base.with_name(base.name + ".sigmf-meta"), base.with_name(base.name + ".sigmf-data")
 
 
 def _check_whole(name: str, what: str, value: object) -> int:
@@ -254,7 +279,9 @@ class SigmfWriter:
     run); ``close`` writes the metadata (with SHA-512 and ``polo:sample_count``) and moves both into place
     with ``os.replace``. A chunk whose ``start_sample`` is not the one after the previous (samples were
     dropped) opens a new capture segment with its ``core:global_index``. Interrupting a recording (Ctrl-C)
-    keeps what was recorded, as a valid shorter recording; any other error discards it.
+    keeps what was recorded, as a valid shorter recording, and so does a disk that fills up (the writer stops
+    while some space is left); any other error discards it. ``expected_samples`` refuses at once a recording its
+    disk cannot hold.
     """
 
     def __init__(
@@ -266,8 +293,12 @@ class SigmfWriter:
         extra_global: dict[str, Any] | None = None,
         description: str = "",
         start_utc: str | Callable[[], str] | None = None,
+        expected_samples: int | None = None,
     ) -> None:
         self.meta_path, self.data_path = recording_paths(path)
+        if expected_samples is not None:
+            require_free_space(self.data_path.parent, expected_samples)
+        self._unchecked_bytes = 0
         self._tmp_data = self.data_path.with_name(self.data_path.name + ".part")
         self._tmp_notes = self.meta_path.with_name(self.meta_path.name + ".annotations.part")
         self._fh = self._tmp_data.open("wb")
@@ -313,6 +344,13 @@ class SigmfWriter:
         elif overflow_before and self._count:
             self.annotate(self._count, 0, OVERFLOW_LABEL)
         data = np.ascontiguousarray(samples, dtype=np.complex64).tobytes()
+        self._unchecked_bytes += len(data)
+        if self._unchecked_bytes >= _DISK_CHECK_BYTES:
+            self._unchecked_bytes = 0
+            free = shutil.disk_usage(self.data_path.parent).free
+            if free < DISK_RESERVE_BYTES + len(data):
+                raise DiskFullError(f"the disk of {self.data_path} is nearly full ({_gib(free)} free): the recording "
+                                    f"stops here and keeps its first {self._count} samples")
         self._fh.write(data)
         self._hash.update(data)
         n = int(np.asarray(samples).size)
@@ -365,7 +403,7 @@ class SigmfWriter:
         return self
 
     def __exit__(self, exc_type: type[BaseException] | None, *exc: object) -> None:
-        if exc_type is None or issubclass(exc_type, KeyboardInterrupt):
+        if exc_type is None or issubclass(exc_type, KeyboardInterrupt | DiskFullError):
             self.close()
         else:
             self.discard()

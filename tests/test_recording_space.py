@@ -1,0 +1,48 @@
+"""Recordings that would not fit, and names that must not collide: refused first, or stopped with the data kept."""
+
+import shutil
+from collections import namedtuple
+
+import numpy as np
+import pytest
+
+from polo.cli.main import main
+from polo.errors import RecordingError
+from polo.sdr.sources import SigmfSource, SigmfWriter, recording_paths
+from polo.sdr.sources import sigmf_io
+
+Usage = namedtuple("Usage", "total used free")
+
+
+def test_numbered_names_are_distinct_recordings(tmp_path) -> None:
+    one, two = (recording_paths(tmp_path / f"run.{k}") for k in (1, 2))
+    assert one != two and one[0].name == "run.1.sigmf-meta"
+    assert recording_paths(tmp_path / "run.sigmf-data") == recording_paths(tmp_path / "run")
+
+
+def test_a_recording_its_disk_cannot_hold_is_refused_before_it_starts(tmp_path, monkeypatch) -> None:
+    monkeypatch.setattr(shutil, "disk_usage", lambda _: Usage(10**9, 0, 10**6))
+    with pytest.raises(RecordingError, match="free some space"):
+        SigmfWriter(tmp_path / "r", sample_rate_hz=1e6, center_freq_hz=915e6, expected_samples=10**6)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_a_disk_that_fills_up_stops_the_recording_and_keeps_it(tmp_path, monkeypatch) -> None:
+    monkeypatch.setattr(sigmf_io, "_DISK_CHECK_BYTES", 8 * 1000)
+    free = iter([10**9, 10**9, 10**3])
+    monkeypatch.setattr(shutil, "disk_usage", lambda _: Usage(10**9, 0, next(free)))
+    chunk = (np.arange(1000) * (1 + 1j)).astype(np.complex64)
+    with pytest.raises(sigmf_io.DiskFullError, match="keeps its first 2000 samples"):
+        with SigmfWriter(tmp_path / "r", sample_rate_hz=1e6, center_freq_hz=915e6) as writer:
+            for _ in range(5):
+                writer.write(chunk)
+    kept = SigmfSource(tmp_path / "r")
+    assert kept.sample_count == 2000 and not kept.problems
+    np.testing.assert_array_equal(kept.read_all(), np.tile(chunk, 2))
+
+
+def test_an_emulated_recording_longer_than_memory_allows_points_to_the_streaming_path(tmp_path, capsys) -> None:
+    assert main(["record", "--out", str(tmp_path / "r"), "--duration-s", "1e9"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "polo run --emulated" in err
+    assert list(tmp_path.iterdir()) == []

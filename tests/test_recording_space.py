@@ -1,5 +1,6 @@
 """Recordings that would not fit, and names that must not collide: refused first, or stopped with the data kept."""
 
+import os
 import shutil
 from collections import namedtuple
 
@@ -8,8 +9,7 @@ import pytest
 
 from polo.cli.main import main
 from polo.errors import RecordingError
-from polo.sdr.sources import SigmfSource, SigmfWriter, recording_paths
-from polo.sdr.sources import sigmf_io
+from polo.sdr.sources import SigmfSource, SigmfWriter, recording_paths, sigmf_io
 
 Usage = namedtuple("Usage", "total used free")
 
@@ -46,3 +46,24 @@ def test_an_emulated_recording_longer_than_memory_allows_points_to_the_streaming
     err = capsys.readouterr().err.strip()
     assert err.count("\n") == 0 and "polo run --emulated" in err
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.fixture()
+def good(tmp_path) -> str:
+    path = str(tmp_path / "good")
+    with SigmfWriter(path, sample_rate_hz=1e6, center_freq_hz=915e6) as writer:
+        writer.write(np.ones(100, np.complex64))
+    return path
+
+
+@pytest.mark.parametrize("spoil, message", [
+    (lambda meta, data: data.write_bytes(b""), "is empty: the recording holds no samples"),
+    (lambda meta, data: (meta.unlink(), meta.mkdir()), "metadata .* is a folder, not a file"),
+    (lambda meta, data: (data.unlink(), data.mkdir()), "data .* is a folder, not a file"),
+    (lambda meta, data: (meta.unlink(), os.mkfifo(meta)), "not a regular file"),
+    (lambda meta, data: data.unlink(), "data .* not found: it must sit beside"),
+], ids=["empty-data", "meta-folder", "data-folder", "meta-fifo", "no-data"])
+def test_each_wrong_kind_of_file_gets_its_own_message(good, spoil, message) -> None:
+    spoil(*recording_paths(good))
+    with pytest.raises(RecordingError, match=message):
+        SigmfSource(good)

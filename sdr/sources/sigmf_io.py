@@ -89,6 +89,19 @@ def _check_capture(name: str, k: int, cap: dict) -> None:
                              "the metadata or re-record it")
 
 
+def _check_file(path: Path, what: str, advice: str) -> None:
+    """A missing file, a folder, a pipe or device and an unreadable file each get their own line."""
+    if not path.exists():
+        raise RecordingError(f"{what} not found: {advice}")
+    if path.is_dir():
+        raise RecordingError(f"{what} is a folder, not a file: {advice}")
+    if not path.is_file():
+        raise RecordingError(f"{what} is not a regular file (a pipe, socket or device): copy the recording into a "
+                             "file and give that")
+    if not os.access(path, os.R_OK):
+        raise RecordingError(f"{what} cannot be read (permission denied): check its permissions")
+
+
 def _precheck(meta_path: Path) -> None:
     """Refuse, in one line, the metadata values the sigmf package or the reader would trip over: the file must be
     a JSON table, the datatype one we read, one channel, a plausible rate, whole non-negative sample positions."""
@@ -139,10 +152,10 @@ class SigmfSource:
         from sigmf import sigmffile  # noqa: PLC0415 - keep `import polo.sdr.sources` light
 
         meta_path, data_path = recording_paths(path)
-        if not meta_path.is_file():
-            raise RecordingError(f"recording metadata {meta_path} not found: give the .sigmf-meta file")
-        if not data_path.is_file():
-            raise RecordingError(f"recording data {data_path} not found: it must sit beside {meta_path.name}")
+        _check_file(meta_path, f"recording metadata {meta_path}", "give the .sigmf-meta file")
+        _check_file(data_path, f"recording data {data_path}", f"it must sit beside {meta_path.name}")
+        if data_path.stat().st_size == 0:
+            raise RecordingError(f"{data_path.name} is empty: the recording holds no samples; re-record it")
         _precheck(meta_path)
         try:
             with warnings.catch_warnings():

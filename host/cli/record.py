@@ -32,6 +32,7 @@ from polo.cli.usrp_args import add_usrp_arguments, usrp_config_from
 from polo.errors import DeviceError, PoloError
 from polo.link.config import SlotConfig
 from polo.recording import receiver_config_from, recording_metadata
+from polo.ros2.sink import add_ros2_options, ros2_options_from
 from polo.sdr.receiver import Receiver
 from polo.sdr.snapshot import ChannelSnapshot
 
@@ -56,7 +57,8 @@ def register(tree: CommandTree) -> None:
     add_usrp_arguments(rec)
     add_array_option(rec)
     rec.set_defaults(handler=run_record)
-    rep = tree.top.add_parser("replay", help="snapshots, or with --calibration the fixes, of a recording")
+    rep = tree.top.add_parser("replay", help="snapshots, or with --calibration the fixes, of a recording "
+                              "(FILE.mcap: the fixes of a ROS 2 bag)")
     rep.add_argument("recording", metavar="FILE")
     rep.add_argument("--packets", type=positive_int, default=None,
                      help="EPC replies per snapshot (default: the recorded run's, else 8)")
@@ -65,6 +67,7 @@ def register(tree: CommandTree) -> None:
                      help="calibration file: write the fixes as JSON Lines, as `polo run` does")
     rep.add_argument("--json", action="store_true", help="print one JSON object (snapshots, fixes, status)")
     add_array_option(rep)
+    add_ros2_options(rep)
     rep.set_defaults(handler=run_replay)
 
 
@@ -175,11 +178,18 @@ def replay(path: str, array: ArrayDefinition, *, packets: int | None = None,
 
 
 def run_replay(args: argparse.Namespace) -> int:
+    if args.recording.endswith(".mcap"):
+        from polo.cli.ros2_cmd import print_bag
+
+        return print_bag(args.recording, args.json)
+    ros2 = ros2_options_from(args)
+    if ros2 is not None and (args.calibration is None or args.json):
+        raise PoloError("--ros2 and --bag publish fixes: give --calibration FILE (and no --json)")
     array = array_from(args)
     src, rx, problems = replay(args.recording, array, packets=args.packets,
                                epcs=None if args.epc is None else tuple(args.epc))
     if args.calibration is not None and not args.json:
-        return _replay_fixes(args, array, src, rx, problems)
+        return _replay_fixes(args, array, src, rx, problems, ros2)
     result = rx.run(src)
     fixes: list[dict[str, Any]] = []
     if args.calibration is not None:
@@ -220,16 +230,31 @@ def _fix(locator: Any, snapshot: ChannelSnapshot, rate_hz: float, start: Any) ->
 
 
 def _replay_fixes(args: argparse.Namespace, array: ArrayDefinition, src: Any, rx: Receiver,
-                  problems: list[str]) -> int:
-    """The recording's fixes as JSON Lines on stdout, as they come (what `polo run` wrote live)."""
+                  problems: list[str], ros2: Any = None) -> int:
+    """The recording's fixes as JSON Lines on stdout, as they come (what `polo run` wrote live); with
+    ``--ros2`` / ``--bag`` also as ROS 2 messages (`polo.ros2.sink`)."""
     from polo.fixes import fix_line
 
     locator, start = _locator_and_start(args, array, src)
-    for problem in problems:
-        progress(f"problem: {problem}")
-    for snapshot in rx.stream(src):
-        if snapshot.valid:
-            print(fix_line(_fix(locator, snapshot, src.sample_rate_hz, start)), flush=True)
-    for problem in rx.finish().status.problems:
-        progress(f"problem: {problem}")
+    sink = None
+    if ros2 is not None:
+        from polo.ros2.sink import Ros2Sink
+
+        sink = Ros2Sink(ros2, lambda text: progress(f"health: {text}"))
+    try:
+        for problem in problems:
+            progress(f"problem: {problem}")
+        for snapshot in rx.stream(src):
+            if snapshot.valid:
+                record = _fix(locator, snapshot, src.sample_rate_hz, start)
+                print(fix_line(record), flush=True)
+                if sink is not None:
+                    sink.fix(record)
+        for problem in rx.finish().status.problems:
+            progress(f"problem: {problem}")
+            if sink is not None:
+                sink.health(problem)
+    finally:
+        if sink is not None:
+            sink.close()
     return 0

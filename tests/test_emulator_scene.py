@@ -89,21 +89,23 @@ def test_corridor_images_bounce_between_the_walls():
 
 def test_evaluation_ranges_fit_inside_the_room():
     pts = far_and_near_points()
-    for name in ("room", "nlos", "outdoor"):
-        assert np.all(make_scene(name).inside(pts))
+    for name in ("room", "nlos", "office", "outdoor"):
+        scene = make_scene(name)
+        assert np.all(replace(scene, scatterers=()).inside(pts))    # inside the walls
+        assert np.mean(scene.inside(pts)) > 0.8                      # the furniture along them takes a few
     corridor = make_scene("corridor")
     assert np.all(corridor.inside(pts[-77:]))                      # the near grid fits the corridor
     assert not np.all(corridor.inside(pts))                        # wide far angles hit its walls
 
 
 def test_nlos_attenuates_only_the_line_of_sight():
-    # (the obstacle stands next to the tag, so it shadows the floor bounce of the LOS ray too)
+    # (the obstacle stands next to the tag, so it shadows the floor and ceiling bounces of the LOS ray too)
     nlos, room = make_scene("nlos"), make_scene("room")
     assert nlos.walls == room.walls and nlos.los_loss_db == pytest.approx(15.0)
     src, pts = np.array([[2.0, 4.0, 0.0]]), np.array([[0.0, 0.0, 0.0]])
     free = Scene("free").field(src, pts, K, F_HZ)
     change = nlos.field(src, pts, K, F_HZ) - replace(nlos, los_loss_db=0.0).field(src, pts, K, F_HZ)
-    floorless = replace(nlos, floor=None)
+    floorless = replace(nlos, floor=None, ceiling=None)
     change_floorless = floorless.field(src, pts, K, F_HZ) - replace(floorless, los_loss_db=0.0).field(src, pts, K, F_HZ)
     assert np.allclose(change_floorless, (10 ** (-15 / 20) - 1) * free)
     assert not np.allclose(change, change_floorless)
@@ -113,7 +115,7 @@ def test_people_drift_and_stay_inside():
     scene = make_scene("room")
     assert len(scene.people) == 2 and not scene.without_drift().people
     pos, vel = scene.walker_state(np.linspace(0, 600, 2001))
-    assert np.all(scene.inside(pos))
+    assert np.all(replace(scene, scatterers=()).inside(pos))
     assert np.allclose(np.linalg.norm(vel, axis=-1), 1.0)
     src, pts = np.array([[1.0, 3.0, 0.0]]), np.array([[0.0, 0.0, 0.0]])
     fields, omega = scene.drift_field(src, pts, K, np.array([[0.0, 0.5]]))

@@ -1,6 +1,7 @@
 """Method-of-moments model of the tag array and the receiver antenna with PyNEC (NEC-2).
 
-The structure is a set of parallel thin-wire dipoles along z, each with one port at its centre segment.
+The structure is a set of parallel thin-wire dipoles along z, each with one port at its centre segment, and
+optionally passive wires along z without a port (the robot body behind the array, `polo.sdr.emulator.robot`).
 NEC is called only here: `port_solves` gives how every segment's applied voltage drives the shorted
 ports (used once per geometry by `polo.sdr.emulator.nport`), and `direct_solve` is the brute-force reference the N-port
 reduction is checked against: an arbitrary applied field and arbitrary port loads in one NEC run.
@@ -34,17 +35,24 @@ class WireDipole:
 
 @dataclass(frozen=True)
 class WireStructure:
-    """Parallel z-dipoles, port p = the centre segment of dipole p."""
+    """Parallel z-dipoles, port p = the centre segment of dipole p, then the ``passive`` wires (no port)."""
 
     dipoles: tuple[WireDipole, ...]
     frequency_hz: float
+    passive: tuple[WireDipole, ...] = ()
 
     def __post_init__(self) -> None:
         for d in self.dipoles:
             if d.segments % 2 == 0 or d.segments < 3:
                 raise PoloError("every NEC dipole needs an odd segment count >= 3 so it has a centre port")
+        for d in self.wires:
             if d.length_m / d.segments < 4 * d.radius_m:
                 raise PoloError("NEC thin-wire limit: segments must be >= 4 wire radii long; use fewer segments")
+
+    @property
+    def wires(self) -> tuple[WireDipole, ...]:
+        """Every wire in NEC's order: the ported dipoles, then the passive wires."""
+        return self.dipoles + self.passive
 
     @property
     def ports(self) -> int:
@@ -52,13 +60,13 @@ class WireStructure:
 
     @cached_property
     def segment_count(self) -> int:
-        return sum(d.segments for d in self.dipoles)
+        return sum(d.segments for d in self.wires)
 
     @cached_property
     def segment_centers_m(self) -> np.ndarray:
         """Centres of all segments, shape (S, 3), dipole by dipole from -z to +z (NEC's numbering)."""
         rows = []
-        for d in self.dipoles:
+        for d in self.wires:
             dl = d.length_m / d.segments
             z = -d.length_m / 2 + dl * (np.arange(d.segments) + 0.5)
             rows.append(np.column_stack([np.full(d.segments, d.center_m[0]),
@@ -68,7 +76,7 @@ class WireStructure:
     @cached_property
     def segment_lengths_m(self) -> np.ndarray:
         """Length of every segment, shape (S,); all segments point along +z."""
-        return np.concatenate([np.full(d.segments, d.length_m / d.segments) for d in self.dipoles])
+        return np.concatenate([np.full(d.segments, d.length_m / d.segments) for d in self.wires])
 
     @cached_property
     def port_segments(self) -> np.ndarray:
@@ -79,12 +87,18 @@ class WireStructure:
     def _context(self) -> PyNEC.nec_context:
         ctx = PyNEC.nec_context()
         geo = ctx.get_geometry()
-        for tag, d in enumerate(self.dipoles, start=1):
+        for tag, d in enumerate(self.wires, start=1):
             x, y, z = d.center_m
             geo.wire(tag, d.segments, x, y, z - d.length_m / 2, x, y, z + d.length_m / 2, d.radius_m, 1.0, 1.0)
         ctx.geometry_complete(0)
         ctx.fr_card(0, 1, self.frequency_hz / 1e6, 0.0)
         return ctx
+
+    def _segment_tags(self) -> tuple[np.ndarray, np.ndarray]:
+        """NEC tag and 1-based segment number of every segment, in the order of `segment_centers_m`."""
+        tags = np.concatenate([np.full(d.segments, t) for t, d in enumerate(self.wires, start=1)])
+        local = np.concatenate([np.arange(1, d.segments + 1) for d in self.wires])
+        return tags, local
 
     def _load_ports(self, ctx: PyNEC.nec_context, loads_ohm: np.ndarray) -> None:
         for tag, (d, z) in enumerate(zip(self.dipoles, loads_ohm, strict=True), start=1):
@@ -101,8 +115,7 @@ class WireStructure:
         context, NEC factors the matrix once: ~1 ms each) to keep the reduction exact.
         """
         ctx = self._context()
-        tags = np.concatenate([np.full(d.segments, t) for t, d in enumerate(self.dipoles, start=1)])
-        local = np.concatenate([np.arange(1, d.segments + 1) for d in self.dipoles])
+        tags, local = self._segment_tags()
         out = np.empty((self.segment_count, self.ports), dtype=complex)
         for s, (tag, seg) in enumerate(zip(tags, local, strict=True)):
             ctx.ex_card(0, int(tag), int(seg), 0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0)
@@ -114,8 +127,7 @@ class WireStructure:
         """All segment currents (S,) for applied segment voltages (S,) and a load at every port (P,)."""
         ctx = self._context()
         self._load_ports(ctx, np.asarray(port_loads_ohm, dtype=complex))
-        tags = np.concatenate([np.full(d.segments, t) for t, d in enumerate(self.dipoles, start=1)])
-        local = np.concatenate([np.arange(1, d.segments + 1) for d in self.dipoles])
+        tags, local = self._segment_tags()
         for tag, seg, v in zip(tags, local, np.asarray(segment_voltages, dtype=complex), strict=True):
             ctx.ex_card(0, int(tag), int(seg), 0, float(v.real), float(v.imag), 0.0, 0.0, 0.0, 0.0)
         ctx.xq_card(0)

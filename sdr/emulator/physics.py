@@ -32,6 +32,7 @@ from polo.array import ArrayDefinition
 from polo.errors import PoloError
 from polo.sdr.emulator.nec import WireDipole, WireStructure
 from polo.sdr.emulator.nport import NPortModel
+from polo.sdr.emulator.robot import RobotBody
 from polo.sdr.emulator.scene import Scene
 
 RECEIVER_LENGTH_WAVELENGTHS = 0.47
@@ -40,7 +41,7 @@ RECEIVER_SEGMENTS = 11
 RECEIVER_LOAD_OHM = 50.0
 MIN_SOURCE_DISTANCE_M = 0.05
 
-_BUILT: dict[tuple[str, int, bool], ArrayPhysics] = {}
+_BUILT: dict[tuple[str, int, bool, RobotBody | None], ArrayPhysics] = {}
 
 
 # The emulated physical array unit (the seed of its manufacturing spread) that calibration, evaluations and
@@ -62,13 +63,16 @@ class ArrayPhysics:
         self._field_cache: dict[tuple[bytes, Scene], np.ndarray] = {}
 
     @classmethod
-    def build(cls, array: ArrayDefinition, *, seed: int = 0, spread: bool = True) -> ArrayPhysics:
-        """Model ``array`` with the length spread drawn from ``seed``; memoised per (array, seed, spread)."""
+    def build(cls, array: ArrayDefinition, *, seed: int = 0, spread: bool = True,
+              mount: RobotBody | None = None) -> ArrayPhysics:
+        """Model ``array`` with the length spread drawn from ``seed``, bare or on the robot body ``mount`` (in the
+        MoM structure, so it is in every channel and in the calibration); memoised per (array, seed, spread,
+        mount)."""
         # keyed on the physical fields too, so a dataclasses.replace'd definition is never confused
         key = (array.sha256 + repr((array.frequency_hz, array.count, array.spacing_m, array.dipole_length_m,
                                     array.wire_radius_m, array.segments, array.length_spread_rel,
                                     array.shorted_ohm, array.open_ohm, array.receiver_position_m)),
-               int(seed), bool(spread))
+               int(seed), bool(spread), mount)
         if key not in _BUILT:
             rng = np.random.default_rng(seed)
             rel = array.length_spread_rel * rng.standard_normal(array.count) if spread else np.zeros(array.count)
@@ -78,7 +82,7 @@ class ArrayPhysics:
             dipoles.append(WireDipole(tuple(float(v) for v in array.receiver_position_m),
                                       RECEIVER_LENGTH_WAVELENGTHS * array.wavelength_m,
                                       RECEIVER_RADIUS_M, RECEIVER_SEGMENTS))
-            structure = WireStructure(tuple(dipoles), array.frequency_hz)
+            structure = WireStructure(tuple(dipoles), array.frequency_hz, mount.wires() if mount is not None else ())
             _BUILT[key] = cls(array, lengths, structure, NPortModel.from_structure(structure))
         return _BUILT[key]
 

@@ -16,7 +16,41 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from polo.errors import PoloError
-from polo.sdr.emulator.scene import Scene
+from polo.sdr.emulator.nec import WireDipole
+from polo.sdr.emulator.scene import Body, Scene
+
+
+@dataclass(frozen=True)
+class RobotBody:
+    """The robot's metal front face behind the array, as a grid of vertical wires in the MoM model.
+
+    The locator is used mounted: the array and the receiver's antenna on a support in front of the robot's body
+    (a sheet-metal chassis). For the z-polarised fields of the scene a grid of parallel z-wires spaced well below
+    lambda / 2 is a conducting sheet; the wire radius follows the equal-area rule (radius = spacing / 2 pi:
+    A. C. Ludwig, "Wire grid modeling of surfaces", IEEE TAP 35(9), 1987), so 5 cm spacing gives 8 mm wires.
+    Defaults: a face 0.9 m wide (the array's support), from 5 cm above the floor to 0.25 m above the array,
+    0.15 m behind the array plane (5 cm behind the receiver's antenna, the depth of the support). Placed 0.20 m
+    behind, the body's standing wave puts one element's channel 32 dB below the median at theta = -28 deg outdoors
+    and the calibration procedure stops there (element SNR < 10 dB); 0.15 m keeps every element within 17 dB.
+    Horizontal currents on the real sheet (excited by the little cross-polarised field) and the floor's image of
+    the body are left out.
+    """
+
+    offset_y_m: float = -0.15
+    width_m: float = 0.9
+    bottom_z_m: float = -0.45
+    top_z_m: float = 0.25
+    spacing_m: float = 0.05
+    segment_m: float = 0.04
+
+    def wires(self) -> tuple[WireDipole, ...]:
+        count = int(round(self.width_m / self.spacing_m)) + 1
+        xs = np.linspace(-self.width_m / 2, self.width_m / 2, count)
+        height = self.top_z_m - self.bottom_z_m
+        segments = max(int(round(height / self.segment_m)), 1)
+        zc = (self.top_z_m + self.bottom_z_m) / 2
+        radius = self.spacing_m / (2 * np.pi)
+        return tuple(WireDipole((float(x), self.offset_y_m, zc), height, radius, segments) for x in xs)
 
 
 def _shift(point: tuple[float, float, float], offset: np.ndarray) -> tuple[float, float, float]:
@@ -31,10 +65,28 @@ def scene_seen_from(scene: Scene, robot_xy_m: np.ndarray) -> Scene:
     return replace(
         scene,
         walls=tuple(replace(w, point_m=_shift(w.point_m, offset)) for w in scene.walls),
-        scatterers=tuple(replace(s, position_m=_shift(s.position_m, offset)) for s in scene.scatterers),
+        scatterers=tuple(replace(b, center_m=_shift(b.center_m, offset)) for b in scene.scatterers),
         people=tuple(replace(p, start_m=_shift(p.start_m, offset)) for p in scene.people),
         bounds_m=((x0 - offset[0], x1 - offset[0]), (y0 - offset[1], y1 - offset[1])),
     )
+
+
+def _entry_m(body: Body, start_xy_m: np.ndarray, u: np.ndarray, clearance_m: float) -> float:
+    """Distance along the unit ray u from start to the body's footprint grown by the clearance (inf: never);
+    the slab test in the body's frame. A start already inside does not block (it may drive out)."""
+    front = np.array([np.sin(body.facing_rad), np.cos(body.facing_rad)])
+    axes = np.array([front, [front[1], -front[0]]])
+    half = np.array([body.depth_m / 2, body.width_m / 2]) + clearance_m
+    rel = axes @ (start_xy_m - np.asarray(body.center_m[:2]))
+    dirs = axes @ u
+    if np.all(np.abs(rel) < half):
+        return np.inf
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t1, t2 = (-half - rel) / dirs, (half - rel) / dirs
+    t_in = np.where(np.abs(dirs) > 1e-12, np.minimum(t1, t2), np.where(np.abs(rel) < half, -np.inf, np.inf))
+    t_out = np.where(np.abs(dirs) > 1e-12, np.maximum(t1, t2), np.where(np.abs(rel) < half, np.inf, -np.inf))
+    enter, leave = float(t_in.max()), float(t_out.min())
+    return enter if enter <= leave and enter >= 0 else np.inf
 
 
 @dataclass(frozen=True)
@@ -48,8 +100,8 @@ class RobotConfig:
     per run here, drawn once. Random part: wheel slip and floor roughness, independent per step, a 1 cm/sqrt(m)
     random walk in position. Heading: a systematic rate (std 1 deg per metre, the order UMBmark reports for
     uncalibrated bases, a few degrees over a 4 m square) plus a 0.5 deg/sqrt(m) random walk.
-    Clearance: the array centre stays this far from every wall (the array is the robot's front face; the
-    emulator does not model the rest of the body).
+    Clearance: the array centre stays this far from every wall (the array is the robot's front face; its body
+    is a `RobotBody` in the MoM model when mounted, and does not collide).
     """
 
     speed_m_s: float = 0.4
@@ -107,7 +159,8 @@ class EmulatedRobot:
         return scene_seen_from(self.scene, self.true_xy_m)
 
     def reach_m(self, direction_rad: float) -> float:
-        """How far the robot can go along a true-frame bearing before the wall clearance stops it."""
+        """How far the robot can go along a true-frame bearing before the clearance to a wall or to a piece of
+        furniture (a scene body's footprint) stops it."""
         u = np.array([np.sin(direction_rad), np.cos(direction_rad)])
         c = self.config.clearance_m
         limit = np.inf
@@ -116,6 +169,8 @@ class EmulatedRobot:
                 limit = min(limit, (hi - c - self.true_xy_m[axis]) / u[axis])
             elif u[axis] < -1e-12:
                 limit = min(limit, (lo + c - self.true_xy_m[axis]) / u[axis])
+        for body in self.scene.scatterers:
+            limit = min(limit, _entry_m(body, self.true_xy_m, u, c))
         return max(float(limit), 0.0)
 
     def drive(self, body_direction_rad: float, distance_m: float) -> Move:

@@ -1,4 +1,4 @@
-"""Propagation scenes: free space, walls by the image method, point scatterers, drifting people.
+"""Propagation scenes: walls, floor and ceiling by the image method, finite metal bodies, drifting people.
 
 Every source (object tag, reader) is a short vertical (z) dipole; its field is the exact Hertzian-dipole
 E_z (near-field terms included, the near range starts at 0.4 m), normalised so that the broadside far
@@ -6,21 +6,36 @@ field is e^{-jkr}/r. Where things are (the robot's pose): the array frame is the
 x at the origin, broadside +y, see hw/arrays/default.toml); walls are placed around it so that the far
 range (2-6 m) and near range (0.4-1 m) fit where the scene allows it (`Scene.inside`).
 
-Reflection (image method): a vertical wall reflects a z-dipole as a z-dipole image times the Fresnel
+Reflection (image method): a vertical wall reflects a z-dipole as a z-dipole image times the reflection
 coefficient for E perpendicular to the plane of incidence (TE; exact when source and observer are at the
-same height, which is the 2-D geometry of POLO); the floor, perpendicular to the dipoles, uses the TM
-(vertical-polarisation) coefficient. Each coefficient is evaluated at the incidence angle of the unfolded
+same height, which is the 2-D geometry of POLO); floor and ceiling, perpendicular to the dipoles, use the
+TM (vertical-polarisation) coefficient. Each coefficient is evaluated at the incidence angle of the unfolded
 ray to every observation point (every NEC segment), so the 0.9 m array sees the angle change across it.
-Wall images go to second order (ordered pairs of distinct walls) and every one is mirrored in the floor,
-which is the exact image set of a box whose floor is perpendicular to its walls.
+Wall images go to second order (ordered pairs of distinct walls) and every one is mirrored in the floor and
+the ceiling to second order (floor, ceiling, floor-ceiling, ceiling-floor): the image set of a box to
+second order in each direction.
 
-Materials: ITU-R P.2040-1, Table 3, eta = a f^b - j 17.98 c f^d / f (f in GHz): concrete
-a = 5.24, c = 0.0462, d = 0.7822 (|Gamma| ~ 0.4 at normal incidence, 0.3-0.5 as measured for indoor
-walls); medium-dry ground a = 15, b = -0.1, c = 0.035, d = 1.63 (floor of the outdoor site).
+Materials: ITU-R P.2040-1, Table 3, eta = a f^b - j 17.98 c f^d / f (f in GHz). A wall of given thickness is
+a single dielectric slab (ITU-R P.2040-1, section 3, the slab's multiple internal reflections summed:
+R = R' (1 - e^{-j2q}) / (1 - R'^2 e^{-j2q}), q = 2 pi d / lambda sqrt(eta - sin^2 theta)); without a thickness
+it is a half-space. Table 3 lists concrete, plasterboard and metal from 1 GHz; 922 MHz is used as an 8 %
+extrapolation of the power laws (glass and wood are listed from 0.1 GHz and 1 MHz).
 
-Point scatterers (metal furniture) re-radiate isotropically with a scattering length s = sqrt(sigma/4 pi)
-and a phase; a bistatic RCS of ~1-3 m^2 is typical of a metal cabinet at UHF off its specular direction.
-Scatterers and people are single-bounce paths (no wall or floor images of them).
+Finite bodies (metal cabinets, shelving): each vertical face is a rectangular plate that reflects by
+physical optics in the Fresnel (Kirchhoff) approximation about the specular point Q of the unfolded ray:
+E = Gamma E_image D(u_t) D(u_z), D = int_{u1}^{u2} e^{-j pi u^2 / 2} du / (1 - j), u = (edge - Q) along each
+side scaled by sqrt(2 (1 - d_i^2) / (lambda rho)), rho = r1 r2 / (r1 + r2), d the unfolded ray direction
+(Balanis, Advanced Engineering Electromagnetics, 2nd ed., ch. 11 (PO) and the Fresnel integrals of the
+rectangular aperture). A plate much larger than the Fresnel zone returns the infinite-plane image; a small
+or far one tends to the PO bistatic RCS sigma = 4 pi A^2 cos^2(theta) / lambda^2 at specular, and off specular
+to the edge-diffraction tails: it never returns more than the specular reflection of its own area (within
+the Fresnel ripple, |D| <= 1.17), near or far. A face reflects only towards its own side.
+Bodies are single-bounce paths (no wall images of them) and do not shadow (the nlos scene shadows the LOS).
+
+Diffuse scattering (effective-roughness model, Lambertian lobe; Degli-Esposti et al., IEEE TAP 55(1), 2007):
+a rough surface with scattering parameter S re-radiates from every tile dA the field
+|E_s|^2 = S^2 dA cos(theta_i) cos(theta_s) / (pi r_i^2 r_s^2) with a random phase fixed per tile, and its
+specular reflection is reduced by R = sqrt(1 - S^2).
 
 Background drift: people walking at ~1 m/s (typical indoor walking speed 0.8-1.4 m/s) with a human RCS of
 ~0.5 m^2 at UHF (measured human RCS at 1 GHz spans -5 to 0 dBsm). They bounce between the scene's
@@ -29,16 +44,19 @@ bounds; their paths move with a Doppler of up to 2 v / lambda ~ 6 Hz. Drift off:
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field, replace
 
 import numpy as np
+from scipy.special import fresnel
 
 from polo.errors import PoloError
 
-SCENE_NAMES: tuple[str, ...] = ("outdoor", "room", "corridor", "nlos")
+SCENE_NAMES: tuple[str, ...] = ("outdoor", "room", "corridor", "nlos", "office", "warehouse")
 
 Pattern = Callable[[np.ndarray], np.ndarray]
+
+SPEED_OF_LIGHT_M_S = 299_792_458.0
 
 
 @dataclass(frozen=True)
@@ -56,17 +74,29 @@ class Material:
         return complex(self.a * f_ghz**self.b, -17.98 * self.c * f_ghz**self.d / f_ghz)
 
 
+# ITU-R P.2040-1 Table 3.
 CONCRETE = Material("concrete", 5.24, 0.0, 0.0462, 0.7822)
+PLASTERBOARD = Material("plasterboard", 2.73, 0.0, 0.0085, 0.9395)
+GLASS = Material("glass", 6.31, 0.0, 0.0036, 1.3394)
+WOOD = Material("wood", 1.99, 0.0, 0.0047, 1.0718)
+METAL = Material("metal", 1.0, 0.0, 1e7, 0.0)
 MEDIUM_DRY_GROUND = Material("medium dry ground", 15.0, -0.1, 0.035, 1.63)
 
 
 @dataclass(frozen=True)
 class Wall:
-    """An infinite vertical plane {p : (p - point) . normal = 0}, normal horizontal, pointing into the scene."""
+    """An infinite vertical plane {p : (p - point) . normal = 0}, normal horizontal, pointing into the scene;
+    a slab of ``thickness_m`` (P.2040 slab model) or, without it, a half-space."""
 
     point_m: tuple[float, float, float]
     normal: tuple[float, float, float]
     material: Material = CONCRETE
+    thickness_m: float | None = None
+    scattering: float = 0.0
+
+    def reflection(self, cos_i: np.ndarray, frequency_hz: float) -> np.ndarray:
+        return np.sqrt(1.0 - self.scattering**2) * slab(fresnel_te, cos_i, self.material.permittivity(frequency_hz),
+                                                        self.thickness_m, frequency_hz)
 
 
 @dataclass(frozen=True)
@@ -75,14 +105,77 @@ class Floor:
 
     height_m: float
     material: Material
+    thickness_m: float | None = None
+    scattering: float = 0.0
+
+    def reflection(self, cos_i: np.ndarray, frequency_hz: float) -> np.ndarray:
+        return np.sqrt(1.0 - self.scattering**2) * slab(fresnel_tm, cos_i, self.material.permittivity(frequency_hz),
+                                                        self.thickness_m, frequency_hz)
 
 
 @dataclass(frozen=True)
-class Scatterer:
-    """An isotropic point scatterer: scattered field = s * e^{-jk r1}/r1 * e^{-jk r2}/r2."""
+class Ceiling:
+    """The horizontal ceiling at z = +height_m above the array."""
 
-    position_m: tuple[float, float, float]
-    scattering_m: complex
+    height_m: float
+    material: Material
+    thickness_m: float | None = None
+    scattering: float = 0.0
+
+    def reflection(self, cos_i: np.ndarray, frequency_hz: float) -> np.ndarray:
+        return np.sqrt(1.0 - self.scattering**2) * slab(fresnel_tm, cos_i, self.material.permittivity(frequency_hz),
+                                                        self.thickness_m, frequency_hz)
+
+
+@dataclass(frozen=True)
+class Plate:
+    """A finite rectangular vertical plate reflecting towards ``normal`` (horizontal unit vector)."""
+
+    center_m: tuple[float, float, float]
+    normal: tuple[float, float, float]
+    width_m: float
+    height_m: float
+    material: Material = METAL
+
+
+@dataclass(frozen=True)
+class Body:
+    """A box standing on the floor (steel cabinet, shelving unit): its four vertical faces are `Plate`s.
+
+    ``facing_rad``: the bearing of its front normal (from +y towards +x, as theta); ``center_m`` the centre
+    of its footprint at the height of its middle. A ``depth_m`` of 0 is a free-standing plate (both sides).
+    """
+
+    center_m: tuple[float, float, float]
+    facing_rad: float
+    width_m: float
+    depth_m: float
+    height_m: float
+    material: Material = METAL
+
+    def _axes(self) -> tuple[np.ndarray, np.ndarray]:
+        front = np.array([np.sin(self.facing_rad), np.cos(self.facing_rad), 0.0])
+        return front, np.array([front[1], -front[0], 0.0])
+
+    def plates(self) -> tuple[Plate, ...]:
+        front, side = self._axes()
+        c = np.asarray(self.center_m, dtype=float)
+        faces = [(front, self.width_m, self.depth_m / 2), (-front, self.width_m, self.depth_m / 2)]
+        if self.depth_m > 0:
+            faces += [(side, self.depth_m, self.width_m / 2), (-side, self.depth_m, self.width_m / 2)]
+        return tuple(Plate(_point(c + n * off), _point(n), w, self.height_m, self.material) for n, w, off in faces)
+
+    def contains(self, points_m: np.ndarray, margin_m: float = 0.0) -> np.ndarray:
+        """True where points (..., 2 or 3) lie within ``margin_m`` of the box's footprint."""
+        pts = np.asarray(points_m, dtype=float)
+        front, side = self._axes()
+        rel = pts[..., :2] - np.asarray(self.center_m[:2])
+        return ((np.abs(rel @ front[:2]) < self.depth_m / 2 + margin_m)
+                & (np.abs(rel @ side[:2]) < self.width_m / 2 + margin_m))
+
+
+def _point(v: np.ndarray) -> tuple[float, float, float]:
+    return (float(v[0]), float(v[1]), float(v[2]))
 
 
 @dataclass(frozen=True)
@@ -94,6 +187,29 @@ class Walker:
     scattering_m: complex
 
 
+# Diffuse scattering: tile size of the rough surfaces (below the ~1 m Fresnel zone of the 2-6 m paths) and the
+# height the walls of an open scene are given without floor or ceiling.
+DIFFUSE_TILE_M = 1.0
+OPEN_HEIGHT_M = 2.5
+# Effective-roughness scattering parameter of building walls, Lambertian lobe: S = 0.4 (Degli-Esposti et al.,
+# "Measurement and modelling of scattering from buildings", IEEE TAP 55(1), 2007, fitted at 1.3 GHz).
+WALL_SCATTERING = 0.4
+
+# Objects are placed no closer than this to a body's faces (a tag on a shelf edge is 5-10 cm off its face).
+BODY_MARGIN_M = 0.1
+
+
+@dataclass(frozen=True)
+class PathBlock:
+    """Paths from B sources to M points: field (B, K, M), length (B, K, M) m, arrival (B, K, M, 3) unit
+    vectors from each point towards where the path arrives from."""
+
+    field: np.ndarray
+    length_m: np.ndarray
+    arrival: np.ndarray
+    kind: str
+
+
 @dataclass(frozen=True)
 class Scene:
     """A propagation environment around the array; all parts can be removed with `dataclasses.replace`."""
@@ -102,29 +218,34 @@ class Scene:
     walls: tuple[Wall, ...] = ()
     wall_order: int = 1
     floor: Floor | None = None
-    scatterers: tuple[Scatterer, ...] = ()
+    ceiling: Ceiling | None = None
+    scatterers: tuple[Body, ...] = ()
     people: tuple[Walker, ...] = ()
     los_loss_db: float = 0.0
     bounds_m: tuple[tuple[float, float], tuple[float, float]] = ((-50.0, 50.0), (-50.0, 50.0))
+    diffuse_seed: int = 0           # draws the tiles' diffuse phases (`diffuse_tiles`)
     description: str = field(default="", compare=False)
 
     def without_multipath(self) -> Scene:
-        """Free space: no walls, floor, scatterers or LOS obstacle (the people, if any, stay)."""
-        return replace(self, walls=(), floor=None, scatterers=(), los_loss_db=0.0)
+        """Free space: no walls, floor, ceiling, bodies or LOS obstacle (the people, if any, stay)."""
+        return replace(self, walls=(), floor=None, ceiling=None, scatterers=(), los_loss_db=0.0)
 
     def without_drift(self) -> Scene:
         return replace(self, people=())
 
     def inside(self, points_m: np.ndarray) -> np.ndarray:
-        """True where points (..., 2 or 3) lie inside the scene's walls (x, y bounds)."""
+        """True where points (..., 2 or 3) lie inside the scene's walls (x, y bounds) and outside its bodies."""
         pts = np.asarray(points_m, dtype=float)
         (x0, x1), (y0, y1) = self.bounds_m
-        return (pts[..., 0] > x0) & (pts[..., 0] < x1) & (pts[..., 1] > y0) & (pts[..., 1] < y1)
+        ok = (pts[..., 0] > x0) & (pts[..., 0] < x1) & (pts[..., 1] > y0) & (pts[..., 1] < y1)
+        for body in self.scatterers:
+            ok &= ~body.contains(pts, BODY_MARGIN_M)
+        return ok
 
     def image_sources(self, source_m: np.ndarray) -> tuple[np.ndarray, list[tuple[int, ...]]]:
         """Wall images of sources (B, 3): positions (B, K, 3) and, per image, the walls hit in order.
 
-        Image 0 is the source itself (the LOS path). The floor is not included here (see `field`).
+        Image 0 is the source itself (the LOS path). Floor and ceiling are not included here (see `paths`).
         """
         src = np.asarray(source_m, dtype=float)
         images = [src]
@@ -145,48 +266,137 @@ class Scene:
             frontier = nxt
         return np.stack(images, axis=-2), walls_hit
 
+    def _vertical_images(self) -> list[tuple[float, float, int, int]]:
+        """Mirrors in floor and ceiling as z -> offset + sign z, with the floor and ceiling hits of each."""
+        out = [(0.0, 1.0, 0, 0)]
+        hf = self.floor.height_m if self.floor is not None else None
+        hc = self.ceiling.height_m if self.ceiling is not None else None
+        if hf is not None:
+            out.append((-2.0 * hf, -1.0, 1, 0))
+        if hc is not None:
+            out.append((2.0 * hc, -1.0, 0, 1))
+        if hf is not None and hc is not None:
+            out += [(2.0 * (hc + hf), 1.0, 1, 1), (-2.0 * (hc + hf), 1.0, 1, 1)]
+        return out
+
+    def paths(self, source_m: np.ndarray, points_m: np.ndarray, wavenumber_rad_m: float, frequency_hz: float,
+              observer_pattern: Pattern | None = None) -> Iterator[PathBlock]:
+        """Every static path from z-dipole sources (B, 3) to points (M, 3), block by block (see `field`)."""
+        src = np.atleast_2d(np.asarray(source_m, dtype=float))
+        pts = np.asarray(points_m, dtype=float)
+        k = wavenumber_rad_m
+        images, walls_hit = self.image_sources(src)
+        coef = np.ones(images.shape[:2], dtype=complex)
+        coef[:, 0] = 10.0 ** (-self.los_loss_db / 20.0)
+        walls_gamma: np.ndarray | None = None
+        for offset, sign, n_floor, n_ceiling in self._vertical_images():
+            mirror = images.copy()
+            mirror[..., 2] = offset + sign * mirror[..., 2]
+            diff = pts[None, None, :, :] - mirror[:, :, None, :]
+            dist = _norm(diff)
+            if walls_gamma is None:
+                # every reflection on wall w has the incidence angle of the unfolded ray with its normal; the
+                # horizontal part of the unfolded ray is the same for every vertical mirror
+                walls_gamma = np.ones(dist.shape, dtype=complex)
+                for w, wall in enumerate(self.walls):
+                    count = np.array([hit.count(w) for hit in walls_hit])
+                    hits = np.flatnonzero(count)
+                    cos_i = np.abs(diff[:, hits] @ np.asarray(wall.normal)) / dist[:, hits]
+                    walls_gamma[:, hits] *= wall.reflection(cos_i, frequency_hz) ** count[hits][:, None]
+            gamma = coef[:, :, None] * walls_gamma
+            if n_floor or n_ceiling:
+                cos_v = np.abs(diff[..., 2]) / dist
+                if n_floor and self.floor is not None:
+                    gamma = gamma * self.floor.reflection(cos_v, frequency_hz)
+                if n_ceiling and self.ceiling is not None:
+                    gamma = gamma * self.ceiling.reflection(cos_v, frequency_hz)
+            arrival = -diff / dist[..., None]
+            amp = gamma * _gain(observer_pattern, arrival) * dipole_ez(diff, dist, k)
+            yield PathBlock(amp, dist, arrival, "image")
+        plates = [p for body in self.scatterers for p in body.plates()]
+        if plates:
+            yield self._plate_paths(plates, src, pts, k, frequency_hz, observer_pattern)
+        tiles = self.diffuse_tiles()
+        if tiles[0].shape[0]:
+            yield _diffuse_paths(tiles, src, pts, k, observer_pattern)
+
+    def diffuse_tiles(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Tiles of the rough surfaces (module docstring): centres (T, 3), normals (T, 3), S^2 dA (T,) m^2 and
+        random phases (T,), on a grid anchored at the scene's bounds (so it moves with `robot.scene_seen_from`)."""
+        (x0, x1), (y0, y1) = self.bounds_m
+        z_lo = -self.floor.height_m if self.floor is not None else -OPEN_HEIGHT_M
+        z_hi = self.ceiling.height_m if self.ceiling is not None else OPEN_HEIGHT_M
+        corners = np.array([[x0, y0], [x1, y0], [x0, y1], [x1, y1]])
+        rows: list[np.ndarray] = []
+        for wall in self.walls:
+            if wall.scattering <= 0:
+                continue
+            n = np.asarray(wall.normal, dtype=float)
+            t = np.array([n[1], -n[0], 0.0])
+            base = np.asarray(wall.point_m, dtype=float)
+            base = base - (base[:2] @ t[:2]) * t
+            span = corners @ t[:2]
+            rows.append(_tile_grid(base, t, np.array([0.0, 0.0, 1.0]), (span.min(), span.max()), (z_lo, z_hi),
+                                   n, wall.scattering))
+        for plane, z, sign in ((self.floor, z_lo, 1.0), (self.ceiling, z_hi, -1.0)):
+            if plane is not None and plane.scattering > 0:
+                rows.append(_tile_grid(np.array([0.0, 0.0, z]), np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0]),
+                                       (x0, x1), (y0, y1), np.array([0.0, 0.0, sign]), plane.scattering))
+        if not rows:
+            return np.empty((0, 3)), np.empty((0, 3)), np.empty(0), np.empty(0)
+        grid = np.vstack(rows)
+        phases = np.random.default_rng([self.diffuse_seed, len(grid)]).uniform(0.0, 2.0 * np.pi, len(grid))
+        return grid[:, :3], grid[:, 3:6], grid[:, 6], phases
+
+    def _plate_paths(self, plates: list[Plate], src: np.ndarray, pts: np.ndarray, k: float, frequency_hz: float,
+                     pattern: Pattern | None) -> PathBlock:
+        """Physical-optics reflection (Fresnel-Kirchhoff, module docstring) of every plate: (B, P, M)."""
+        centre = np.array([p.center_m for p in plates])                      # (P, 3)
+        normal = np.array([p.normal for p in plates])                        # (P, 3)
+        along = np.column_stack([normal[:, 1], -normal[:, 0], np.zeros(len(plates))])
+        half = np.array([[p.width_m / 2, p.height_m / 2] for p in plates])   # (P, 2)
+        ds = np.einsum("bpi,pi->bp", src[:, None, :] - centre[None], normal)     # (B, P) source in front: > 0
+        dp = np.einsum("mpi,pi->pm", pts[:, None, :] - centre[None], normal)     # (P, M)
+        image = src[:, None, :] - 2.0 * ds[..., None] * normal[None]             # (B, P, 3)
+        diff = pts[None, None, :, :] - image[:, :, None, :]                       # (B, P, M, 3)
+        dist = _norm(diff)
+        unit = diff / dist[..., None]
+        visible = (ds[:, :, None] > 0) & (dp[None, :, :] > 0)
+        frac = np.where(visible, ds[:, :, None] / np.where(visible, ds[:, :, None] + dp[None], 1.0), 0.5)
+        spec = image[:, :, None, :] + frac[..., None] * diff                     # specular point Q
+        rho = np.maximum(frac * (1.0 - frac) * dist, 1e-9)
+        wavelength = 2.0 * np.pi / k
+        rel = spec - centre[None, :, None, :]
+        q_t = np.einsum("bpmi,pi->bpm", rel, along)
+        q_z = rel[..., 2]
+        d_t = np.einsum("bpmi,pi->bpm", unit, along)
+        scale_t = np.sqrt(2.0 * (1.0 - d_t**2) / (wavelength * rho))
+        scale_z = np.sqrt(2.0 * (1.0 - unit[..., 2] ** 2) / (wavelength * rho))
+        ht, hz = half[:, 0][None, :, None], half[:, 1][None, :, None]
+        aperture = (_fresnel_span(scale_t * (-ht - q_t), scale_t * (ht - q_t))
+                    * _fresnel_span(scale_z * (-hz - q_z), scale_z * (hz - q_z)))
+        cos_i = np.abs(np.einsum("bpmi,pi->bpm", unit, normal))
+        gamma = np.ones(dist.shape, dtype=complex)
+        for m in {p.material for p in plates}:
+            sel = np.array([p.material == m for p in plates])
+            gamma[:, sel] = fresnel_te(cos_i[:, sel], m.permittivity(frequency_hz))
+        arrival = -unit
+        amp = np.where(visible, gamma * aperture, 0.0) * _gain(pattern, arrival) * dipole_ez(diff, dist, k)
+        return PathBlock(amp, dist, arrival, "body")
+
     def field(self, source_m: np.ndarray, points_m: np.ndarray, wavenumber_rad_m: float,
               frequency_hz: float, observer_pattern: Pattern | None = None) -> np.ndarray:
-        """Static E_z (B, M) at points (M, 3) from unit z-dipole sources (B, 3): LOS + images + scatterers.
+        """Static E_z (B, M) at points (M, 3) from unit z-dipole sources (B, 3): LOS, images, bodies.
 
         ``observer_pattern`` maps unit vectors (..., 3) from an observation point towards where each
-        path arrives from (the image, or the scatterer) to the observing antenna's field gain; used for
+        path arrives from (the image, or the body's face) to the observing antenna's field gain; used for
         the reader's directional antenna (by reciprocity the field at the reader from a tag is the
         field at the tag from the reader).
         """
         src = np.atleast_2d(np.asarray(source_m, dtype=float))
-        pts = np.asarray(points_m, dtype=float)
-        images, walls_hit = self.image_sources(src)
-        coef = np.ones(images.shape[:2], dtype=complex)
-        coef[:, 0] = 10.0 ** (-self.los_loss_db / 20.0)
-        # incidence cosine of the unfolded ray at each wall, per observation point: (B, K, M)
-        diff = pts[None, None, :, :] - images[:, :, None, :]
-        dist = _norm(diff)
-        gamma = np.ones(dist.shape, dtype=complex)
-        for w, wall in enumerate(self.walls):
-            # every reflection on wall w has the incidence angle of the unfolded ray with its normal
-            count = np.array([hit.count(w) for hit in walls_hit])
-            k = np.flatnonzero(count)
-            cos_i = np.abs(diff[:, k] @ np.asarray(wall.normal)) / dist[:, k]
-            gamma[:, k] *= fresnel_te(cos_i, wall.material.permittivity(frequency_hz)) ** count[k][:, None]
-        total = np.einsum("bk,bkm->bm", coef, gamma * _observed(observer_pattern, diff, dist)
-                          * dipole_ez(diff, dist, wavenumber_rad_m))
-        if self.floor is not None:
-            mirror = images.copy()
-            mirror[..., 2] = -2.0 * self.floor.height_m - mirror[..., 2]
-            mdiff = pts[None, None, :, :] - mirror[:, :, None, :]
-            mdist = _norm(mdiff)
-            cos_f = np.abs(mdiff[..., 2]) / mdist
-            eps = self.floor.material.permittivity(frequency_hz)
-            total += np.einsum("bk,bkm->bm", coef, gamma * fresnel_tm(cos_f, eps)
-                               * _observed(observer_pattern, mdiff, mdist) * dipole_ez(mdiff, mdist, wavenumber_rad_m))
-        for sc in self.scatterers:
-            via = np.asarray(sc.position_m, dtype=float)
-            leg = _two_leg(src, via, pts, wavenumber_rad_m)
-            if observer_pattern is not None:
-                towards = via - pts
-                leg = leg * observer_pattern(towards / _norm(towards)[..., None])[None, :]
-            total += sc.scattering_m * leg
+        total = np.zeros((src.shape[0], np.asarray(points_m).shape[0]), dtype=complex)
+        for block in self.paths(src, points_m, wavenumber_rad_m, frequency_hz, observer_pattern):
+            total += block.field.sum(axis=1)
         return total
 
     def drift_field(self, source_m: np.ndarray, points_m: np.ndarray, wavenumber_rad_m: float,
@@ -231,13 +441,52 @@ class Scene:
         return pos, np.where(back, -vel, vel) * np.ones_like(pos)
 
 
-def _observed(pattern: Pattern | None, diff: np.ndarray, dist: np.ndarray) -> np.ndarray | float:
-    """The observer's gain for rays arriving along ``diff`` (from the image to the point)."""
-    return 1.0 if pattern is None else pattern(-diff / dist[..., None])
+def _tile_grid(origin: np.ndarray, u: np.ndarray, v: np.ndarray, u_span: tuple[float, float],
+               v_span: tuple[float, float], normal: np.ndarray, scattering: float) -> np.ndarray:
+    """Rows (T, 7): centre, normal and S^2 dA of tiles of at most DIFFUSE_TILE_M covering a rectangle."""
+    nu = max(int(np.ceil((u_span[1] - u_span[0]) / DIFFUSE_TILE_M)), 1)
+    nv = max(int(np.ceil((v_span[1] - v_span[0]) / DIFFUSE_TILE_M)), 1)
+    du, dv = (u_span[1] - u_span[0]) / nu, (v_span[1] - v_span[0]) / nv
+    a, b = np.meshgrid(u_span[0] + du * (np.arange(nu) + 0.5), v_span[0] + dv * (np.arange(nv) + 0.5), indexing="ij")
+    centres = origin + a.reshape(-1, 1) * u + b.reshape(-1, 1) * v
+    weight = np.full(len(centres), scattering**2 * du * dv)
+    return np.column_stack([centres, np.broadcast_to(normal, centres.shape), weight])
+
+
+def _diffuse_paths(tiles: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray], src: np.ndarray, pts: np.ndarray,
+                   k: float, pattern: Pattern | None) -> PathBlock:
+    """Lambertian diffuse scattering of every tile (effective-roughness model, module docstring): (B, T, M)."""
+    centre, normal, weight, phase = tiles
+    d1 = centre[None, :, :] - src[:, None, :]                      # (B, T, 3) source -> tile
+    r1 = _norm(d1)
+    d2 = pts[None, :, :] - centre[:, None, :]                       # (T, M, 3) tile -> point
+    r2 = _norm(d2)
+    cos_i = np.clip(-np.einsum("bti,ti->bt", d1, normal) / r1, 0.0, None)
+    cos_s = np.clip(np.einsum("tmi,ti->tm", d2, normal) / r2, 0.0, None)
+    # separable in (source, tile) and (tile, point): the source's z-dipole pattern towards the tile, and the E_z
+    # part of what the tile re-radiates
+    leg1 = np.sqrt(weight * cos_i / np.pi) * (1.0 - (d1[..., 2] / r1) ** 2) * np.exp(-1j * k * r1) / r1
+    leg2 = np.sqrt(cos_s) * (1.0 - (d2[..., 2] / r2) ** 2) * np.exp(1j * (phase[:, None] - k * r2)) / r2
+    length = r1[..., None] + r2[None]
+    arrival = np.broadcast_to(-d2 / r2[..., None], length.shape + (3,))
+    amp = leg1[..., None] * leg2[None]
+    return PathBlock(amp * _gain(pattern, arrival), length, arrival, "diffuse")
+
+
+def _gain(pattern: Pattern | None, arrival: np.ndarray) -> np.ndarray | float:
+    """The observer's gain for rays arriving from the unit directions ``arrival``."""
+    return 1.0 if pattern is None else pattern(arrival)
 
 
 def _norm(v: np.ndarray) -> np.ndarray:
     return np.sqrt(np.einsum("...i,...i->...", v, v))
+
+
+def _fresnel_span(u1: np.ndarray, u2: np.ndarray) -> np.ndarray:
+    """int_{u1}^{u2} e^{-j pi u^2 / 2} du / (1 - j): 1 over the whole line."""
+    s1, c1 = fresnel(u1)
+    s2, c2 = fresnel(u2)
+    return ((c2 - c1) - 1j * (s2 - s1)) / (1.0 - 1j)
 
 
 def dipole_ez(diff_m: np.ndarray, dist_m: np.ndarray, wavenumber_rad_m: float) -> np.ndarray:
@@ -263,31 +512,51 @@ def fresnel_tm(cos_i: np.ndarray, eps: complex) -> np.ndarray:
     return (eps * cos_i - root) / (eps * cos_i + root)
 
 
-def _two_leg(src: np.ndarray, via: np.ndarray, pts: np.ndarray, k: float) -> np.ndarray:
-    r1 = np.linalg.norm(src - via, axis=-1)                 # (B,)
-    r2 = np.linalg.norm(pts - via, axis=-1)                 # (M,)
-    return (np.exp(-1j * k * r1) / r1)[:, None] * (np.exp(-1j * k * r2) / r2)[None, :]
+def slab(interface: Callable[[np.ndarray, complex], np.ndarray], cos_i: np.ndarray, eps: complex,
+         thickness_m: float | None, frequency_hz: float) -> np.ndarray:
+    """Reflection of a slab of ``thickness_m`` (ITU-R P.2040-1 section 3), or of a half-space without one."""
+    r = interface(cos_i, eps)
+    if thickness_m is None:
+        return r
+    q = 2.0 * np.pi * frequency_hz / SPEED_OF_LIGHT_M_S * thickness_m * np.sqrt(eps - (1.0 - cos_i**2))
+    loop = np.exp(-2j * q)
+    return r * (1.0 - loop) / (1.0 - r * r * loop)
 
 
-def _walls_box(x0: float, x1: float, y0: float, y1: float, material: Material = CONCRETE) -> tuple[Wall, ...]:
-    return (
-        Wall((x0, 0.0, 0.0), (1.0, 0.0, 0.0), material),
-        Wall((x1, 0.0, 0.0), (-1.0, 0.0, 0.0), material),
-        Wall((0.0, y0, 0.0), (0.0, 1.0, 0.0), material),
-        Wall((0.0, y1, 0.0), (0.0, -1.0, 0.0), material),
-    )
+def _walls_box(x0: float, x1: float, y0: float, y1: float,
+               materials: tuple[tuple[Material, float | None, float], ...]) -> tuple[Wall, ...]:
+    """Walls at x = x0, x = x1, y = y0, y = y1 with (material, thickness, scattering) each."""
+    planes = (((x0, 0.0, 0.0), (1.0, 0.0, 0.0)), ((x1, 0.0, 0.0), (-1.0, 0.0, 0.0)),
+              ((0.0, y0, 0.0), (0.0, 1.0, 0.0)), ((0.0, y1, 0.0), (0.0, -1.0, 0.0)))
+    return tuple(Wall(p, n, m, t, s) for (p, n), (m, t, s) in zip(planes, materials, strict=True))
 
 
-def _scatterers(rng: np.random.Generator, count: int, xs: tuple[float, float], ys: tuple[float, float],
-                rcs_m2: tuple[float, float], keep_out_m: float = 1.2) -> tuple[Scatterer, ...]:
-    out: list[Scatterer] = []
-    while len(out) < count:
-        x, y = rng.uniform(*xs), rng.uniform(*ys)
-        if np.hypot(x, y) < keep_out_m:          # nothing metal right on the robot
+def _bodies_along_walls(rng: np.random.Generator, count: int, box: tuple[float, float, float, float],
+                        size_m: tuple[float, float, float], floor_height_m: float,
+                        keep_out_m: float = 1.2) -> tuple[Body, ...]:
+    """``count`` boxes of (width, depth, height) with their backs 5 cm off the walls of ``box``, facing into
+    the room, not overlapping, none within ``keep_out_m`` of the robot (the origin)."""
+    x0, x1, y0, y1 = box
+    width, depth, height = size_m
+    back = depth / 2 + 0.05
+    sides = ((x0 + back, np.pi / 2, y0, y1, 1), (x1 - back, -np.pi / 2, y0, y1, 1),
+             (y0 + back, 0.0, x0, x1, 0), (y1 - back, np.pi, x0, x1, 0))
+    lengths = np.array([s[3] - s[2] for s in sides])
+    out: list[Body] = []
+    for _ in range(1000 * max(count, 1)):
+        if len(out) == count:
+            break
+        fixed, facing, lo, hi, varies = sides[int(rng.choice(4, p=lengths / lengths.sum()))]
+        along = rng.uniform(lo + width / 2 + back, hi - width / 2 - back)
+        xy = (fixed, along) if varies else (along, fixed)
+        body = Body((float(xy[0]), float(xy[1]), -floor_height_m + height / 2), facing, width, depth, height)
+        # overlap test on the square that holds the box in any orientation (conservative)
+        corners = np.array([[cx, cy] for cx in (-1, 1) for cy in (-1, 1)]) * (width + depth) / 2 + np.array(xy)
+        if np.hypot(*xy) - (width + depth) / 2 < keep_out_m:      # nothing metal right on the robot
             continue
-        sigma = rng.uniform(*rcs_m2)
-        phase = rng.uniform(0, 2 * np.pi)
-        out.append(Scatterer((float(x), float(y), 0.0), complex(np.sqrt(sigma / (4 * np.pi)) * np.exp(1j * phase))))
+        if any(other.contains(np.vstack([corners, xy]), 0.05).any() for other in out):
+            continue
+        out.append(body)
     return tuple(out)
 
 
@@ -311,49 +580,98 @@ def _walkers(rng: np.random.Generator, count: int, xs: tuple[float, float], ys: 
 
 # The array on the robot, 0.5 m above the floor (a typical mobile-robot deck height).
 ARRAY_HEIGHT_M = 0.5
+# Structural walls and floor slabs: 0.2 m of concrete (a common load-bearing wall and slab thickness).
+STRUCTURAL_M = 0.2
+# The room / nlos hall: the far range (6 m at +-70 deg reaches |x| = 5.64 m) must fit inside.
+HALL_M = (-6.2, 6.2, -1.8, 6.4)
+# Steel storage cupboard, 1000 x 500 x 1950 mm (the common catalogue size).
+CUPBOARD_M = (1.0, 0.5, 1.95)
+# Steel lateral filing cabinet, 800 x 450 x 1320 mm (a three-drawer office unit).
+FILING_CABINET_M = (0.8, 0.45, 1.32)
+# Warehouse aisle between steel shelving: faces at +-1.3 m (a 2.6 m aisle, the width mobile picking robots and
+# pallet trucks use), 0.6 m deep bays of 1.0 m with back panels, uprights 5 cm wide, 2.4 m tall.
+AISLE_HALF_WIDTH_M = 1.3
+SHELF_DEPTH_M = 0.6
+SHELF_BAY_M = 1.0
+SHELF_HEIGHT_M = 2.4
+UPRIGHT_WIDTH_M = 0.05
 
 
 def make_scene(name: str, *, seed: int = 0) -> Scene:
-    """A named scene with realistic defaults; ``seed`` draws scatterer and walker placement.
+    """A named scene with realistic defaults; ``seed`` draws furniture and walker placement.
 
     outdoor: open ground (medium-dry earth 0.5 m below the array), one passer-by.
-    room / nlos: a 12.4 m x 8.2 m concrete hall, x in [-6.2, 6.2], y in [-1.8, 6.4]: wider than a
-      6 x 8 m room because the far range (6 m at +-70 deg reaches |x| = 5.64 m) must fit inside;
-      4 metal scatterers, concrete floor, 2 people; nlos adds a 15 dB obstacle on the LOS ray.
-    corridor: 2.4 m wide (x in [-1.2, 1.2]), 40 m long, the robot looking along it; only directions
-      with |x| < 1.2 m fit (at 6 m, |theta| < 11.5 deg); see `Scene.inside`.
+    room / nlos: a 12.4 m x 8.2 m lab hall with 0.2 m concrete walls, floor and a concrete ceiling 3.0 m
+      above the floor (x in [-6.2, 6.2], y in [-1.8, 6.4], wider than a 6 x 8 m room because the far range
+      must fit inside); 6 steel cupboards (1.0 x 0.5 x 1.95 m) along the walls; 2 people; nlos adds a 15 dB
+      obstacle on the LOS ray.
+    office: the same floor area as an open-plan office: a glazed facade ahead (10 mm glass), plasterboard
+      partitions left and right (2 x 12.5 mm boards as one 25 mm slab, the stud cavity neglected), a concrete
+      core wall behind, concrete floor and slab 3.0 m above the floor (a suspended ceiling board, ITU-R
+      P.2040 eps 1.48 in 15 mm tiles, reflects < 5 % and is left out); 4 steel filing cabinets; 3 people.
+    corridor: 2.4 m wide (x in [-1.2, 1.2]), 40 m long, concrete walls, floor and a ceiling 2.7 m above the
+      floor, the robot looking along it; only directions with |x| < 1.2 m fit (at 6 m, |theta| < 11.5 deg).
+    warehouse: a 2.6 m aisle between rows of steel shelving (back panels as metal walls 0.6 m behind the
+      faces, a near-continuous row; front uprights every 1 m as plates), concrete floor, a metal roof deck
+      8 m above the floor; 2 people.
     """
     rng = np.random.default_rng([seed, SCENE_NAMES.index(name) if name in SCENE_NAMES else 99])
+    h = ARRAY_HEIGHT_M
+    concrete = (CONCRETE, STRUCTURAL_M, WALL_SCATTERING)
+    floor = Floor(h, *concrete)
     if name == "outdoor":
         return Scene(
-            name, floor=Floor(ARRAY_HEIGHT_M, MEDIUM_DRY_GROUND),
+            name, floor=Floor(h, MEDIUM_DRY_GROUND),
             people=_walkers(rng, 1, (-8.0, 8.0), (3.0, 12.0)),
             bounds_m=((-30.0, 30.0), (-30.0, 30.0)),
             description="open ground, no walls; one passer-by",
         )
     if name in ("room", "nlos"):
-        # 12.4 m x 8.2 m hall: the far range (6 m at +-70 deg reaches |x| = 5.64 m) must fit inside.
-        x0, x1, y0, y1 = -6.2, 6.2, -1.8, 6.4
+        x0, x1, y0, y1 = HALL_M
         return Scene(
-            name, walls=_walls_box(x0, x1, y0, y1), wall_order=2,
-            floor=Floor(ARRAY_HEIGHT_M, CONCRETE),
-            scatterers=_scatterers(rng, 4, (x0 + 0.3, x1 - 0.3), (y0 + 0.3, y1 - 0.3), (1.0, 3.0)),
+            name, walls=_walls_box(x0, x1, y0, y1, (concrete,) * 4), wall_order=2,
+            floor=floor, ceiling=Ceiling(3.0 - h, *concrete),
+            scatterers=_bodies_along_walls(rng, 6, HALL_M, CUPBOARD_M, h),
             people=_walkers(rng, 2, (x0 + 0.5, x1 - 0.5), (y0 + 0.5, y1 - 0.5)),
             # nlos: an obstacle (box, cabinet, person) next to the tag shadows its LOS ray only;
             # knife-edge diffraction around a ~0.5 m body at 1 GHz costs ~15 dB.
             los_loss_db=15.0 if name == "nlos" else 0.0,
-            bounds_m=((x0, x1), (y0, y1)),
-            description="concrete hall, 4 metal scatterers, 2 people" + (", LOS blocked" if name == "nlos" else ""),
+            bounds_m=((x0, x1), (y0, y1)), diffuse_seed=seed,
+            description="concrete lab hall, 6 steel cupboards, 2 people" + (", LOS blocked" if name == "nlos" else ""),
+        )
+    if name == "office":
+        x0, x1, y0, y1 = HALL_M
+        partition = (PLASTERBOARD, 0.025, WALL_SCATTERING)
+        return Scene(
+            name, walls=_walls_box(x0, x1, y0, y1, (partition, partition, concrete, (GLASS, 0.010, 0.0))), wall_order=2,
+            floor=floor, ceiling=Ceiling(3.0 - h, *concrete),
+            scatterers=_bodies_along_walls(rng, 4, HALL_M, FILING_CABINET_M, h),
+            people=_walkers(rng, 3, (x0 + 0.5, x1 - 0.5), (y0 + 0.5, y1 - 0.5)),
+            bounds_m=((x0, x1), (y0, y1)), diffuse_seed=seed,
+            description="open-plan office: glass facade, plasterboard partitions, 4 steel filing cabinets, 3 people",
         )
     if name == "corridor":
-        # 2.4 m wide, 40 m long concrete corridor; the robot in its middle looks along it (+y).
         x0, x1 = -1.2, 1.2
         return Scene(
-            name, walls=_walls_box(x0, x1, -10.0, 30.0)[:2], wall_order=2,
-            floor=Floor(ARRAY_HEIGHT_M, CONCRETE),
-            scatterers=_scatterers(rng, 2, (x0 + 0.05, x1 - 0.05), (2.0, 12.0), (0.3, 1.0)),
+            name, walls=_walls_box(x0, x1, -10.0, 30.0, (concrete,) * 4)[:2], wall_order=2,
+            floor=floor, ceiling=Ceiling(2.7 - h, *concrete),
             people=_walkers(rng, 2, (x0 + 0.4, x1 - 0.4), (1.0, 15.0)),
-            bounds_m=((x0, x1), (-10.0, 30.0)),
-            description="2.4 m concrete corridor, second-order wall images, door frames, 2 people",
+            bounds_m=((x0, x1), (-10.0, 30.0)), diffuse_seed=seed,
+            description="2.4 m concrete corridor with a ceiling, second-order wall images, 2 people",
+        )
+    if name == "warehouse":
+        a, y0, y1 = AISLE_HALF_WIDTH_M, -10.0, 30.0
+        back = a + SHELF_DEPTH_M
+        uprights = tuple(
+            Body((side * a, float(y), -h + SHELF_HEIGHT_M / 2), -side * np.pi / 2, UPRIGHT_WIDTH_M, 0.0,
+                 SHELF_HEIGHT_M)
+            for side in (-1.0, 1.0) for y in np.arange(y0, y1 + 1e-9, SHELF_BAY_M) + rng.uniform(0, SHELF_BAY_M))
+        return Scene(
+            name, walls=_walls_box(-back, back, y0, y1, ((METAL, None, WALL_SCATTERING),) * 4)[:2], wall_order=2,
+            floor=floor, ceiling=Ceiling(8.0 - h, METAL, None, WALL_SCATTERING),
+            scatterers=uprights,
+            people=_walkers(rng, 2, (-a + 0.4, a - 0.4), (1.0, 15.0)),
+            bounds_m=((-a, a), (y0, y1)), diffuse_seed=seed,
+            description="2.6 m aisle between steel shelving, metal roof 8 m up, 2 people",
         )
     raise PoloError(f"unknown scene {name!r}; choose one of: {', '.join(SCENE_NAMES)}")

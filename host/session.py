@@ -7,9 +7,12 @@ pseudo-terminal, the signal-level world); everything after it sees a serial port
 Opening it: the link's VERSION handshake checks the firmware's protocol version and definition hash; the
 board is configured from the array and the calibration's switch configuration (frame marker on), the
 configuration is read back and the receiver is given the slot plan the board REPORTS; the reader's link
-parameters are read off its Queries by the receiver. A watchdog polls the board: a reset is seen (the link
-restores the configuration and restarts the sequence; the receiver searches the slot grid again) and a board
-that stops answering is reported. Closing it stops the sequencer and the radio, Ctrl-C included.
+parameters are read off its Queries by the receiver. With reader control (`polo.reader.control`, LLRP) the
+radio streams from then on while the reader is set up (its mode, power, channels and the Select on the tag to
+follow, found by a survey when not given), and the receiver follows the tag the reader selected. A watchdog
+polls the board: a reset is seen (the link restores the configuration and restarts the sequence; the receiver
+searches the slot grid again) and a board that stops answering is reported. Closing it stops the reader's
+inventory, the sequencer and the radio, Ctrl-C included.
 """
 
 from __future__ import annotations
@@ -18,7 +21,7 @@ import threading
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field, replace
 from datetime import UTC, datetime
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -33,6 +36,9 @@ from polo.sdr.snapshot import ChannelSnapshot
 from polo.sdr.sources.base import Chunk, SampleSource
 from polo.sdr.sources.sigmf_io import SigmfWriter
 from polo.sdr.sources.threaded import ThreadedSource
+
+if TYPE_CHECKING:
+    from polo.reader.control import ReaderControl, ReaderRequest
 
 # The receiver drops this much of every slot after its start beyond the firmware's own guard: the switch
 # settles within about 1 us and the channel filter's half length adds 4 us (SlotPlan.guard_us).
@@ -99,7 +105,8 @@ class LiveSession:
     """
 
     def __init__(self, link: BoardLink, radio: SampleSource, array: ArrayDefinition, config: SessionConfig, *,
-                 health: Callable[[str], None] | None = None, emulator: Any = None) -> None:
+                 health: Callable[[str], None] | None = None, emulator: Any = None,
+                 reader: ReaderRequest | None = None, reader_address: str | None = None) -> None:
         self.link = link
         self.radio = radio
         self.array = array
@@ -113,6 +120,11 @@ class LiveSession:
         self._opened_utc = datetime.now(UTC)
         # A radio with no real-time pace (the emulator as fast as processed) waits for the processing instead.
         self.queue = ThreadedSource(radio, queue_s=config.queue_s, lossless=not getattr(radio, "realtime", True))
+        self.reader: ReaderControl | None = None
+        if reader is not None:
+            config = self._control_reader(reader, reader_address)
+            self.config = config
+            self.health.epcs = config.epcs
         self.receiver = Receiver(
             ReceiverConfig(sample_rate_hz=radio.sample_rate_hz, plan=slot_plan(self.board_config), reply=None,
                            epcs=config.epcs, packets=config.packets, block_s=config.block_s,
@@ -123,6 +135,21 @@ class LiveSession:
         self._watchdog = threading.Thread(target=self._watch, name="polo-board-watchdog", daemon=True)
         self._watchdog.start()
 
+    def _control_reader(self, request: ReaderRequest, address: str | None) -> SessionConfig:
+        """Set the reader up while the radio streams (a survey needs the reader's rounds to go on); the
+        configuration with the EPCs the reader selected to follow."""
+        from polo.reader.control import ReaderControl
+
+        self.reader = ReaderControl(request, health=self.health.emit)
+        self.queue.start()
+        try:
+            epcs = self.reader.open(address)
+        except BaseException:
+            self.queue.close()
+            self.reader.close()
+            raise
+        return replace(self.config, epcs=tuple(e.upper() for e in epcs))
+
     @property
     def start_utc(self) -> datetime:
         """UTC of the stream's first sample (until it arrives, of the session's opening)."""
@@ -131,8 +158,9 @@ class LiveSession:
     # -- construction ---------------------------------------------------------------------------------------
     @classmethod
     def hardware(cls, port: str, usrp: Any, array: ArrayDefinition, config: SessionConfig, *,
-                 health: Callable[[str], None] | None = None) -> LiveSession:
-        """The LaunchPad on ``port`` and a USRP (``usrp``: a :class:`polo.sdr.sources.usrp.UsrpConfig`)."""
+                 health: Callable[[str], None] | None = None, reader: ReaderRequest | None = None) -> LiveSession:
+        """The LaunchPad on ``port`` and a USRP (``usrp``: a :class:`polo.sdr.sources.usrp.UsrpConfig`); the
+        reader controlled over LLRP when ``reader`` is given."""
         from polo.sdr.sources.usrp import UsrpSource
 
         link = BoardLink(port)
@@ -144,7 +172,7 @@ class LiveSession:
         for warning in radio.warnings:
             (health or (lambda _line: None))(warning)
         try:
-            return cls(link, radio, array, config, health=health)
+            return cls(link, radio, array, config, health=health, reader=reader)
         except BaseException:
             radio.close()
             _stop_and_close(link)
@@ -153,9 +181,12 @@ class LiveSession:
     @classmethod
     def emulated(cls, array: ArrayDefinition, scene: str, config: SessionConfig, *, seed: int = 0,
                  tags: tuple[tuple[str, tuple[float, float, float]], ...] = (), realtime: bool = True,
-                 health: Callable[[str], None] | None = None, **radio_options: Any) -> LiveSession:
+                 health: Callable[[str], None] | None = None, reader: ReaderRequest | None = None,
+                 **radio_options: Any) -> LiveSession:
         """The emulated board on its pseudo-terminal and the signal-level world of ``scene`` with ``tags``
-        (EPC, world position) in it; ``realtime=False`` delivers samples as fast as they are processed."""
+        (EPC, world position) in it; ``realtime=False`` delivers samples as fast as they are processed.
+        ``reader`` at address "emulated": the world's reader behind its own LLRP server on loopback
+        (`polo.sdr.emulator.llrp_reader`), so reader control takes the same path as on hardware."""
         from polo.sdr.emulator.board import BoardClock, EmulatedBoard
         from polo.sdr.emulator.live import EmulatedRadio, EmulatedWorld
         from polo.sdr.emulator.physics import UNIT_SEED, ArrayPhysics
@@ -175,12 +206,21 @@ class LiveSession:
         except BaseException:
             board.close()
             raise
-        emulator = EmulatedHandles(board=board, world=world, radio=radio, physics=physics)
+        llrp = None
+        if reader is not None and reader.address == "emulated":
+            from polo.sdr.emulator.llrp_reader import LlrpReaderEmulator
+
+            llrp = LlrpReaderEmulator(world, radio.levels, clock=lambda: radio.time_s,
+                                      channel_hz=radio.center_freq_hz)
+        emulator = EmulatedHandles(board=board, world=world, radio=radio, physics=physics, llrp=llrp)
         try:
-            return cls(link, radio, array, config, health=health, emulator=emulator)
+            return cls(link, radio, array, config, health=health, emulator=emulator, reader=reader,
+                       reader_address=None if llrp is None else f"127.0.0.1:{llrp.port}")
         except BaseException:
             link.close()
             board.close()
+            if llrp is not None:
+                llrp.close()
             raise
 
     def _configure(self) -> SlotConfig:
@@ -264,6 +304,8 @@ class LiveSession:
         self._closed = True
         self._stop.set()
         self._watchdog.join(timeout=5.0)
+        if self.reader is not None:
+            self.reader.close()
         self.queue.close()
         close = getattr(self.radio, "close", None)
         if callable(close):
@@ -272,6 +314,8 @@ class LiveSession:
             _stop_and_close(self.link)
         if self.emulator is not None:
             self.emulator.board.close()
+            if self.emulator.llrp is not None:
+                self.emulator.llrp.close()
 
     def __enter__(self) -> LiveSession:
         return self
@@ -298,6 +342,7 @@ class EmulatedHandles:
     world: Any
     radio: Any
     physics: Any
+    llrp: Any = None
 
 
 

@@ -51,10 +51,50 @@ def register(tree: CommandTree) -> None:
     p.add_argument("--duration-s", type=duration_s, default=None, help="stop after this much capture time")
     p.add_argument("--fixes", type=positive_int, default=None, help="stop after this many fixes")
     p.add_argument("--record", metavar="FILE", default=None, help="keep the run's SigMF capture")
+    add_reader_arguments(p)
     add_usrp_arguments(p)
     add_array_option(p)
     p.set_defaults(handler=run)
     register_bench(tree)
+
+
+def add_reader_arguments(p: argparse.ArgumentParser) -> None:
+    r = p.add_argument_group("reader control (LLRP)")
+    r.add_argument("--reader", metavar="HOST[:PORT]", default=None,
+                   help="set the reader up over LLRP (port 5084 by default; `emulated` with --emulated: the emulated "
+                        "reader's own LLRP server): its RF mode, power, channels and a Gen2 Select on --epc, or on "
+                        "the tag picked from a short survey")
+    r.add_argument("--mode", type=non_negative_int, default=None, help="the reader's RF mode ID (its mode table)")
+    r.add_argument("--power-dbm", type=float, default=None, help="transmit power (the reader's nearest level)")
+    r.add_argument("--channel", type=positive_int, default=None,
+                   help="a fixed channel (1-based) where the region allows one (default: the region's hopping)")
+    r.add_argument("--pick", choices=("ask", "strongest"), default=None,
+                   help="without --epc: ask which surveyed tag to follow, or take the strongest (for a robot); "
+                        "default: ask on a terminal")
+
+
+def reader_request(args: argparse.Namespace) -> Any:
+    """The run's reader control (None: without --reader), with its argument checks."""
+    from polo.reader.control import ReaderRequest
+    from polo.reader.llrp import ReaderSettings
+
+    given = [f"--{n.replace('_', '-')}" for n in ("mode", "power_dbm", "channel", "pick")
+             if getattr(args, n, None) is not None]
+    if args.reader is None:
+        if given:
+            raise PoloError(f"{', '.join(given)} set the reader over LLRP: give --reader HOST too")
+        return None
+    if args.reader == "emulated" and getattr(args, "emulated", None) is None:
+        raise PoloError("--reader emulated is the emulated run's reader: give --emulated SCENE too")
+    pick = args.pick or ("ask" if sys.stdin.isatty() else None)
+    if pick is None and not args.epc:
+        raise PoloError("--reader without --epc surveys the tags: say which to follow with --pick strongest "
+                        "(or run on a terminal to be asked)")
+    if args.power_dbm is not None and not -10.0 <= args.power_dbm <= 40.0:
+        raise PoloError(f"--power-dbm {args.power_dbm:g} is not a reader's transmit power: use about 10-33 dBm")
+    settings = ReaderSettings(mode_id=args.mode, tx_power_dbm=args.power_dbm, channel=args.channel,
+                              epcs=tuple(e.upper() for e in args.epc or ()))
+    return ReaderRequest(args.reader, settings, pick=pick or "ask")
 
 
 def _objects(args: argparse.Namespace) -> tuple[tuple[str, tuple[float, float, float]], ...]:
@@ -99,6 +139,7 @@ def run(args: argparse.Namespace) -> int:
         raise PoloError(f"--duration-s {args.duration_s} must be a positive number of seconds")
     if args.record is not None:
         check_output_path(args.record)
+    request = reader_request(args)
     array = array_from(args)
     calibration = _calibration(args, array)
     locator = Locator(array, calibration)
@@ -106,28 +147,29 @@ def run(args: argparse.Namespace) -> int:
                            packets=args.packets, decode_commands=args.record is not None)
     view = TerminalView() if sys.stdout.isatty() else None
     try:
-        return _run(args, array, calibration, locator, config, view)
+        return _run(args, array, calibration, locator, config, view, request)
     finally:
         if view is not None:
             view.close()
 
 
 def _run(args: argparse.Namespace, array: ArrayDefinition, calibration: Calibration, locator: Any, config: Any,
-         view: TerminalView | None) -> int:
+         view: TerminalView | None, request: Any) -> int:
     from polo.session import LiveSession
 
     health = view.health if view is not None else _health_line
     if args.emulated is not None:
         session = LiveSession.emulated(array, args.emulated, config, seed=args.seed, tags=_objects(args),
-                                       realtime=not args.fast, health=health)
+                                       realtime=not args.fast, health=health, reader=request)
     else:
         usrp = usrp_config_from(args, array.frequency_hz)
-        session = LiveSession.hardware(args.port, usrp, array, config, health=health)
+        session = LiveSession.hardware(args.port, usrp, array, config, health=health, reader=request)
     with session:
         check_switch_configuration(calibration, SwitchConfiguration.from_slot_config(session.board_config),
                                    protocol_hash_text(session.link.info.definition_hash))
         progress(f"board configured ({session.board_config.frame_slots} slots of {session.board_config.slot_us} us) "
                  f"and started; receiving at {session.radio.sample_rate_hz / 1e6:g} MS/s")
+        _report_reader(session)
         if args.record is None:
             return _loop(args, session, locator, view)
 
@@ -157,6 +199,8 @@ def _loop(args: argparse.Namespace, session: Any, locator: Any, view: TerminalVi
     for snapshot in session.snapshots(stop=enough_capture):
         if not snapshot.valid:
             continue
+        if count == 0:
+            _first_fix(session)
         record = fix_record(locator.locate(snapshot), snapshot, locator, sample_rate_hz=fs,
                             start_utc=session.start_utc)
         count += 1
@@ -171,6 +215,23 @@ def _loop(args: argparse.Namespace, session: Any, locator: Any, view: TerminalVi
     return 0
 
 
+def _report_reader(session: Any) -> None:
+    applied = session.reader.applied if session.reader is not None else None
+    if applied is None:
+        return
+    a = applied
+    mode = f"mode {a.mode['id']} (M{a.mode['m']}, {a.mode['blf_hz'] / 1e3:g} kHz)" if a.mode else "its own mode"
+    power = f"{a.tx_power_dbm:g} dBm" if a.tx_power_dbm is not None else "its own power"
+    select = f"Select on {', '.join(a.select_epcs)}" if a.select_epcs else "no selection"
+    progress(f"reader {a.host}:{a.port} inventorying: {mode}, {power}, {a.channels}, session {a.session}, {select}")
+
+
+def _first_fix(session: Any) -> None:
+    reader = session.reader.reader if session.reader is not None else None
+    if reader is not None and reader.accepted_at is not None:
+        progress(f"first fix {time.monotonic() - reader.accepted_at:.2f} s after the reader accepted the ROSpec")
+
+
 def _writer(path: str, session: Any, array: ArrayDefinition) -> Any:
     from polo.fixes import utc_text
     from polo.recording import recording_metadata
@@ -181,7 +242,8 @@ def _writer(path: str, session: Any, array: ArrayDefinition) -> Any:
     meta = recording_metadata(array, session.board_config, source=source.get("source", "usrp"),
                               gain_db=source.get("gain_db"), reply=None,
                               run={"packets": cfg.packets, "epcs": list(cfg.epcs), "block_s": cfg.block_s,
-                                   "reply_learned": True})
+                                   "reply_learned": True,
+                                   "reader": session.reader.metadata() if session.reader is not None else None})
     info = session.link.info
     meta["core:hw"] = (f"{source.get('hw', 'USRP')}; POLO board firmware {info.firmware_version} (protocol "
                        f"v{info.protocol_version}, definition {info.definition_hash:08x})")
@@ -252,15 +314,41 @@ def register_bench(tree: CommandTree) -> None:
     b.add_argument("--seed", type=non_negative_int, default=0)
     b.add_argument("--block-s", type=duration_s, default=None,
                    help="the receiver's processing block (default: a live session's, SessionConfig.block_s)")
+    b.add_argument("--tags", type=positive_int, default=1,
+                   help="tags in the field: the object's and N-1 others in front of the array (seeded)")
+    b.add_argument("--no-select", action="store_true",
+                   help="inventory every tag (default: the reader selects the object's tag over LLRP)")
+    b.add_argument("--mode", type=non_negative_int, default=None, help="the reader's RF mode ID (default: its own)")
+    b.add_argument("--lossless", action="store_true",
+                   help="deliver the capture as fast as processed, none dropped (on a loaded machine): fixes_per_s "
+                        "counts what the capture holds, cpu_s_per_s says whether one core keeps up; no latency")
     b.add_argument("--json", action="store_true", help="print one JSON object")
     add_array_option(b)
     b.set_defaults(handler=run_bench_e2e)
 
 
+def field_tags(count: int, seed: int) -> tuple[tuple[str, tuple[float, float, float]], ...]:
+    """The object's tag at (1.0, 2.8) and ``count`` - 1 others, seeded, 1.5-4.5 m in front of the array within
+    +-2 m of its axis (where the reader's panel powers them), at least 0.1 m apart from each other."""
+    import numpy as np
+
+    rng = np.random.default_rng([seed, 29])
+    out = [(DEFAULT_EPC, (1.0, 2.8, 0.0))]
+    while len(out) < count:
+        x, y = float(rng.uniform(-2.0, 2.0)), float(rng.uniform(1.5, 4.5))
+        if all(np.hypot(x - p[0], y - p[1]) >= 0.1 for _, p in out):
+            out.append((f"{int(DEFAULT_EPC, 16) + 0x100 + len(out):024X}", (x, y, 0.0)))
+    return tuple(out)
+
+
 def run_bench_e2e(args: argparse.Namespace) -> int:
     """The capture is rendered first (not timed), then delivered at the radio's pace through the same radio
     thread, queue, streaming receiver, locator and JSON Lines writer as `polo run`; a fix's latency runs from
-    the arrival of the last sample of its last packet to the line written."""
+    the arrival of the last sample of its last packet to the line written. The reader is set up over LLRP
+    first (the emulated reader's LLRP server, our client): its mode and the Select on the object's tag, with
+    ``--tags`` tags in the field; ``first_fix_s`` runs from the reader's acceptance of the ROSpec (stream
+    time 0: it inventories from then on) to the first fix written, at the radio's pace (``--lossless``: to the
+    last sample of its last packet, the processing left out)."""
     import io
 
     import numpy as np
@@ -270,8 +358,10 @@ def run_bench_e2e(args: argparse.Namespace) -> int:
     from polo.fixes import fix_line, fix_record
     from polo.link.client import BoardLink
     from polo.localize.locator import Locator
+    from polo.reader.llrp import LlrpReader, ReaderSettings
     from polo.sdr.emulator.board import BoardClock, EmulatedBoard
     from polo.sdr.emulator.live import EmulatedRadio, EmulatedWorld
+    from polo.sdr.emulator.llrp_reader import LlrpReaderEmulator
     from polo.sdr.emulator.physics import UNIT_SEED, ArrayPhysics
     from polo.sdr.emulator.scene import make_scene
     from polo.sdr.emulator.signal_chain import SignalChainConfig
@@ -288,9 +378,11 @@ def run_bench_e2e(args: argparse.Namespace) -> int:
     locator = Locator(array, prepare(array, "outdoor", args.seed).calibration)
     chain = SignalChainConfig()
     switch = SlotConfig(count=array.count, marker=True)
+    if args.tags > 1000:
+        raise PoloError("--tags must be 1-1000")
     world = EmulatedWorld(make_scene(args.scene, seed=args.seed))
-    world.place_tag(DEFAULT_EPC, (1.0, 2.8, 0.0), chain.tag_blf_error)
-    progress(f"rendering {args.seconds:g} s of emulated IQ (not timed)")
+    for epc, position in field_tags(args.tags, args.seed):
+        world.place_tag(epc, position, chain.tag_blf_error)
     with EmulatedBoard(BoardClock(ppm=chain.clock_ppm), pace_baud=0, driven=True) as board, \
             BoardLink(board.port) as link:
         link.configure(switch)
@@ -298,35 +390,57 @@ def run_bench_e2e(args: argparse.Namespace) -> int:
         radio = EmulatedRadio(ArrayPhysics.build(array, seed=UNIT_SEED), world, board,
                               np.random.default_rng([args.seed, 11]), chain, realtime=False)
         fs = radio.sample_rate_hz
-        samples = np.concatenate([radio.read(1 << 20).samples for _ in range(int(np.ceil(args.seconds / 0.02)))])
+        with LlrpReaderEmulator(world, radio.levels, clock=lambda: radio.time_s,
+                                channel_hz=radio.center_freq_hz) as server, \
+                LlrpReader("127.0.0.1", server.port, health=progress) as reader:
+            applied = reader.start(ReaderSettings(mode_id=args.mode,
+                                                  epcs=() if args.no_select else (DEFAULT_EPC,)))
+            progress(f"rendering {args.seconds:g} s of emulated IQ with {args.tags} tags in the field, "
+                     f"{'Select on ' + DEFAULT_EPC if applied.select_epcs else 'no selection'} (not timed)")
+            samples = np.concatenate([radio.read(1 << 20).samples
+                                      for _ in range(int(np.ceil(args.seconds / 0.02)))])
+            reports = server.reported
     progress("delivering it at the radio's pace through the live pipeline")
     receiver = Receiver(ReceiverConfig(sample_rate_hz=fs, plan=slot_plan(switch), reply=None, epcs=(DEFAULT_EPC,),
                                        block_s=block_s))
     sink = io.StringIO()
     latencies: list[float] = []
+    fixes = 0
+    first_fix_s = None
+    cpu0 = time.process_time()
     with ThreadedSource(EmulatedSource(samples, sample_rate_hz=fs, center_freq_hz=radio.center_freq_hz,
-                                       chunk_samples=16384, realtime=True)) as source:
+                                       chunk_samples=16384, realtime=not args.lossless),
+                        lossless=args.lossless) as source:
         for snapshot in receiver.stream(source):
             if not snapshot.valid or snapshot.end_sample is None:
                 continue
             record = fix_record(locator.locate(snapshot), snapshot, locator, sample_rate_hz=fs, start_utc=None)
             sink.write(fix_line(record) + "\n")
+            fixes += 1
             arrived = source.arrival_s(snapshot.end_sample - 1)
-            if arrived is not None:
+            if arrived is not None and not args.lossless:
                 latencies.append(time.perf_counter() - arrived)
+            if first_fix_s is None:
+                first_fix_s = snapshot.end_sample / fs + (latencies[-1] if latencies else 0.0)
         drops = dict(source.counters)
+    cpu_s = time.process_time() - cpu0
     seconds = samples.size / fs
     lat = np.array(latencies) * 1e3
     report = {
         "fix_latency_ms": float(np.median(lat)) if lat.size else None,
         "fix_latency_p99_ms": float(np.percentile(lat, 99)) if lat.size else None,
-        "fixes_per_s": lat.size / seconds,
+        "fixes_per_s": fixes / seconds,
         "reads_per_s": receiver.status.used_replies / seconds,
         "packets_per_fix": receiver.config.packets,
-        "fixes": int(lat.size),
+        "fixes": fixes,
+        "cpu_s_per_s": cpu_s / seconds,
         "seconds": seconds,
         "block_s": block_s,
         "queue_drops": drops["queue_drops"],
+        "tags": args.tags,
+        "select": bool(applied.select_epcs),
+        "first_fix_s": first_fix_s,
+        "reader_reports": reports,
     }
     emit_report(report, args.json)
     return 0

@@ -8,6 +8,11 @@ the world, scheduled one segment ahead; the robot (the locator's pose) and the t
 the USRP's carrier offset, phase noise, DC, IQ imbalance, noise and sc16 quantisation go on from block to
 block. The stream is paced in real time, or delivered as fast as it is read (``realtime=False``).
 
+The reader's settings (``EmulatedWorld.reader``: RF mode, Select, session) and whether it inventories at all
+(``inventorying``: a reader under LLRP control transmits only while a ROSpec runs) are the world's; every tag
+keeps its Gen2 flags from segment to segment (``EmulatedWorld.population``), and whoever listens to the
+reader's own view (`polo.sdr.emulator.llrp_reader`) gets each segment's schedule with the tags in it.
+
 Only the emulator and the evaluations read :class:`EmulatedWorld`; the receiver sees samples.
 """
 
@@ -15,6 +20,7 @@ from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -22,7 +28,7 @@ import numpy as np
 
 from polo.sdr.emulator.board import EmulatedBoard
 from polo.sdr.emulator.physics import ArrayPhysics
-from polo.sdr.emulator.reader import ReaderConfig, ReaderSchedule, TagSpec, inventory
+from polo.sdr.emulator.reader import BUDGET_TX_POWER_DBM, Population, ReaderConfig, ReaderSchedule, TagSpec, inventory
 from polo.sdr.emulator.robot import scene_seen_from
 from polo.sdr.emulator.scene import Scene
 from polo.sdr.emulator.signal import render
@@ -41,6 +47,11 @@ class EmulatedWorld:
     tags: dict[str, TagSpec] = field(default_factory=dict)
     robot_xy_m: tuple[float, float] = (0.0, 0.0)
     reader: ReaderConfig = field(default_factory=ReaderConfig)
+    inventorying: bool = True
+    version: int = 0
+    population: Population = field(default_factory=Population)
+    listeners: list[Callable[[float, ReaderSchedule, tuple[TagSpec, ...], ReaderConfig], None]] = field(
+        default_factory=list, repr=False)
     moves: list[tuple[float, tuple[float, float]]] = field(default_factory=list)  # (stream time, robot xy)
     lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
 
@@ -62,6 +73,36 @@ class EmulatedWorld:
             else:
                 self.moves.append((float(at_s), (float(xy_m[0]), float(xy_m[1]))))
 
+    def configure_reader(self, reader: ReaderConfig | None = None, inventorying: bool | None = None) -> None:
+        """New reader settings and / or start (True) or stop (False) its inventory, from the radio's next chunk."""
+        with self.lock:
+            if reader is not None:
+                self.reader = reader
+            if inventorying is not None:
+                self.inventorying = inventorying
+            self.version += 1
+
+    def plan(self, t0_s: float, end_s: float, tags: tuple[TagSpec, ...], powered: np.ndarray,
+             rng: np.random.Generator) -> tuple[ReaderSchedule, ReaderConfig, bool]:
+        """The reader's rounds over [t0, end) with ``tags`` (robot-relative; ``powered``: whose chip the reader
+        powers), their states carried on, and whether the reader transmits at all; the listeners hear the
+        schedule (its tag indices refer to the powered tags, in order)."""
+        with self.lock:
+            reader, on = self.reader, self.inventorying
+        for tag, p in zip(tags, powered, strict=True):
+            self.population.state(tag.epc_hex).power(bool(p) and on, t0_s)
+        live = tuple(t for t, p in zip(tags, powered, strict=True) if p)
+        # A reader's Q algorithm (Gen2 Annex D) settles where the rounds have about one slot per answering tag:
+        # with Q = 0 two tags would collide in every round.
+        answering = sum(all(s.matches(t.epc_bank_bits) for s in reader.selects if s.target == 4) for t in live)
+        reader = replace(reader, q=max(reader.q, int(np.ceil(np.log2(max(answering, 1))))))
+        stop = None if on else t0_s
+        schedule = inventory(reader, live, end_s, rng, start_s=t0_s + reader.round_gap_s, stop_s=stop,
+                             population=self.population)
+        for listener in list(self.listeners):
+            listener(t0_s, schedule, live, reader)
+        return schedule, reader, on
+
     def apply_due(self, time_s: float) -> None:
         """Carry out the moves due by stream time ``time_s`` (the radio calls this at every block)."""
         with self.lock:
@@ -79,6 +120,8 @@ class _Segment:
     schedule: ReaderSchedule
     tags: tuple[TagSpec, ...]
     reader: ReaderConfig
+    on_until_s: float | None  # the reader's carrier goes off here (None: on throughout)
+    version: int
 
 
 class EmulatedRadio:
@@ -179,7 +222,8 @@ class EmulatedRadio:
         cfg = self.config
         t0 = self._next / self._fs
         duration = n / self._fs
-        if self._segment is None or t0 >= self._segment.end_s - 0.5 / self._fs:
+        if (self._segment is None or t0 >= self._segment.end_s - 0.5 / self._fs
+                or self._segment.version != self.world.version):
             self._segment = self._plan_segment(t0)
         timeline = self.board.advance(duration)
         self.world.apply_due(t0)
@@ -194,7 +238,7 @@ class EmulatedRadio:
         amps = tuple(complex(a) for a in self.levels.illumination(pos, scene)) if tags else ()
         clean = render(self.physics, scene, timeline, seg.reader, seg.schedule, tags, cfg.signal, n_samples=n,
                        tag_amplitudes=amps, reference_tag=self.levels.reference_amplitude, t0_s=t0,
-                       settled=self._settled)
+                       reader_on_until_s=seg.on_until_s, settled=self._settled)
         self._settled = clean.settled
         if self._receiver is None:
             self._receiver = ImpairedReceiver(self._imp, self.rng, sample_rate_hz=self._fs,
@@ -204,22 +248,25 @@ class EmulatedRadio:
         return self._receiver.apply(clean.samples)
 
     def _plan_segment(self, t0: float) -> _Segment:
-        """The reader's inventory rounds over the next segment, with the tags the reader powers now."""
+        """The reader's inventory rounds over the next segment, with the tags the reader powers now; only the
+        tags that reply in it are rendered (a silent tag's unmodulated reflection is part of the background)."""
         with self.world.lock:
             robot = np.array(self.world.robot_xy_m, dtype=float)
             tags = tuple(replace(t, position_m=_relative(t.position_m, robot)) for t in self.world.tags.values())
-            reader = self.world.reader
+            version = self.world.version
         end = t0 + self._segment_chunks * self._chunk / self._fs
+        powered = np.ones(len(tags), dtype=bool)
         if tags and self.config.measurement.drop_unpowered:
             scene = scene_seen_from(self.world.scene, robot)
             chip = self.levels.chip_power_dbm(np.array([t.position_m for t in tags]), scene)
-            tags = tuple(t for t, p in zip(tags, chip, strict=True)
-                         if p >= self.config.measurement.tag_sensitivity_dbm)
-        # A reader's Q algorithm (Gen2 Annex D) settles where the rounds have about one slot per tag: with Q = 0
-        # two tags would collide in every round.
-        reader = replace(reader, q=max(reader.q, int(np.ceil(np.log2(max(len(tags), 1))))))
-        schedule = inventory(reader, tags, end, self.rng, start_s=t0 + reader.round_gap_s)
-        return _Segment(end, schedule, tags, reader)
+            chip += self.world.reader.tx_power_dbm - BUDGET_TX_POWER_DBM
+            powered = chip >= self.config.measurement.tag_sensitivity_dbm
+        schedule, reader, on = self.world.plan(t0, end, tags, powered, self.rng)
+        live = tuple(t for t, p in zip(tags, powered, strict=True) if p)
+        replying = sorted({r.tag for r in schedule.replies})
+        index = {old: new for new, old in enumerate(replying)}
+        schedule = replace(schedule, replies=tuple(replace(r, tag=index[r.tag]) for r in schedule.replies))
+        return _Segment(end, schedule, tuple(live[k] for k in replying), reader, None if on else t0, version)
 
 
 def _relative(position_m: tuple[float, float, float], robot_xy_m: np.ndarray) -> tuple[float, float, float]:

@@ -1,9 +1,10 @@
-"""EPC Gen2 reader commands as bits (Gen2 section 6.3.2.12: Query, QueryAdjust, QueryRep, ACK, NAK).
+"""EPC Gen2 reader commands as bits (Gen2 section 6.3.2.12: Select, Query, QueryAdjust, QueryRep, ACK, NAK).
 
 Each command is a frozen dataclass with ``to_bits()`` (the bits the reader sends, CRC included) and
 ``from_bits(bits) -> (command, crc_ok)``. ``parse_command`` recognises any of them from its prefix and
-length. Field values follow the standard's meaning: ``dr`` is the divide ratio (8 or 64/3), ``m`` the
-number of subcarrier cycles per symbol (1 = FM0, 2, 4, 8 = Miller).
+length (a Select's length follows from its own Length field). Field values follow the standard's meaning:
+``dr`` is the divide ratio (8 or 64/3), ``m`` the number of subcarrier cycles per symbol (1 = FM0, 2, 4,
+8 = Miller).
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ from typing import ClassVar
 import numpy as np
 
 from polo.errors import PoloError
-from polo.sdr.gen2.crc import bits_to_int, crc5, crc5_ok, int_to_bits
+from polo.sdr.gen2.crc import bits_to_hex, bits_to_int, crc5, crc5_ok, crc16, crc16_ok, hex_to_bits, int_to_bits
 
 DR_VALUES = (8.0, 64.0 / 3.0)
 M_VALUES = (1, 2, 4, 8)
@@ -193,18 +194,139 @@ class Nak:
         return cls(), True
 
 
-Command = Query | QueryRep | QueryAdjust | Ack | Nak
+# Gen2 Table 6.29: Select's Target field (the four sessions' inventoried flags, or the SL flag).
+SELECT_TARGETS = {0: "S0", 1: "S1", 2: "S2", 3: "S3", 4: "SL"}
+# Gen2 memory banks; the EPC bank holds StoredCRC (bits 0x00-0x0F), PC (0x10-0x1F), then the EPC from 0x20.
+MEMBANK_EPC = 1
+EPC_POINTER_BITS = 0x20
+
+
+def ebv_bits(value: int) -> np.ndarray:
+    """An extensible bit vector (Gen2 Annex A): 7 value bits per 8-bit block, the block's first bit set
+    when another block follows."""
+    if value < 0:
+        raise CommandError(f"an EBV holds non-negative values, not {value}")
+    groups = []
+    while True:
+        groups.append(value & 0x7F)
+        value >>= 7
+        if not value:
+            break
+    groups.reverse()
+    return np.concatenate([int_to_bits(((k < len(groups) - 1) << 7) | g, 8) for k, g in enumerate(groups)])
+
+
+def read_ebv(bits: np.ndarray, start: int) -> tuple[int, int]:
+    """(value, bits used) of the EBV beginning at ``start``."""
+    value, at = 0, start
+    while True:
+        if at + 8 > bits.size:
+            raise CommandError("an EBV runs past the end of the command")
+        block = bits_to_int(bits[at : at + 8])
+        value, at = (value << 7) | (block & 0x7F), at + 8
+        if not block & 0x80:
+            return value, at - start
+
+
+@dataclass(frozen=True)
+class Select:
+    """Select (Gen2 6.3.2.12.1.1): 1010, Target (3), Action (3), MemBank (2), Pointer (EBV), Length (8),
+    Mask, Truncate (1), CRC-16. It sets or clears the SL flag or a session's inventoried flag of the tags whose
+    memory at ``pointer`` (a bit address in ``membank``) matches ``mask_hex`` / ``mask_bits`` (Table 6.30)."""
+
+    target: int = 4
+    action: int = 0
+    membank: int = MEMBANK_EPC
+    pointer: int = EPC_POINTER_BITS
+    mask: tuple[int, ...] = ()
+    truncate: bool = False
+
+    PREFIX: ClassVar[tuple[int, ...]] = (1, 0, 1, 0)
+    MIN_BITS: ClassVar[int] = 45
+
+    def __post_init__(self) -> None:
+        _check_range("target", self.target, 0, 4)
+        _check_range("action", self.action, 0, 7)
+        _check_range("membank", self.membank, 0, 3)
+        _check_range("mask length", len(self.mask), 0, 255)
+        if self.pointer < 0:
+            raise CommandError(f"pointer={self.pointer} must be a non-negative bit address")
+        if any(b not in (0, 1) for b in self.mask):
+            raise CommandError("a Select mask is made of bits 0 and 1")
+
+    @classmethod
+    def epc(cls, epc_hex: str, *, target: int = 4, action: int = 0) -> Select:
+        """A Select on a whole EPC (the EPC bank from bit 0x20), default: assert SL on it, deassert on others."""
+        try:
+            bits = hex_to_bits(epc_hex.strip())
+        except ValueError:
+            raise CommandError(f"EPC {epc_hex!r} is not hex: give it as hex digits, "
+                               "e.g. E2801160600002084F2B0A01") from None
+        return cls(target=target, action=action, mask=tuple(int(b) for b in bits))
+
+    @property
+    def mask_hex(self) -> str:
+        return bits_to_hex(np.array(self.mask, dtype=np.uint8)) if len(self.mask) % 4 == 0 else ""
+
+    def matches(self, memory_bits: np.ndarray) -> bool:
+        """Whether a tag whose ``membank`` holds ``memory_bits`` matches (a mask past the memory's end does not)."""
+        end = self.pointer + len(self.mask)
+        return end <= memory_bits.size and bool(np.array_equal(memory_bits[self.pointer : end], self.mask))
+
+    def payload_bits(self) -> np.ndarray:
+        return np.concatenate([
+            np.array(self.PREFIX, dtype=np.uint8), int_to_bits(self.target, 3), int_to_bits(self.action, 3),
+            int_to_bits(self.membank, 2), ebv_bits(self.pointer), int_to_bits(len(self.mask), 8),
+            np.array(self.mask, dtype=np.uint8), int_to_bits(int(self.truncate), 1),
+        ])
+
+    def to_bits(self) -> np.ndarray:
+        payload = self.payload_bits()
+        return np.concatenate([payload, int_to_bits(crc16(payload), 16)])
+
+    @classmethod
+    def length_of(cls, bits: np.ndarray) -> int | None:
+        """The length the Select starting ``bits`` has by its own Pointer and Length fields (None: not one)."""
+        b = _bits(bits)
+        if b.size < cls.MIN_BITS or tuple(b[:4].tolist()) != cls.PREFIX:
+            return None
+        try:
+            _, used = read_ebv(b, 12)
+        except CommandError:
+            return None
+        at = 12 + used
+        if at + 8 > b.size:
+            return None
+        return at + 8 + bits_to_int(b[at : at + 8]) + 1 + 16
+
+    @classmethod
+    def from_bits(cls, bits: np.ndarray) -> tuple[Select, bool]:
+        b = _bits(bits)
+        if cls.length_of(b) != b.size:
+            raise CommandError(f"not a Select: expected 1010, the fields and a CRC-16, got {b.size} bits")
+        pointer, used = read_ebv(b, 12)
+        at = 12 + used
+        length = bits_to_int(b[at : at + 8])
+        mask = tuple(int(v) for v in b[at + 8 : at + 8 + length])
+        cmd = cls(target=bits_to_int(b[4:7]), action=bits_to_int(b[7:10]), membank=bits_to_int(b[10:12]),
+                  pointer=pointer, mask=mask, truncate=bool(b[at + 8 + length]))
+        return cmd, crc16_ok(b)
+
+
+Command = Select | Query | QueryRep | QueryAdjust | Ack | Nak
 COMMAND_TYPES: tuple[type, ...] = (Query, QueryRep, QueryAdjust, Ack, Nak)
 
 
 def command_name(cmd: Command) -> str:
-    """The standard's name: "Query", "QueryRep", "QueryAdjust", "ACK", "NAK"."""
+    """The standard's name: "Select", "Query", "QueryRep", "QueryAdjust", "ACK", "NAK"."""
     return {Ack: "ACK", Nak: "NAK"}.get(type(cmd), type(cmd).__name__)
 
 
 def parse_command(bits: np.ndarray) -> tuple[Command, bool] | None:
     """The command whose prefix and length match ``bits``, with its CRC verdict; None if none does."""
     b = _bits(bits)
+    if Select.length_of(b) == b.size:
+        return Select.from_bits(b)
     for kind in COMMAND_TYPES:
         prefix = kind.PREFIX  # type: ignore[attr-defined]
         if b.size == kind.N_BITS and tuple(b[: len(prefix)].tolist()) == prefix:  # type: ignore[attr-defined]

@@ -29,6 +29,7 @@ from polo.cli.main import CommandTree, add_array_option
 from polo.cli.usrp_args import add_usrp_arguments, usrp_config_from
 from polo.errors import CalibrationError, PoloError
 from polo.link.config import SlotConfig
+from polo.ros2.sink import add_ros2_options, ros2_options_from
 
 DEFAULT_EPC = "E2000000000000000000000A"
 
@@ -52,6 +53,7 @@ def register(tree: CommandTree) -> None:
     p.add_argument("--fixes", type=positive_int, default=None, help="stop after this many fixes")
     p.add_argument("--record", metavar="FILE", default=None, help="keep the run's SigMF capture")
     add_reader_arguments(p)
+    add_ros2_options(p)
     add_usrp_arguments(p)
     add_array_option(p)
     p.set_defaults(handler=run)
@@ -140,6 +142,7 @@ def run(args: argparse.Namespace) -> int:
     if args.record is not None:
         check_output_path(args.record)
     request = reader_request(args)
+    ros2 = ros2_options_from(args)  # bag path, names, the ros2 extra: refused before the run starts
     array = array_from(args)
     calibration = _calibration(args, array)
     locator = Locator(array, calibration)
@@ -147,17 +150,32 @@ def run(args: argparse.Namespace) -> int:
                            packets=args.packets, decode_commands=args.record is not None)
     view = TerminalView() if sys.stdout.isatty() else None
     try:
-        return _run(args, array, calibration, locator, config, view, request)
+        return _run(args, array, calibration, locator, config, view, request, ros2)
     finally:
         if view is not None:
             view.close()
 
 
 def _run(args: argparse.Namespace, array: ArrayDefinition, calibration: Calibration, locator: Any, config: Any,
-         view: TerminalView | None, request: Any) -> int:
+         view: TerminalView | None, request: Any, ros2: Any) -> int:
+    """The run with its outputs beside the JSON Lines: none, or the ROS 2 topics and bag (`polo.ros2`)."""
+    health = view.health if view is not None else _health_line
+    if ros2 is None:
+        return _run_session(args, array, calibration, locator, config, view, request, health, None)
+    from polo.ros2.sink import Ros2Sink
+
+    sink = Ros2Sink(ros2, health)
+    try:
+        return _run_session(args, array, calibration, locator, config, view, request, sink.tee(health), sink)
+    finally:
+        sink.close()
+
+
+def _run_session(args: argparse.Namespace, array: ArrayDefinition, calibration: Calibration, locator: Any,
+                 config: Any, view: TerminalView | None, request: Any, health: Callable[[str], None],
+                 sink: Any) -> int:
     from polo.session import LiveSession
 
-    health = view.health if view is not None else _health_line
     if args.emulated is not None:
         session = LiveSession.emulated(array, args.emulated, config, seed=args.seed, tags=_objects(args),
                                        realtime=not args.fast, health=health, reader=request)
@@ -171,12 +189,12 @@ def _run(args: argparse.Namespace, array: ArrayDefinition, calibration: Calibrat
                  f"and started; receiving at {session.radio.sample_rate_hz / 1e6:g} MS/s")
         _report_reader(session)
         if args.record is None:
-            return _loop(args, session, locator, view)
+            return _loop(args, session, locator, view, sink)
 
         with _writer(args.record, session, array) as writer:
             session.record(writer)
             try:
-                return _loop(args, session, locator, view)
+                return _loop(args, session, locator, view, sink)
             finally:
                 _finish_recording(writer, session)
 
@@ -185,7 +203,7 @@ def _health_line(text: str) -> None:
     print(f"polo: health: {text}", file=sys.stderr, flush=True)
 
 
-def _loop(args: argparse.Namespace, session: Any, locator: Any, view: TerminalView | None) -> int:
+def _loop(args: argparse.Namespace, session: Any, locator: Any, view: TerminalView | None, sink: Any) -> int:
     from polo.fixes import fix_line, fix_record
 
     fs = session.radio.sample_rate_hz
@@ -208,10 +226,14 @@ def _loop(args: argparse.Namespace, session: Any, locator: Any, view: TerminalVi
             view.fix(record)
         else:
             print(fix_line(record), flush=True)
+        if sink is not None:
+            sink.fix(record)
         if args.fixes is not None and count >= args.fixes:
             break
     for problem in session.receiver.finish().status.problems:
         _health_line(problem)
+        if sink is not None:
+            sink.health(problem)
     return 0
 
 

@@ -56,7 +56,7 @@ def test_polo_run_on_the_hardware_path(tmp_path: Path, monkeypatch: pytest.Monke
                                        capsys: pytest.CaptureFixture[str]) -> None:
     cal = tmp_path / "cal.npz"
     save_calibration(prepare(ARRAY, "outdoor", 0).calibration, cal)
-    world = EmulatedWorld(make_scene("room", seed=4))
+    world = EmulatedWorld(make_scene("outdoor", seed=4))
     world.place_tag(EPC, (-0.9, 2.6, 0.0))
     chain = SignalChainConfig()
     with EmulatedBoard(BoardClock(ppm=chain.clock_ppm), pace_baud=0, driven=True) as board:
@@ -73,7 +73,9 @@ def test_polo_run_on_the_hardware_path(tmp_path: Path, monkeypatch: pytest.Monke
     fixes = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
     assert len(fixes) == 12 and all(f["epc"] == EPC and f["mode"] == "far" for f in fixes)
     truth = np.rad2deg(np.arctan2(-0.9, 2.6))
-    assert np.median([abs(f["theta_deg"] - truth) for f in fixes]) < 3.0
+    # Outdoors the bearing is limited by the pipeline, not by a room's multipath (the localizers' own tests): a
+    # hardware path that mis-times, drops or mixes up elements shows here as degrees, not tenths.
+    assert np.median([abs(f["theta_deg"] - truth) for f in fixes]) < 0.5
     # The radio was set up as an N210 wants it, and the board left stopped.
     assert ("dc_offset", False) in device.calls and any(w == "freq" for w, _ in device.calls)
     assert [getattr(c, "mode", None) for c in streamer.commands][-1] == "stop"

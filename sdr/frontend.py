@@ -23,10 +23,27 @@ from scipy import signal
 
 from polo.errors import PoloError
 from polo.peaks import parabolic_offset
+from polo.sdr.decimation import HALFBAND_TAPS, cascade_taps, halfband_stages, predecimate
 
 
 class NoCarrierError(PoloError):
     """No reader carrier in the captured band."""
+
+
+# The front end's lowest output rate (see FrontEndConfig.for_reply): 100 samples per 50 us slot.
+MIN_OUTPUT_RATE_HZ = 2e6
+# Fewest samples per chip (1 / 2 BLF) a capture must give: FM0 at BLF 640 kHz decoded 22 of 26 EPC replies at
+# 3.125 MS/s (2.4 per chip) and all at 3.57 MS/s (2.8) on the signal chain.
+MIN_SAMPLES_PER_CHIP = 2.75
+
+
+def check_rate_carries(sample_rate_hz: float, blf_hz: float) -> None:
+    """One-line :class:`PoloError` when a capture at ``sample_rate_hz`` cannot carry a tag reply at ``blf_hz``."""
+    need_hz = MIN_SAMPLES_PER_CHIP * 2 * blf_hz
+    if sample_rate_hz < need_hz:
+        raise PoloError(f"a sample rate of {sample_rate_hz / 1e6:g} MS/s cannot carry BLF {blf_hz / 1e3:g} kHz "
+                        f"(it needs {MIN_SAMPLES_PER_CHIP:g} samples per chip): capture at {need_hz / 1e6:.2f} "
+                        "MS/s or more, or choose a slower RF mode")
 
 
 @dataclass(frozen=True)
@@ -49,12 +66,21 @@ class FrontEndConfig:
 
     @classmethod
     def for_reply(cls, sample_rate_hz: float, blf_hz: float) -> FrontEndConfig:
-        """Filter and decimation for a tag's BLF: about 4 samples per chip (1 / 2 BLF) after decimation, and a
-        pass band of 2.5 BLF (the subcarrier and its data sidebands; the 3rd harmonic carries 1/9)."""
-        decimation = max(1, int(sample_rate_hz // (8 * blf_hz)))
+        """Filter and decimation for a tag's BLF: at least 4 samples per chip (1 / 2 BLF) after decimation,
+        a pass band of 2.5 BLF (the subcarrier and its data sidebands; the 3rd harmonic carries 1/9), and
+        an output rate of at least ``MIN_OUTPUT_RATE_HZ``.
+
+        The floor keeps the filter short in time: its taps grow with the decimation (16 per step keep what
+        aliases into the output band as far down at 25 MS/s as at 4), and a slot's step is smeared over the
+        filter's length. Decimating 4 MS/s to 333 kS/s for BLF 40 kHz made it 48 us, a whole 50 us slot:
+        the slot levels then held the tag's reply and Miller-2 at 40 kHz lost a third of its EPC replies.
+        At the floor the filter spans about 8 us at every rate. Raises :class:`PoloError` when the rate
+        cannot carry the BLF (:func:`check_rate_carries`).
+        """
+        check_rate_carries(sample_rate_hz, blf_hz)
+        decimation = max(1, int(sample_rate_hz // max(MIN_OUTPUT_RATE_HZ, 8 * blf_hz)))
         out = sample_rate_hz / decimation
-        # The transition band narrows with the taps: 16 per decimation step keep what aliases into the output
-        # band as far down at 25 MS/s as at 4 (the overlap-save filter's cost hardly depends on the taps).
+        # The overlap-save filter's cost hardly depends on the taps.
         return cls(sample_rate_hz=sample_rate_hz, decimation=decimation,
                    bandwidth_hz=min(0.4 * out, max(2.5 * blf_hz, 0.1 * out)),
                    filter_taps=max(33, 16 * decimation + 1))
@@ -119,14 +145,27 @@ class FrontEnd:
 
     def __init__(self, config: FrontEndConfig = FrontEndConfig()) -> None:
         self.config = config
-        cutoff = config.bandwidth_hz / (config.sample_rate_hz / 2)
-        self.taps = signal.firwin(config.filter_taps, cutoff).astype(np.float32)
-        d = config.decimation
+        # At 12.5-25 MS/s the rate is first halved by half-band stages (:mod:`polo.sdr.decimation`) and the
+        # channel filter runs after them, with as many taps less as keep the cascade's span that of
+        # ``filter_taps`` input samples (a slot's step is smeared over it).
+        self.stages = halfband_stages(config.sample_rate_hz, config.decimation, config.bandwidth_hz)
+        pre = 1 << self.stages
+        mid_rate_hz = config.sample_rate_hz / pre
+        span = (config.filter_taps - 1 - (HALFBAND_TAPS - 1) * (pre - 1)) // pre
+        final_taps = config.filter_taps if pre == 1 else max(3, span | 1)
+        self._final = signal.firwin(final_taps, config.bandwidth_hz / (mid_rate_hz / 2)).astype(np.float32)
+        # The whole cascade as one input-rate filter: what the TCE references and the noise model see.
+        self.taps = self._final if pre == 1 else cascade_taps(self.stages, self._final.astype(np.float64)).astype(
+            np.float32)
+        d = self._final_decimation = config.decimation // pre
         # Overlap-save frames: a multiple of the decimation, at least 1024 and four times the taps' span; the
         # 1 / decimation of the spectral fold is taken into the taps' spectrum.
-        self._lead = -(-(self.taps.size - 1) // d) * d
+        self._lead = -(-(self._final.size - 1) // d) * d
         self._fft_len = d << max(int(np.ceil(np.log2(max(1024, 4 * self._lead) / d))), 0)
         self._spectrum_at_dc = self._moved_spectrum(0.0)
+        # Zeros either side of a block before the half-band stages, a whole number of outputs: the stages' own
+        # tails then reach the channel filter, so the cascade equals :attr:`taps` up to the block's ends.
+        self._pad = -(-(self.taps.size // 2) // config.decimation) * config.decimation if self.stages else 0
 
     @property
     def noise_excess(self) -> float:
@@ -228,15 +267,25 @@ class FrontEnd:
 
     def channel_filter(self, x: np.ndarray) -> np.ndarray:
         """Linear-phase low-pass around the carrier, delay compensated, decimated: output sample j is input
-        sample j * decimation (complex64)."""
-        return self._decimating_filter(np.asarray(x, dtype=np.complex64))
+        sample j * decimation (complex64); the filter is :attr:`taps` (the half-band stages and the channel
+        filter after them)."""
+        x = np.asarray(x, dtype=np.complex64)
+        if self.stages == 0:
+            return self._decimating_filter(x)
+        return self._trim(self._decimating_filter(predecimate(x, self.stages, pad=self._pad)), x.size)
+
+    def _trim(self, y: np.ndarray, n: int) -> np.ndarray:
+        """The outputs of a block of ``n`` input samples out of those of the block padded by ``_pad``."""
+        first = self._pad // self.config.decimation
+        return y[first : first + -(-n // self.config.decimation)]
 
     def _moved_spectrum(self, omega: float) -> np.ndarray:
-        """Spectrum of the taps moved to ``omega`` (rad per input sample) about their centre, over the fold's
-        1 / decimation (one short FFT per block: the carrier's frequency is refined in every block)."""
-        centre = (self.taps.size - 1) // 2
-        taps = self.taps * np.exp(1j * omega * (np.arange(self.taps.size) - centre))
-        return (sfft.fft(taps, self._fft_len) / self.config.decimation).astype(np.complex64)
+        """Spectrum of the channel filter's taps moved to ``omega`` (rad per sample at its input) about their
+        centre, over the fold's 1 / decimation (one short FFT per block: the carrier's frequency is refined in
+        every block)."""
+        centre = (self._final.size - 1) // 2
+        taps = self._final * np.exp(1j * omega * (np.arange(self._final.size) - centre))
+        return (sfft.fft(taps, self._fft_len) / self._final_decimation).astype(np.complex64)
 
     def _decimating_filter(self, x: np.ndarray, omega: float = 0.0, dc: complex = 0j, cross: float = 0.0,
                            scale: float = 1.0) -> np.ndarray:
@@ -246,9 +295,10 @@ class FrontEnd:
         Overlap-save that computes only the kept samples: each frame's spectrum is folded to 1/decimation of
         its length before the inverse FFT (aliasing in frequency is decimation in time), which halves the
         inverse transforms at decimation 2. Filtering with the taps moved to the carrier and mixing the
-        output is filtering the mixed input: the mixer then runs at the output rate.
+        output is filtering the mixed input: the mixer then runs at the output rate. After half-band stages,
+        x is at their output rate and only the channel filter's own decimation is left.
         """
-        d = self.config.decimation
+        d = self._final_decimation
         size, lead = self._fft_len, self._lead
         n = x.size
         n_out = -(-n // d)
@@ -259,7 +309,7 @@ class FrontEnd:
         step = size - lead
         frames = -(-n_out // (step // d))
         xp = np.empty((frames - 1) * step + size, dtype=np.complex64)
-        delay = lead - (self.taps.size - 1) // 2
+        delay = lead - (self._final.size - 1) // 2
         xp[:delay] = 0
         self.correct(x, dc, cross, scale, out=xp[delay : delay + n])
         xp[delay + n :] = 0
@@ -299,7 +349,7 @@ class FrontEnd:
         parts = (x.real, x.imag)
         for w, k, o in zip(waves, lane.tolist(), offset.tolist(), strict=True):
             parts[k][o : o + w.size] = w
-        y = self._decimating_filter(x)
+        y = self.channel_filter(x)
         out = (y.real, y.imag)
         return [out[k][o // d : o // d + -(-w.size // d)]
                 for w, k, o in zip(waves, lane.tolist(), offset.tolist(), strict=True)]
@@ -308,6 +358,11 @@ class FrontEnd:
         """DC and IQ imbalance removed, carrier at 0 Hz, channel filtered and decimated (complex64); the mixer's
         phase counts from sample 0 of the capture (each slot's carrier phase is measured again downstream)."""
         omega = 2 * np.pi * carrier.freq_hz / self.config.sample_rate_hz
+        if self.stages:
+            # Corrected and mixed to 0 Hz in the half-band stages' first pass, at the input rate.
+            z = predecimate(samples, self.stages, carrier.dc, carrier.iq_cross, carrier.iq_scale, omega,
+                            start_sample, self._pad)
+            return self._trim(self._decimating_filter(z), len(samples))
         y = self._decimating_filter(np.asarray(samples, dtype=np.complex64), omega, carrier.dc, carrier.iq_cross,
                                     carrier.iq_scale)
         d = self.config.decimation

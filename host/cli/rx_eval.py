@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 import time
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -20,6 +20,87 @@ from polo.cli.common import (
 )
 from polo.cli.main import CommandTree, add_array_option
 
+if TYPE_CHECKING:
+    from polo.sdr.emulator.reader import ReaderConfig
+
+
+def _divide_ratio(text: str) -> float:
+    """An argparse type: Gen2's divide ratio, 8 or 64/3 (also written 21.33)."""
+    value = 64.0 / 3.0 if text.strip() in ("64/3", "21.33", "21.333") else None
+    if value is None:
+        try:
+            value = float(text)
+        except ValueError:
+            value = 0.0
+    if abs(value - 8.0) > 1e-9 and abs(value - 64.0 / 3.0) > 1e-3:
+        raise argparse.ArgumentTypeError(f"{text} is not a Gen2 divide ratio: use 8 or 64/3")
+    return 64.0 / 3.0 if abs(value - 64.0 / 3.0) <= 1e-3 else 8.0
+
+
+def add_link_options(p: argparse.ArgumentParser, default_rate_hz: float = 4e6) -> None:
+    """The reader's link settings and the capture rate (a mode of the table, explicit options override it)."""
+    p.add_argument("--mode", type=non_negative_int, default=None,
+                   help="a reader RF mode of hw/reader_modes.toml (its M, BLF, Tari, PIE and DR); the options "
+                        "below override it")
+    p.add_argument("--blf-hz", type=positive_float, default=None, help="backscatter link frequency (40e3-640e3)")
+    p.add_argument("--miller", type=int, choices=(1, 2, 4, 8), default=None, help="tag encoding: 1 = FM0, 2/4/8")
+    p.add_argument("--tari-us", type=positive_float, default=None, help="reader data-0 length (6.25-25 us)")
+    p.add_argument("--trext", type=int, choices=(0, 1), default=None, help="pilot tone before the preamble")
+    p.add_argument("--dr", type=_divide_ratio, default=None, help="divide ratio of the Query: 8 or 64/3")
+    p.add_argument("--sample-rate-hz", type=positive_float, default=default_rate_hz,
+                   help="capture rate (POLO's 4 MS/s; the N210 gives 100e6 / even decimation, 3.125e6-25e6 over "
+                        "gigabit Ethernet)")
+
+
+def reader_from(args: argparse.Namespace) -> ReaderConfig:
+    """The emulated reader's settings from the link options; a combination outside Gen2's ranges or a BLF the
+    capture rate cannot carry is a one-line PoloError."""
+    from dataclasses import replace
+
+    from polo.errors import PoloError
+    from polo.sdr.emulator.reader import ReaderConfig
+    from polo.sdr.frontend import check_rate_carries
+    from polo.sdr.gen2.rf_modes import reader_mode
+
+    if not 1e6 <= args.sample_rate_hz <= 50e6:
+        raise PoloError(f"--sample-rate-hz {args.sample_rate_hz:g} must be within 1e6-50e6 (a USRP's host rates)")
+    reader = ReaderConfig()
+    if args.mode is not None:
+        mode = reader_mode(args.mode)
+        reader = replace(reader, m=mode.m, blf_hz=mode.blf_hz, tari_s=mode.tari_s, rtcal_tari=1.0 + mode.pie,
+                         dr=mode.dr)
+    if args.miller is not None:
+        reader = replace(reader, m=args.miller)
+    if args.blf_hz is not None:
+        reader = replace(reader, blf_hz=args.blf_hz)
+    if args.tari_us is not None:
+        reader = replace(reader, tari_s=args.tari_us * 1e-6)
+    if args.trext is not None:
+        reader = replace(reader, trext=bool(args.trext))
+    if args.dr is not None:
+        reader = replace(reader, dr=args.dr)
+    if not 6.25e-6 - 1e-12 <= reader.tari_s <= 25e-6 + 1e-12:
+        raise PoloError(f"--tari-us {reader.tari_s * 1e6:g} is outside Gen2's 6.25-25 us")
+    if not 40e3 - 1e-6 <= reader.blf_hz <= 640e3 + 1e-6:
+        raise PoloError(f"--blf-hz {reader.blf_hz:g} is outside Gen2's 40e3-640e3")
+    rtcal_s = reader.rtcal_tari * reader.tari_s
+    trcal_s = reader.dr / reader.blf_hz
+    if not 1.1 * rtcal_s - 1e-9 <= trcal_s <= 3.0 * rtcal_s + 1e-9:
+        lo, hi = reader.dr / (3.0 * rtcal_s), reader.dr / (1.1 * rtcal_s)
+        raise PoloError(
+            f"BLF {reader.blf_hz / 1e3:g} kHz with DR {reader.dr:.4g} needs TRcal {trcal_s * 1e6:.1f} us, outside "
+            f"Gen2's 1.1-3 RTcal ({1.1 * rtcal_s * 1e6:.1f}-{3 * rtcal_s * 1e6:.1f} us at Tari "
+            f"{reader.tari_s * 1e6:g} us, which give BLF {lo / 1e3:.0f}-{hi / 1e3:.0f} kHz): change --dr, --tari-us "
+            "or --blf-hz")
+    check_rate_carries(args.sample_rate_hz, reader.blf_hz)
+    return reader
+
+
+def link_report(reader: ReaderConfig, sample_rate_hz: float) -> dict[str, Any]:
+    """The link settings an evaluation ran at, for its JSON report."""
+    return {"miller": reader.m, "blf_hz": reader.blf_hz, "tari_us": round(reader.tari_s * 1e6, 6),
+            "trext": reader.trext, "dr": reader.dr, "sample_rate_hz": sample_rate_hz}
+
 
 def register(tree: CommandTree) -> None:
     ev = tree.eval.add_parser("tce", help="TCE phase and angular noise, decode success, via the signal chain")
@@ -33,16 +114,16 @@ def register(tree: CommandTree) -> None:
     ev.add_argument("--directions-deg", type=finite_floats, default="-50,-25,0,25,50",
                     help="comma-separated directions")
     ev.add_argument("--json", action="store_true", help="print one JSON object")
+    add_link_options(ev)
     add_array_option(ev)
     ev.set_defaults(handler=run_eval_tce)
     b = tree.bench.add_parser("rx", help="receiver throughput (front end, decoding, TCE) on one core")
     b.add_argument("--seconds", type=duration_s, default=1.0, help="length of the emulated capture")
-    b.add_argument("--sample-rate-hz", type=positive_float, default=4e6,
-                   help="capture rate (POLO's 4 MS/s; 25e6 is the N210's top rate over gigabit Ethernet)")
     b.add_argument("--seed", type=non_negative_int, default=0)
     b.add_argument("--repeats", type=positive_int, default=3,
                    help="timed runs of the receiver over the same capture; the fastest is reported")
     b.add_argument("--json", action="store_true", help="print one JSON object")
+    add_link_options(b)
     add_array_option(b)
     b.set_defaults(handler=run_bench_rx)
 
@@ -68,12 +149,15 @@ def run_eval_tce(args: argparse.Namespace) -> int:
     from polo.localize.ssde import Ssde
     from polo.sdr.emulator.physics import UNIT_SEED, ArrayPhysics
     from polo.sdr.emulator.scene import make_scene
-    from polo.sdr.emulator.signal_chain import SignalChainTce
+    from polo.sdr.emulator.signal import SignalConfig
+    from polo.sdr.emulator.signal_chain import SignalChainConfig, SignalChainTce
 
+    reader = reader_from(args)
     array = array_from(args)
     directions = _directions(args.directions_deg)
     physics = ArrayPhysics.build(array, seed=UNIT_SEED)
-    chain = SignalChainTce(physics, make_scene(args.scene, seed=args.seed))
+    config = SignalChainConfig(reader=reader, signal=SignalConfig(sample_rate_hz=args.sample_rate_hz))
+    chain = SignalChainTce(physics, make_scene(args.scene, seed=args.seed), config)
     rng = np.random.default_rng([args.seed, 7])
     progress("calibrating (channel-level, outdoor) for the SSDE of the angular noise")
     setup = prepare(array, "outdoor", args.seed, progress=progress)
@@ -112,13 +196,13 @@ def run_eval_tce(args: argparse.Namespace) -> int:
         "predicted_phase_noise_rad": float(np.mean(stds) / np.sqrt(2)) if stds else None,
         # The link budget's per-sample SNR at the object (mean over the directions, in dB).
         "snr_db": float(np.mean(snr)) if snr else None,
+        "link": link_report(reader, args.sample_rate_hz),
     }
     emit_report(report, args.json)
     return 0
 
 
 def run_bench_rx(args: argparse.Namespace) -> int:
-    from polo.errors import PoloError
     from polo.sdr.emulator.physics import UNIT_SEED, ArrayPhysics
     from polo.sdr.emulator.reader import TagSpec
     from polo.sdr.emulator.scene import make_scene
@@ -126,10 +210,9 @@ def run_bench_rx(args: argparse.Namespace) -> int:
     from polo.sdr.emulator.signal_chain import DEFAULT_EPC, SignalChainConfig, SignalChainTce
     from polo.sdr.receiver import Receiver, ReceiverResult
 
-    if not 1e6 <= args.sample_rate_hz <= 50e6:
-        raise PoloError(f"--sample-rate-hz {args.sample_rate_hz:g} must be within 1e6-50e6 (a USRP's host rates)")
+    reader = reader_from(args)
     array = array_from(args)
-    config = SignalChainConfig(signal=SignalConfig(sample_rate_hz=args.sample_rate_hz))
+    config = SignalChainConfig(reader=reader, signal=SignalConfig(sample_rate_hz=args.sample_rate_hz))
     chain = SignalChainTce(ArrayPhysics.build(array, seed=UNIT_SEED), make_scene("room", seed=args.seed), config)
     tag = TagSpec(DEFAULT_EPC, (1.0, 2.8, 0.0), chain.config.tag_blf_error)
     progress(f"rendering {args.seconds:g} s of emulated IQ (not timed)")
@@ -163,6 +246,7 @@ def run_bench_rx(args: argparse.Namespace) -> int:
         "snapshots": len(result.snapshots),
         "used_replies": result.status.used_replies,
         "decode_success": result.status.decode_success,
+        "link": link_report(reader, args.sample_rate_hz),
     }
     emit_report(report, args.json)
     return 0

@@ -55,7 +55,9 @@ class SignalChainConfig:
 
     ``clock_ppm``: the MCU slot clock's error (a calibrated MSP430 DCO is within about 1 %: 3000 ppm is a
     typical draw); ``board_start_s``: when the board's first frame starts relative to the radio's sample 0;
-    ``tag_blf_error``: the object tag's BLF offset (tags' oscillators: a few percent).
+    ``tag_blf_error``: the object tag's BLF offset (tags' oscillators: a few percent). ``learn_link``: the
+    receiver reads the link (M, TRext, BLF) off the reader's Queries, as a live receiver does, instead of being
+    told the reader's settings.
     """
 
     measurement: MeasurementConfig = MeasurementConfig()
@@ -67,6 +69,7 @@ class SignalChainConfig:
     board_start_s: float = 0.37e-3
     tag_blf_error: float = 0.02
     extra_tags: tuple[TagSpec, ...] = field(default=())
+    learn_link: bool = False
 
     def noise_dbc(self) -> float:
         """Noise per sample relative to the carrier that gives ``measurement.snr_db`` at the reference (at the
@@ -85,9 +88,9 @@ class SignalChainTce:
         fs = config.signal.sample_rate_hz
         rx = ReceiverConfig(
             sample_rate_hz=fs,
-            frontend=FrontEndConfig.for_reply(fs, config.reader.blf_hz),
+            frontend=None if config.learn_link else FrontEndConfig.for_reply(fs, config.reader.blf_hz),
             plan=config.plan,
-            reply=config.reader.reply_format,
+            reply=None if config.learn_link else config.reader.reply_format,
         )
         self.receiver_config = rx
         # The link levels of the channel-level model, so both measurements face the same budget.

@@ -23,6 +23,7 @@ from scipy.ndimage import uniform_filter1d
 from polo.peaks import parabolic_offset
 from polo.sdr.gen2.chips import block_any, block_mean, fast_len
 from polo.sdr.gen2.crc import crc16_ok_rows
+from polo.sdr.gen2.kernels import grid_integrals
 from polo.sdr.gen2.tag_encoding import SHORTEST_EPC_BITS, ReplyFormat, preamble_chips, reply_chips_rows
 from polo.sdr.gen2.trellis import initial_state, viterbi_rows
 
@@ -65,29 +66,14 @@ class _Rows:
         np.cumsum(cs[:, 1 : n + 1], axis=1, out=cs[:, 1 : n + 1])
         cs[:, n + 1 :] = cs[:, n : n + 1]
         self.fp = cs.ravel()
-        self.fp_next = self.fp[1:]
         self.n = n
 
     def grid(self, rows: np.ndarray, start: np.ndarray, step: np.ndarray, count: int) -> np.ndarray:
-        """Integrals (G, count) of rows (G,) at times start + step x k, k = 0 .. count - 1."""
-        u = np.multiply.outer(step, np.arange(count, dtype=np.float64))
-        u += (start + 0.5)[:, None]
-        # Times beyond a row's ends take its end values. The times are linear in k, so the first and last
-        # column bound them.
-        ends = u[:, :: max(count - 1, 1)]
-        if count and (ends.min() < 0.0 or ends.max() > self.n + 1.0):
-            np.clip(u, 0.0, self.n + 1.0, out=u)
-        # The times are not negative, so truncation is the floor.
-        flat = u.astype(np.int64)
-        frac = np.subtract(u, flat, out=u)
-        flat += (rows * self.stride)[:, None]
-        # The indices are in range, so "wrap" only skips the bounds check (and the copy "raise" makes of out).
-        lo = self.fp.take(flat, mode="wrap")
-        out = self.fp_next.take(flat, mode="wrap")
-        out -= lo
-        out *= frac
-        out += lo
-        return out
+        """Integrals (G, count) of rows (G,) at times start + step x k, k = 0 .. count - 1 (times beyond a row's
+        ends take its end values; a compiled gather, :func:`polo.sdr.gen2.kernels.grid_integrals`)."""
+        return grid_integrals(self.fp, self.stride, self.n, np.ascontiguousarray(rows, dtype=np.int64),
+                              np.ascontiguousarray(start, dtype=np.float64),
+                              np.ascontiguousarray(step, dtype=np.float64), int(count))
 
     def chips(self, rows: np.ndarray, start: np.ndarray, period: np.ndarray, count: int) -> np.ndarray:
         """Chip integrals (G, count) for rows (G,), chip edges at start + period x k."""
@@ -335,10 +321,10 @@ def _decode_pass(
     cs2 = np.zeros((b, total_chips + 1))
     np.cumsum(c * c, axis=1, out=cs2[:, 1:])
     energy = cs2[:, n_pre:] - cs2[:, :-n_pre]
-    high = _percentile_rows(energy, 0.9)
     # A window follows its detected burst, so its reply starts within its first chips: the lags of two
     # preambles are searched first, all of them only in the rows without a match there.
     last = counts - n_pre
+    high = _percentile_rows(energy, 0.9)
     k0, quality, polarity, sure = _preamble_search(c, energy, high, pre, last, accept, min(2 * n_pre, energy.shape[1]))
     again = np.flatnonzero(~sure)
     if again.size:

@@ -24,7 +24,7 @@ import numpy as np
 from scipy import signal
 
 from polo.errors import PoloError
-from polo.sdr.gen2.chips import block_any, block_mean
+from polo.sdr.kernels import slots as kernels
 
 
 class NoSwitchingError(PoloError):
@@ -103,13 +103,7 @@ def carrier_model(al: SlotAlignment, y: np.ndarray, span: int, phases: int = 16)
     and per 1/16-sample phase of the fractional boundary. Subtracting the model leaves the tag's signal.
     """
     n = y.size
-    lengths = np.diff(al.starts)
-    a = int(al.starts[0])
-    b = min(a + int(lengths.sum()), n)
-    model = np.empty(n, dtype=np.complex64)
-    model[a:b] = np.repeat(al.levels.astype(np.complex64), lengths)[: b - a]
-    model[:a] = al.levels[0]
-    model[b:] = al.levels[-1]
+    model = kernels.piecewise_levels(al.starts, al.levels.astype(np.complex64), n)
     if al.levels.size < 3:
         return model
     delta = np.diff(al.levels).astype(np.complex64)
@@ -118,40 +112,13 @@ def carrier_model(al: SlotAlignment, y: np.ndarray, span: int, phases: int = 16)
     inside = np.flatnonzero((hard >= span) & (hard + span < n))
     delta, hard = delta[inside], hard[inside]
     frac = np.clip(((exact[inside] - hard + 0.5) * phases).astype(np.int64), 0, phases - 1)
-    rows = hard[:, None] + np.arange(-span, span + 1)[None, :]
     # The LS mean of (y - m) / step with weights |step|^2 is sum conj(step) (y - m) / sum |step|^2 (no
     # division per sample); boundaries between two valid slots only.
     both = (al.valid[:-1] & al.valid[1:])[inside]
     weight = np.where(both, np.conj(delta), 0).astype(np.complex64)
-    weighted = (y[rows] - model[rows]) * weight[:, None]
-    # Sums per (phase, offset) cell: a one-hot (phase x boundary) matrix times the boundaries' windows.
-    onehot = np.zeros((phases, frac.size), dtype=np.float32)
-    onehot[frac, np.arange(frac.size)] = 1.0
-    sums = (onehot @ weighted.view(np.float32)).view(np.complex64)
-    total = onehot @ (np.abs(delta) ** 2 * both).astype(np.float32)
-    shape = sums / np.where(total > 0, total, 1)[:, None]
-    corr = delta[:, None] * shape[frac]
-    if np.all(np.diff(hard) > 2 * span):
-        # Boundaries further apart than the transient's window (always, for slots of many samples): no
-        # index repeats, so a plain indexed add does what np.add.at does, many times faster.
-        model[rows] += corr
-    else:
-        np.add.at(model, rows.ravel(), corr.ravel())
+    shape = kernels.transient_shape(y, model, hard, frac, weight, span, phases)
+    kernels.add_transients(model, hard, frac, delta, shape, span)
     return model
-
-
-def _window_means(x: np.ndarray, width: int) -> np.ndarray:
-    """Mean of x[n : n + width] for every n with a full window (length x.size - width + 1)."""
-    c = np.concatenate([[0], np.cumsum(x, dtype=np.complex128)])
-    return (c[width:] - c[:-width]) / width
-
-
-def edge_energy(x: np.ndarray, width: int) -> np.ndarray:
-    """|mean(x[n:n+w]) - mean(x[n-w:n])|^2 at every n (zero where a window leaves the block)."""
-    m = _window_means(x, width)
-    e = np.zeros(x.size)
-    e[width : x.size - width + 1] = np.abs(m[width:] - m[: m.size - width]) ** 2
-    return e
 
 
 def reader_activity(x: np.ndarray, max_gap: int, margin: int = 8) -> np.ndarray:
@@ -160,40 +127,11 @@ def reader_activity(x: np.ndarray, max_gap: int, margin: int = 8) -> np.ndarray:
     Low pulses closer than ``max_gap`` samples (the longest PIE symbol, TRcal) belong to one command; the
     mask stops ``margin`` samples after a command's last rising edge, so the tag's reply (T1 later) is kept.
     """
-    power = x.real**2 + x.imag**2
     # PIE depth is 80-100 %: a low pulse is below half the median amplitude (the median from a subsample:
-    # the carrier is on most of the time).
-    low = np.flatnonzero(power < 0.25 * float(np.median(power[::7])))
-    if low.size == 0:
-        return np.zeros(x.size, dtype=bool)
-    breaks = np.flatnonzero(np.diff(low) > max_gap)
-    first = np.clip(low[np.concatenate([[0], breaks + 1])] - margin, 0, x.size)
-    last = np.clip(low[np.concatenate([breaks, [low.size - 1]])] + margin + 1, 0, x.size)
-    # Commands whose margins touch are one; then the mask is runs of False, True, False, ...
-    apart = first[1:] > last[:-1]
-    first, last = first[np.concatenate([[True], apart])], last[np.concatenate([apart, [True]])]
-    runs = np.diff(np.concatenate([[0], np.column_stack([first, last]).ravel(), [x.size]]))
-    return np.repeat(np.arange(runs.size) % 2 == 1, runs)
-
-
-def _segment_sums(v: np.ndarray, a: np.ndarray, b: np.ndarray, dtype: type) -> np.ndarray:
-    """Sums of v[a[k] : b[k]] (0 where empty) over ordered segments inside [0, v.size] (b[k] <= a[k + 1])."""
-    idx = np.stack([a, b], axis=1).ravel()
-    # reduceat sums from each index to the next and from the last to the end of v, so an index at v.size
-    # is left out (its segment then runs to the end); empty segments get v[a] and are zeroed.
-    keep = idx < v.size
-    sums: np.ndarray = np.zeros(idx.size, dtype=dtype)
-    if keep.any():
-        sums[keep] = np.add.reduceat(v, idx[keep], dtype=dtype)
-    out = sums[0::2]
-    out[b <= a] = 0
-    return out
-
-
-def _dilate(mask: np.ndarray, radius: int) -> np.ndarray:
-    c = np.concatenate([[0], np.cumsum(mask, dtype=np.int64)])
-    idx = np.arange(mask.size)
-    return (c[np.clip(idx + radius + 1, 0, mask.size)] - c[np.clip(idx - radius, 0, mask.size)]) > 0
+    # the carrier is on most of the time; compared in the samples' precision).
+    sub = x[::7]
+    threshold = 0.25 * float(np.median(sub.real**2 + sub.imag**2))
+    return kernels.command_mask(x, x.real.dtype.type(threshold), max_gap, margin)
 
 
 def align_slots(x: np.ndarray, plan: SlotPlan, sample_rate_hz: float, busy: np.ndarray,
@@ -224,13 +162,10 @@ def align_slots(x: np.ndarray, plan: SlotPlan, sample_rate_hz: float, busy: np.n
     starts = np.round(first + k * period).astype(np.int64)
     # Levels from the settled samples the reader's commands leave free; the frame statistics use only
     # slots with no command at all.
-    free = ~busy
     a = np.clip(starts[:-1] + guard, 0, x.size)
     b = np.clip(starts[1:] - tail_samples, 0, x.size)
-    n_free = _segment_sums(free.view(np.int8), a, b, np.int32)
-    # x times the 0/1 mask (faster than np.where; the front end's samples are finite), summed in single
-    # precision: a slot's hundred samples lose nothing there, and reduceat does not convert on the fly.
-    levels = _segment_sums(x * free.astype(np.float32), a, b, np.complex64) / np.maximum(n_free, 1)
+    sums, n_free = kernels.free_sums(x, busy, a, b)
+    levels = sums / np.maximum(n_free, 1)
     inside = (starts[:-1] >= 0) & (starts[1:] <= x.size) & (b - a > guard)
     clean = inside & (n_free == b - a)
     valid = inside & (n_free >= 0.25 * (b - a))
@@ -245,10 +180,9 @@ def align_slots(x: np.ndarray, plan: SlotPlan, sample_rate_hz: float, busy: np.n
     _check_switching(folded, noise)
     state = np.asarray(frame)[np.mod(position + shift, n_frame)]
     n_states = plan.elements + 2
-    state_levels = np.zeros(n_states, dtype=np.complex128)
-    for s in range(n_states):
-        sel = np.asarray(frame)[np.mod(np.arange(n_frame) + shift, n_frame)] == s
-        state_levels[s] = folded[sel].mean() if np.any(sel) else np.nan
+    of_position = np.asarray(frame)[np.mod(np.arange(n_frame) + shift, n_frame)]
+    state_levels, visits = grouped_mean(of_position, folded, np.ones(n_frame), n_states)
+    state_levels[visits == 0] = np.nan
     if not np.all(np.isfinite(state_levels[: plan.elements + 1])):
         raise NoSwitchingError(f"the frame {frame} does not visit every TCE state 0..{plan.elements}")
     # Slots the reader's commands mostly cover: the state's level times the carrier's common factor, the
@@ -288,11 +222,8 @@ def _edge_decimation(nominal: float) -> int:
 def _slot_grid(x: np.ndarray, busy: np.ndarray, nominal: float, tolerance: float) -> tuple[float, float]:
     """(period, first boundary) in samples of ``x``, searched over the clock ``tolerance``."""
     dec = _edge_decimation(nominal)
-    xd = block_mean(x, dec)
-    bd = block_any(busy, dec)
     width = max(4, int(nominal / dec // 8))
-    e = edge_energy(xd, width)
-    e[_dilate(bd, width + 2)] = 0.0
+    e = kernels.edge_energy(x, busy, dec, width, width + 2)
     period, first = _periodicity(e, nominal / dec, tolerance)
     offsets = np.arange(-width, width + 1)
     period, first, _ = _refine_edges(lambda centre, mid: (e[centre[:, None] + offsets], e[mid]), e.size,
@@ -336,28 +267,13 @@ def _track(x: np.ndarray, busy: np.ndarray, nominal: float,
            predicted: tuple[float, float]) -> tuple[float, float, float]:
     """(period, first boundary, edge contrast) refined from a prediction."""
     dec = _edge_decimation(nominal)
-    xd = block_mean(x, dec)
-    bd = block_any(busy, dec)
     width = max(4, int(nominal / dec // 8))
-    n = xd.size
-
-    def local(at: np.ndarray, reach: int) -> tuple[np.ndarray, np.ndarray]:
-        # Running sums of xd over [at - reach, at + reach] (a leading zero), and whether that window lies
-        # inside the block, away from the reader's commands (by the margin _slot_grid dilates them with).
-        lo = np.clip(at - reach, 0, n - 2 * reach)
-        c = np.zeros((at.size, 2 * reach + 1), dtype=np.complex128)
-        c[:, 1:] = xd[lo[:, None] + np.arange(2 * reach)]
-        np.cumsum(c, axis=1, out=c)
-        quiet = ~bd[np.clip(lo[:, None] + np.arange(-2, 2 * reach + 3), 0, n - 1)].any(axis=1)
-        return c, quiet & (at - reach >= 0) & (at + reach <= n)
+    n = x.size // dec
 
     def energy(centre: np.ndarray, mid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        # |mean(right) - mean(left)|^2 as a second difference of running sums (edge_energy's definition).
-        c, ok = local(centre, 2 * width)
-        win = np.abs(c[:, 2 * width :] - 2 * c[:, width : 3 * width + 1] + c[:, : 2 * width + 1]) ** 2
-        cm, ok_m = local(mid, width)
-        floor = np.abs(cm[:, 2 * width] - 2 * cm[:, width] + cm[:, 0]) ** 2
-        return win * (ok / width**2)[:, None], floor * (ok_m / width**2)
+        # edge_energy's definition, computed only in the windows, away from the reader's commands (by the
+        # margin _slot_grid dilates them with).
+        return kernels.edge_windows(x, busy, dec, centre, mid, width)
 
     period, first = predicted[0] / dec, (predicted[1] + 0.5 * (dec > 1)) / dec
     # A thousand edges pin the grid far below a sample; the search's own fit uses all of them.
@@ -375,7 +291,8 @@ def _periodicity(e: np.ndarray, nominal: float, tolerance: float) -> tuple[float
     """Slot period and the first boundary from the zoom spectrum of the edge pulse train."""
     dec = 4
     n = (e.size // dec) * dec
-    ed = e[:n].reshape(-1, dec).sum(axis=1)
+    # Sums of dec consecutive entries, in order (numpy reduces many short rows slowly).
+    ed = e[0:n:dec] + e[1:n:dec] + e[2:n:dec] + e[3:n:dec]
     # A lone step far above the slots' (the carrier jumping at a restart, a reader's power step) would spread
     # over the whole spectrum and drown the slot rate: the pulse train is capped at its 99.5th percentile
     # (the slot edges fill about a quarter of it, so they stay whole).
@@ -419,10 +336,14 @@ def _refine_edges(energy: EdgeEnergy, size: int, period: float, first: float, wi
         if np.count_nonzero(weight) < 3:
             raise NoSwitchingError("too few slot edges in the capture: check the board is switching")
         measured = centre + (win * offsets).sum(axis=1) / np.maximum(strength, 1e-300)
-        sw = np.sqrt(weight)
-        design = np.stack([np.ones_like(k, dtype=float), k.astype(float)], axis=1) * sw[:, None]
-        coef = np.linalg.lstsq(design, measured * sw, rcond=None)[0]
-        first, period = float(coef[0]), float(coef[1])
+        # The weighted straight line measured = first + period k, about the weighted centroid (well
+        # conditioned however many slots).
+        total = weight.sum()
+        k_mean = float(weight @ k) / total
+        m_mean = float(weight @ measured) / total
+        dk = k - k_mean
+        period = float(weight @ (dk * (measured - m_mean))) / float(weight @ (dk * dk))
+        first = m_mean - period * k_mean
     contrast = float(np.mean(strength)) / max(float(np.mean(mid)) * win.shape[1], 1e-300)
     return period, first, contrast
 
@@ -478,12 +399,14 @@ def _fold(levels: np.ndarray, valid: np.ndarray, position: np.ndarray, n_frame: 
         raise NoSwitchingError("no clean carrier in some slot positions: capture longer or check the reader")
     paired = (w[n_frame:] * w[:-n_frame]) > 0
     d2 = np.abs(levels[n_frame:] - levels[:-n_frame]) ** 2
-    first = position[:-n_frame]
+    first = position[:-n_frame][paired]
+    # The medians of all positions from one sort by (position, d2): the middle one or two of each run.
+    ranked = d2[paired][np.lexsort((d2[paired], first))]
+    size = np.bincount(first, minlength=n_frame)
+    begin = np.cumsum(size) - size
+    has = size > 0
     var = np.full(n_frame, np.inf)
-    for p in range(n_frame):
-        at = d2[paired & (first == p)]
-        if at.size:
-            var[p] = np.median(at) / (2 * np.log(2))
+    var[has] = (ranked[(begin + (size - 1) // 2)[has]] + ranked[(begin + size // 2)[has]]) / 2 / (2 * np.log(2))
     return mean, float(np.sqrt(np.max(var / cnt)))
 
 
@@ -492,13 +415,13 @@ def _frame_shift(folded: np.ndarray, frame: tuple[int, ...], plan: SlotPlan) -> 
     n = len(frame)
     states = np.asarray(frame)
     if plan.marker:
-        cost = np.empty(n)
-        for r in range(n):
-            by_state = np.empty(plan.elements + 2, dtype=complex)
-            by_state[states[np.mod(np.arange(n) + r, n)]] = folded
-            single = by_state[1 : plan.elements + 1] - by_state[0]
-            marker_step = by_state[plan.marker_state] - by_state[0]
-            cost[r] = abs(marker_step - single.sum()) / max(abs(marker_step), 1e-300)
+        # Every shift at once: row r holds the folded levels by state under shift r.
+        shifts = np.arange(n)
+        by_state = np.zeros((n, plan.elements + 2), dtype=complex)
+        by_state[shifts[:, None], states[np.mod(shifts[:, None] + shifts[None, :], n)]] = folded[None, :]
+        single = by_state[:, 1 : plan.elements + 1] - by_state[:, :1]
+        marker_step = by_state[:, plan.marker_state] - by_state[:, 0]
+        cost = np.abs(marker_step - single.sum(axis=1)) / np.maximum(np.abs(marker_step), 1e-300)
         order = np.argsort(cost)
         flags: tuple[str, ...] = () if cost[order[0]] < 0.5 * cost[order[1]] else ("frame-ambiguous",)
         return int(order[0]), flags

@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from polo.sdr.kernels import tce as kernels
 from polo.sdr.slots import SlotAlignment, grouped_mean
 from polo.sdr.snapshot import ChannelSnapshot
 
@@ -88,27 +89,16 @@ def fit_slots_many(
     stop = np.minimum(al.starts[k + 1] - al.tail_samples, hi[reply])
     use = al.valid[k] & (stop > first)
     k, first, lengths, reply = k[use], first[use], (stop - first)[use], reply[use]
-    seg = np.cumsum(lengths) - lengths
-    n = np.arange(int(lengths.sum())) + np.repeat(first - seg, lengths)
     # Sample n of reply r is waves[r][n - starts[r]]: an index into all the waves end to end.
-    offset = np.cumsum(wave_size) - wave_size - start
-    # Single precision with sums in double, on y less the slot's carrier level: what is left is the tag and
-    # the noise, of one size, so the residual energy below does not cancel the carrier's power.
-    ws = np.concatenate([np.asarray(w, dtype=np.float32) for w in waves])[n + np.repeat(offset[reply], lengths)]
-    ys = np.asarray(y[n], dtype=np.complex64) - np.repeat(al.levels[k].astype(np.complex64), lengths)
+    offset = (np.cumsum(wave_size) - wave_size - start)[reply]
+    # On y less the slot's carrier level: what is left is the tag and the noise, of one size, so the residual
+    # energy below does not cancel the carrier's power.
+    waves_end_to_end = np.concatenate([np.asarray(w, dtype=np.float32) for w in waves])
+    w_mean, y_sum, sww, swy, yy = kernels.segment_moments(y, al.levels[k].astype(np.complex128), waves_end_to_end,
+                                                          first, lengths, offset)
     cnt = lengths.astype(float)
-
-    def ssum(v: np.ndarray) -> np.ndarray:
-        wide = np.complex128 if np.iscomplexobj(v) else np.float64
-        return np.add.reduceat(v, seg, dtype=wide) if seg.size else np.zeros(0, dtype=wide)
-
-    w_mean = ssum(ws) / cnt
-    y_sum = ssum(ys)
-    wc = ws - np.repeat(w_mean.astype(np.float32), lengths)
-    sww = ssum(wc * wc)
-    b = ssum(wc * ys) / np.maximum(sww, 1e-30)
+    b = swy / np.maximum(sww, 1e-30)
     # Residual energy without a second pass: sum |y - mean|^2 - |b|^2 sww.
-    yy = ssum(ys.real**2 + ys.imag**2)
     resid2 = np.maximum(yy - np.abs(y_sum) ** 2 / cnt - np.abs(b) ** 2 * sww, 0.0)
     sigma2 = resid2 / np.maximum(cnt - 2, 1)
     var = noise_excess * sigma2 / np.maximum(sww, 1e-30)

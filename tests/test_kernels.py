@@ -1,0 +1,509 @@
+"""The compiled kernels (polo.sdr.kernels) against the numpy implementations they replaced, kept here as the
+reference: on the emulator's signals (a room capture through the front end, the receiver's own TCE inputs) and
+on edge cases, to the precision of the samples (complex64)."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+import polo.sdr.receiver as receiver_module
+from polo.array import load_array
+from polo.sdr.emulator.physics import UNIT_SEED, ArrayPhysics
+from polo.sdr.emulator.reader import TagSpec
+from polo.sdr.emulator.scene import make_scene
+from polo.sdr.emulator.signal_chain import DEFAULT_EPC, SignalChainTce
+from polo.sdr.frontend import rotator
+from polo.sdr.gen2.chips import block_any, block_mean
+from polo.sdr.kernels import baseband
+from polo.sdr.kernels import slots as kernels
+from polo.sdr.receiver import Receiver
+from polo.sdr.slots import (
+    SlotAlignment,
+    SlotPlan,
+    _fold,
+    _frame_shift,
+    _periodicity,
+    _slot_grid,
+    _track,
+    _zoom,
+    align_slots,
+    carrier_model,
+    grouped_mean,
+    reader_activity,
+)
+from polo.sdr.tce import _moving_phasor, fit_slots_many
+
+# -- the numpy references ---------------------------------------------------------------------------------------
+
+
+def ref_reader_activity(x: np.ndarray, max_gap: int, margin: int = 8) -> np.ndarray:
+    power = x.real**2 + x.imag**2
+    low = np.flatnonzero(power < 0.25 * float(np.median(power[::7])))
+    if low.size == 0:
+        return np.zeros(x.size, dtype=bool)
+    breaks = np.flatnonzero(np.diff(low) > max_gap)
+    first = np.clip(low[np.concatenate([[0], breaks + 1])] - margin, 0, x.size)
+    last = np.clip(low[np.concatenate([breaks, [low.size - 1]])] + margin + 1, 0, x.size)
+    apart = first[1:] > last[:-1]
+    first, last = first[np.concatenate([[True], apart])], last[np.concatenate([apart, [True]])]
+    runs = np.diff(np.concatenate([[0], np.column_stack([first, last]).ravel(), [x.size]]))
+    return np.repeat(np.arange(runs.size) % 2 == 1, runs)
+
+
+def ref_segment_sums(v: np.ndarray, a: np.ndarray, b: np.ndarray, dtype: type) -> np.ndarray:
+    idx = np.stack([a, b], axis=1).ravel()
+    keep = idx < v.size
+    sums: np.ndarray = np.zeros(idx.size, dtype=dtype)
+    if keep.any():
+        sums[keep] = np.add.reduceat(v, idx[keep], dtype=dtype)
+    out = sums[0::2]
+    out[b <= a] = 0
+    return out
+
+
+def ref_window_means(x: np.ndarray, width: int) -> np.ndarray:
+    c = np.concatenate([[0], np.cumsum(x, dtype=np.complex128)])
+    return (c[width:] - c[:-width]) / width
+
+
+def ref_edge_energy(x: np.ndarray, width: int) -> np.ndarray:
+    m = ref_window_means(x, width)
+    e = np.zeros(x.size)
+    e[width : x.size - width + 1] = np.abs(m[width:] - m[: m.size - width]) ** 2
+    return e
+
+
+def ref_dilate(mask: np.ndarray, radius: int) -> np.ndarray:
+    c = np.concatenate([[0], np.cumsum(mask, dtype=np.int64)])
+    idx = np.arange(mask.size)
+    return (c[np.clip(idx + radius + 1, 0, mask.size)] - c[np.clip(idx - radius, 0, mask.size)]) > 0
+
+
+def ref_search_energy(x: np.ndarray, busy: np.ndarray, dec: int, width: int) -> np.ndarray:
+    e = ref_edge_energy(block_mean(x, dec), width)
+    e[ref_dilate(block_any(busy, dec), width + 2)] = 0.0
+    return e
+
+
+def ref_edge_windows(x: np.ndarray, busy: np.ndarray, dec: int, centre: np.ndarray, mid: np.ndarray,
+                     width: int) -> tuple[np.ndarray, np.ndarray]:
+    xd, bd = block_mean(x, dec), block_any(busy, dec)
+    n = xd.size
+
+    def local(at: np.ndarray, reach: int) -> tuple[np.ndarray, np.ndarray]:
+        lo = np.clip(at - reach, 0, n - 2 * reach)
+        c = np.zeros((at.size, 2 * reach + 1), dtype=np.complex128)
+        c[:, 1:] = xd[lo[:, None] + np.arange(2 * reach)]
+        np.cumsum(c, axis=1, out=c)
+        quiet = ~bd[np.clip(lo[:, None] + np.arange(-2, 2 * reach + 3), 0, n - 1)].any(axis=1)
+        return c, quiet & (at - reach >= 0) & (at + reach <= n)
+
+    c, ok = local(centre, 2 * width)
+    win = np.abs(c[:, 2 * width :] - 2 * c[:, width : 3 * width + 1] + c[:, : 2 * width + 1]) ** 2
+    cm, ok_m = local(mid, width)
+    floor = np.abs(cm[:, 2 * width] - 2 * cm[:, width] + cm[:, 0]) ** 2
+    return win * (ok / width**2)[:, None], floor * (ok_m / width**2)
+
+
+def ref_fold_noise(levels: np.ndarray, valid: np.ndarray, position: np.ndarray, n_frame: int) -> float:
+    w = valid.astype(float)
+    _, cnt = grouped_mean(position, levels, w, n_frame)
+    paired = (w[n_frame:] * w[:-n_frame]) > 0
+    d2 = np.abs(levels[n_frame:] - levels[:-n_frame]) ** 2
+    first = position[:-n_frame]
+    var = np.full(n_frame, np.inf)
+    for p in range(n_frame):
+        at = d2[paired & (first == p)]
+        if at.size:
+            var[p] = np.median(at) / (2 * np.log(2))
+    return float(np.sqrt(np.max(var / cnt)))
+
+
+def ref_frame_shift(folded: np.ndarray, frame: tuple[int, ...], plan: SlotPlan) -> tuple[int, tuple[str, ...]]:
+    n = len(frame)
+    states = np.asarray(frame)
+    cost = np.empty(n)
+    for r in range(n):
+        by_state = np.empty(plan.elements + 2, dtype=complex)
+        by_state[states[np.mod(np.arange(n) + r, n)]] = folded
+        single = by_state[1 : plan.elements + 1] - by_state[0]
+        marker_step = by_state[plan.marker_state] - by_state[0]
+        cost[r] = abs(marker_step - single.sum()) / max(abs(marker_step), 1e-300)
+    order = np.argsort(cost)
+    return int(order[0]), (() if cost[order[0]] < 0.5 * cost[order[1]] else ("frame-ambiguous",))
+
+
+def ref_refine_edges(energy, size: int, period: float, first: float, width: int) -> tuple[float, float]:
+    offsets = np.arange(-width, width + 1)
+    for _ in range(2):
+        k = np.arange(int(np.ceil((width - first) / period)), int((size - width - 1 - first) // period))
+        centre = np.round(first + k * period).astype(np.int64)
+        win, mid = energy(centre, np.clip(np.round(centre + period / 2).astype(np.int64), 0, size - 1))
+        floor = float(np.median(mid)) * win.shape[1]
+        strength = win.sum(axis=1)
+        weight = np.clip(strength - floor, 0, None)
+        measured = centre + (win * offsets).sum(axis=1) / np.maximum(strength, 1e-300)
+        sw = np.sqrt(weight)
+        design = np.stack([np.ones_like(k, dtype=float), k.astype(float)], axis=1) * sw[:, None]
+        coef = np.linalg.lstsq(design, measured * sw, rcond=None)[0]
+        first, period = float(coef[0]), float(coef[1])
+    return period, first
+
+
+def ref_periodicity(e: np.ndarray, nominal: float, tolerance: float) -> tuple[float, float]:
+    dec = 4
+    n = (e.size // dec) * dec
+    ed = e[:n].reshape(-1, dec).sum(axis=1)
+    np.minimum(ed, np.percentile(ed, 99.5), out=ed)
+    ed = ed - ed.mean()
+    f0 = dec / nominal
+    lo, hi = f0 / (1 + tolerance), f0 / (1 - tolerance)
+    spec = _zoom(ed.size, lo, hi, 2048)(ed)
+    j = int(np.argmax(np.abs(spec)))
+    f = np.linspace(lo, hi, 2048)[j]
+    first = np.mod(-np.angle(spec[j]) / (2 * np.pi * f), 1.0 / f) * dec + (dec - 1) / 2
+    return float(dec / f), float(first)
+
+
+def ref_slot_grid(x: np.ndarray, busy: np.ndarray, nominal: float, tolerance: float) -> tuple[float, float]:
+    dec = 4 if nominal >= 64 else 1
+    width = max(4, int(nominal / dec // 8))
+    e = ref_search_energy(x, busy, dec, width)
+    period, first = ref_periodicity(e, nominal / dec, tolerance)
+    offsets = np.arange(-width, width + 1)
+    period, first = ref_refine_edges(lambda centre, mid: (e[centre[:, None] + offsets], e[mid]), e.size,
+                                     period, first, width)
+    return period * dec, first * dec - 0.5 * (dec > 1)
+
+
+def ref_carrier_model(al: SlotAlignment, y: np.ndarray, span: int, phases: int = 16) -> np.ndarray:
+    n = y.size
+    lengths = np.diff(al.starts)
+    a = int(al.starts[0])
+    b = min(a + int(lengths.sum()), n)
+    model = np.empty(n, dtype=np.complex64)
+    model[a:b] = np.repeat(al.levels.astype(np.complex64), lengths)[: b - a]
+    model[:a] = al.levels[0]
+    model[b:] = al.levels[-1]
+    if al.levels.size < 3:
+        return model
+    delta = np.diff(al.levels).astype(np.complex64)
+    exact = al.first_start + np.arange(1, al.levels.size) * al.period_samples
+    hard = al.starts[1:-1]
+    inside = np.flatnonzero((hard >= span) & (hard + span < n))
+    delta, hard = delta[inside], hard[inside]
+    frac = np.clip(((exact[inside] - hard + 0.5) * phases).astype(np.int64), 0, phases - 1)
+    rows = hard[:, None] + np.arange(-span, span + 1)[None, :]
+    both = (al.valid[:-1] & al.valid[1:])[inside]
+    weight = np.where(both, np.conj(delta), 0).astype(np.complex64)
+    weighted = (y[rows] - model[rows]) * weight[:, None]
+    onehot = np.zeros((phases, frac.size), dtype=np.float32)
+    onehot[frac, np.arange(frac.size)] = 1.0
+    sums = (onehot @ weighted.view(np.float32)).view(np.complex64)
+    total = onehot @ (np.abs(delta) ** 2 * both).astype(np.float32)
+    shape = sums / np.where(total > 0, total, 1)[:, None]
+    np.add.at(model, rows.ravel(), (delta[:, None] * shape[frac]).ravel())
+    return model
+
+
+def ref_decoder_baseband(y: np.ndarray, al: SlotAlignment, busy: np.ndarray, span: int) -> tuple[np.ndarray,
+                                                                                               np.ndarray]:
+    lengths = np.diff(al.starts)
+    a = int(al.starts[0])
+    b = min(a + int(lengths.sum()), y.size)
+    x = ref_carrier_model(al, y, span)
+    np.subtract(y, x, out=x)
+    gain = np.where(al.valid, np.conj(al.carrier_phase), 0).astype(np.complex64)
+    x[a:b] *= np.repeat(gain, lengths)[: b - a]
+    x[:a] = 0
+    x[b:] = 0
+    np.copyto(x, 0, where=busy)
+    blank = busy.copy()
+    blank[a:b] |= np.repeat(~al.valid, lengths)[: b - a]
+    blank[:a] = True
+    blank[b:] = True
+    return x, blank
+
+
+def ref_dc_and_image(y: np.ndarray, busy: np.ndarray, omega: float, al: SlotAlignment, span: int, block: int,
+                     passband: float) -> np.ndarray:
+    terms = [t for t in (1, 2) if t * abs(omega) < passband]
+    if not terms:
+        return np.zeros_like(y)
+
+    def dirichlet(w: float, n: int) -> float:
+        return float(np.sinc(w * n / (2 * np.pi)) / np.sinc(w / (2 * np.pi)))
+
+    while block > 1 and dirichlet(terms[-1] * omega, block) < 0.9:
+        block //= 2
+    k = np.flatnonzero(al.valid) if block >= 4 else np.flatnonzero(al.valid[::4]) * 4
+    first = np.clip(al.starts[k] + span, 0, y.size - 1)
+    count = np.clip((np.clip(al.starts[k + 1] - span, 0, y.size - 1) - first) // block, 0, None)
+    slot = np.repeat(np.arange(k.size), count)
+    start = np.repeat(first, count) + block * (np.arange(int(count.sum())) - np.repeat(np.cumsum(count) - count,
+                                                                                        count))
+    if start.size == 0:
+        return np.zeros_like(y)
+    bounds = np.column_stack([start, start + block]).ravel()
+    sums = np.add.reduceat(y, bounds)[::2].astype(np.complex128)
+    quiet = ~np.logical_or.reduceat(busy, bounds)[::2]
+    slot, start, sums = slot[quiet], start[quiet], sums[quiet]
+    if slot.size < 8 * len(terms):
+        return np.zeros_like(y)
+    rot = rotator(y.size, -omega)
+    rot_c = rot[start].astype(np.complex128) * np.exp(-0.5j * omega * (block - 1))
+    level = al.levels[k][slot]
+    g = np.stack([(rot_c * dirichlet(omega, block)) if t == 1 else
+                  (np.conj(level) * rot_c**2 * dirichlet(2 * omega, block)) for t in terms])
+    r = sums / block - level
+    runs = np.flatnonzero(np.diff(slot, prepend=-1))
+    per_slot = np.diff(np.append(runs, slot.size))
+    g -= np.repeat(np.add.reduceat(g, runs, axis=1) / per_slot, per_slot, axis=1)
+    gram = np.conj(g) @ g.T
+    coef = dict(zip(terms, np.linalg.lstsq(gram, np.conj(g) @ r, rcond=None)[0].astype(np.complex64), strict=True))
+    out = np.conj(y)
+    out *= rot
+    out *= coef.get(2, np.complex64(0))
+    out += coef.get(1, np.complex64(0))
+    out *= rot
+    return out
+
+
+def ref_fit_slots_many(y, waves, starts, al, *, sample_rate_hz, min_fraction=0.3, noise_excess=1.0):
+    """(state, b, var, time_s) per reply, as polo.sdr.tce.fit_slots_many gave them with numpy alone."""
+    start = np.asarray(starts, dtype=np.int64).reshape(-1)
+    wave_size = np.array([w.size for w in waves], dtype=np.int64)
+    lo, hi = np.maximum(start, 0), np.minimum(start + wave_size, y.size)
+    k_lo = np.maximum(al.slot_of(lo), 0)
+    k_hi = np.minimum(al.slot_of(hi - 1), al.n_slots - 1)
+    count = np.where(hi > lo, np.maximum(k_hi - k_lo + 1, 0), 0)
+    reply = np.repeat(np.arange(start.size), count)
+    k = np.arange(int(count.sum())) - np.repeat(np.cumsum(count) - count - k_lo, count)
+    first = np.maximum(al.starts[k] + al.guard_samples, lo[reply])
+    stop = np.minimum(al.starts[k + 1] - al.tail_samples, hi[reply])
+    use = al.valid[k] & (stop > first)
+    k, first, lengths, reply = k[use], first[use], (stop - first)[use], reply[use]
+    seg = np.cumsum(lengths) - lengths
+    n = np.arange(int(lengths.sum())) + np.repeat(first - seg, lengths)
+    offset = np.cumsum(wave_size) - wave_size - start
+    ws = np.concatenate([np.asarray(w, dtype=np.float32) for w in waves])[n + np.repeat(offset[reply], lengths)]
+    ys = np.asarray(y[n], dtype=np.complex64) - np.repeat(al.levels[k].astype(np.complex64), lengths)
+    cnt = lengths.astype(float)
+
+    def ssum(v: np.ndarray) -> np.ndarray:
+        wide = np.complex128 if np.iscomplexobj(v) else np.float64
+        return np.add.reduceat(v, seg, dtype=wide) if seg.size else np.zeros(0, dtype=wide)
+
+    w_mean = ssum(ws) / cnt
+    y_sum = ssum(ys)
+    wc = ws - np.repeat(w_mean.astype(np.float32), lengths)
+    sww = ssum(wc * wc)
+    b = ssum(wc * ys) / np.maximum(sww, 1e-30)
+    yy = ssum(ys.real**2 + ys.imag**2)
+    resid2 = np.maximum(yy - np.abs(y_sum) ** 2 / cnt - np.abs(b) ** 2 * sww, 0.0)
+    var = noise_excess * resid2 / np.maximum(cnt - 2, 1) / np.maximum(sww, 1e-30)
+    level = al.levels[k] + y_sum / cnt - b * w_mean
+    full = np.round(al.period_samples) - al.guard_samples - al.tail_samples
+    keep = (cnt >= min_fraction * full) & (sww > 0)
+    k, b, var, reply, cnt, level = k[keep], b[keep], var[keep], reply[keep], cnt[keep], level[keep]
+    state = al.state[k]
+    present = np.unique(state)
+    n_states = al.state_levels.size
+    drift = _moving_phasor(level / grouped_mean(state, level, cnt, n_states)[0][state], reply, present.size // 2)
+    ref = grouped_mean(state, level * np.conj(drift), cnt, n_states)[0]
+    common = np.sum(ref[present] * np.conj(al.state_levels[present]))
+    ratio = level / ref[state] * (common / max(abs(common), 1e-300))
+    b = b * np.conj(ratio / np.maximum(np.abs(ratio), 1e-300))
+    bounds = np.searchsorted(reply, np.arange(start.size + 1))
+    return [(state[i:j], b[i:j], var[i:j], float(s / sample_rate_hz))
+            for s, i, j in zip(starts, bounds[:-1].tolist(), bounds[1:].tolist(), strict=True)]
+
+
+# -- realistic inputs -------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def room() -> dict:
+    """A 0.3 s room capture at 4 MS/s through the receiver: one block's front-end output, reader mask, slot
+    alignment and DC/IQ fit inputs, and the TCE fit calls the receiver made (recorded)."""
+    chain = SignalChainTce(ArrayPhysics.build(load_array(), seed=UNIT_SEED), make_scene("room", seed=0))
+    samples = chain.capture((TagSpec(DEFAULT_EPC, (1.0, 2.8, 0.0), chain.config.tag_blf_error),), 0.3,
+                            np.random.default_rng(3))
+    rx = Receiver(chain.receiver_config)
+    carrier = rx.frontend.estimate_carrier(samples)
+    y = rx.frontend.process(samples, 0, carrier)
+    fs = rx.frontend.config.output_rate_hz
+    max_gap = int(rx.config.max_pie_symbol_s * fs)
+    busy = reader_activity(y, max_gap=max_gap, margin=2 * rx.tail_samples)
+    al = align_slots(y, rx.config.plan, fs, busy, tail_samples=rx.tail_samples)
+    fits: list[tuple] = []
+    original = receiver_module.fit_slots_many
+
+    def recording(*args, **kwargs):
+        fits.append((args, kwargs))
+        return original(*args, **kwargs)
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(receiver_module, "fit_slots_many", recording)
+        Receiver(chain.receiver_config).process(samples)
+    assert carrier.rotating and fits
+    return dict(y=y, busy=busy, al=al, fs=fs, max_gap=max_gap, margin=2 * rx.tail_samples, span=rx.tail_samples + 2,
+                omega=2 * np.pi * carrier.freq_hz / fs, block=max(2, int(round(2 * fs / 250e3))),
+                passband=2 * np.pi * rx.frontend.config.bandwidth_hz / fs, nominal=rx.config.plan.slot_us * 1e-6 * fs,
+                fits=fits)
+
+
+# -- the comparisons --------------------------------------------------------------------------------------------
+
+
+def test_reader_mask_is_the_reference(room: dict) -> None:
+    y, max_gap, margin = room["y"], room["max_gap"], room["margin"]
+    busy = reader_activity(y, max_gap=max_gap, margin=margin)
+    assert 0.05 < busy.mean() < 0.6 and np.array_equal(busy, ref_reader_activity(y, max_gap, margin))
+    # Commands at both ends (margins clipped), two commands whose margins touch, none at all.
+    x = np.ones(1000, dtype=np.complex64)
+    x[[0, 3, 500, 530, 560, 995, 999]] = 0.0
+    for gap, m in ((2, 0), (5, 4), (20, 8), (40, 30)):
+        assert np.array_equal(reader_activity(x, gap, m), ref_reader_activity(x, gap, m))
+    assert not reader_activity(np.ones(100, dtype=np.complex64), 10).any()
+
+
+def test_slot_levels_are_the_reference(room: dict) -> None:
+    y, busy, al = room["y"], room["busy"], room["al"]
+    a = np.clip(al.starts[:-1] + al.guard_samples, 0, y.size)
+    b = np.clip(al.starts[1:] - al.tail_samples, 0, y.size)
+    b[::50] = a[::50]  # empty segments
+    sums, count = kernels.free_sums(y, busy, a, b)
+    free = ~busy
+    assert np.array_equal(count, ref_segment_sums(free.view(np.int8), a, b, np.int32))
+    ref = ref_segment_sums(y * free.astype(np.float32), a, b, np.complex64)
+    np.testing.assert_allclose(sums, ref, rtol=0, atol=2e-6 * np.abs(ref).max())
+
+
+@pytest.mark.parametrize("dec", [1, 4])
+def test_search_edge_energy_is_the_reference(room: dict, dec: int) -> None:
+    y, busy = room["y"], room["busy"]
+    width = max(4, int(room["nominal"] / dec // 8))
+    e = kernels.edge_energy(y, busy, dec, width, width + 2)
+    ref = ref_search_energy(y, busy, dec, width)
+    assert np.array_equal(e == 0, ref == 0)
+    np.testing.assert_allclose(e, ref, rtol=0, atol=1e-5 * ref.max())
+
+
+def test_slot_grid_search_is_the_reference(room: dict) -> None:
+    y, busy, nominal = room["y"], room["busy"], room["nominal"]
+    e = ref_search_energy(y, busy, 4, 6)
+    assert _periodicity(e, nominal / 4, 0.03) == ref_periodicity(e, nominal / 4, 0.03)
+    period, first = _slot_grid(y, busy, nominal, 0.03)
+    ref_period, ref_first = ref_slot_grid(y, busy, nominal, 0.03)
+    assert period == pytest.approx(ref_period, rel=1e-9) and first == pytest.approx(ref_first, abs=1e-6)
+
+
+def test_edge_windows_are_the_reference(room: dict) -> None:
+    y, busy, al = room["y"], room["busy"], room["al"]
+    dec, width = 4, 4
+    n = y.size // dec
+    period = al.period_samples / dec
+    centre = np.round((al.first_start + 0.5) / dec + np.arange(-1, int(n / period) + 2) * period).astype(np.int64)
+    mid = np.clip(np.round(centre + period / 2).astype(np.int64), 0, n - 1)
+    win, floor = kernels.edge_windows(y, busy, dec, centre, mid, width)
+    ref_win, ref_floor = ref_edge_windows(y, busy, dec, centre, mid, width)
+    # Windows off either end of the block and next to the reader's commands are zero, as in the reference.
+    assert np.array_equal(win == 0, ref_win == 0) and (win[0] == 0).all() and (win[-1] == 0).all()
+    np.testing.assert_allclose(win, ref_win, rtol=0, atol=1e-5 * ref_win.max())
+    np.testing.assert_allclose(floor, ref_floor, rtol=0, atol=1e-5 * ref_win.max())
+    tracked = _track(y, busy, room["nominal"], (al.period_samples * (1 + 2e-5), al.first_start + 0.4))
+    assert tracked[0] == pytest.approx(al.period_samples, rel=1e-5) and tracked[1] == pytest.approx(al.first_start,
+                                                                                                   abs=0.05)
+
+
+def test_fold_medians_are_the_reference(room: dict) -> None:
+    al = room["al"]
+    rng = np.random.default_rng(1)
+    for n_frame in (13, 12):
+        position = np.mod(np.arange(al.levels.size), n_frame)
+        valid = al.valid & (rng.random(al.levels.size) > 0.1)
+        noise = _fold(al.levels, valid, position, n_frame)[1]
+        assert noise == ref_fold_noise(al.levels, valid, position, n_frame)
+    # A position with no pair one frame apart has no spread (infinite noise), as in the reference.
+    valid = np.ones(al.levels.size, dtype=bool)
+    valid[np.flatnonzero(np.mod(np.arange(valid.size), 13) == 5)[1::2]] = False
+    position = np.mod(np.arange(valid.size), 13)
+    assert _fold(al.levels, valid, position, 13)[1] == ref_fold_noise(al.levels, valid, position, 13) == np.inf
+
+
+def test_frame_shift_is_the_reference(room: dict) -> None:
+    al = room["al"]
+    plan = SlotPlan()
+    frame = plan.frame
+    folded = al.state_levels[np.asarray(frame)]
+    rng = np.random.default_rng(2)
+    for r in range(len(frame)):
+        rolled = np.roll(folded, r)
+        assert _frame_shift(rolled, frame, plan) == ref_frame_shift(rolled, frame, plan)
+        assert _frame_shift(rolled, frame, plan)[0] == (-r) % len(frame)
+        # Levels with no marker to tell the shifts apart: ambiguous in both.
+        noise = rng.standard_normal(folded.size) + 1j * rng.standard_normal(folded.size)
+        assert _frame_shift(noise, frame, plan) == ref_frame_shift(noise, frame, plan)
+
+
+def _short_slots(al: SlotAlignment, length: int) -> SlotAlignment:
+    """The alignment's levels on a grid of ``length``-sample slots (shorter than the transient's window)."""
+    period = length + 0.37
+    starts = np.round(3.2 + np.arange(al.n_slots + 1) * period).astype(np.int64)
+    return replace(al, period_samples=period, first_start=3.2, starts=starts)
+
+
+def test_carrier_model_is_the_reference(room: dict) -> None:
+    y, al, span = room["y"], room["al"], room["span"]
+    scale = np.abs(al.levels).max()
+    for case in (al, _short_slots(al, 2 * span - 3), replace(al, starts=al.starts[:3], levels=al.levels[:2])):
+        model = carrier_model(case, y, span)
+        np.testing.assert_allclose(model, ref_carrier_model(case, y, span), rtol=0, atol=1e-6 * scale)
+
+
+def test_decoder_baseband_is_the_reference(room: dict) -> None:
+    y, al, busy, span = room["y"], room["al"], room["busy"], room["span"]
+    x, blank = baseband.decoder_baseband(y, al, busy, span)
+    ref_x, ref_blank = ref_decoder_baseband(y, al, busy, span)
+    assert x.dtype == np.complex64 and np.array_equal(blank, ref_blank) and 0.2 < blank.mean() < 0.8
+    np.testing.assert_allclose(x, ref_x, rtol=0, atol=1e-6 * np.abs(al.levels).max())
+    # The slots' carrier removed: what is left is far below the carrier.
+    assert np.abs(x[~blank]).mean() < 0.05 * np.abs(al.levels).mean()
+
+
+def test_dc_and_image_is_the_reference(room: dict) -> None:
+    y, busy, al, span = room["y"], room["busy"], room["al"], room["span"]
+    omega, block, passband = room["omega"], room["block"], room["passband"]
+    scale = np.abs(y).max()
+    # Both terms (the emulator's carrier offset), the DC term alone, neither (beyond the passband).
+    removed = []
+    for band in (passband, 1.5 * abs(omega), 0.5 * abs(omega)):
+        corrected = y.copy()
+        baseband.subtract_dc_and_image(corrected, busy, omega, al, span, block, band)
+        reference = y - ref_dc_and_image(y, busy, omega, al, span, block, band)
+        np.testing.assert_allclose(corrected, reference, rtol=0, atol=2e-7 * scale)
+        removed.append(float(np.abs(corrected - y).max()))
+    assert removed[0] > 1e-5 * scale and removed[1] > 1e-5 * scale and removed[2] == 0
+
+
+def _compare_fits(args: tuple, kwargs: dict) -> int:
+    fits = fit_slots_many(*args, **kwargs)
+    refs = ref_fit_slots_many(*args, **kwargs)
+    for fit, (state, b, var, time_s) in zip(fits, refs, strict=True):
+        assert np.array_equal(fit.state, state) and fit.time_s == time_s
+        np.testing.assert_allclose(fit.b, b, rtol=1e-4, atol=1e-4 * np.abs(b).max(initial=0))
+        np.testing.assert_allclose(fit.var, var, rtol=1e-3, atol=1e-3 * var.max(initial=0))
+    return sum(f.n for f in fits)
+
+
+def test_slot_fits_are_the_reference(room: dict) -> None:
+    fitted = sum(_compare_fits(args, kwargs) for args, kwargs in room["fits"])
+    assert fitted > 100
+    # Replies cut by either end of the block, and none at all.
+    y, waves, starts, al = room["fits"][0][0]
+    kwargs = room["fits"][0][1]
+    moved = [-waves[0].size // 2, y.size - waves[-1].size // 3]
+    assert _compare_fits((y, [waves[0], waves[-1]], moved, al), kwargs) > 0
+    assert fit_slots_many(y, [], [], al, **kwargs) == []

@@ -10,7 +10,7 @@ import pytest
 from polo.sdr.emulator.reader import Population, ReaderConfig, TagSpec, inventory
 from polo.sdr.gen2.commands import CommandError, Query, Select, ebv_bits, parse_command, read_ebv
 from polo.sdr.gen2.crc import crc16_ok, hex_to_bits
-from polo.sdr.gen2.pie import decode_commands, pie_envelope
+from polo.sdr.gen2.pie import PieTiming, decode_commands, pie_envelope
 
 EPCS = tuple(f"E2000000000000000000{k:04X}" for k in range(20))
 TAGS = tuple(TagSpec(e, (0.3 * k - 3.0, 2.0, 0.0)) for k, e in enumerate(EPCS))
@@ -123,3 +123,19 @@ def test_sl_persists_briefly_without_power() -> None:
     state.power(False, 3.0)
     state.power(True, 6.0)
     assert not state.sl                       # 3 s: beyond the persistence
+
+
+def test_a_select_on_the_air_is_decoded_with_its_crc16_checked() -> None:
+    timing = PieTiming()
+    select = Select.epc("E2000000000000000000000A")
+    fs = 4e6
+    good = pie_envelope(select.to_bits(), tari_s=timing.tari_s, rtcal_s=timing.rtcal_s, trcal_s=None,
+                        sample_rate_hz=fs, depth=0.9)
+    bad_bits = select.to_bits().copy()
+    bad_bits[-1] ^= 1
+    bad = pie_envelope(bad_bits, tari_s=timing.tari_s, rtcal_s=timing.rtcal_s, trcal_s=None, sample_rate_hz=fs,
+                       depth=0.9)
+    gap = np.ones(400)
+    frames = decode_commands(np.concatenate([gap, good, gap, bad, gap]), sample_rate_hz=fs)
+    assert [f.name for f in frames] == ["Select", "Select"]
+    assert frames[0].command == select and [f.crc_ok for f in frames] == [True, False]

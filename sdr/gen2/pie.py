@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from polo.errors import PoloError
-from polo.sdr.gen2.commands import Command, Query, command_name, parse_command
+from polo.sdr.gen2.commands import Command, Query, Select, command_name, parse_command
 from polo.sdr.gen2.timing import DELIMITER_S, blf_hz
 
 
@@ -215,7 +215,7 @@ def _parse_pulses(falls_s: np.ndarray, rises_s: np.ndarray, fs: float) -> list[R
                 trcal_s=None if trcal is None else float(trcal),
                 name=command_name(cmd) if cmd is not None else "unknown",
                 command=cmd,
-                crc_ok=None if cmd is None or not isinstance(cmd, Query) else bool(crc_ok),
+                crc_ok=None if cmd is None or not isinstance(cmd, Query | Select) else bool(crc_ok),
             )
         )
         i = last + 1

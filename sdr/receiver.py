@@ -11,6 +11,16 @@ slot grid are refined from the previous block of the same run, and searched afre
 they are not found again, so the pipeline re-aligns after every fault. Problems never become NaNs: they are
 counted in :class:`ReceiverStatus` and listed in ``problems`` (and in the snapshots' flags where they touch
 a snapshot).
+
+A hopping reader mutes its carrier at every hop (`polo.sdr.hops`): a block is cut there into carrier-on runs,
+located to a few samples, and each run is processed with its own carrier, on the slot grid carried over from
+the previous run (the board's clock does not hop). Each run's channel is the source's centre frequency plus its
+carrier's offset (on the plan's grid with ``ReceiverConfig.channel_plan``); every snapshot, kept reply and
+observer report carries it, a snapshot's packets all come from one channel (a hop drops the incomplete ones),
+and a reply the hop cut is discarded and counted (``hop_straddles``). With a plan, a carrier folded in from
+outside the captured band is named by its true channel, and a reader that leaves the band, stops hopping or
+changes plan, a second reader in band and a declared centre frequency that does not fit the carriers are
+reported, one line each.
 """
 
 from __future__ import annotations
@@ -24,7 +34,9 @@ import numpy as np
 
 from polo.sdr.frontend import CarrierEstimate, FrontEnd, FrontEndConfig, NoCarrierError, rotator
 from polo.sdr.gen2.pie import ReaderFrame, decode_commands
+from polo.sdr.gen2.regions import ChannelPlan, channel_plan
 from polo.sdr.gen2.tag_encoding import ReplyFormat, reply_waveforms
+from polo.sdr.hops import carrier_segments, channel_centre, cut_reply, grid_residual_hz, other_carrier
 from polo.sdr.linkparams import reply_format_in, same_link
 from polo.sdr.packets import Reply, find_replies, max_reply_samples
 from polo.sdr.slots import (
@@ -46,6 +58,25 @@ DEFAULT_REPLY = ReplyFormat(blf_hz=250e3, m=4, trext=False)
 # How much of every block is searched for a Query once the reply format is known (a Query opens every
 # inventory round; rounds last a few ms to tens of ms).
 LINK_WATCH_S = 0.025
+# A carrier that moved by more than this between carrier-on runs hopped (channel spacings are >= 200 kHz; a
+# reader's CFO drifts by Hz).
+HOP_MIN_HZ = 50e3
+# Where the USRP's passband ends, as a share of the rate from the centre (the N210 DDC's halfbands lose 1 dB at
+# 0.43 of the rate: `polo.sdr.emulator.usrp.N210Ddc`).
+EDGE_OF_BAND = 0.4
+# A carrier absent this long (and back) was away, not hopping (hop gaps are < 1 ms).
+ABSENT_S = 5e-3
+# How much longer than the plan's dwell a reader may stay on one channel before it is reported as not hopping.
+DWELL_MARGIN = 1.25
+# Another reader's carrier is looked for this far from the followed one, at least (its own tag's modulation).
+OTHER_EXCLUDE_HZ = 1.0e6
+# The declared centre frequency is taken as wrong when every carrier is this far off the plan's grid, alike.
+GRID_TOLERANCE_HZ = 25e3
+# Skipped after the carrier comes back from a hop: the PLL's settling (Gen2 has the reader wait 1.5 ms for its
+# RF envelope to settle before its first command).
+SETTLE_S = 200e-6
+# Before the carrier's fall, what the carrier model leaves of the fall itself (the reader's ramp, the filters).
+CUT_GUARD_S = 40e-6
 
 
 @dataclass(frozen=True)
@@ -58,7 +89,10 @@ class ReceiverConfig:
     110 us covers Tari up to 12.5 us). ``block_s``: the length of a processing block (the carrier, slot grid
     and DC/IQ residual are estimated per block). ``decode_rn16``: decode the RN16s too (they carry nothing
     TCE uses; decoding them only counts them, for debugging a link). ``decode_commands``: decode the reader's
-    commands in every block for the observer (a recording's annotations)."""
+    commands in every block for the observer (a recording's annotations). ``channel_plan``: the reader's
+    regional plan (``hw/regions.toml`` key), when known: snapshots and replies are tagged with its channel
+    centres, and a reader that leaves the captured band, stops hopping, changes plan or a recording whose
+    declared centre does not fit the carriers is reported against it. Hops are followed with or without it."""
 
     sample_rate_hz: float = 4e6
     frontend: FrontEndConfig | None = None
@@ -71,6 +105,7 @@ class ReceiverConfig:
     max_pie_symbol_s: float = 110e-6
     decode_rn16: bool = False
     decode_commands: bool = False
+    channel_plan: str | None = None
 
     @property
     def frontend_config(self) -> FrontEndConfig:
@@ -105,11 +140,26 @@ class ReceiverStatus:
     carrier_hz: float | None = None
     slot_period_samples: float | None = None
     reply_format: dict[str, object] | None = None
+    hops: int = 0  # carrier moves between channels
+    hop_straddles: int = 0  # replies cut by a hop (discarded)
+    hop_dropped_packets: int = 0  # packets of incomplete snapshots dropped at a hop (they were on the old channel)
+    carrier_off_s: float = 0.0  # time without the carrier (hop gaps, pauses, absences)
+    other_readers: int = 0  # carrier-on runs where another reader's carrier was in band
+    channel_hz: float | None = None  # the channel followed last
+    # Per channel (centre in MHz, 3 decimals; "unknown" without the source's centre): carrier-on runs, EPC
+    # replies, CRC failures, replies straddling a hop, snapshots.
+    channels: dict[str, dict[str, int]] = field(default_factory=dict)
     problems: list[str] = field(default_factory=list)
 
     def problem(self, text: str) -> None:
         if text not in self.problems:
             self.problems.append(text)
+
+    def channel(self, channel_hz: float | None) -> dict[str, int]:
+        """The counters of one channel (created at first use)."""
+        key = "unknown" if channel_hz is None else f"{channel_hz / 1e6:.3f}"
+        return self.channels.setdefault(key, {"segments": 0, "epc_replies": 0, "crc_failures": 0, "straddles": 0,
+                                              "snapshots": 0})
 
     @property
     def decode_success(self) -> float:
@@ -138,7 +188,8 @@ class DecoderInput:
 class ReceiverResult:
     snapshots: tuple[ChannelSnapshot, ...]
     status: ReceiverStatus
-    replies: tuple[Reply, ...] = ()
+    replies: tuple[Reply, ...] = ()  # with keep_replies: the replies used, samples on the source's clock
+    reply_channels_hz: tuple[float | None, ...] = ()  # the channel of each reply in ``replies``
 
 
 @dataclass(frozen=True)
@@ -146,7 +197,9 @@ class BlockReport:
     """What one block held, for observers (a recording's annotations, health lines): its own samples
     [``start_sample``, ``end_sample``) on the source's clock, the carrier's offset from the centre, the reply
     format in force, the EPC replies decoded there (``start_sample`` and ``n_samples`` of each on the source's
-    clock) and, with ``ReceiverConfig.decode_commands``, the reader's commands (samples on the source's clock)."""
+    clock) and, with ``ReceiverConfig.decode_commands``, the reader's commands (samples on the source's clock).
+    A block the reader hopped in is reported once per carrier-on run, each with its ``channel_hz`` (the channel's
+    centre; None without the source's centre frequency)."""
 
     start_sample: int
     end_sample: int
@@ -154,6 +207,7 @@ class BlockReport:
     reply: ReplyFormat | None
     replies: tuple[Reply, ...]
     commands: tuple[ReaderFrame, ...] = ()
+    channel_hz: float | None = None
 
 
 class BlockCutter:
@@ -217,6 +271,17 @@ class Receiver:
         self.status = ReceiverStatus()
         self._acc: dict[str, TceAccumulator] = {}
         self._replies: list[Reply] = []
+        self._reply_channels: list[float | None] = []
+        self._plan: ChannelPlan | None = None if config.channel_plan is None else channel_plan(config.channel_plan)
+        self._on_level = 0.0  # the carrier's power level over the capture (hop gaps are found below it)
+        self._channel_hz: float | None = None  # the channel of the carrier-on run being processed
+        self._channel_offset_hz: float | None = None  # its carrier's offset from the centre
+        self._dwell_start = 0  # where the reader came onto it
+        self._seen_hz: list[float] = []  # the carrier's frequency on every channel it came onto
+        self._dwells_s: list[float] = []  # how long it stayed on each (whole dwells only)
+        self._off_from = 0  # the carrier-off run being counted: [from, end)
+        self._off_end = -1
+        self._off_reported = -1
         self._carrier_level = 0.0
         self._carrier: CarrierEstimate | None = None  # followed from block to block
         # The slot grid (period, first boundary in output samples from the stream's start), followed from a
@@ -284,8 +349,12 @@ class Receiver:
         snapshots = tuple(self.stream(source, max_samples=max_samples))
         return self.finish(snapshots)
 
-    def process(self, samples: np.ndarray, start_sample: int = 0) -> ReceiverResult:
-        """Process one contiguous array of samples (no faults) and finish."""
+    def process(self, samples: np.ndarray, start_sample: int = 0,
+                center_freq_hz: float | None = None) -> ReceiverResult:
+        """Process one contiguous array of samples (no faults) and finish (``center_freq_hz``: the radio's centre,
+        which names the channels)."""
+        if center_freq_hz is not None:
+            self._center_hz = float(center_freq_hz)
         cutter = BlockCutter(self.config.block_samples)
         self.status.samples += samples.size
         chunk = Chunk(np.asarray(samples, dtype=np.complex64), start_sample, end_of_stream=True)
@@ -308,7 +377,34 @@ class Receiver:
         if st.used_replies == 0 and st.blocks > st.no_carrier_blocks + st.no_switching_blocks:
             want = f" from EPC {', '.join(self.config.epcs)}" if self.config.epcs else ""
             st.problem(f"no tag replies{want} decoded: check the tag is in range and the EPC")
-        return ReceiverResult(snapshots, st, tuple(self._replies))
+        self._check_grid()
+        return ReceiverResult(snapshots, st, tuple(self._replies), tuple(self._reply_channels))
+
+    def _check_grid(self) -> None:
+        """The carriers seen against the plan's channel grid: all off it alike is a wrong declared centre
+        frequency (the recording's or the radio's), some off it a reader on another plan."""
+        plan, st = self._plan, self.status
+        if plan is None or not self._seen_hz:
+            return
+        residual = np.array([grid_residual_hz(plan, f) for f in self._seen_hz])
+        lo, hi = plan.span_hz
+        off = (np.abs(residual) > GRID_TOLERANCE_HZ) | (np.array(self._seen_hz) < lo) | (np.array(self._seen_hz) > hi)
+        if not off.any():
+            return
+        if off.all() and np.ptp(residual) < GRID_TOLERANCE_HZ and len(self._seen_hz) >= 2:
+            shift = float(np.median(residual))
+            st.problem(f"every carrier is {shift / 1e3:+.0f} kHz off plan {plan.key}'s channel grid: the declared "
+                       f"centre frequency ({(self._center_hz or 0.0) / 1e6:.3f} MHz) does not match the samples "
+                       f"(they fit {((self._center_hz or 0.0) - shift) / 1e6:.3f} MHz): check the recording's "
+                       "metadata or the radio's tuning")
+            return
+        bad = ", ".join(f"{f / 1e6:.3f}" for f in np.array(self._seen_hz)[off][:4])
+        st.problem(f"the reader's carrier was at {bad} MHz, not a channel of plan {plan.key}: it changed its "
+                   "region or channel plan (check the reader's settings, or give the plan it uses)")
+
+    def hopped(self) -> None:
+        """The reader's carrier moved (a hop seen by the caller): search it afresh in the next :meth:`prepare`."""
+        self._carrier = None
 
     def reset_accumulators(self) -> None:
         """Drop the packets of incomplete snapshots (the tag moved: they belong to its old place)."""
@@ -320,12 +416,53 @@ class Receiver:
 
     # -- one block ------------------------------------------------------------------------------------------
     def _block(self, samples: np.ndarray, start_sample: int, final: bool) -> list[ChannelSnapshot]:
+        """One block: split where the reader's carrier is off (its hops), each carrier-on run processed on its
+        own (its own carrier and channel; the slot grid carried over, since the board does not hop)."""
         cfg = self.config
         if cfg.reply is None and not self._follow_link(samples):
             self.status.blocks += 1
             self.status.no_query_blocks += 1
             return []
         assert self.reply is not None
+        own = samples.size if final else samples.size - self.overlap
+        fs = cfg.sample_rate_hz
+        segments, level = self._timed("hops", carrier_segments, samples, fs, self._on_level)
+        self._on_level = level
+        # The carrier-off parts of this block's own samples (a hop's gap, or the whole block).
+        bounds = [0] + [e for seg in segments for e in (seg.start, seg.end)] + [samples.size]
+        for a, b in zip(bounds[::2], bounds[1::2], strict=True):
+            self._carrier_off(start_sample + min(a, own), start_sample + min(b, own))
+        if not segments:
+            self.status.blocks += 1
+            self.status.no_carrier_blocks += 1
+            self._carrier = None
+            return []
+        done: list[ChannelSnapshot] = []
+        # What the slot alignment needs at least (a shorter run holds no inventory exchange either).
+        shortest = 6 * len(cfg.plan.frame) * cfg.plan.slot_us * 1e-6 * fs
+        for seg in segments:
+            if seg.start >= own:
+                break  # the next block's (it starts where this one's own samples end)
+            first = seg.start
+            if seg.cut_before:
+                self._carrier = None  # a hop (or a pause): the carrier is searched afresh on this side
+                # The synthesiser settles before the reader says anything (Gen2's power-up settling time).
+                first += int(SETTLE_S * fs)
+            if seg.end - first < shortest:
+                continue
+            end_own = seg.end if final or seg.end <= own else own
+            done += self._segment(samples[first : seg.end], start_sample + first, end_own - first,
+                                  final and not seg.cut_after, seg.cut_after)
+        if final:
+            # Samples were dropped or the stream ended: the next block's grid is not this one's.
+            self._grid = None
+        return done
+
+    def _segment(self, samples: np.ndarray, start_sample: int, own: int, final: bool,
+                 cut: bool) -> list[ChannelSnapshot]:
+        """One carrier-on run: its replies that start in its first ``own`` samples are this call's; ``cut``: it
+        ends at the carrier's falling edge (a hop), so a reply that runs past its end straddles the hop."""
+        cfg = self.config
         block = self.prepare(samples, start_sample)
         if block is None:
             return []
@@ -339,20 +476,131 @@ class Receiver:
             half = (block.y.size // 2) * d
             if half < 8 * len(cfg.plan.frame) * cfg.plan.slot_us * 1e-6 * cfg.sample_rate_hz:
                 return []
-            return self._block(samples[:half], start_sample, True) + self._block(samples[half:],
-                                                                              start_sample + half, final)
-        limit = block.y.size if final else block.y.size - self.overlap // d
+            first = self._segment(samples[:half], start_sample, half, True, False)
+            self._grid = None
+            return first + self._segment(samples[half:], start_sample + half, own - half, final, cut)
+        assert self.reply is not None  # _block learns it first
+        channel_hz = self._on_channel(samples, start_sample)
+        fs_out = self.frontend.config.output_rate_hz
+        limit = block.y.size - (samples.size - own) // d
         kinds = ("RN16", "EPC") if cfg.decode_rn16 else ("EPC",)
         found = self._timed("decoder", self.decoder, block.x, sample_rate_hz=self.frontend.config.output_rate_hz,
                             fmt=self.reply, blank=block.blank, kinds=kinds, until=limit)
         usable = [reply for reply in found if reply.start_sample < limit and self._count(reply)]
+        stats = self.status.channel(channel_hz)
+        stats["epc_replies"] += sum(1 for r in found if r.kind == "EPC" and r.start_sample < limit)
+        stats["crc_failures"] += sum(1 for r in found if r.kind == "EPC" and r.start_sample < limit and not r.crc_ok)
+        if cut and self._timed("hops", cut_reply, block.x, block.blank, int(4 * self.reply.symbol_s * fs_out),
+                               int(CUT_GUARD_S * fs_out)):
+            # A reply the hop cut off: discarded (the decoder reports whole replies only) and counted.
+            self.status.hop_straddles += 1
+            stats["straddles"] += 1
         done = self._timed("tce", self._fit, usable, block.y, block.alignment, start_sample)
+        stats["snapshots"] += len(done)
         if final:
-            # Samples were dropped or the stream ended: the next block's grid is not this one's.
             self._grid = None
         if self.observer is not None:
-            self.observer(self._report(block, usable, start_sample, limit * d))
+            self.observer(self._report(block, usable, start_sample, limit * d, channel_hz))
         return done
+
+    def _on_channel(self, samples: np.ndarray, start_sample: int) -> float | None:
+        """The channel of a carrier-on run (its centre frequency, on the plan's grid when a plan is set),
+        followed from the previous run: a hop drops the partial snapshots (their packets belong to the old
+        channel), and the run's time on one channel, a second reader and an edge channel are checked."""
+        assert self._carrier is not None  # prepare found it
+        cfg, st = self.config, self.status
+        fs = cfg.sample_rate_hz
+        offset = self._carrier.freq_hz
+        measured = None if self._center_hz is None else self._center_hz + offset
+        folded = None if measured is None else self._folded(measured)
+        if folded is not None and measured is not None:
+            st.problem(f"the reader hopped to {folded / 1e6:.3f} MHz, outside the captured band: it folds in at "
+                       f"{measured / 1e6:.3f} MHz through the DDC's roll-off, attenuated; centre the USRP on the band "
+                       "or raise the rate")
+            measured = folded
+        channel = measured if measured is None else channel_centre(self._plan, measured)
+        moved = abs(offset - self._channel_offset_hz) > HOP_MIN_HZ if self._channel_offset_hz is not None else False
+        if self._channel_offset_hz is None or moved:
+            if moved:
+                st.hops += 1
+                if st.hops >= 2:  # the first hop ends a dwell seen only in part
+                    self._dwells_s.append((start_sample - self._dwell_start) / fs)
+                dropped = sum(acc.packets for acc in self._acc.values())
+                st.hop_dropped_packets += dropped
+                self._acc.clear()
+            self._dwell_start = start_sample
+            self._channel_offset_hz = offset
+            if measured is not None:
+                self._seen_hz.append(measured)
+        self._channel_hz = channel
+        st.channel_hz = channel
+        if abs(offset) > EDGE_OF_BAND * fs and measured is not None and folded is None:
+            st.problem(f"the reader's carrier at {measured / 1e6:.3f} MHz lies in the USRP's roll-off (beyond "
+                       f"+-{EDGE_OF_BAND * fs / 1e6:.1f} MHz of the centre): its replies are attenuated; centre the "
+                       "radio on the band")
+        dwell_s = (start_sample + samples.size - self._dwell_start) / fs
+        plan = self._plan
+        # How long the reader stays on a channel: its plan's limit, or three times what it did so far.
+        limit_s, whose = ((DWELL_MARGIN * plan.max_dwell_s, f"plan {plan.key}'s {plan.max_dwell_s:g} s dwell")
+                          if plan is not None and plan.hopping else (np.inf, ""))
+        if len(self._dwells_s) >= 2 and 3 * float(np.median(self._dwells_s)) < limit_s:
+            limit_s, whose = 3 * float(np.median(self._dwells_s)), f"its {np.median(self._dwells_s):.3f} s dwells"
+        if dwell_s > limit_s and not moved:
+            where = "its channel" if channel is None else f"{channel / 1e6:.3f} MHz"
+            st.problem(f"the reader stayed on {where} for over {limit_s:.2f} s, longer than {whose}: it stopped "
+                       "hopping (check its region and hop settings)")
+        other = self._timed("hops", other_carrier, samples, fs, offset, max(OTHER_EXCLUDE_HZ, 4 * self._blf_hz()))
+        if other is not None:
+            st.other_readers += 1
+            if st.other_readers == 1:
+                at = "" if self._center_hz is None else f" at {(self._center_hz + other[0]) / 1e6:.3f} MHz"
+                st.problem(f"another reader's carrier is in band (first{at}, {-other[1]:.0f} dB below the followed "
+                           "one): the strongest is followed, the runs with another counted in other_readers")
+        st.channel(channel)["segments"] += 1
+        return channel
+
+    def _folded(self, measured_hz: float) -> float | None:
+        """The plan's channel outside the captured band whose alias (one sample rate away) is a carrier seen
+        at ``measured_hz`` off the plan's grid, if there is one."""
+        plan, centre, fs = self._plan, self._center_hz, self.config.sample_rate_hz
+        if plan is None or centre is None or plan.channel_of(measured_hz) is not None and abs(
+                grid_residual_hz(plan, measured_hz)) <= GRID_TOLERANCE_HZ:
+            return None
+        for k in (-1, 1):
+            true_hz = measured_hz + k * fs
+            if abs(true_hz - centre) > fs / 2 and plan.channel_of(true_hz) is not None and abs(
+                    grid_residual_hz(plan, true_hz)) <= GRID_TOLERANCE_HZ:
+                return true_hz
+        return None
+
+    def _blf_hz(self) -> float:
+        return (self.reply or DEFAULT_REPLY).blf_hz
+
+    def _carrier_off(self, start: int, end: int) -> None:
+        """The carrier was off over samples [start, end) of the stream (a hop's gap, a pause, a block without
+        it); a long absence is reported, with the plan's channels outside the captured band (where the reader
+        may have gone)."""
+        if end <= start:
+            return
+        st = self.status
+        fs = self.config.sample_rate_hz
+        st.carrier_off_s += (end - start) / fs
+        if start != self._off_end:
+            self._off_from = start
+        self._off_end = end
+        if (end - self._off_from) / fs < ABSENT_S or self._off_reported == self._off_from:
+            return
+        self._off_reported = self._off_from
+        plan, centre = self._plan, self._center_hz
+        outside = [] if plan is None or centre is None else [
+            float(c) for c in plan.centres_hz if abs(c - centre) > EDGE_OF_BAND * fs]
+        if plan is not None and centre is not None and outside:
+            listed = ", ".join(f"{c / 1e6:.3f}" for c in outside[:4]) + (" ..." if len(outside) > 4 else "")
+            st.problem(f"the reader's carrier left the captured band ({centre / 1e6:.3f} MHz +- "
+                       f"{EDGE_OF_BAND * fs / 1e6:.1f} MHz): snapshots stop while it is away; plan {plan.key}'s "
+                       f"channels {listed} MHz lie outside it: centre the USRP on the band or raise the rate")
+        else:
+            st.problem("the reader's carrier was missing in part of the capture (reader stopped?)")
 
     def _follow_link(self, samples: np.ndarray) -> bool:
         """Read the reply format off the reader's Queries: the whole block until one is found, then the
@@ -368,7 +616,8 @@ class Receiver:
             self._use(seen, FrontEndConfig.for_reply(fs, seen.blf_hz))
         return self.reply is not None
 
-    def _report(self, block: DecoderInput, replies: list[Reply], start: int, own: int) -> BlockReport:
+    def _report(self, block: DecoderInput, replies: list[Reply], start: int, own: int,
+                channel_hz: float | None) -> BlockReport:
         d = self.frontend.config.decimation
         on_clock = tuple(replace(r, start_sample=start + r.start_sample * d, start_exact=start + r.start_exact * d,
                                  n_samples=r.n_samples * d) for r in replies)
@@ -379,7 +628,7 @@ class Receiver:
             commands = tuple(replace(f, start_sample=start + f.start_sample * d, end_sample=start + f.end_sample * d)
                              for f in frames)
         offset = None if self._carrier is None else self._carrier.freq_hz
-        return BlockReport(start, start + own, offset, self.reply, on_clock, commands)
+        return BlockReport(start, start + own, offset, self.reply, on_clock, commands, channel_hz)
 
     def prepare(self, samples: np.ndarray, start_sample: int) -> DecoderInput | None:
         """One block through the front end and the slot alignment, made ready for the reply decoder; None
@@ -508,9 +757,7 @@ class Receiver:
                                   sample_rate_hz=self.frontend.config.output_rate_hz,
                                   noise_excess=self.frontend.noise_excess)
         diff, var, seen = packet_differences(all_fits, cfg.plan.elements)
-        channel_hz = None
-        if self._center_hz is not None and self._carrier is not None:
-            channel_hz = self._center_hz + self._carrier.freq_hz
+        channel_hz = self._channel_hz
         done: list[ChannelSnapshot] = []
         for i, (reply, fits) in enumerate(zip(replies, all_fits, strict=True)):
             assert reply.epc_hex is not None  # _count kept only replies with a decoded EPC
@@ -518,7 +765,10 @@ class Receiver:
                 continue
             st.used_replies += 1
             if self.keep_replies:
-                self._replies.append(reply)
+                self._replies.append(replace(reply, start_sample=block_start + reply.start_sample * d,
+                                             start_exact=block_start + reply.start_exact * d,
+                                             n_samples=reply.n_samples * d))
+                self._reply_channels.append(channel_hz)
             acc = self._acc.get(reply.epc_hex)
             if acc is None:
                 acc = self._acc[reply.epc_hex] = TceAccumulator(cfg.plan.elements, reply.epc_hex)

@@ -1,4 +1,9 @@
-"""``polo decode RECORDING``: what a SigMF recording holds (reader commands and tag replies)."""
+"""``polo decode RECORDING``: what a SigMF recording holds (reader commands and tag replies), per channel.
+
+A wideband recording of a hopping reader is cut where the reader's carrier is off (its hops,
+`polo.sdr.hops.carrier_segments`) and each carrier-on run decoded with its own carrier; every reply carries the
+channel it was on (the recording's centre plus the carrier's offset, on the plan's grid with ``--plan``).
+"""
 
 from __future__ import annotations
 
@@ -16,7 +21,9 @@ from polo.peaks import parabolic_offset
 from polo.sdr.gen2.chips import fast_len
 from polo.sdr.gen2.commands import Query
 from polo.sdr.gen2.pie import ReaderFrame, decode_commands
+from polo.sdr.gen2.regions import ChannelPlan, channel_plan, channel_plans
 from polo.sdr.gen2.tag_encoding import ReplyFormat
+from polo.sdr.hops import CarrierSegment, carrier_segments, channel_centre
 from polo.sdr.packets import DetectorConfig, Reply, find_replies, max_reply_samples
 from polo.sdr.receiver import Receiver
 from polo.sdr.sources import SigmfSource
@@ -72,7 +79,7 @@ def _command_json(f: ReaderFrame, fs: float) -> dict[str, Any]:
     return out
 
 
-def _reply_json(r: Reply, frames: list[ReaderFrame], fs: float) -> dict[str, Any]:
+def _reply_json(r: Reply, frames: list[ReaderFrame], fs: float, channel_hz: float | None) -> dict[str, Any]:
     before = [f for f in frames if f.end_sample <= r.start_exact]
     out: dict[str, Any] = {
         "kind": r.kind,
@@ -83,6 +90,7 @@ def _reply_json(r: Reply, frames: list[ReaderFrame], fs: float) -> dict[str, Any
         "quality": round(r.quality, 4),
         "demodulators_agree": r.agree,
         "t1_us": round((r.start_exact - before[-1].end_sample) / fs * 1e6, 2) if before else None,
+        "channel_hz": None if channel_hz is None else round(channel_hz, 1),
     }
     if r.epc_hex is not None:
         out["epc"] = r.epc_hex
@@ -142,17 +150,19 @@ def _reply_format(frames: list[ReaderFrame], source: SigmfSource, blf_hz: float 
 
 def decode_recording(
     path: str, *, resample_hz: float | None = None, blf_hz: float | None = None, m: int | None = None,
-    trext: bool | None = None, chunk_samples: int = CHUNK_SAMPLES,
+    trext: bool | None = None, chunk_samples: int = CHUNK_SAMPLES, plan: str | None = None,
 ) -> dict[str, Any]:
     """Decode a recording: the JSON-ready summary of ``polo decode``.
 
     Long recordings go in chunks of ``chunk_samples`` that overlap by the longest reply, so memory stays
-    bounded; a command or reply found in two chunks is reported once. Resampling reads the whole file.
+    bounded; a command or reply found in two chunks is reported once. Resampling reads the whole file. A
+    chunk the reader hopped in is decoded run by run (``plan``: the reader's channel plan, to name channels).
     """
     source = SigmfSource(path)
     fs = source.sample_rate_hz
     if source.sample_count == 0:
         raise DecodeError(f"{path} holds no samples: record again")
+    grid = None if plan is None else channel_plan(plan)
     whole = None
     if resample_hz is not None and resample_hz != fs:
         whole = _resample(source.read_all(), fs, resample_hz)
@@ -171,25 +181,22 @@ def decode_recording(
     # blanked.
     receiver = _polo_receiver(source.metadata, fs, fmt)
     cfo_hz = carrier_offset_hz(head, fs)
+    centre = float(source.center_freq_hz) if source.center_freq_hz else None
     overlap = max_reply_samples(fmt, fs) + int(5e-3 * fs)
     frames: list[ReaderFrame] = []
-    replies: list[Reply] = []
+    replies: list[tuple[Reply, float | None]] = []
     front_ends: set[str] = set()
+    level = 0.0
     for a in range(0, total, chunk_samples):
         x = samples(a, min(a + chunk_samples + overlap, total))
         local = decode_commands(np.abs(x), sample_rate_hz=fs)
-        prepared = None if receiver is None else receiver.prepare(x, a)
-        if receiver is not None and prepared is not None:
-            d = receiver.frontend.config.decimation
-            decoded = find_replies(prepared.x, sample_rate_hz=receiver.frontend.config.output_rate_hz, fmt=fmt,
-                                   blank=prepared.blank, config=DetectorConfig(demodulator="both"))
-            # Back to the recording's samples from the front end's decimated ones.
-            found = [replace(r, start_sample=r.start_sample * d, start_exact=r.start_exact * d,
-                             n_samples=r.n_samples * d) for r in decoded]
-            front_ends.add("receiver")
-        else:
-            found = _minimal_decode(x, a, fs, cfo_hz, fmt, local, frames)
-            front_ends.add("minimal")
+        segments, level = carrier_segments(x, fs, level)
+        hopping = len(segments) > 1 or any(seg.cut_before or seg.cut_after for seg in segments)
+        runs = segments if hopping else [CarrierSegment(0, x.size, False, False)]
+        found: list[tuple[Reply, float | None]] = []
+        for seg in runs:
+            found += _decode_run(x, a, seg, fs, fmt, receiver, None if hopping else cfo_hz, local, frames,
+                                 front_ends, centre, grid)
         # Keep what starts in this chunk's own part and after everything already kept (an overlap's
         # fragment of a command or reply seen whole before is dropped).
         last = a + chunk_samples if a + chunk_samples < total else total + 1
@@ -197,28 +204,71 @@ def decode_recording(
             frame = replace(f, start_sample=f.start_sample + a, end_sample=f.end_sample + a)
             if frame.start_sample < last and (not frames or frame.start_sample > frames[-1].end_sample):
                 frames.append(frame)
-        for r in found:
+        for r, channel in sorted(found, key=lambda rc: rc[0].start_sample):
             reply = replace(r, start_sample=r.start_sample + a, start_exact=r.start_exact + a)
-            kept_end = replies[-1].start_sample + replies[-1].n_samples if replies else -1
+            kept_end = replies[-1][0].start_sample + replies[-1][0].n_samples if replies else -1
             if reply.start_sample < last and reply.start_sample >= kept_end:
-                replies.append(reply)
+                replies.append((reply, channel))
     return {
         "recording": str(source.meta_path),
         "sample_rate_hz": fs,
+        "center_freq_hz": centre,
         "samples": int(total),
         "carrier_offset_hz": round(cfo_hz, 1),
         "front_end": "+".join(sorted(front_ends)),
         "problems": source.problems,
         "reply_format": {"blf_hz": round(fmt.blf_hz, 1), "m": fmt.m, "trext": fmt.trext, "name": fmt.name},
         "commands": [_command_json(f, fs) for f in frames],
-        "replies": [_reply_json(r, frames, fs) for r in replies],
+        "replies": [_reply_json(r, frames, fs, channel) for r, channel in replies],
+        "channels": _per_channel(replies),
     }
+
+
+def _decode_run(x: np.ndarray, a: int, seg: CarrierSegment, fs: float, fmt: ReplyFormat, receiver: Receiver | None,
+                cfo_hz: float | None, local: list[ReaderFrame], frames: list[ReaderFrame], front_ends: set[str],
+                centre: float | None, grid: ChannelPlan | None) -> list[tuple[Reply, float | None]]:
+    """The replies of one carrier-on run ``x[seg.start:seg.end]`` of the chunk that starts at sample ``a``
+    (sample indices relative to the chunk), each with its channel; ``cfo_hz`` None: the run's own carrier."""
+    part = x[seg.start : seg.end]
+    if seg.cut_before and receiver is not None:
+        receiver.hopped()
+    prepared = None if receiver is None else receiver.prepare(part, a + seg.start)
+    if receiver is not None and prepared is not None:
+        d = receiver.frontend.config.decimation
+        decoded = find_replies(prepared.x, sample_rate_hz=receiver.frontend.config.output_rate_hz, fmt=fmt,
+                               blank=prepared.blank, config=DetectorConfig(demodulator="both"))
+        # Back to the recording's samples from the front end's decimated ones.
+        found = [replace(r, start_sample=r.start_sample * d, start_exact=r.start_exact * d,
+                         n_samples=r.n_samples * d) for r in decoded]
+        offset = receiver.status.carrier_hz
+        front_ends.add("receiver")
+    else:
+        offset = carrier_offset_hz(part[: 1 << 18], fs, fs / 2) if cfo_hz is None else cfo_hz
+        own = [replace(f, start_sample=f.start_sample - seg.start, end_sample=f.end_sample - seg.start)
+               for f in local]
+        found = _minimal_decode(part, a + seg.start, fs, offset, fmt, own, frames)
+        front_ends.add("minimal")
+    channel = None if centre is None or offset is None else channel_centre(grid, centre + offset)
+    return [(replace(r, start_sample=r.start_sample + seg.start, start_exact=r.start_exact + seg.start), channel)
+            for r in found]
+
+
+def _per_channel(replies: list[tuple[Reply, float | None]]) -> dict[str, dict[str, int]]:
+    """Replies and good CRCs per channel (MHz, 3 decimals; "unknown" without the recording's centre)."""
+    out: dict[str, dict[str, int]] = {}
+    for r, channel in replies:
+        key = "unknown" if channel is None else f"{channel / 1e6:.3f}"
+        c = out.setdefault(key, {"replies": 0, "epc": 0, "crc_ok": 0})
+        c["replies"] += 1
+        c["epc"] += r.kind == "EPC"
+        c["crc_ok"] += bool(r.crc_ok)
+    return out
 
 
 def _run(args: argparse.Namespace) -> int:
     result = decode_recording(
         args.recording, resample_hz=args.resample_hz, blf_hz=args.blf_hz, m=args.m,
-        trext=True if args.trext else None,
+        trext=True if args.trext else None, plan=args.plan,
     )
     if args.json:
         print(json.dumps(result))
@@ -233,6 +283,8 @@ def _run(args: argparse.Namespace) -> int:
             print(f"  {start:>10}  {item['type']:<12} {fields}")
         else:
             print(f"  {start:>10}  {item['kind']:<12} {item['hex']} crc_ok={item['crc_ok']} t1_us={item['t1_us']}")
+    for channel, c in result["channels"].items():
+        print(f"  channel {channel} MHz: {c['replies']} replies, {c['epc']} EPC, {c['crc_ok']} with a good CRC")
     return 0
 
 
@@ -313,4 +365,6 @@ def register(tree: Any) -> None:
     parser.add_argument("--blf-hz", type=positive_float, default=None, help="tag BLF when the recording has no Query")
     parser.add_argument("--m", type=int, choices=(1, 2, 4, 8), default=None, help="tag encoding (1 = FM0)")
     parser.add_argument("--trext", action="store_true", help="tag replies carry the pilot tone")
+    parser.add_argument("--plan", choices=sorted(channel_plans()), default=None,
+                        help="the reader's regional channel plan (hw/regions.toml): replies tagged with its channels")
     parser.set_defaults(handler=_run)

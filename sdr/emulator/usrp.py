@@ -14,6 +14,19 @@ Defaults, with their reasoning (each can be switched off with :meth:`UsrpImpairm
   budget of `polo.sdr.emulator.measure` (-(snr_db + cw_over_reference_tag_db) = -72.8 dBc by default).
 - ``dc_dbc`` -40 dBc, IQ imbalance 0.2 dB / 1 degree: a calibrated UHD daughterboard's residuals.
 - ``full_scale_dbc`` 10 dB: the gain puts the carrier 10 dB below the ADC's full scale (sc16 quantisation).
+- ``ddc``: the N210's digital down-converter (:class:`N210Ddc`), whose passband shapes a wideband capture: a
+  channel near the band edge is attenuated and its sidebands past the output Nyquist fold back (aliasing).
+
+The N210's DDC (UHD's FPGA for the USRP2/N2x0, ``usrp2/sdr_lib/ddc_chain.v``, and the host's rate logic,
+``host/lib/usrp/cores/rx_dsp_core_200.cpp``, EttusResearch/uhd), as modelled by :class:`N210Ddc`: the ADC runs
+at the 100 MHz master clock; a CORDIC mixes the tuned frequency to 0 Hz; a 4-stage CIC (``cic_decim``, N = 4,
+differential delay 1) decimates by R <= 128; then two fixed halfband decimators by 2, a short 7-tap one
+(``small_hb_dec.v``: [A 0 B 0.5 B 0 A], A = -10690, B = 75809 over 2^18) and a 31-tap one (``hb_dec.v``: odd
+taps -107, 445, -1271, 2959, -6107, 11953, -24706, 82359 from the outside in, centre 0.5, over 2^18). UHD
+picks decim = round(100 MHz / rate); an even decim enables the 31-tap halfband (last stage), a decim divisible
+by 4 the 7-tap one too, and the CIC takes the rest: 25 MS/s is CIC 1 (a pass-through) + both halfbands, 5 MS/s
+CIC 5 + both, 10 MS/s CIC 5 + the 31-tap one, 4 MS/s (/25) the CIC alone, with its sinc^4 droop. The chain's
+response is zero-phase up to its fixed delay (symmetric FIRs and the CIC), so it is modelled by its magnitude.
 """
 
 from __future__ import annotations
@@ -105,6 +118,94 @@ class ImpairedReceiver:
             np.clip(iq, -32768, 32767, out=iq)
             iq *= np.float32(1 / 32768.0)
         return iq.view(np.complex64)[:, 0]
+
+
+N210_MASTER_CLOCK_HZ = 100e6
+CIC_STAGES = 4
+CIC_MAX_RATE = 128
+# Halfband taps of the N210's FPGA (module docstring), odd taps from the outside in, in units of 2^-18; the
+# centre tap is 1/2.
+SMALL_HB_ODD = (-10690, 75809)
+LARGE_HB_ODD = (-107, 445, -1271, 2959, -6107, 11953, -24706, 82359)
+
+
+def _halfband_taps(odd: tuple[int, ...]) -> np.ndarray:
+    """A halfband's impulse response [.. o_1 0 o_0 0.5 o_0 0 o_1 ..], scaled to unit gain at DC."""
+    half = np.zeros(2 * len(odd) - 1)  # taps at distances 1, 2, .. from the centre
+    half[::2] = np.asarray(odd[::-1], dtype=float) / 2**18
+    h = np.concatenate([half[::-1], [0.5], half])
+    return h / h.sum()
+
+
+@dataclass(frozen=True)
+class N210Ddc:
+    """The N210's decimation chain for one host rate (module docstring): CIC by ``cic_rate``, then the 7-tap
+    halfband if ``small_hb``, then the 31-tap one if ``large_hb``."""
+
+    cic_rate: int
+    small_hb: bool
+    large_hb: bool
+    master_clock_hz: float = N210_MASTER_CLOCK_HZ
+
+    @classmethod
+    def for_rate(cls, sample_rate_hz: float, master_clock_hz: float = N210_MASTER_CLOCK_HZ) -> N210Ddc:
+        """The chain UHD sets up for ``sample_rate_hz`` (rx_dsp_core_200's set_host_rate)."""
+        decim = int(round(master_clock_hz / sample_rate_hz))
+        if not 1 <= decim <= 4 * CIC_MAX_RATE or abs(master_clock_hz / decim - sample_rate_hz) > 1e-6 * sample_rate_hz:
+            raise PoloError(f"{sample_rate_hz:g} S/s is not an integer decimation (1-512) of the N210's "
+                            f"{master_clock_hz:g} Hz clock: use e.g. 25e6, 12.5e6, 10e6 or 5e6")
+        large = decim % 2 == 0
+        rest = decim // 2 if large else decim
+        small = large and rest % 2 == 0
+        rest = rest // 2 if small else rest
+        if rest > CIC_MAX_RATE:
+            raise PoloError(f"{sample_rate_hz:g} S/s needs a CIC decimation of {rest} (> {CIC_MAX_RATE}): use a "
+                            "rate with an even decimation of the master clock")
+        return cls(cic_rate=rest, small_hb=small, large_hb=large, master_clock_hz=master_clock_hz)
+
+    @property
+    def output_rate_hz(self) -> float:
+        return self.master_clock_hz / (self.cic_rate * (2 if self.small_hb else 1) * (2 if self.large_hb else 1))
+
+    def response(self, freq_hz: np.ndarray) -> np.ndarray:
+        """The chain's zero-phase response H (real; its fixed delay left out) at baseband frequencies
+        ``freq_hz`` before decimation, so beyond the output Nyquist too: what folds in there is attenuated by
+        |H| there."""
+        f = np.asarray(freq_hz, dtype=float)
+        r = self.cic_rate
+        x = np.pi * f / self.master_clock_hz
+        with np.errstate(invalid="ignore", divide="ignore"):
+            cic = np.where(np.abs(np.sin(x)) < 1e-12, 1.0, np.sin(r * x) / (r * np.sin(x)))
+        h = cic**CIC_STAGES
+        rate = self.master_clock_hz / r
+        for on, odd in ((self.small_hb, SMALL_HB_ODD), (self.large_hb, LARGE_HB_ODD)):
+            if on:
+                taps = _halfband_taps(odd)
+                k = np.arange(taps.size) - taps.size // 2
+                h = h * (np.cos(2 * np.pi * f[..., None] / rate * k) @ taps)
+                rate /= 2
+        return h
+
+    def usable_hz(self, max_loss_db: float = 1.0) -> float:
+        """The one-sided band within which the chain loses at most ``max_loss_db`` (its usable edge)."""
+        f = np.linspace(0, self.output_rate_hz / 2, 2001)
+        ok = 20 * np.log10(np.maximum(np.abs(self.response(f)), 1e-30)) >= -max_loss_db
+        return float(f[np.argmin(ok)] if not ok.all() else f[-1])
+
+    def channel_taps(self, offset_hz: float, taps: int = 127) -> np.ndarray:
+        """FIR taps at the output rate that apply the chain's response around a channel at ``offset_hz``: tap
+        response G(nu) = H(offset + nu) for |nu| < output rate / 2 (frequency sampling, Hann window).
+
+        Filtering a channel's own baseband with them and then moving it to ``offset_hz`` at the output rate is
+        the DDC on a signal confined to one output bandwidth around its carrier: what lies past the output
+        Nyquist folds over with the attenuation the chain gives it there."""
+        fs = self.output_rate_hz
+        n_fft = 1 << int(np.ceil(np.log2(8 * taps)))
+        nu = np.fft.fftfreq(n_fft, 1 / fs)
+        impulse = np.fft.fftshift(np.fft.ifft(self.response(offset_hz + nu)))
+        mid = n_fft // 2
+        h = impulse[mid - taps // 2 : mid + taps // 2 + 1] * np.hanning(taps + 2)[1:-1]
+        return h.astype(np.complex64)
 
 
 def apply_impairments(

@@ -32,11 +32,12 @@ from typing import Any, TypeVar
 
 import numpy as np
 
-from polo.sdr.frontend import CarrierEstimate, FrontEnd, FrontEndConfig, NoCarrierError, rotator
+from polo.sdr.frontend import CarrierEstimate, FrontEnd, FrontEndConfig, NoCarrierError
 from polo.sdr.gen2.pie import ReaderFrame, decode_commands
 from polo.sdr.gen2.regions import ChannelPlan, channel_plan
 from polo.sdr.gen2.tag_encoding import ReplyFormat, reply_waveforms
 from polo.sdr.hops import carrier_segments, channel_centre, cut_reply, grid_residual_hz, other_carrier
+from polo.sdr.kernels.baseband import decoder_baseband, subtract_dc_and_image
 from polo.sdr.linkparams import reply_format_in, same_link
 from polo.sdr.packets import Reply, find_replies, max_reply_samples
 from polo.sdr.slots import (
@@ -44,7 +45,6 @@ from polo.sdr.slots import (
     SlotAlignment,
     SlotPlan,
     align_slots,
-    carrier_model,
     grid_moved,
     reader_activity,
 )
@@ -675,7 +675,7 @@ class Receiver:
             assert self.reply is not None  # _block learns it before preparing
             block = max(2, int(round(2 * fs_out / self.reply.blf_hz)))
             passband = 2 * np.pi * self.frontend.config.bandwidth_hz / fs_out
-            y -= self._timed("dc_iq", dc_and_image, y, busy, omega, al, self.tail_samples + 2, block, passband)
+            self._timed("dc_iq", subtract_dc_and_image, y, busy, omega, al, self.tail_samples + 2, block, passband)
             al = self._timed("slot_alignment", align_slots, y, cfg.plan, fs_out, busy,
                              tail_samples=self.tail_samples, grid=(al.period_samples, al.first_start))
         self.status.slot_period_samples = al.period_samples
@@ -778,88 +778,3 @@ class Receiver:
                 done.append(replace(acc.snapshot(), channel_hz=channel_hz))
                 del self._acc[reply.epc_hex]
         return done
-
-
-
-def dc_and_image(y: np.ndarray, busy: np.ndarray, omega: float, al: SlotAlignment, span: int, block: int,
-                 passband: float) -> np.ndarray:
-    """The receiver's residual DC offset and IQ image, fitted jointly against the slot levels.
-
-    After mixing, the DC offset is a tone at -f (``omega`` rad per sample) and the IQ image of the signal is
-    its conjugate at -2f; a term beyond the channel filter's ``passband`` (rad per sample) is not in ``y``.
-    Their first estimates (block means, moments) are biased by the carrier's own modulation sidebands at
-    those offsets; here they are least-squares fitted to ``y`` less the slot levels, with the levels'
-    conjugate as the image's regressor, which removes that bias. The fit runs on means over up to
-    ``block`` samples (two subcarrier periods: the tag's reply, the strongest thing left, averages out of
-    them; halved for a fast tone, and below 4 samples on every fourth slot only) of the slots' settled parts,
-    away from the reader's commands (``busy``).
-    """
-    terms = [t for t in (1, 2) if t * abs(omega) < passband]
-    if not terms:
-        return np.zeros_like(y)
-
-    def dirichlet(w: float, n: int) -> float:
-        return float(np.sinc(w * n / (2 * np.pi)) / np.sinc(w / (2 * np.pi)))
-
-    while block > 1 and dirichlet(terms[-1] * omega, block) < 0.9:
-        block //= 2
-    k = np.flatnonzero(al.valid) if block >= 4 else np.flatnonzero(al.valid[::4]) * 4
-    first = np.clip(al.starts[k] + span, 0, y.size - 1)
-    count = np.clip((np.clip(al.starts[k + 1] - span, 0, y.size - 1) - first) // block, 0, None)
-    slot = np.repeat(np.arange(k.size), count)
-    start = np.repeat(first, count) + block * (np.arange(int(count.sum())) - np.repeat(np.cumsum(count) - count,
-                                                                                        count))
-    if start.size == 0:
-        return np.zeros_like(y)
-    # Block sums as segment sums: reduceat from each block's start to its end, every other entry (in
-    # single precision, as y is: reduceat converts slowly).
-    bounds = np.column_stack([start, start + block]).ravel()
-    sums = np.add.reduceat(y, bounds)[::2].astype(np.complex128)
-    quiet = ~np.logical_or.reduceat(busy, bounds)[::2]
-    slot, start, sums = slot[quiet], start[quiet], sums[quiet]
-    if slot.size < 8 * len(terms):
-        return np.zeros_like(y)
-    rot = rotator(y.size, -omega)
-    # A tone's mean over a block is its value at the block's centre times the Dirichlet kernel (real).
-    rot_c = rot[start].astype(np.complex128) * np.exp(-0.5j * omega * (block - 1))
-    level = al.levels[k][slot]
-    g = np.stack([(rot_c * dirichlet(omega, block)) if t == 1 else
-                  (np.conj(level) * rot_c**2 * dirichlet(2 * omega, block)) for t in terms])
-    r = sums / block - level
-    # The slot levels already absorbed each slot's mean of these terms: fit what they left.
-    runs = np.flatnonzero(np.diff(slot, prepend=-1))
-    per_slot = np.diff(np.append(runs, slot.size))
-    g -= np.repeat(np.add.reduceat(g, runs, axis=1) / per_slot, per_slot, axis=1)
-    # Least squares by its normal equations (two unknowns), solved so that they stay defined when the
-    # slots of one block each leave the regressors nothing to fit.
-    gram = np.conj(g) @ g.T
-    coef = dict(zip(terms, np.linalg.lstsq(gram, np.conj(g) @ r, rcond=None)[0].astype(np.complex64), strict=True))
-    # coef[1] rot + coef[2] conj(y) rot^2, factored: three passes over the block instead of five.
-    out = np.conj(y)
-    out *= rot
-    out *= coef.get(2, np.complex64(0))
-    out += coef.get(1, np.complex64(0))
-    out *= rot
-    return out
-
-
-def decoder_baseband(y: np.ndarray, al: SlotAlignment, busy: np.ndarray, span: int) -> tuple[np.ndarray,
-                                                                                           np.ndarray]:
-    """The decoder's input: the modelled carrier (slot levels and their transients) removed and each slot's
-    common phase undone; reader commands and samples outside the slot grid blanked (``blank`` True)."""
-    lengths = np.diff(al.starts)
-    a = int(al.starts[0])
-    b = min(a + int(lengths.sum()), y.size)
-    x = carrier_model(al, y, span)
-    np.subtract(y, x, out=x)
-    # One gain per slot: its phase undone, or zero where the slot is not valid (blanked).
-    gain = np.where(al.valid, np.conj(al.carrier_phase), 0).astype(np.complex64)
-    x[a:b] *= np.repeat(gain, lengths)[: b - a]
-    x[:a] = 0
-    x[b:] = 0
-    np.copyto(x, 0, where=busy)
-    blank = busy.copy()
-    blank[a:b] |= np.repeat(~al.valid, lengths)[: b - a]
-    blank[:a] = True
-    blank[b:] = True
-    return x, blank

@@ -4,6 +4,7 @@ Most captures use the China plan (16 x 250 kHz) at 5 MS/s, which keeps the emula
 plan at the N210's 25 MS/s. Ground truth (the dwells, the replies sent) comes from the emulator only.
 """
 
+import json
 from dataclasses import replace
 
 import numpy as np
@@ -259,3 +260,18 @@ def test_polo_decode_reports_per_channel(china: HoppingCapture, tmp_path) -> Non
         k: n for k, n in want.items() if k in out["channels"]}
     assert sum(want.values()) - sum(c["crc_ok"] for c in out["channels"].values()) <= 4  # a run cut at the start
     assert all(r["channel_hz"] == china.dwell_at(r["start"] / china.sample_rate_hz).freq_hz for r in out["replies"])
+
+
+def test_bench_rx_and_eval_tce_follow_a_hopping_reader_from_the_command_line(capsys) -> None:
+    from polo.cli.main import main
+
+    assert main(["bench", "rx", "--hop", "china", "--sample-rate-hz", "5e6", "--seconds", "0.3", "--repeats", "1",
+                 "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["plan"] == "china" and out["sample_rate_hz"] == 5e6 and out["decode_success"] == 1.0
+    assert out["used_replies"] > 0 and out["hop_straddles"] == 0
+    assert main(["eval", "tce", "--hop", "china", "--sample-rate-hz", "5e6", "--seconds", "0.3", "--repeats", "1",
+                 "--directions-deg", "0", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["decode_success"] == 1.0 and out["replies_in_passband"] > 0 and out["replies_lost_elsewhere"] == 0
+    assert out["per_channel"] and all(v["n"] >= 2 for v in out["per_channel"].values())

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import time
+from dataclasses import replace
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -19,6 +20,7 @@ from polo.cli.common import (
     progress,
 )
 from polo.cli.main import CommandTree, add_array_option
+from polo.sdr.gen2.regions import channel_plans
 
 if TYPE_CHECKING:
     from polo.sdr.emulator.reader import ReaderConfig
@@ -47,21 +49,29 @@ def add_link_options(p: argparse.ArgumentParser, default_rate_hz: float = 4e6) -
     p.add_argument("--tari-us", type=positive_float, default=None, help="reader data-0 length (6.25-25 us)")
     p.add_argument("--trext", type=int, choices=(0, 1), default=None, help="pilot tone before the preamble")
     p.add_argument("--dr", type=_divide_ratio, default=None, help="divide ratio of the Query: 8 or 64/3")
-    p.add_argument("--sample-rate-hz", type=positive_float, default=default_rate_hz,
-                   help="capture rate (POLO's 4 MS/s; the N210 gives 100e6 / even decimation, 3.125e6-25e6 over "
-                        "gigabit Ethernet)")
+    p.add_argument("--sample-rate-hz", type=positive_float, default=None,
+                   help=f"capture rate (default {default_rate_hz / 1e6:g} MS/s, 25 MS/s with --hop; the N210 gives "
+                        "100e6 / even decimation, 3.125e6-25e6 over gigabit Ethernet)")
+    p.set_defaults(default_rate_hz=default_rate_hz)
+    p.add_argument("--hop", choices=sorted(channel_plans()), default=None,
+                   help="a reader hopping over this region's channel plan, the USRP centred on its band (the "
+                        "wideband receiver follows it)")
+
+
+def _resolve_rate(args: argparse.Namespace) -> None:
+    if args.sample_rate_hz is None:
+        args.sample_rate_hz = 25e6 if args.hop is not None else args.default_rate_hz
 
 
 def reader_from(args: argparse.Namespace) -> ReaderConfig:
     """The emulated reader's settings from the link options; a combination outside Gen2's ranges or a BLF the
     capture rate cannot carry is a one-line PoloError."""
-    from dataclasses import replace
-
     from polo.errors import PoloError
     from polo.sdr.emulator.reader import ReaderConfig
     from polo.sdr.frontend import check_rate_carries
     from polo.sdr.gen2.rf_modes import reader_mode
 
+    _resolve_rate(args)
     if not 1e6 <= args.sample_rate_hz <= 50e6:
         raise PoloError(f"--sample-rate-hz {args.sample_rate_hz:g} must be within 1e6-50e6 (a USRP's host rates)")
     reader = ReaderConfig()
@@ -113,6 +123,10 @@ def register(tree: CommandTree) -> None:
                          "SNR is the emulator's default)")
     ev.add_argument("--directions-deg", type=finite_floats, default="-50,-25,0,25,50",
                     help="comma-separated directions")
+    ev.add_argument("--seconds", type=duration_s, default=2.4,
+                    help="with --hop: capture per direction (2.4 s: six FCC dwells of 0.4 s)")
+    ev.add_argument("--vs-fixed", action="store_true",
+                    help="with --hop: also measure each channel with the reader fixed on it, for the ratio")
     ev.add_argument("--json", action="store_true", help="print one JSON object")
     add_link_options(ev)
     add_array_option(ev)
@@ -157,6 +171,8 @@ def run_eval_tce(args: argparse.Namespace) -> int:
     directions = _directions(args.directions_deg)
     physics = ArrayPhysics.build(array, seed=UNIT_SEED)
     config = SignalChainConfig(reader=reader, signal=SignalConfig(sample_rate_hz=args.sample_rate_hz))
+    if args.hop is not None:
+        return _eval_tce_hopping(args, physics, config, directions)
     chain = SignalChainTce(physics, make_scene(args.scene, seed=args.seed), config)
     rng = np.random.default_rng([args.seed, 7])
     progress("calibrating (channel-level, outdoor) for the SSDE of the angular noise")
@@ -202,6 +218,86 @@ def run_eval_tce(args: argparse.Namespace) -> int:
     return 0
 
 
+def _eval_tce_hopping(args: argparse.Namespace, physics: Any, config: Any, directions: list[float]) -> int:
+    """``polo eval tce --hop PLAN``: decode success over the replies a wideband receiver can get (inside the DDC's
+    usable band, not cut by a hop), the replies lost at hops, and the TCE phase noise per channel."""
+    from polo.calibration.procedure import far_position_m
+    from polo.sdr.emulator.scene import make_scene
+    from polo.sdr.emulator.wideband import HopConfig, HoppingTce
+
+    scene = make_scene(args.scene, seed=args.seed)
+    tce = HoppingTce(physics, scene, HopConfig(plan=args.hop), sample_rate_hz=args.sample_rate_hz, config=config)
+    rng = np.random.default_rng([args.seed, 7])
+    sent = decoded = lost_at_hops = lost_elsewhere = hops = 0
+    by_channel: dict[float, list[np.ndarray]] = {}
+    for theta_deg in directions:
+        progress(f"{args.seconds:g} s of a hopping {args.hop} reader at {theta_deg:+g} deg, {args.distance_m:g} m")
+        pos = tuple(far_position_m(np.deg2rad([theta_deg]), args.distance_m)[0])
+        cap, result = tce.run(pos, args.packets, args.seconds, rng)
+        hops += result.status.hops
+        fs, usable_hz = cap.sample_rate_hz, cap.ddc.usable_hz(1.0)
+        got = np.array([r.start_exact / fs for r in result.replies])
+        for event, length_s in cap.epc_replies():
+            if event.start_s < 0 or event.start_s + length_s > args.seconds:
+                continue
+            hit = bool(got.size) and float(np.min(np.abs(got - event.start_s))) < 50e-6
+            cut = cap.straddles(event.start_s, length_s)
+            dwell = cap.dwell_at(event.start_s)
+            if dwell is not None and abs(dwell.freq_hz - cap.center_freq_hz) <= usable_hz and not cut:
+                sent += 1
+                decoded += hit
+            if not hit:
+                lost_at_hops += cut
+                lost_elsewhere += not cut
+        for snap in result.snapshots:
+            if snap.valid and snap.channel_hz is not None:
+                by_channel.setdefault(snap.channel_hz, []).append(snap.h)
+    per_channel: dict[str, dict[str, Any]] = {}
+    for ch, hs in sorted(by_channel.items()):
+        if len(hs) < 2:
+            continue
+        entry: dict[str, Any] = {"phase_noise_rad": phase_noise_rad(np.stack(hs)), "n": len(hs)}
+        if args.vs_fixed:
+            entry["fixed_phase_noise_rad"] = _fixed_channel_noise(args, physics, scene, config, ch, len(hs))
+        per_channel[f"{ch / 1e6:.3f}"] = entry
+    noise = [v["phase_noise_rad"] for v in per_channel.values()]
+    report: dict[str, Any] = {
+        "phase_noise_rad": float(np.sqrt(np.mean(np.square(noise)))) if noise else None,
+        "decode_success": decoded / sent if sent else 0.0,
+        "replies_in_passband": sent,
+        "replies_lost_at_hops": lost_at_hops,
+        "replies_lost_elsewhere": lost_elsewhere,
+        "hops": hops,
+        "per_channel": per_channel,
+        "plan": args.hop, "packets": args.packets, "scene": args.scene, "distance_m": args.distance_m,
+        "directions_deg": directions, "seconds": args.seconds,
+        "link": link_report(config.reader, args.sample_rate_hz),
+    }
+    fixed = [v["fixed_phase_noise_rad"] for v in per_channel.values() if v.get("fixed_phase_noise_rad")]
+    if fixed and len(fixed) == len(noise):
+        report["hopping_vs_fixed"] = float(np.sqrt(np.mean(np.square(noise))) / np.sqrt(np.mean(np.square(fixed))))
+    emit_report(report, args.json)
+    return 0
+
+
+def _fixed_channel_noise(args: argparse.Namespace, physics: Any, scene: Any, config: Any, channel_hz: float,
+                         snapshots: int) -> float | None:
+    """The phase noise of the same reader fixed on one channel, at the first direction, for as many snapshots."""
+    from polo.calibration.procedure import far_position_m
+    from polo.sdr.emulator.wideband import HopConfig, HoppingTce
+    from polo.sdr.gen2.regions import channel_plan
+
+    k = channel_plan(args.hop).channel_of(channel_hz)
+    assert k is not None
+    fixed = HoppingTce(physics, scene, HopConfig(plan=args.hop, channels=(k,), stop_hopping_after_s=0.0),
+                       sample_rate_hz=args.sample_rate_hz, config=config)
+    pos = tuple(far_position_m(np.deg2rad([_directions(args.directions_deg)[0]]), args.distance_m)[0])
+    seconds = 0.05 + snapshots * args.packets * 4e-3
+    _, result = fixed.run(pos, args.packets, seconds, np.random.default_rng([args.seed, 11, k]))
+    hs = [s.h for s in result.snapshots if s.valid and s.channel_hz == channel_hz]
+    return phase_noise_rad(np.stack(hs)) if len(hs) >= 2 else None
+
+
 def run_bench_rx(args: argparse.Namespace) -> int:
     from polo.sdr.emulator.physics import UNIT_SEED, ArrayPhysics
     from polo.sdr.emulator.reader import TagSpec
@@ -216,14 +312,23 @@ def run_bench_rx(args: argparse.Namespace) -> int:
     chain = SignalChainTce(ArrayPhysics.build(array, seed=UNIT_SEED), make_scene("room", seed=args.seed), config)
     tag = TagSpec(DEFAULT_EPC, (1.0, 2.8, 0.0), chain.config.tag_blf_error)
     progress(f"rendering {args.seconds:g} s of emulated IQ (not timed)")
-    samples = chain.capture((tag,), args.seconds, np.random.default_rng(args.seed))
+    receiver_config, centre_hz = chain.receiver_config, None
+    if args.hop is not None:
+        from polo.sdr.emulator.wideband import HopConfig, hopping_capture
+
+        cap = hopping_capture(chain.physics, chain.scene, (tag,), args.seconds, np.random.default_rng(args.seed),
+                              hop=HopConfig(plan=args.hop), sample_rate_hz=args.sample_rate_hz, config=config)
+        samples, centre_hz = cap.samples, cap.center_freq_hz
+        receiver_config = replace(receiver_config, channel_plan=args.hop)
+    else:
+        samples = chain.capture((tag,), args.seconds, np.random.default_rng(args.seed))
     progress(f"timing the receiver ({args.repeats} runs, the fastest kept)")
     best: tuple[float, float, Receiver, ReceiverResult] | None = None
     for _ in range(args.repeats):
-        rx = Receiver(chain.receiver_config)
+        rx = Receiver(receiver_config)
         t0 = time.process_time()
         w0 = time.perf_counter()
-        result = rx.process(samples)
+        result = rx.process(samples, center_freq_hz=centre_hz)
         run = (time.perf_counter() - w0, time.process_time() - t0, rx, result)
         if best is None or run[0] < best[0]:
             best = run
@@ -248,5 +353,8 @@ def run_bench_rx(args: argparse.Namespace) -> int:
         "decode_success": result.status.decode_success,
         "link": link_report(reader, args.sample_rate_hz),
     }
+    if args.hop is not None:
+        report.update(plan=args.hop, hops=result.status.hops, hop_straddles=result.status.hop_straddles,
+                      channels=len(result.status.channels))
     emit_report(report, args.json)
     return 0

@@ -28,6 +28,7 @@ class HealthMonitor:
         self._window: deque[tuple[float, int, int, int]] = deque()
         self._last: dict[str, int] = {}
         self._seen_epcs: dict[str, float] = {}
+        self.problems_emitted = 0  # the receiver's problem lines already written (each kind is written once)
 
     def set(self, key: str, message: str | None) -> None:
         """Condition ``key`` holds with ``message`` (None: it does not hold)."""
@@ -69,6 +70,10 @@ class HealthMonitor:
         rate = (seen - bad) / seen if seen >= 10 else None
         self.set("decode", f"decode rate {100 * rate:.0f} % over the last {WINDOW_S:g} s: weak tag or interference"
                  if rate is not None and rate < MIN_DECODE_RATE else None)
+        # The receiver's own fault lines (a hop out of the band, a second reader, a restart ...) as they appear.
+        for text in status.problems[self.problems_emitted:]:
+            self.emit(text)
+        self.problems_emitted = len(status.problems)
         for epc, last_s in self._seen_epcs.items():
             self.set(f"tag {epc}", f"tag {epc} lost: no replies for {end_s - last_s:.1f} s"
                      if end_s - last_s > WINDOW_S else None)

@@ -230,7 +230,8 @@ def _loop(args: argparse.Namespace, session: Any, locator: Any, view: TerminalVi
             sink.fix(record)
         if args.fixes is not None and count >= args.fixes:
             break
-    for problem in session.receiver.finish().status.problems:
+    # The problems the health lines have not written yet (those of the last block).
+    for problem in session.receiver.finish().status.problems[session.health.problems_emitted:]:
         _health_line(problem)
         if sink is not None:
             sink.health(problem)

@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
 # Sets up a fresh Debian machine for POLO: the Debian packages the project needs (UHD's Python API,
-# the MSP430 device headers and mspdebug, gcc for the firmware core's host build), then a virtual environment in .venv made from Debian's own
-# Python with system site-packages, so that `import uhd` from python3-uhd works inside it.
+# the MSP430 device headers and mspdebug, gcc for the firmware core's host build), then a virtual environment in
+# .venv made from Debian's own Python. Of Debian's Python packages the venv sees only `uhd` (python3-uhd, which
+# pip cannot install), through a .pth file naming a folder that holds nothing else: every other package comes
+# from pip, so Debian's copies (an older matplotlib's mpl_toolkits, ...) cannot shadow them.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -19,9 +21,19 @@ if [ ${#missing[@]} -gt 0 ]; then
 fi
 
 stamp=.venv/.polo-installed
-if [ ! -x .venv/bin/python ]; then
-    /usr/bin/python3 -m venv --system-site-packages .venv
+if [ -f .venv/pyvenv.cfg ] && grep -q "include-system-site-packages = true" .venv/pyvenv.cfg; then
+    # A venv from before: it saw every Debian package. Close it to them and let pip fill what they provided.
+    sed -i "s/include-system-site-packages = true/include-system-site-packages = false/" .venv/pyvenv.cfg
+    rm -f "$stamp"
 fi
+if [ ! -x .venv/bin/python ]; then
+    /usr/bin/python3 -m venv .venv
+fi
+uhd_pkg=$(/usr/bin/python3 -c "import os, uhd; print(os.path.dirname(uhd.__file__))")
+mkdir -p .venv/debian-uhd
+ln -sfn "$uhd_pkg" .venv/debian-uhd/uhd
+site=$(.venv/bin/python -c "import sysconfig; print(sysconfig.get_paths()['purelib'])")
+echo "$(pwd)/.venv/debian-uhd" > "$site/debian-uhd.pth"
 if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
     .venv/bin/python -m pip install -q --upgrade pip
     .venv/bin/python -m pip install -q -e ".[dev]"

@@ -8,12 +8,14 @@ scene of the same physical array, as a user would.
 from __future__ import annotations
 
 from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
+from multiprocessing import get_context
 from typing import Any
 
 import numpy as np
 
-from polo.array import ArrayDefinition
+from polo.array import SPEED_OF_LIGHT_M_S, ArrayDefinition
 from polo.calibration.model import Calibration
 from polo.calibration.procedure import (
     SnapshotMeter,
@@ -24,14 +26,19 @@ from polo.calibration.procedure import (
     sample_near_points,
 )
 from polo.errors import PoloError
+from polo.link.constants import MAX_ELEMENTS
 from polo.localize.arraytrack import ArrayTrack
 from polo.localize.crb import direction_crb_rad
+from polo.localize.diversity import DiversityFusion, Look
 from polo.localize.doa import DirectionFix, SsdeConfig, calibrated_noise_power
 from polo.localize.nrp import LocationFix, Nrp, NrpConfig
 from polo.localize.rfly import RFly
 from polo.localize.ssde import MODES, Ssde
+from polo.sdr.emulator.measure import ChannelLevelTce, HopSchedule
 from polo.sdr.emulator.physics import UNIT_SEED, ArrayPhysics
+from polo.sdr.emulator.robot import EmulatedRobot, RobotConfig
 from polo.sdr.emulator.scene import SCENE_NAMES, Scene, make_scene
+from polo.sdr.gen2.regions import channel_plan
 from polo.sdr.snapshot import ChannelSnapshot
 
 MeterFactory = Callable[[ArrayPhysics, Scene], SnapshotMeter]
@@ -40,8 +47,6 @@ Progress = Callable[[str], None]
 
 def channel_meter(physics: ArrayPhysics, scene: Scene) -> SnapshotMeter:
     """Channel-level TCE measurement model of the emulator."""
-    from polo.sdr.emulator.measure import ChannelLevelTce
-
     return ChannelLevelTce(physics, scene)
 
 
@@ -172,32 +177,141 @@ class FarResult:
     example: DirectionFix
 
 
+# The paper's SSDE (III-E): equivalent uniform array, smoothing and MUSIC peaks, no maximum-likelihood refinement.
+PAPER_SSDE = SsdeConfig(mode="equivalent", refine=False, path_selection="strongest")
+# The paper's NRP (III-F): the nearest reference point's coupling phases, no multipath cancellation.
+PAPER_NRP = NrpConfig(interpolate_coupling=False, cancel_paths=0, amplitudes=False)
+# Poses fused over a motion of --motion-m when no hopping reader sets the number of looks.
+MOTION_POSES = 9
+
+
+@dataclass(frozen=True)
+class Diversity:
+    """Snapshots fused per far object: on a hopping reader's channels (``hop``: a plan of ``hw/regions.toml``)
+    and from poses up to ``motion_m`` along the way to it. ``looks`` None: one per channel of the plan with
+    ``hop``, else ``MOTION_POSES`` with motion, else one (no fusion)."""
+
+    hop: str | None = None
+    motion_m: float = 0.0
+    looks: int | None = None
+
+    def __post_init__(self) -> None:
+        if self.motion_m < 0 or (self.looks is not None and self.looks < 1):
+            raise PoloError("--motion-m must be >= 0 and --looks >= 1")
+        if self.hop is not None:
+            channel_plan(self.hop)  # a one-line error naming the known plans
+
+    def schedule(self, seed: int) -> HopSchedule | None:
+        return None if self.hop is None else HopSchedule.from_plan(self.hop, seed)
+
+    @property
+    def count(self) -> int:
+        if self.looks is not None:
+            return self.looks
+        if self.hop is not None:
+            return channel_plan(self.hop).count
+        return MOTION_POSES if self.motion_m > 0 else 1
+
+    @property
+    def active(self) -> bool:
+        return self.hop is not None or self.motion_m > 0
+
+
 def evaluate_far(setup: EvaluationSetup, points: int, seed: int, *, packets: int = 8, mode: str = "equivalent",
+                 diversity: Diversity = Diversity(), max_paths: int | None = None,
                  progress: Progress | None = None) -> FarResult:
-    """SSDE (both modes) and ArrayTrack on the same snapshots of far objects."""
+    """SSDE (both modes), the paper's SSDE and ArrayTrack on the same snapshots of far objects; with
+    ``diversity``, each object's snapshots over channels and poses fused as well (the top-level keys then)."""
     rng = np.random.default_rng([seed, 2])
     cal = setup.calibration
-    estimators = {m: Ssde(setup.array, cal.ccc, cal.cim_far, SsdeConfig(mode=m)) for m in MODES}
+    estimators = {m: Ssde(setup.array, cal.ccc, cal.cim_far, SsdeConfig(mode=m, max_paths=max_paths)) for m in MODES}
+    paper = Ssde(setup.array, cal.ccc, cal.cim_far, PAPER_SSDE)
     arraytrack = ArrayTrack(setup.array, cal.ccc)
+    hop = diversity.schedule(seed)
+    if hop is not None:
+        if not isinstance(setup.meter, ChannelLevelTce):
+            raise PoloError("--hop is emulated at channel level only; drop --signal")
+        setup = replace_meter(setup, ChannelLevelTce(setup.physics, setup.scene, hop=hop))
     if progress:
         progress(f"far: measuring {points} objects in '{setup.scene.name}' with {packets} packets")
     (theta, dist), snaps, silent = measure_answering(
         setup, lambda n: place_far_objects(setup.scene, rng, n), lambda p: far_position_m(*p), points, packets, rng
     )
-    fixes: dict[str, list[DirectionFix]] = {m: [] for m in (*MODES, "arraytrack")}
+    fixes: dict[str, list[DirectionFix]] = {m: [] for m in (*MODES, "ssde_paper", "arraytrack")}
     for snap in snaps:
         for m, est in estimators.items():
             fixes[m].append(est.estimate(snap))
+        fixes["ssde_paper"].append(paper.estimate(snap))
         fixes["arraytrack"].append(arraytrack.estimate(snap))
+    top = mode
+    if diversity.active:
+        fusion = DiversityFusion(setup.array, cal)
+        looks = far_looks(setup, far_position_m(theta, dist), snaps, [f.theta_rad for f in fixes[mode]], diversity,
+                          hop, packets, np.random.default_rng([seed, 6]))
+        fixes["fused"] = [fusion.estimate(obj) for obj in looks]
+        top = "fused"
     errors = {m: angle_error_deg(np.array([f.theta_rad for f in fx]), theta) for m, fx in fixes.items()}
     report = _report_head(setup, points, seed, packets=packets, mode=mode, unanswered=silent)
-    report.update(summary(errors[mode], "", "deg"))
-    at = summary(errors["arraytrack"], "arraytrack_", "deg")
-    report.update({k: v for k, v in at.items() if "p90" not in k})
-    report["modes"] = {m: summary(errors[m], "", "deg") for m in MODES}
-    worst = int(np.argmax(errors[mode]))
+    report.update(far_summary(errors, mode))
+    if diversity.active:
+        report.update(hop=diversity.hop, motion_m=diversity.motion_m, looks=diversity.count,
+                      looks_used_mean=float(np.mean([len(obj) for obj in looks])))
+    if max_paths is not None:
+        report["max_paths"] = max_paths
+    worst = int(np.argmax(errors[top]))
     report["worst_case"] = {"theta_deg": float(np.rad2deg(theta[worst])), "distance_m": float(dist[worst])}
-    return FarResult(report, theta, errors, fixes[mode][0])
+    return FarResult(report, theta, errors, fixes[top][0])
+
+
+def far_summary(errors: dict[str, np.ndarray], mode: str) -> dict:
+    """The far report's error keys: the fused estimate (if any, else SSDE ``mode``) at the top level, the
+    single-snapshot SSDE ``mode`` beside it, the paper's SSDE, ArrayTrack and each mode."""
+    top = "fused" if "fused" in errors else mode
+    out: dict[str, Any] = summary(errors[top], "", "deg")
+    out.update(summary(errors["ssde_paper"], "ssde_paper_", "deg"))
+    at = summary(errors["arraytrack"], "arraytrack_", "deg")
+    out.update({k: v for k, v in at.items() if "p90" not in k})
+    out["modes"] = {m: summary(errors[m], "", "deg") for m in MODES}
+    if "fused" in errors:
+        out["single_mean_error_deg"] = float(np.mean(errors[mode]))
+    return out
+
+
+def replace_meter(setup: EvaluationSetup, meter: SnapshotMeter) -> EvaluationSetup:
+    return EvaluationSetup(setup.array, setup.physics, setup.scene, meter, setup.calibration, setup.extras)
+
+
+def far_looks(setup: EvaluationSetup, objects_m: np.ndarray, first: list[ChannelSnapshot],
+              first_theta_rad: list[float], diversity: Diversity, hop: HopSchedule | None, packets: int,
+              rng: np.random.Generator) -> list[list[Look]]:
+    """Each object's looks: its first snapshot, then one per dwell of the hopping reader (or per pose), the
+    robot driving up to ``motion_m`` along its first fix (its own estimate, never the truth) with odometry
+    error (:class:`~polo.sdr.emulator.robot.EmulatedRobot`). Looks the tag did not answer are left out."""
+    assert isinstance(setup.meter, ChannelLevelTce)
+    count = diversity.count
+    rate = setup.meter.config.read_rate_hz
+    speed = RobotConfig().speed_m_s
+    step_m = diversity.motion_m / max(count - 1, 1)
+    dt_s = hop.dwell_s if hop is not None else max(step_m / speed, packets / rate)
+    out: list[list[Look]] = []
+    for obj, snap, theta in zip(objects_m, first, first_theta_rad, strict=True):
+        times = snap.time_s + dt_s * np.arange(1, count)
+        looks = [Look(snap)]
+        if diversity.motion_m == 0:
+            more = setup.meter.snapshots(np.repeat(obj[None, :], count - 1, axis=0), packets, rng, start_times_s=times)
+            looks += [Look(s) for s in more if s.valid]
+        else:
+            robot = EmulatedRobot(setup.scene, rng)
+            for t in times:
+                robot.drive(theta, step_m)
+                meter = ChannelLevelTce(setup.physics, robot.view(), hop=hop)
+                s = meter.snapshots((obj - np.r_[robot.true_xy_m, 0.0])[None, :], packets, rng,
+                                    start_times_s=np.array([t]))[0]
+                if s.valid:
+                    odo = robot.odometry()
+                    looks.append(Look(s, odo.xy_m, odo.heading_rad))
+        out.append(looks)
+    return out
 
 
 def angular_noise(setup: EvaluationSetup, seed: int, *, packets: int = 8, repeats: int = 40,
@@ -243,7 +357,7 @@ def evaluate_near(setup: EvaluationSetup, points: int, seed: int, *, packets: in
     rng = np.random.default_rng([seed, 4])
     cal = setup.calibration
     nrp = Nrp.from_calibration(setup.array, cal)
-    nrp_paper = Nrp(setup.array, cal.ccc, cal.cim_near, NrpConfig(interpolate_coupling=False, cancel_paths=0))
+    nrp_paper = Nrp(setup.array, cal.ccc, cal.cim_near, PAPER_NRP)
     rfly = RFly(setup.array, cal.ccc, cal.cim_near)
     if progress:
         progress(f"near: measuring {points} objects in '{setup.scene.name}' with {packets} packets")
@@ -317,3 +431,123 @@ def evaluate_los(setup: EvaluationSetup, trials: int, seed: int, *, steps: int =
                           tolerance_deg=tolerance_deg)
     report.update(los_accuracy=float(np.mean(los_ok)), strongest_path_accuracy=float(np.mean(strongest_ok)))
     return report
+
+
+@dataclass(frozen=True)
+class RoomsTask:
+    """One room of a many-room evaluation: everything a worker process needs (the calibration is shared)."""
+
+    kind: str  # "far" or "near"
+    array: ArrayDefinition
+    scene_name: str
+    seed: int
+    points: int
+    packets: int
+    calibration: Calibration
+    signal: bool = False
+    mode: str = "equivalent"
+    diversity: Diversity = Diversity()
+    max_paths: int | None = None
+
+
+def _run_room(task: RoomsTask) -> FarResult | NearResult:
+    meter = signal_meter if task.signal else channel_meter
+    setup = prepare(task.array, task.scene_name, task.seed, meter_factory=meter, calibration=task.calibration)
+    if task.kind == "far":
+        return evaluate_far(setup, task.points, task.seed, packets=task.packets, mode=task.mode,
+                            diversity=task.diversity, max_paths=task.max_paths)
+    return evaluate_near(setup, task.points, task.seed, packets=task.packets)
+
+
+def evaluate_rooms(tasks: list[RoomsTask], *, workers: int = 1, progress: Progress | None = None) -> tuple[
+    list[FarResult | NearResult], dict
+]:
+    """Evaluate one scene draw per task (in ``workers`` processes; each room's randomness comes from its own
+    seed, so the output does not depend on the worker count) and report the mean over all objects with the
+    spread of the rooms' means (``room_mean_error_*``: list, median, worst) for ours and the paper's method."""
+    if not tasks:
+        raise PoloError("--seeds must be >= 1")
+    if progress:
+        progress(f"{tasks[0].kind}: {len(tasks)} rooms of '{tasks[0].scene_name}', {tasks[0].points} objects each, "
+                 f"{workers} worker(s)")
+    if workers > 1 and len(tasks) > 1:
+        with ProcessPoolExecutor(max_workers=min(workers, len(tasks)), mp_context=get_context("spawn")) as pool:
+            results = list(pool.map(_run_room, tasks))
+    else:
+        results = [_run_room(t) for t in tasks]
+    return results, merge_rooms(results, [t.seed for t in tasks])
+
+
+def merge_rooms(results: list[FarResult | NearResult], seeds: list[int]) -> dict:
+    """One report over all rooms' objects, with the per-room means of ours and of the paper's method."""
+    first = results[0].report
+    far = isinstance(results[0], FarResult)
+    errors = {k: np.concatenate([r.errors_deg[k] if isinstance(r, FarResult) else r.errors_m[k] for r in results])
+              for k in (results[0].errors_deg if isinstance(results[0], FarResult) else results[0].errors_m)}
+    report = {k: v for k, v in first.items() if not k.startswith(("mean_", "p90_", "max_", "worst"))}
+    report.update(n=int(sum(r.report["n"] for r in results)), seed=seeds[0], seeds=len(seeds), room_seeds=seeds,
+                  unanswered=int(sum(r.report["unanswered"] for r in results)))
+    if "looks_used_mean" in first:
+        report["looks_used_mean"] = float(np.mean([r.report["looks_used_mean"] for r in results]))
+    unit = "deg" if far else "m"
+    if far:
+        top = "fused" if "fused" in errors else first["mode"]
+        report.update(far_summary(errors, first["mode"]))
+        paper = "ssde_paper"
+    else:
+        top, paper = "nrp", "nrp_paper"
+        report.update(summary(errors["nrp"], "", "m"))
+        report.update({k: v for k, v in summary(errors["rfly"], "rfly_", "m").items() if "p90" not in k})
+        report.update(summary(errors["nrp_paper"], "nrp_paper_", "m"))
+        weights = np.array([r.report["near_far_n"] for r in results])
+        acc = np.array([r.report["near_far_accuracy"] for r in results])
+        report.update(near_far_accuracy=float(np.sum(acc * weights) / np.sum(weights)), near_far_n=int(weights.sum()),
+                      room_near_far_accuracy=[float(a) for a in acc], room_near_far_accuracy_worst=float(acc.min()))
+    for key, name in ((top, ""), (paper, f"{paper}_")):
+        means = [float(np.mean(r.errors_deg[key] if isinstance(r, FarResult) else r.errors_m[key])) for r in results]
+        report[f"{name}room_mean_error_{unit}"] = means
+        report[f"{name}room_mean_error_median_{unit}"] = float(np.median(means))
+        report[f"{name}room_mean_error_worst_{unit}"] = float(np.max(means))
+    worst_room = int(np.argmax([np.max(r.errors_deg[top] if isinstance(r, FarResult) else r.errors_m[top])
+                                for r in results]))
+    if "worst_case" in results[worst_room].report:
+        report["worst_case"] = {**results[worst_room].report["worst_case"], "seed": seeds[worst_room]}
+    leading = [k for k in first if k in report]  # a one-room report's order first, the many-room keys after
+    return {**{k: report[k] for k in leading}, **report}
+
+
+def generated_array(rng: np.random.Generator) -> ArrayDefinition:
+    """A random array for the generalisation checks: 6 to 11 elements (the board switches at most
+    ``MAX_ELEMENTS``), 6-10 cm apart, 860-960 MHz; the default array's dipoles scaled to keep their electrical
+    length (0.40 lambda), its loads and receiver."""
+    from pathlib import Path
+
+    from polo.array import parse_array
+
+    frequency_hz = float(rng.uniform(860e6, 960e6))
+    count = int(rng.integers(6, MAX_ELEMENTS + 1))
+    spacing_m = float(min(rng.uniform(0.06, 0.10), 0.49 * SPEED_OF_LIGHT_M_S / frequency_hz))
+    name = f"generated-{count}x{100 * spacing_m:.1f}cm-{frequency_hz / 1e6:.0f}MHz"
+    text = f"""schema = 1
+name = "{name}"
+description = "generated for the generalisation evaluation"
+
+[carrier]
+frequency_hz = {frequency_hz:.1f}
+
+[elements]
+count = {count}
+spacing_m = {spacing_m:.5f}
+dipole_length_m = {0.13 * 922e6 / frequency_hz:.5f}
+wire_radius_m = 0.0005
+segments = 11
+length_spread_rel = 0.02
+
+[loads]
+shorted_ohm = [25.0, 7.0]
+open_ohm = [6.5, -98.0]
+
+[receiver]
+position_m = [0.0, -0.10, 0.0]
+"""
+    return parse_array(text, Path(f"{name}.toml"))

@@ -13,19 +13,24 @@ from polo.cli.common import (
     array_from,
     calibration_from,
     emit_report,
+    non_negative_float,
     non_negative_int,
     positive_float,
     positive_int,
     progress,
 )
 from polo.cli.main import CommandTree, add_array_option
+from polo.errors import PoloError
 from polo.evaluation import (
+    Diversity,
     EvaluationSetup,
+    FarResult,
+    NearResult,
+    RoomsTask,
     angular_noise,
     channel_meter,
-    evaluate_far,
     evaluate_los,
-    evaluate_near,
+    evaluate_rooms,
     prepare,
     signal_meter,
 )
@@ -44,13 +49,31 @@ def _common(parser: argparse.ArgumentParser) -> None:
     add_calibration_option(parser)
 
 
+def _rooms(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--seeds", type=positive_int, default=1,
+                        help="scene draws (rooms) to evaluate, seeds --seed, --seed + 1, ...; one calibration")
+    parser.add_argument("--workers", type=positive_int, default=1,
+                        help="processes evaluating rooms in parallel (the output does not depend on it)")
+
+
 def register(tree: CommandTree) -> None:
     far = tree.eval.add_parser("far", help="far-range directions: SSDE vs ArrayTrack")
     _common(far)
+    _rooms(far)
     far.add_argument("--mode", choices=MODES, default="equivalent", help="SSDE array model for the top-level keys")
+    far.add_argument("--hop", metavar="PLAN", default=None,
+                     help="a hopping reader on a regional plan (fcc, china, etsi): fuse each object's snapshots "
+                          "over its channels")
+    far.add_argument("--motion-m", type=non_negative_float, default=0.0,
+                     help="fuse snapshots from robot poses up to this far along the way to each object (m)")
+    far.add_argument("--looks", type=positive_int, default=None,
+                     help="snapshots fused per object (default: one per channel with --hop, else 9 poses)")
+    far.add_argument("--max-paths", type=positive_int, default=None,
+                     help="cap SSDE's model order (to measure how robust the path selection is)")
     far.set_defaults(handler=run_far)
     near = tree.eval.add_parser("near", help="near-range positions: NRP vs RFly, and the near/far decision")
     _common(near)
+    _rooms(near)
     near.set_defaults(handler=run_near)
     los = tree.eval.add_parser("los", help="LOS/NLOS recognition on robot runs towards far objects")
     _common(los)
@@ -66,33 +89,47 @@ def _setup(args: argparse.Namespace) -> EvaluationSetup:
                    progress=progress)
 
 
+def _tasks(args: argparse.Namespace, setup: EvaluationSetup, kind: str, **options: object) -> list[RoomsTask]:
+    return [RoomsTask(kind, setup.array, args.scene, args.seed + i, args.points, args.packets, setup.calibration,
+                      signal=bool(args.signal), **options)
+            for i in range(args.seeds)]
+
+
 def run_far(args: argparse.Namespace) -> int:
     setup = _setup(args)
-    result = evaluate_far(setup, args.points, args.seed, packets=args.packets, mode=args.mode, progress=progress)
-    report = dict(result.report)
+    diversity = Diversity(hop=args.hop, motion_m=args.motion_m, looks=args.looks)
+    if diversity.active and args.signal:
+        raise PoloError("--hop and --motion-m are emulated at channel level only; drop --signal")
+    results, report = evaluate_rooms(_tasks(args, setup, "far", mode=args.mode, diversity=diversity,
+                                            max_paths=args.max_paths), workers=args.workers, progress=progress)
+    result = results[0]
+    assert isinstance(result, FarResult)
     report.update(angular_noise(setup, args.seed, packets=args.packets, mode=args.mode))
     report["signal_chain"] = bool(args.signal)
     if args.plot:
         out = Path(args.plot)
         out.mkdir(parents=True, exist_ok=True)
+        top = "fused" if "fused" in result.errors_deg else args.mode
         plots.error_cdf(out / "far_error_cdf.png",
-                        {"SSDE": result.errors_deg[args.mode], "ArrayTrack": result.errors_deg["arraytrack"]},
+                        {"SSDE": result.errors_deg[top], "ArrayTrack": result.errors_deg["arraytrack"]},
                         "angular error (deg)", f"far range, {setup.scene.name}")
         plots.music_spectrum(out / "music_spectrum.png", result.example, float(result.truth_rad[0]))
         from polo.localize.equivalent_array import EquivalentArray
 
         eq = EquivalentArray.fit(setup.calibration.cim_far, setup.array.wavelength_m, setup.array.spacing_m)
         plots.equivalent_spacing(out / "equivalent_spacing.png", eq)
-    emit_report(report, args.json, ["n", "scene", "mean_error_deg", "p90_error_deg", "max_error_deg",
-                                    "arraytrack_mean_error_deg", "arraytrack_max_error_deg", "angular_noise_deg",
-                                    "angular_crb_deg"])
+    emit_report(report, args.json, ["n", "scene", "seeds", "mean_error_deg", "p90_error_deg", "max_error_deg",
+                                    "room_mean_error_median_deg", "room_mean_error_worst_deg",
+                                    "ssde_paper_mean_error_deg", "arraytrack_mean_error_deg",
+                                    "arraytrack_max_error_deg", "angular_noise_deg", "angular_crb_deg"])
     return 0
 
 
 def run_near(args: argparse.Namespace) -> int:
     setup = _setup(args)
-    result = evaluate_near(setup, args.points, args.seed, packets=args.packets, progress=progress)
-    report = dict(result.report)
+    results, report = evaluate_rooms(_tasks(args, setup, "near"), workers=args.workers, progress=progress)
+    result = results[0]
+    assert isinstance(result, NearResult)
     report["signal_chain"] = bool(args.signal)
     if args.plot:
         out = Path(args.plot)
@@ -102,7 +139,8 @@ def run_near(args: argparse.Namespace) -> int:
                         "location error (cm)", f"near range, {setup.scene.name}")
         plots.similarity_map(out / "similarity_map.png", setup.calibration, result.example,
                              np.asarray(result.truth_m[0]))
-    emit_report(report, args.json, ["n", "scene", "mean_error_m", "p90_error_m", "rfly_mean_error_m",
+    emit_report(report, args.json, ["n", "scene", "seeds", "mean_error_m", "p90_error_m", "room_mean_error_median_m",
+                                    "room_mean_error_worst_m", "nrp_paper_mean_error_m", "rfly_mean_error_m",
                                     "near_far_accuracy"])
     return 0
 

@@ -13,7 +13,8 @@ from polo.sdr.snapshot import ChannelSnapshot
 
 
 class ArrayTrack:
-    def __init__(self, array: ArrayDefinition, ccc: CccReference, config: SsdeConfig = SsdeConfig()):
+    def __init__(self, array: ArrayDefinition, ccc: CccReference,
+                 config: SsdeConfig = SsdeConfig(path_selection="strongest")):
         self.ccc = ccc
         n = array.count
         _, m = checked_subarrays(n, config)

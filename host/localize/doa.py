@@ -56,6 +56,9 @@ class SsdeConfig:
     search_max_deg: float = 75.0
     max_paths: int | None = None
     refine: bool = True
+    # Which detected path is the object's: "strongest" (the paper's rule: the largest beam power), or
+    # "beamformer": the path nearest the full-aperture beamformer's peak, an order-free anchor (see finish_fix).
+    path_selection: str = "beamformer"
 
 
 @dataclass(frozen=True)
@@ -179,6 +182,12 @@ def finish_fix(h: np.ndarray, theta0_rad: np.ndarray, table: ManifoldTable, conf
     Paths are ranked by their beamformer power |a^H h|^2 / |a|^2 on the full aperture, not by least-squares
     amplitude: two spurious paths a few degrees apart make the least-squares system ill-conditioned and give
     both large opposite amplitudes, while their beam power stays small.
+
+    With ``path_selection = "beamformer"`` the path reported first is the one nearest the peak of the
+    full-aperture beamformer B(theta) = |a^H h|^2 / |a|^2 (on the same array model), when one lies within
+    half a beamwidth of it, else B's peak itself: B does not depend on the model order, so a spurious path
+    that the order estimate let in, or a true one it left out, cannot move the choice far from where the
+    energy arrives.
     """
     if config.refine:
         theta, amp = refine_paths(h, theta0_rad, table, noise_power)
@@ -190,6 +199,17 @@ def finish_fix(h: np.ndarray, theta0_rad: np.ndarray, table: ManifoldTable, conf
     a = table.vectors[idx]
     order = np.argsort(projected_beam_power(a, h, None))[::-1]  # beam power |a^H h|^2 / |a|^2
     theta, amp = theta[order], amp[order]
+    if config.path_selection == "beamformer":
+        peak = int(np.argmax(projected_beam_power(table.vectors, h, None)))
+        anchor = float(table.theta_rad[peak])
+        nearest = int(np.argmin(np.abs(theta - anchor)))
+        if abs(theta[nearest] - anchor) < 0.5 * beamwidth_rad(table):
+            first = np.r_[nearest, np.delete(np.arange(theta.size), nearest)]
+            theta, amp = theta[first], amp[first]
+        else:  # the order estimate missed the path the energy comes from: report the anchor itself
+            a0 = table.vectors[peak]
+            theta = np.r_[anchor, theta]
+            amp = np.r_[(a0.conj() @ h) / (a0.conj() @ a0), amp]
     flags: list[str] = []
     # A path on the edge of the searched range, or a spectrum peaking at an end, may lie beyond the calibration.
     lo, hi = np.deg2rad([config.search_min_deg + _EDGE_MARGIN_DEG, config.search_max_deg - _EDGE_MARGIN_DEG])
@@ -204,6 +224,17 @@ def finish_fix(h: np.ndarray, theta0_rad: np.ndarray, table: ManifoldTable, conf
         eigenvalues=eigenvalues,
         flags=tuple(flags),
     )
+
+
+def beamwidth_rad(table: ManifoldTable) -> float:
+    """Null-to-null half width at broadside of the tabulated aperture, 2 pi / (k * aperture), from the model's own
+    phase slope (the equivalent array's u(theta) or the calibrated manifold's): about lambda / (N d)."""
+    i0 = int(np.argmin(np.abs(table.theta_rad)))
+    i1 = min(i0 + 1, table.theta_rad.size - 1)
+    v0, v1 = table.vectors[i0], table.vectors[i1]
+    slope = np.angle(v1 * v0.conj()) / max(table.theta_rad[i1] - table.theta_rad[i0], 1e-12)  # rad/rad per element
+    aperture = float(np.ptp(slope))
+    return float(2.0 * np.pi / max(aperture, 1e-9))
 
 
 def checked_subarrays(n_elements: int, config: SsdeConfig) -> tuple[int, int]:

@@ -22,6 +22,7 @@ from polo.localize.interpolation import InterpolatedMusic
 from polo.sdr.snapshot import ChannelSnapshot
 
 MODES = ("equivalent", "interpolated")
+PATH_SELECTIONS = ("strongest", "beamformer")
 
 
 class Ssde:
@@ -30,6 +31,9 @@ class Ssde:
     def __init__(self, array: ArrayDefinition, ccc: CccReference, cim_far: CimFar, config: SsdeConfig = SsdeConfig()):
         if config.mode not in MODES:
             raise EstimationError(f"unknown SSDE mode '{config.mode}'; choose one of {', '.join(MODES)}")
+        if config.path_selection not in PATH_SELECTIONS:
+            raise EstimationError(f"unknown path selection '{config.path_selection}'; choose one of "
+                                  f"{', '.join(PATH_SELECTIONS)}")
         # A geometry-free (plane-wave) far model is given the wavefront of the range SSDE is designed for.
         cim_far = cim_far.with_wavefront(array, ccc)
         # Search only where the array was calibrated: beyond, the model is extrapolated.

@@ -42,6 +42,12 @@ beamwidth, typical of 9 dBi RFID panels). A tag whose chip gets less than ``tag_
 reference budget scaled by the scene's forward field) would not reply on hardware: its snapshot is
 flagged "unpowered"; with ``drop_unpowered`` its channels are NaN and it is flagged "no-reply", "invalid".
 
+A hopping reader (``hop``: a :class:`HopSchedule` from a regional plan, ``hw/regions.toml``) puts each packet
+on the channel of its time: the array, the scene and the reader's field are all solved at that carrier (the
+array's wires keep their physical lengths, so its coupling changes with frequency as the real one does), and
+each snapshot is tagged with its ``channel_hz``. The reader pauses its inventory around a hop, so the packets
+of one snapshot never straddle one: a snapshot that would is started at the next dwell instead.
+
 The slot and packet numbers: 50 us slots (POLO section III-B); a 5 us guard drops the switching
 transient (BF1101WR switches in nanoseconds; the USRP's decimation filters ring for about 10 samples at
 4 MS/s, plus a few us of slot-clock misalignment); one EPC reply (PC + EPC-96 + CRC, Miller-4 at 250 kHz
@@ -51,11 +57,13 @@ BLF with pilot) lasts about 2.4 ms, i.e. 4 TCE rounds of 12 slots; a reader deli
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from polo.errors import PoloError
+from polo.sdr.emulator.nec import WireStructure
+from polo.sdr.emulator.nport import NPortModel
 from polo.sdr.emulator.physics import ArrayPhysics
 from polo.sdr.emulator.scene import Pattern, Scene
 from polo.sdr.snapshot import ChannelSnapshot
@@ -96,13 +104,68 @@ class MeasurementConfig:
         return rounds * (self.slot_us - self.guard_us) * 1e-6 * self.sample_rate_hz
 
 
+@dataclass(frozen=True)
+class HopSchedule:
+    """A frequency-hopping reader's channel over time: dwell k is on ``centres_hz[order[k % len(order)]]``.
+
+    FCC 15.247 asks for a pseudo-random hop sequence that uses every channel equally: a seeded permutation of
+    the plan's channels, repeated; ``dwell_s`` is the plan's longest allowed dwell (0.4 s FCC).
+    """
+
+    centres_hz: np.ndarray  # (C,) channel centres
+    order: np.ndarray       # (C,) channel index of each dwell of a cycle
+    dwell_s: float
+
+    @classmethod
+    def from_plan(cls, key: str, seed: int) -> HopSchedule:
+        """The schedule of plan ``key`` (fcc, china, etsi) with its hop sequence drawn from ``seed``."""
+        from polo.sdr.gen2.regions import channel_plan
+
+        plan = channel_plan(key)
+        order = np.random.default_rng([seed, 7]).permutation(plan.count) if plan.hopping else np.arange(plan.count)
+        return cls(plan.centres_hz, order, plan.max_dwell_s)
+
+    def dwell_index(self, time_s: np.ndarray) -> np.ndarray:
+        return np.floor(np.asarray(time_s, dtype=float) / self.dwell_s).astype(int)
+
+    def channel_hz(self, time_s: np.ndarray) -> np.ndarray:
+        """Carrier frequency at each time."""
+        return self.centres_hz[self.order[self.dwell_index(time_s) % self.order.size]]
+
+    def within_dwell(self, start_s: np.ndarray, duration_s: float) -> np.ndarray:
+        """Start times moved to the next dwell's start where ``duration_s`` from them would cross a hop."""
+        start = np.asarray(start_s, dtype=float)
+        if duration_s > self.dwell_s:
+            raise PoloError(f"a snapshot of {duration_s:.3f} s does not fit in a {self.dwell_s} s dwell; "
+                            "use fewer packets")
+        crosses = self.dwell_index(start) != self.dwell_index(start + duration_s)
+        return np.where(crosses, (self.dwell_index(start) + 1) * self.dwell_s, start)
+
+
+_AT_FREQUENCY: dict[tuple[int, float], ArrayPhysics] = {}
+
+
+def physics_at(physics: ArrayPhysics, frequency_hz: float) -> ArrayPhysics:
+    """The same physical array (wire lengths, receiver) solved at another carrier; memoised per carrier."""
+    if frequency_hz == physics.array.frequency_hz:
+        return physics
+    key = (id(physics), float(frequency_hz))
+    if key not in _AT_FREQUENCY:
+        structure = WireStructure(physics.structure.dipoles, float(frequency_hz))
+        _AT_FREQUENCY[key] = ArrayPhysics(replace(physics.array, frequency_hz=float(frequency_hz)),
+                                          physics.element_lengths_m, structure, NPortModel.from_structure(structure))
+    return _AT_FREQUENCY[key]
+
+
 class ChannelLevelTce:
     """TCE estimates for object tags in one scene, with noise and background drift."""
 
-    def __init__(self, physics: ArrayPhysics, scene: Scene, config: MeasurementConfig = MeasurementConfig()) -> None:
+    def __init__(self, physics: ArrayPhysics, scene: Scene, config: MeasurementConfig = MeasurementConfig(),
+                 hop: HopSchedule | None = None) -> None:
         self.physics = physics
         self.scene = scene if config.drift else scene.without_drift()
         self.config = config
+        self.hop = hop
         n = physics.array.count
         self.states = np.vstack([np.zeros(n, dtype=bool), np.eye(n, dtype=bool)])
         ref_scene = Scene("reference")       # the SNR is defined in free space, whatever the scene
@@ -126,7 +189,8 @@ class ChannelLevelTce:
         return self.config.chip_power_ref_dbm + 20.0 * np.log10(
             np.abs(self.illumination(pos, self.scene if scene is None else scene)) / self._illumination_ref)
 
-    def illumination(self, tag_positions_m: np.ndarray, scene: Scene) -> np.ndarray:
+    def illumination(self, tag_positions_m: np.ndarray, scene: Scene,
+                     physics: ArrayPhysics | None = None) -> np.ndarray:
         """Reader field at each tag (B,), with the reader antenna's pattern: the tag's amplitude scales with it.
 
         Computed from the tags towards the reader (reciprocity), so that the panel's gain applies to
@@ -135,8 +199,9 @@ class ChannelLevelTce:
         cfg = self.config
         pattern = panel_pattern(np.asarray(cfg.reader_boresight, dtype=float), cfg.reader_beamwidth_deg,
                                 cfg.reader_front_to_back_db)
-        return scene.field(tag_positions_m, np.array([cfg.reader_position_m]), self.physics.array.wavenumber_rad_m,
-                           self.physics.array.frequency_hz, observer_pattern=pattern)[:, 0]
+        array = (self.physics if physics is None else physics).array
+        return scene.field(tag_positions_m, np.array([cfg.reader_position_m]), array.wavenumber_rad_m,
+                           array.frequency_hz, observer_pattern=pattern)[:, 0]
 
     def slot_offsets_s(self) -> np.ndarray:
         """Mid-slot times (N+1,) of the middle TCE round, from the packet's start."""
@@ -147,29 +212,30 @@ class ChannelLevelTce:
         return mid_round_s + (np.arange(n1) + 0.5) * cfg.slot_us * 1e-6
 
     def snapshots(self, tag_positions_m: np.ndarray, packets: int, rng: np.random.Generator,
-                  time_s: float = 0.0, epc: str = "E200-0000-0000-0000-0000-0001") -> list[ChannelSnapshot]:
-        """One snapshot per position (B, 3); snapshot b starts at time_s + b * packets / read_rate."""
+                  time_s: float = 0.0, epc: str = "E200-0000-0000-0000-0000-0001",
+                  start_times_s: np.ndarray | None = None) -> list[ChannelSnapshot]:
+        """One snapshot per position (B, 3); snapshot b starts at time_s + b * packets / read_rate, or at
+        ``start_times_s[b]`` when given (with a hopping reader, moved to the next dwell if it would straddle a hop)."""
         if packets < 1:
             raise PoloError(f"packets must be >= 1, got {packets}")
         pos = _as_points(tag_positions_m)
         b = pos.shape[0]
-        n1 = self.states.shape[0]
-        starts = time_s + np.arange(b) * packets / self.config.read_rate_hz
-        packet_times = starts[:, None] + np.arange(packets)[None, :] / self.config.read_rate_hz
-        amp = self.illumination(pos, self.scene)                                    # (B,)
-        h_t = amp[:, None, None] * self.physics.received_rounds(
-            pos, self.scene, self.states, packet_times, self.slot_offsets_s())       # (B, P, N+1)
-        m = self.config.samples_per_state(n1 - 1)
-        if self.sigma_w > 0:
-            std = self.sigma_w / np.sqrt(m)
-            h_t = h_t + std * np.sqrt(0.5) * (rng.standard_normal(h_t.shape) + 1j * rng.standard_normal(h_t.shape))
-        per_packet = h_t[:, :, 1:] - h_t[:, :, :1]                                  # (B, P, N), eq. 7
-        h = per_packet.mean(axis=1)
-        white = np.full(h.shape, np.sqrt(2.0) * self.sigma_w / np.sqrt(m * packets))
-        if packets >= 2:
-            scatter = np.sqrt(np.sum(np.abs(per_packet - h[:, None, :]) ** 2, axis=1) / (packets - 1) / packets)
-        else:
-            scatter = white
+        rate = self.config.read_rate_hz
+        starts = (time_s + np.arange(b) * packets / rate if start_times_s is None
+                  else np.asarray(start_times_s, dtype=float).reshape(b))
+        channels: np.ndarray | None = None
+        if self.hop is not None:
+            starts = self.hop.within_dwell(starts, (packets - 1) / rate)
+            channels = self.hop.channel_hz(starts)
+        packet_times = starts[:, None] + np.arange(packets)[None, :] / rate
+        amp = np.empty(b, dtype=complex)
+        h_t = np.empty((b, packets, self.states.shape[0]), dtype=complex)
+        for f, rows in _groups(channels, b):
+            physics = self.physics if f is None else physics_at(self.physics, f)
+            amp[rows] = self.illumination(pos[rows], self.scene, physics)
+            h_t[rows] = amp[rows, None, None] * physics.received_rounds(
+                pos[rows], self.scene, self.states, packet_times[rows], self.slot_offsets_s())    # (B, P, N+1)
+        h, scatter = self._tce(h_t, packets, rng)
         unpowered = 20.0 * np.log10(np.abs(amp) / self._illumination_ref) + self.config.chip_power_ref_dbm \
             < self.config.tag_sensitivity_dbm
         flags: tuple[str, ...] = ("unpowered",)
@@ -178,8 +244,23 @@ class ChannelLevelTce:
             scatter[unpowered] = np.nan
             flags = ("unpowered", "no-reply", "invalid")
         return [ChannelSnapshot(epc=epc, h=h[i], time_s=float(starts[i]), packets=packets, noise_std=scatter[i],
-                                flags=flags if unpowered[i] else ())
+                                flags=flags if unpowered[i] else (),
+                                channel_hz=None if channels is None else float(channels[i]))
                 for i in range(b)]
+
+    def _tce(self, h_t: np.ndarray, packets: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """Eq. 7 over the packets of each snapshot, with receiver noise: the estimate (B, N) and its std (B, N)."""
+        m = self.config.samples_per_state(self.states.shape[0] - 1)
+        if self.sigma_w > 0:
+            std = self.sigma_w / np.sqrt(m)
+            h_t = h_t + std * np.sqrt(0.5) * (rng.standard_normal(h_t.shape) + 1j * rng.standard_normal(h_t.shape))
+        per_packet = h_t[:, :, 1:] - h_t[:, :, :1]                                  # (B, P, N), eq. 7
+        h = per_packet.mean(axis=1)
+        if packets >= 2:
+            scatter = np.sqrt(np.sum(np.abs(per_packet - h[:, None, :]) ** 2, axis=1) / (packets - 1) / packets)
+        else:
+            scatter = np.full(h.shape, np.sqrt(2.0) * self.sigma_w / np.sqrt(m * packets))
+        return h, scatter
 
     def snapshot(self, tag_position_m: np.ndarray, packets: int, rng: np.random.Generator,
                  time_s: float = 0.0, epc: str = "E200-0000-0000-0000-0000-0001") -> ChannelSnapshot:
@@ -198,6 +279,13 @@ def panel_pattern(boresight: np.ndarray, beamwidth_deg: float, front_to_back_db:
         return 10.0 ** (-loss_db / 20.0)
 
     return gain
+
+
+def _groups(channels: np.ndarray | None, count: int) -> list[tuple[float | None, np.ndarray]]:
+    """Rows of a batch per carrier: all on the array's own carrier (None) without hopping."""
+    if channels is None:
+        return [(None, np.arange(count))]
+    return [(float(f), np.flatnonzero(channels == f)) for f in np.unique(channels)]
 
 
 def _as_points(points_m: np.ndarray) -> np.ndarray:

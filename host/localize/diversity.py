@@ -1,0 +1,117 @@
+"""Frequency and motion diversity beyond the paper: one far-range direction from several snapshots of one object,
+taken on a hopping reader's channels (POLO's future work, section VIII) and from robot poses along the path.
+
+Each snapshot ("look") is matched against the calibrated far-field manifold, element amplitudes included
+(:class:`~polo.localize.equivalent_array.CalibratedManifold`), as a normalised beamformer
+B_l(theta) = |a_l(theta)^H h^c_l|^2 / (|a_l|^2 |h^c_l|^2) in [0, 1], the single-path maximum-likelihood
+criterion. In a room the coherent reflections bias each look's peak by an amount that depends on their phase
+against the line of sight; the phase changes with the carrier (by 2 pi delta_f delta_L / c for an excess path
+delta_L) and with the pose, so the bias averages out of the sum of the looks' spectra while the line of sight,
+common to all of them, stays (frequency and spatial smoothing of the interference, Shan, Wax & Kailath,
+IEEE T-ASSP 33(4), 1985, in its incoherent form).
+
+Channels: a look on carrier f uses the manifold's envelope measured at the calibration carrier f_0 with the
+equivalent array's phase ramp at f, exp(j k_f u(theta) i) (eq. 12 with k = 2 pi f / c), since u(theta) is a
+path difference in metres. The coupling's own change over the band is not modelled (one calibration carrier).
+
+Poses: looks from poses other than the first are mapped through odometry. For an object at (theta, r) from the
+first pose, look l at believed pose p_l and heading psi_l sees it at the bearing of R(-psi_l)(r u(theta) - p_l);
+the fused spectrum S(theta, r) = sum_l B_l(bearing_l(theta, r)) is maximised over a range grid too, and the
+direction from the first pose is reported.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from polo.array import ArrayDefinition
+from polo.calibration.model import Calibration
+from polo.errors import EstimationError
+from polo.localize.doa import DirectionFix, projected_beam_power
+from polo.localize.equivalent_array import CalibratedManifold, EquivalentArray
+from polo.peaks import parabolic_offset
+from polo.sdr.snapshot import ChannelSnapshot
+
+
+@dataclass(frozen=True)
+class Look:
+    """One snapshot of the object with where the robot believed it was (odometry, relative to the first look)."""
+
+    snapshot: ChannelSnapshot
+    pose_xy_m: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    heading_rad: float = 0.0
+
+
+@dataclass(frozen=True)
+class DiversityConfig:
+    """Search grid of the fused spectrum; ``ranges_m``: the range hypotheses used when the looks moved."""
+
+    grid_step_deg: float = 0.05
+    ranges_m: tuple[float, ...] = (1.5, 2.0, 2.5, 3.0, 3.5, 4.0, 5.0, 6.0, 8.0, 12.0)
+
+
+class DiversityFusion:
+    """Fused far-range direction over looks on several channels and poses (one calibration)."""
+
+    def __init__(self, array: ArrayDefinition, calibration: Calibration, config: DiversityConfig = DiversityConfig()):
+        far = calibration.cim_far.with_wavefront(array, calibration.ccc)
+        equivalent = EquivalentArray.fit(far, array.wavelength_m, array.spacing_m)
+        manifold = CalibratedManifold.fit(far, equivalent)
+        lo, hi = np.rad2deg(far.theta_rad[[0, -1]])
+        self.grid_theta_rad = np.deg2rad(np.arange(lo, hi + 0.5 * config.grid_step_deg, config.grid_step_deg))
+        self.array = array
+        self.ccc = calibration.ccc
+        self.config = config
+        self._envelope = manifold.envelope_spline(self.grid_theta_rad)      # (G, N)
+        self._u_m = equivalent.u_at(self.grid_theta_rad)                    # (G,)
+        self._tables: dict[float, np.ndarray] = {}
+
+    def vectors(self, frequency_hz: float | None) -> np.ndarray:
+        """The calibrated manifold on the search grid at carrier ``frequency_hz`` (None: the calibration's)."""
+        f = self.array.frequency_hz if frequency_hz is None else float(frequency_hz)
+        if f not in self._tables:
+            k = 2.0 * np.pi * f / (self.array.wavelength_m * self.array.frequency_hz)
+            self._tables[f] = self._envelope * np.exp(1j * k * np.outer(self._u_m, np.arange(self.array.count)))
+        return self._tables[f]
+
+    def spectrum(self, snapshot: ChannelSnapshot) -> np.ndarray:
+        """Normalised beamformer B(theta) of one look on the search grid, in [0, 1]."""
+        hc = self.ccc.calibrate(snapshot)
+        return projected_beam_power(self.vectors(snapshot.channel_hz), hc, None) / float(np.sum(np.abs(hc) ** 2))
+
+    def estimate(self, looks: Sequence[Look]) -> DirectionFix:
+        """Direction of the object from the first look's pose (radians from broadside)."""
+        if not looks:
+            raise EstimationError("no snapshot of the object to fuse; measure it again")
+        grid = self.grid_theta_rad
+        spectra = np.array([self.spectrum(look.snapshot) for look in looks])          # (L, G)
+        poses = np.array([look.pose_xy_m for look in looks], dtype=float)              # (L, 2)
+        headings = np.array([look.heading_rad for look in looks], dtype=float)
+        if np.allclose(poses, 0.0) and np.allclose(headings, 0.0):
+            fused = spectra.sum(axis=0)
+        else:
+            fused = self._fused_over_ranges(spectra, poses, headings)
+        best = int(np.argmax(fused))
+        theta = float(grid[best])
+        if 0 < best < grid.size - 1:
+            theta += float(grid[1] - grid[0]) * float(parabolic_offset(fused[best - 1], fused[best], fused[best + 1]))
+        flags = ("outside_calibrated_range",) if best in (0, grid.size - 1) else ()
+        return DirectionFix(theta_rad=theta, paths_theta_rad=np.array([theta]), paths_amplitude=np.array([1.0 + 0j]),
+                            grid_theta_rad=grid, spectrum=fused / len(looks), eigenvalues=np.empty(0), flags=flags)
+
+    def _fused_over_ranges(self, spectra: np.ndarray, poses: np.ndarray, headings: np.ndarray) -> np.ndarray:
+        """max over the range hypotheses of sum_l B_l(bearing_l(theta, r)), per theta."""
+        grid = self.grid_theta_rad
+        r = np.asarray(self.config.ranges_m)[:, None]                                   # (R, 1)
+        obj = np.stack([r * np.sin(grid), r * np.cos(grid)], axis=-1)                   # (R, G, 2)
+        fused = np.zeros((r.size, grid.size))
+        for spec, pose, psi in zip(spectra, poses, headings, strict=True):
+            d = obj - pose
+            c, s = np.cos(psi), np.sin(psi)
+            # body frame: bearings from broadside towards +x, the robot turned by psi
+            bx, by = c * d[..., 0] - s * d[..., 1], s * d[..., 0] + c * d[..., 1]
+            fused += np.interp(np.arctan2(bx, by), grid, spec, left=0.0, right=0.0)
+        return fused.max(axis=0)

@@ -1,0 +1,51 @@
+"""Evaluation over many rooms: one calibration, N scene draws, the spread across rooms, any worker count."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from polo.array import load_array
+from polo.errors import PoloError
+from polo.evaluation import Diversity, FarResult, RoomsTask, evaluate_rooms, prepare
+
+ARRAY = load_array()
+
+
+@pytest.fixture(scope="module")
+def calibration():  # type: ignore[no-untyped-def]
+    return prepare(ARRAY, "outdoor", 23).calibration
+
+
+def test_rooms_report_the_spread_and_do_not_depend_on_the_worker_count(calibration) -> None:  # type: ignore[no-untyped-def]
+    tasks = [RoomsTask("far", ARRAY, "outdoor", 40 + i, 5, 8, calibration) for i in range(3)]
+    results, report = evaluate_rooms(tasks, workers=1)
+    _, parallel = evaluate_rooms(tasks, workers=2)
+    assert parallel == report
+    assert report["n"] == 15 and report["seeds"] == 3 and report["room_seeds"] == [40, 41, 42]
+    rooms = report["room_mean_error_deg"]
+    assert len(rooms) == 3 and len(report["ssde_paper_room_mean_error_deg"]) == 3
+    assert report["room_mean_error_worst_deg"] == max(rooms)
+    assert report["room_mean_error_median_deg"] == pytest.approx(float(np.median(rooms)))
+    assert report["mean_error_deg"] == pytest.approx(float(np.mean(rooms)))  # equal objects per room
+    # every room's objects are scored against their own truth: outdoors one path, sub-degree
+    assert all(isinstance(r, FarResult) for r in results)
+    assert report["mean_error_deg"] < 1.0
+    assert report["ssde_paper_mean_error_deg"] < 2.0
+
+
+def test_near_rooms_keep_the_near_far_decision_per_room(calibration) -> None:  # type: ignore[no-untyped-def]
+    tasks = [RoomsTask("near", ARRAY, "outdoor", 50 + i, 5, 8, calibration) for i in range(2)]
+    _, report = evaluate_rooms(tasks)
+    assert report["n"] == 10 and len(report["room_mean_error_m"]) == 2
+    assert len(report["room_near_far_accuracy"]) == 2
+    assert report["mean_error_m"] < 0.02 and "nrp_paper_room_mean_error_m" in report
+
+
+def test_bad_diversity_options_are_one_line_errors() -> None:
+    with pytest.raises(PoloError, match="motion-m"):
+        Diversity(motion_m=-1.0)
+    with pytest.raises(PoloError, match="channel plan"):
+        Diversity(hop="mars")
+    with pytest.raises(PoloError, match="seeds"):
+        evaluate_rooms([])

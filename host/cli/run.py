@@ -165,6 +165,7 @@ def _run(args: argparse.Namespace, array: ArrayDefinition, calibration: Calibrat
     from polo.ros2.sink import Ros2Sink
 
     sink = Ros2Sink(ros2, health)
+    sink.subscribe_odometry()  # the robot's odometry: far fixes fused into positions in its frame
     try:
         return _run_session(args, array, calibration, locator, config, view, request, sink.tee(health), sink)
     finally:

@@ -137,6 +137,9 @@ class Ros2Sink:
         self.bag = None if options.bag is None else BagWriter(options.bag, options.qos)
         self.dds: DdsPublisher | None = None
         self.odometry: Any = None
+        from polo.ros2.fused import OdometryFusion
+
+        self._fusion = OdometryFusion()
         if options.dds:
             try:
                 self.dds = DdsPublisher(DdsConfig(options.domain_id, options.interface, options.qos), self._problem)
@@ -204,7 +207,11 @@ class Ros2Sink:
         if self.dds is not None:
             self.dds.check()
         if self.odometry is not None:
-            self.odometry.latest()
+            pose = self.odometry.latest()
+            if pose is not None:
+                fused = self._fusion.add(record, pose, self.odometry.watch.jumps)
+                if fused is not None:
+                    self.fused(str(record["epc"]), fused.position_m, fused.cov_m2, when, pose.frame_id)
 
     def fused(self, epc: str, position_m: Any, cov_m2: Any, stamp_ns: int, frame_id: str = "odom") -> None:
         """The approach's fused far position of ``epc`` (`polo.localize.fusion.FusedPosition`) in the odometry

@@ -31,6 +31,7 @@ IMPINJ_DUAL_TARGET = 2   # ImpinjInventorySearchMode: tags read in one round ans
 IMPINJ_PEN = 25882       # Impinj's IANA private enterprise number (LLRP's DeviceManufacturerName)
 BUSY = "another client holds the reader"
 BUSY_RETRIES, BUSY_WAIT_S = 10, 0.1
+DROP_NOTE = "the reads stop, the run goes on with whatever the reader does"
 
 
 class _Busy(Exception):
@@ -185,7 +186,8 @@ def _read(report: dict[str, Any]) -> TagRead | None:
 
 
 class LlrpReader:
-    """A reader at ``host``:``port``; ``health`` gets one line per event (refusals, drops, malformed messages).
+    """A reader at ``host``:``port``; ``health`` gets one line per event (refusals, drops, malformed messages;
+    ``on_drop`` says what a dropped connection means to the caller).
 
     :meth:`connect` reads the capabilities, :meth:`start` asks for the settings and starts the inventory
     (falling back, with a line, to no selection and then to the reader's own settings if it refuses them),
@@ -193,9 +195,10 @@ class LlrpReader:
     """
 
     def __init__(self, host: str, port: int = LLRP_PORT, *, timeout_s: float = CONNECT_TIMEOUT_S,
-                 health: Callable[[str], None] | None = None) -> None:
+                 health: Callable[[str], None] | None = None, on_drop: str = DROP_NOTE) -> None:
         self.host, self.port, self.timeout_s = host, port, timeout_s
         self.health = health or (lambda _line: None)
+        self.on_drop = on_drop
         self.capabilities: ReaderCapabilities | None = None
         self.applied: AppliedSettings | None = None
         self.connected = threading.Event()
@@ -204,6 +207,7 @@ class LlrpReader:
         self.accepted_utc: str | None = None
         self._reads: queue.SimpleQueue[TagRead] = queue.SimpleQueue()
         self._listeners: list[Callable[[TagRead], None]] = []
+        self._report_listeners: list[Callable[[list[dict[str, Any]]], None]] = []
         self._client: Any = None
         self._refusal: str | None = None
         self._failed = threading.Event()
@@ -326,13 +330,17 @@ class LlrpReader:
         self._failed.set()
 
     def _on_reports(self, _client: Any, reports: Any) -> None:
+        kept = []
         for report in reports if isinstance(reports, list) else [reports]:
             read = _read(report)
             if read is None:
                 continue
+            kept.append(report)
             self._reads.put(read)
             for listener in list(self._listeners):
                 listener(read)
+        for report_listener in list(self._report_listeners) if kept else []:
+            report_listener(kept)
 
     def _on_disconnected(self, _client: Any) -> None:
         was_up = self.connected.is_set()
@@ -340,8 +348,7 @@ class LlrpReader:
         self.inventorying.clear()
         self._failed.set()
         if was_up and not self._closing and self._refusal is None:
-            self.health(f"reader {self.host}:{self.port} dropped the LLRP connection: the reads stop, the run "
-                        "goes on with whatever the reader does")
+            self.health(f"reader {self.host}:{self.port} dropped the LLRP connection: {self.on_drop}")
 
     def error_message(self, lmsg: Any) -> None:
         self._once(f"reader {self.host}:{self.port} answered ERROR_MESSAGE ({_status_text(lmsg)}): ignored")
@@ -466,6 +473,10 @@ class LlrpReader:
     # -- reads -----------------------------------------------------------------------------------------------
     def add_listener(self, listener: Callable[[TagRead], None]) -> None:
         self._listeners.append(listener)
+
+    def add_report_listener(self, listener: Callable[[list[dict[str, Any]]], None]) -> None:
+        """``listener`` gets each RO_ACCESS_REPORT's tag reports as sllurp decoded them (values unconverted)."""
+        self._report_listeners.append(listener)
 
     def drain(self) -> list[TagRead]:
         """The reads received since the last call."""

@@ -18,6 +18,21 @@ cov_xx_m2 ...  m^2       odometry position covariance xx, xy, yy (optional)
 Optional values may be empty (CSV) or absent / null (JSON Lines); they read as NaN. The format follows the
 file name: ``.csv``, or ``.jsonl`` / ``.ndjson``. A CSV starts with a header row; column order is free and
 unknown columns are ignored, so public Impinj datasets convert with a column rename.
+
+Pose logs (odometry for ``polo sar record --odometry``), same formats, one pose per row:
+
+=============  ========  ==========================================================================
+column         unit      meaning
+=============  ========  ==========================================================================
+t_s            s         time of the pose on the reader's clock (UTC seconds since 1970 for an LLRP
+                         reader: its timestamps are UTC), increasing down the file (required)
+x_m, y_m       m         the reader antenna's position, odometry frame (required)
+heading_rad    rad       the antenna's boresight from +x, counter-clockwise (required)
+cov_xx_m2 ...  m^2       position covariance xx, xy, yy (optional)
+=============  ========  ==========================================================================
+
+A read takes the pose interpolated at its time (linear; the heading unwrapped); a read outside the log's
+time span has no pose and is not written.
 """
 
 from __future__ import annotations
@@ -26,31 +41,33 @@ import csv
 import io
 import json
 import math
+from collections.abc import Mapping
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from polo.calibration.fileformat import write_atomically
 from polo.errors import PoloError
-from polo.sar.reports import COLUMNS, FLOAT_COLUMNS, PhaseReports
+from polo.sar.reports import COLUMNS, FLOAT_COLUMNS, REQUIRED, PhaseReports
 
 SCHEMA_VERSION = 1
 _JSONL = (".jsonl", ".ndjson")
 
 
-def _format(path: Path) -> str:
+def log_format(path: Path, what: str = "phase log") -> str:
     suffix = path.suffix.lower()
     if suffix == ".csv":
         return "csv"
     if suffix in _JSONL:
         return "jsonl"
-    raise PoloError(f"{path}: unknown phase log format '{suffix}'; name it .csv or .jsonl")
+    raise PoloError(f"{path}: unknown {what} format '{suffix}'; name it .csv or .jsonl")
 
 
 def write_log(path: str | Path, reports: PhaseReports) -> Path:
     """Write ``reports`` to ``path`` (CSV or JSON Lines by its suffix), atomically."""
     path = Path(path)
-    fmt = _format(path)
+    fmt = log_format(path)
     cols = reports.columns()
     epcs = [str(e) for e in cols["epc"]]
     values = [[float(cols[c][i]) for c in FLOAT_COLUMNS] for i in range(len(reports))]
@@ -70,7 +87,7 @@ def write_log(path: str | Path, reports: PhaseReports) -> Path:
 def read_log(path: str | Path) -> PhaseReports:
     """Reports from a CSV or JSON Lines phase log, validated (one clear line for what is wrong)."""
     path = Path(path)
-    fmt = _format(path)
+    fmt = log_format(path)
     if not path.is_file():
         raise PoloError(f"{path}: no such phase log; give the path of a .csv or .jsonl log")
     text = path.read_text(encoding="utf-8", errors="replace")
@@ -80,13 +97,13 @@ def read_log(path: str | Path) -> PhaseReports:
     return PhaseReports.from_columns(columns, where=str(path))
 
 
-def _read_csv(text: str, path: Path) -> dict[str, list]:
+def _read_csv(text: str, path: Path, names: tuple[str, ...] = COLUMNS, what: str = "a phase log") -> dict[str, list]:
     reader = csv.reader(io.StringIO(text))
     header = next(reader, None)
     if header is None:
-        raise PoloError(f"{path}: empty file; a phase log starts with a header row ({', '.join(COLUMNS)})")
+        raise PoloError(f"{path}: empty file; {what} starts with a header row ({', '.join(names)})")
     header = [h.strip() for h in header]
-    columns: dict[str, list] = {h: [] for h in header if h in COLUMNS}
+    columns: dict[str, list] = {h: [] for h in header if h in names}
     for line, row in enumerate(reader, start=2):
         if not row:
             continue
@@ -99,7 +116,8 @@ def _read_csv(text: str, path: Path) -> dict[str, list]:
     return columns
 
 
-def _read_jsonl(text: str, path: Path) -> dict[str, list]:
+def _read_jsonl(text: str, path: Path, names: tuple[str, ...] = COLUMNS,
+                required: tuple[str, ...] = REQUIRED) -> dict[str, list]:
     columns: dict[str, list] = {}
     count = 0
     for line, raw in enumerate(text.splitlines(), start=1):
@@ -111,7 +129,7 @@ def _read_jsonl(text: str, path: Path) -> dict[str, list]:
             raise PoloError(f"{path}: line {line} is not JSON ({exc.msg}); fix or remove it") from None
         if not isinstance(obj, dict):
             raise PoloError(f"{path}: line {line} is not a JSON object; each line holds one read")
-        for name in COLUMNS:
+        for name in names:
             if name not in obj:
                 continue
             column = columns.setdefault(name, [float("nan")] * count if name != "epc" else [""] * count)
@@ -120,7 +138,97 @@ def _read_jsonl(text: str, path: Path) -> dict[str, list]:
         count += 1
         for name, column in columns.items():
             if len(column) < count:
-                if name in ("epc", "t_s", "channel_hz", "phase_rad", "x_m", "y_m"):
+                if name in required:
                     raise PoloError(f"{path}: line {line} has no '{name}'; every read needs it")
                 column.append(float("nan"))
     return columns
+
+
+POSE_COLUMNS = ("t_s", "x_m", "y_m", "heading_rad", "cov_xx_m2", "cov_xy_m2", "cov_yy_m2")
+POSE_REQUIRED = POSE_COLUMNS[:4]
+
+
+@dataclass(frozen=True)
+class PoseLog:
+    """Antenna poses over time (`polo.sar.sllurp_reports.PoseSource`): times (K,) s, increasing, positions
+    (K, 2) m, headings (K,) rad, covariances (K, 2, 2) m^2 (NaN if unknown). One pose is a fixed antenna, at
+    every time."""
+
+    t_s: np.ndarray
+    positions_m: np.ndarray
+    heading_rad: np.ndarray
+    covariances_m2: np.ndarray
+
+    @classmethod
+    def static(cls, x_m: float, y_m: float, heading_rad: float) -> PoseLog:
+        return cls(np.zeros(1), np.array([[x_m, y_m]]), np.array([heading_rad]), np.full((1, 2, 2), np.nan))
+
+    @classmethod
+    def from_columns(cls, columns: Mapping[str, np.ndarray | list], *, where: str = "poses") -> PoseLog:
+        """Poses from pose-log columns, validated (one clear line for what is wrong)."""
+        missing = [c for c in POSE_REQUIRED if c not in columns]
+        if missing:
+            raise PoloError(f"{where}: missing column(s) {', '.join(missing)}; a pose log needs "
+                            f"{', '.join(POSE_REQUIRED)} (see polo.sar.logs)")
+        n = len(columns["t_s"])
+        values = {}
+        for name in POSE_COLUMNS:
+            try:
+                values[name] = (np.asarray(columns[name], dtype=float).reshape(n) if name in columns
+                                else np.full(n, np.nan))
+            except ValueError:
+                raise PoloError(f"{where}: column {name} holds a value that is not a number; fix that row") from None
+        if n < 2:
+            raise PoloError(f"{where}: {n} pose(s); odometry needs at least two, or give --static X,Y,HEADING")
+        for name in POSE_REQUIRED:
+            bad = np.flatnonzero(~np.isfinite(values[name]))
+            if bad.size:
+                raise PoloError(f"{where}: row {bad[0] + 1}: {name} is empty or not finite; every pose needs it")
+        back = np.flatnonzero(np.diff(values["t_s"]) <= 0.0)
+        if back.size:
+            raise PoloError(f"{where}: row {back[0] + 2}: t_s does not increase ({values['t_s'][back[0] + 1]:.6f} s "
+                            f"after {values['t_s'][back[0]]:.6f} s); sort the poses by time")
+        cov = np.empty((n, 2, 2))
+        cov[:, 0, 0], cov[:, 0, 1], cov[:, 1, 0], cov[:, 1, 1] = (values["cov_xx_m2"], values["cov_xy_m2"],
+                                                                  values["cov_xy_m2"], values["cov_yy_m2"])
+        return cls(values["t_s"], np.stack([values["x_m"], values["y_m"]], axis=-1),
+                   np.unwrap(values["heading_rad"]), cov)
+
+    @property
+    def span_s(self) -> tuple[float, float]:
+        if self.t_s.size == 1:
+            return (-np.inf, np.inf)
+        return (float(self.t_s[0]), float(self.t_s[-1]))
+
+    def covers(self, t_s: np.ndarray) -> np.ndarray:
+        """Which times (N,) lie within the log's time span."""
+        lo, hi = self.span_s
+        return (np.asarray(t_s) >= lo) & (np.asarray(t_s) <= hi)
+
+    def __call__(self, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Positions (N, 2), headings (N,) wrapped to [-pi, pi), covariances (N, 2, 2) at times (N,)."""
+        t = np.asarray(t_s, dtype=float)
+        if self.t_s.size == 1:
+            return (np.repeat(self.positions_m, t.size, axis=0), np.repeat(self.heading_rad, t.size),
+                    np.repeat(self.covariances_m2, t.size, axis=0))
+
+        def at(v: np.ndarray) -> np.ndarray:
+            return np.interp(t, self.t_s, v)
+
+        pos = np.stack([at(self.positions_m[:, 0]), at(self.positions_m[:, 1])], axis=-1)
+        heading = np.mod(at(self.heading_rad) + np.pi, 2 * np.pi) - np.pi
+        cov = np.stack([np.stack([at(self.covariances_m2[:, i, j]) for j in range(2)], axis=-1)
+                        for i in range(2)], axis=-2)
+        return pos, heading, cov
+
+
+def read_pose_log(path: str | Path) -> PoseLog:
+    """Poses from a CSV or JSON Lines pose log (schema above), validated."""
+    path = Path(path)
+    fmt = log_format(path, "pose log")
+    if not path.is_file():
+        raise PoloError(f"{path}: no such pose log; give the path of a .csv or .jsonl odometry log")
+    text = path.read_text(encoding="utf-8", errors="replace")
+    columns = (_read_csv(text, path, POSE_COLUMNS, "a pose log") if fmt == "csv"
+               else _read_jsonl(text, path, POSE_COLUMNS, POSE_REQUIRED))
+    return PoseLog.from_columns(columns, where=str(path))

@@ -14,7 +14,8 @@ from collections.abc import Callable, Sequence
 import numpy as np
 
 from polo.errors import PoloError
-from polo.sar.reports import IMPINJ_PHASE_STEPS, PhaseReports
+from polo.sar.logs import PoseLog
+from polo.sar.reports import IMPINJ_PHASE_STEPS, PhaseReports, concat
 
 PoseSource = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray, np.ndarray]]
 """Times (N,) s -> positions (N, 2) m, headings (N,) rad, covariances (N, 2, 2) m^2 (NaN where unknown)."""
@@ -26,7 +27,19 @@ def _epc(value: object) -> str:
     return str(value).upper()
 
 
-def reports_from_sllurp(tag_reports: Sequence[dict], channels_hz: Sequence[float], pose_at: PoseSource
+def _stamp_us(report: dict, n: int) -> int:
+    stamp = report.get("LastSeenTimestampUTC", report.get("FirstSeenTimestampUTC"))
+    if stamp is None or "EPC" not in report:
+        raise PoloError(f"tag report {n} lacks an EPC or a timestamp; enable FirstSeenTimestamp in the ROSpec")
+    return int(stamp)
+
+
+def report_times_s(tag_reports: Sequence[dict]) -> np.ndarray:
+    """Each report's time (s; UTC for an LLRP reader): its last-seen timestamp, else its first-seen one."""
+    return np.array([_stamp_us(r, n) for n, r in enumerate(tag_reports, start=1)], dtype=np.int64) * 1e-6
+
+
+def reports_from_sllurp(tag_reports: Sequence[dict], channels_hz: Sequence[float] | np.ndarray, pose_at: PoseSource
                         ) -> PhaseReports:
     """Convert sllurp TagReportData dictionaries; ``channels_hz`` is the reader's frequency table (LLRP
     ChannelIndex 1 is its first entry; for a regional plan, `ChannelPlan.centres_hz`)."""
@@ -38,9 +51,7 @@ def reports_from_sllurp(tag_reports: Sequence[dict], channels_hz: Sequence[float
                             "(ImpinjEnableRFPhaseAngle) in the reader's ROSpec")
         if "ChannelIndex" not in report:
             raise PoloError(f"tag report {n} has no ChannelIndex; enable EnableChannelIndex in the ROSpec")
-        stamp = report.get("LastSeenTimestampUTC", report.get("FirstSeenTimestampUTC"))
-        if stamp is None or "EPC" not in report:
-            raise PoloError(f"tag report {n} lacks an EPC or a timestamp; enable FirstSeenTimestamp in the ROSpec")
+        stamp = _stamp_us(report, n)
         index = int(report["ChannelIndex"])
         if not 1 <= index <= table.size:
             raise PoloError(f"tag report {n}: ChannelIndex {index} is outside the reader's {table.size}-channel "
@@ -49,7 +60,7 @@ def reports_from_sllurp(tag_reports: Sequence[dict], channels_hz: Sequence[float
         if not 0 <= angle < IMPINJ_PHASE_STEPS:
             raise PoloError(f"tag report {n}: ImpinjRFPhaseAngle {angle} is outside 0-4095")
         epc.append(_epc(report["EPC"]))
-        t_us.append(int(stamp))
+        t_us.append(stamp)
         channel.append(table[index - 1])
         phase.append(angle * 2.0 * np.pi / IMPINJ_PHASE_STEPS)
         rssi.append(report["ImpinjPeakRSSI"] / 100.0 if "ImpinjPeakRSSI" in report
@@ -63,3 +74,43 @@ def reports_from_sllurp(tag_reports: Sequence[dict], channels_hz: Sequence[float
         "phase_rad": np.asarray(phase)[order], "rssi_dbm": np.asarray(rssi, dtype=float)[order],
         "x_m": pos[:, 0], "y_m": pos[:, 1], "heading_rad": heading,
         "cov_xx_m2": cov[:, 0, 0], "cov_xy_m2": cov[:, 0, 1], "cov_yy_m2": cov[:, 1, 1]}, where="LLRP tag reports")
+
+
+class PhaseRecorder:
+    """A live reader's tag reports gathered into phase reports as they come: each with the antenna pose at its
+    time from ``poses`` (reads outside the poses' time span wait, in case the odometry is catching up; at the
+    end they are left out and counted)."""
+
+    def __init__(self, channels_hz: Sequence[float], poses: PoseLog) -> None:
+        self.channels_hz = np.asarray(channels_hz, dtype=float)
+        self.poses = poses
+        self.received = 0
+        self._parts: list[PhaseReports] = []
+        self._waiting: list[dict] = []
+
+    def add(self, tag_reports: Sequence[dict]) -> None:
+        self._waiting.extend(tag_reports)
+        self.received += len(tag_reports)
+
+    def flush(self) -> None:
+        """Convert the waiting reports the poses cover."""
+        if not self._waiting:
+            return
+        covered = self.poses.covers(report_times_s(self._waiting))
+        if covered.any():
+            self._parts.append(reports_from_sllurp([r for r, c in zip(self._waiting, covered, strict=True) if c],
+                                                   self.channels_hz, self.poses))
+            self._waiting = [r for r, c in zip(self._waiting, covered, strict=True) if not c]
+
+    @property
+    def uncovered_s(self) -> np.ndarray:
+        """Times (s) of the reports no pose covers (yet)."""
+        return report_times_s(self._waiting) if self._waiting else np.zeros(0)
+
+    def reports(self) -> PhaseReports | None:
+        """What was converted so far, in time order (None: nothing)."""
+        if not self._parts:
+            return None
+        if len(self._parts) > 1:
+            self._parts = [concat(self._parts)]
+        return self._parts[0]

@@ -21,7 +21,9 @@ model's (`polo.sdr.emulator.measure`): the chip power P_chip scales with the tra
 budget's 30 dBm, and the monostatic return is RSSI = 2 P_chip + L_mod - P_tx (backscatter EIRP P_chip + L_mod
 + G_tag, the return path the forward one by reciprocity, the reader antenna's gain and cable as on the way out;
 L_mod = -7.9 dB). The phase is that of the round trip through the scene at the channel's frequency,
--arg(E^2) with E the reader's field at the tag, plus the reader's own constant offset and 0.1 rad of noise.
+-arg(E^2) with E the reader's field at the tag, plus the reader's own constant offset and 0.1 rad of noise per
+read. A reader antenna carried by a robot (`AntennaPath`, e.g. PEC's shelf pass `ShelfPass`) measures each read
+from where the antenna is at the read's time, on the read's channel (chip power on the same budget's reference).
 
 Two ways to run: bound to a live signal-level radio (``EmulatedRadio`` renders the same rounds as IQ; the
 reports follow the radio's clock), or on its own (``standalone``), planning the rounds on the wall clock.
@@ -48,6 +50,8 @@ from polo.errors import PoloError
 from polo.reader import wire
 from polo.reader.wire import Param
 from polo.sdr.emulator.live import EmulatedWorld
+from polo.sdr.emulator.phase_reader import Drive, Odometry
+from polo.sdr.emulator.phase_reader import _path as drive_path
 from polo.sdr.emulator.reader import BUDGET_TX_POWER_DBM, ReaderConfig, ReaderSchedule, TagSpec
 from polo.sdr.gen2.commands import MEMBANK_EPC, Select
 from polo.sdr.gen2.regions import ChannelPlan, channel_plan
@@ -58,6 +62,7 @@ PHASE_NOISE_RAD = 0.1           # an Impinj reader's phase report scatter at a g
 READER_PHASE_OFFSET_RAD = 1.3   # the reader's own transmit / receive chain offset (any constant)
 RSSI_STEP_DB = 0.5              # Impinj reports peak RSSI in 0.5 dB steps
 ANTENNA_ID = 1
+SHELF_DISTANCE_M = 0.5          # PEC Sec. IV-B: the books 0.5 m from the robot's path
 # LLRP state-unaware filter actions (LLRP 1.0.1 16.3.1.2.1.1.3) as Gen2 Select actions (Gen2 Table 6.30).
 UNAWARE_ACTIONS = {0: 0, 1: 1, 2: 2, 3: 5, 4: 4, 5: 6}
 # LLRP state-aware filter targets: 0 = SL, 1..4 = S0..S3, as Gen2 Select targets (4 = SL).
@@ -77,6 +82,24 @@ class ReaderIdentity:
     refuse: frozenset[str] = frozenset()
     answer: bool = True
     seed: int = 0
+
+
+@dataclass(frozen=True)
+class AntennaPath:
+    """The reader antenna carried by a robot: its true positions (K, 3) m at the reader's clock times (K,) s
+    (held at the ends: parked before the drive, stopped after it) and its boresight (3,), which a straight
+    drive keeps."""
+
+    times_s: np.ndarray
+    positions_m: np.ndarray
+    boresight: tuple[float, float, float]
+
+    def at(self, t_s: np.ndarray) -> np.ndarray:
+        """Positions (N, 3) at times (N,)."""
+        return np.stack([np.interp(t_s, self.times_s, self.positions_m[:, k]) for k in range(3)], axis=-1)
+
+    def shifted(self, dt_s: float) -> AntennaPath:
+        return replace(self, times_s=self.times_s + dt_s)
 
 
 @dataclass(frozen=True)
@@ -107,6 +130,61 @@ class _RoSpec:
     settings: dict[str, Any] = field(default_factory=dict)
 
 
+@dataclass(frozen=True)
+class ShelfPass:
+    """PEC's set-up (Sec. IV-B) for the LLRP reader: tagged books on a shelf ``SHELF_DISTANCE_M`` beside a
+    straight 1 m pass (`Drive`), the reader antenna on the robot looking at them (+y), at the tags' height.
+    ``tags`` (EPC, world position) are the emulator's ground truth; a recorder gets the robot's odometry
+    (`Odometry`: the truth plus accumulated drift and noise, `polo.sdr.emulator.phase_reader`'s model)."""
+
+    tags: tuple[tuple[str, tuple[float, float, float]], ...]
+    drive: Drive
+    odometry: Odometry
+
+    @classmethod
+    def build(cls, seed: int, books: int = 10, drift_m: float = 0.1) -> ShelfPass:
+        rng = np.random.default_rng([seed, 1303])
+        x = np.linspace(-0.4, 0.4, books) + rng.uniform(-0.01, 0.01, books)
+        tags = tuple((f"B00C{seed:08X}0000{i:08X}", (float(xi), SHELF_DISTANCE_M, 0.0)) for i, xi in enumerate(x))
+        return cls(tags, Drive(start_m=(-0.5, 0.0)), Odometry(drift_m=drift_m))
+
+    @property
+    def parked(self) -> AntennaPath:
+        """The antenna standing at the start of the pass."""
+        start = np.array([[*self.drive.start_m, 0.0]])
+        return AntennaPath(np.zeros(1), start, self._boresight)
+
+    @property
+    def _boresight(self) -> tuple[float, float, float]:
+        b = self.drive.boresight_rad
+        return (float(np.cos(b)), float(np.sin(b)), 0.0)
+
+    def run(self, start_s: float, rng: np.random.Generator, *, rate_hz: float = 50.0, tail_s: float = 1.0
+            ) -> tuple[AntennaPath, dict[str, np.ndarray]]:
+        """The antenna's true path for the drive starting at reader clock ``start_s`` (parked before), and
+        the robot's odometry at ``rate_hz`` from clock 0 to ``tail_s`` after the drive's end (standing there):
+        pose-log columns (`polo.sar.logs`) t_s (reader clock), x_m, y_m, heading_rad (the antenna's boresight)
+        and the declared covariance."""
+        drive, odo = self.drive, self.odometry
+        t_path, true_xy, driven = drive_path(drive, rng)
+        path = AntennaPath(t_path + start_s, np.concatenate([true_xy, np.zeros((t_path.size, 1))], axis=1),
+                           self._boresight)
+        t = np.arange(0.0, start_s + t_path[-1] + tail_s, 1.0 / rate_hz)
+        truth = path.at(t)[:, :2]
+        fraction = np.interp(t - start_s, t_path, driven) / drive.length_m
+        u = np.array([np.cos(drive.direction_rad), np.sin(drive.direction_rad)])
+        n = np.array([-u[1], u[0]])
+        drift_end = rng.uniform(-odo.drift_m, odo.drift_m) * u + rng.normal(0.0, odo.heading_sigma_rad
+                                                                             ) * drive.length_m * n
+        believed = truth + fraction[:, None] * drift_end + rng.normal(0.0, odo.noise_sigma_m, truth.shape)
+        var_along = odo.noise_sigma_m**2 + fraction**2 * odo.drift_m**2 / 3.0
+        var_across = odo.noise_sigma_m**2 + (fraction * odo.heading_sigma_rad * drive.length_m) ** 2
+        cov = var_along[:, None, None] * np.outer(u, u) + var_across[:, None, None] * np.outer(n, n)
+        return path, {"t_s": t, "x_m": believed[:, 0], "y_m": believed[:, 1],
+                      "heading_rad": np.full(t.size, drive.boresight_rad), "cov_xx_m2": cov[:, 0, 0],
+                      "cov_xy_m2": cov[:, 0, 1], "cov_yy_m2": cov[:, 1, 1]}
+
+
 class RefusedError(PoloError):
     """A ROSpec setting the emulated reader does not accept (its text goes into the LLRPStatus)."""
 
@@ -122,14 +200,18 @@ class LlrpReaderEmulator:
     wall clock since start, with the rounds planned by the emulator itself); ``channel_hz``: the one carrier the
     world is rendered on (a live radio's: the reader stays on that channel of its plan; None: it hops over its
     hop table with the region's dwell, as the standalone reader does); ``levels``: the channel-level model
-    (`ChannelLevelTce`) for chip power, RSSI and phase; ``health``: one line per event (connections, malformed
+    (`ChannelLevelTce`) for chip power, RSSI and phase; ``antenna``: the reader antenna carried along a path
+    (:meth:`carry`; None: the budget's fixed reader antenna); ``health``: one line per event (connections, malformed
     messages, refusals).
     """
 
     def __init__(self, world: EmulatedWorld, levels: Any, *, identity: ReaderIdentity = ReaderIdentity(),
                  host: str = "127.0.0.1", port: int = 0, clock: Callable[[], float] | None = None,
-                 channel_hz: float | None = None, health: Callable[[str], None] | None = None) -> None:
+                 channel_hz: float | None = None, antenna: AntennaPath | None = None,
+                 health: Callable[[str], None] | None = None) -> None:
         self.world = world
+        self.antenna = antenna
+        self._illumination_ref: float | None = None
         self.levels = levels
         self.identity = identity
         self.plan: ChannelPlan = channel_plan(identity.region)
@@ -185,6 +267,20 @@ class LlrpReaderEmulator:
         physics = ArrayPhysics.build(array or load_array(None), seed=UNIT_SEED)
         return cls(world, ChannelLevelTce(physics, world.scene), **options)
 
+    def clock_s(self) -> float:
+        """The reader's clock (s)."""
+        return self._clock()
+
+    def utc_s(self, clock_s: np.ndarray | float) -> np.ndarray:
+        """The reader's UTC time (s) for its clock times: what its reports' timestamps say."""
+        return self._utc0_us * 1e-6 + np.asarray(clock_s, dtype=float)
+
+    def carry(self, path: AntennaPath) -> None:
+        """Carry the reader antenna along ``path`` from now on. Reads planned ahead were measured at the
+        antenna's place then: a new path must keep the old one's positions up to a planning segment ahead."""
+        with self._lock:
+            self.antenna = path
+
     # -- the link to the world -------------------------------------------------------------------------------
     def _heard(self, t0_s: float, schedule: ReaderSchedule, tags: tuple[TagSpec, ...], reader: ReaderConfig) -> None:
         """A planned segment: its EPC replies become the reader's reads, measured by the link budget."""
@@ -195,19 +291,62 @@ class LlrpReaderEmulator:
                 self._reads = [r for r in self._reads if r.time_s < t0_s]
                 return
         pos = np.array([t.position_m for t in tags], dtype=float)
-        chip = self._chip_dbm(pos) + (reader.tx_power_dbm - BUDGET_TX_POWER_DBM)
-        rssi = RSSI_STEP_DB * np.round((2 * chip + MODULATION_DB - reader.tx_power_dbm) / RSSI_STEP_DB)
-        channels = np.array([self._channel_at(spec, r.start_s) for r in epcs])
         which = np.array([r.tag for r in epcs])
-        phase = np.zeros(len(epcs), dtype=int)
-        for channel in np.unique(channels):
-            at = channels == channel
-            phase[at] = self._phases(pos, float(self.plan.centres_hz[channel - 1]))[which[at]]
-        reads = [Read(r.start_s, tags[r.tag].epc_hex, float(rssi[r.tag]), int(ph), int(ch))
-                 for r, ph, ch in zip(epcs, phase, channels, strict=True)]
+        times = np.array([r.start_s for r in epcs])
+        channels = np.array([self._channel_at(spec, r.start_s) for r in epcs])
+        chip, round_trip = self._link(pos, which, times, channels)
+        chip = chip + (reader.tx_power_dbm - BUDGET_TX_POWER_DBM)
+        rssi = RSSI_STEP_DB * np.round((2 * chip + MODULATION_DB - reader.tx_power_dbm) / RSSI_STEP_DB)
+        phi = round_trip + READER_PHASE_OFFSET_RAD + self._rng.normal(0.0, PHASE_NOISE_RAD, round_trip.size)
+        phase = np.round(np.mod(phi, 2 * np.pi) / (2 * np.pi) * 4096).astype(int) % 4096
+        reads = [Read(r.start_s, tags[r.tag].epc_hex, float(rs), int(ph), int(ch))
+                 for r, rs, ph, ch in zip(epcs, rssi, phase, channels, strict=True)]
         with self._lock:
             # A segment planned again from t0 (new reader settings) supersedes what was planned beyond it.
             self._reads = [r for r in self._reads if r.time_s < t0_s] + reads
+
+    def _link(self, positions_m: np.ndarray, which: np.ndarray, times_s: np.ndarray,
+              channels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Chip power at the budget's transmit power (dBm) and round-trip phase -arg(E^2) (rad) of each read
+        (tag ``which`` at ``times_s`` on 1-based ``channels``), E the reader's field at the tag: from the
+        antenna where it is at that time when it is carried, else from the fixed reader antenna."""
+        centres = self.plan.centres_hz
+        if self.antenna is None:
+            chip = self._chip_dbm(positions_m)[which]
+            phase = np.empty(which.size)
+            for channel in np.unique(channels):
+                at = channels == channel
+                phase[at] = self._round_trip(positions_m, float(centres[channel - 1]))[which[at]]
+            return chip, phase
+        field_at = np.empty(which.size, dtype=complex)
+        points = self.antenna.at(times_s)
+        for channel in np.unique(channels):
+            at = np.flatnonzero(channels == channel)
+            e = self._carried_field(positions_m, points[at], float(centres[channel - 1]))
+            field_at[at] = e[which[at], np.arange(at.size)]
+        return self._chip_of(field_at), -np.angle(field_at * field_at)
+
+    def _carried_field(self, positions_m: np.ndarray, points_m: np.ndarray, freq_hz: float) -> np.ndarray:
+        """The carried antenna's field (B, M) at tags (B, 3) from its positions (M, 3), by reciprocity."""
+        from polo.sdr.emulator.measure import panel_pattern
+
+        assert self.antenna is not None
+        cfg = self.levels.config
+        pattern = panel_pattern(np.asarray(self.antenna.boresight, float), cfg.reader_beamwidth_deg,
+                                cfg.reader_front_to_back_db)
+        return self.levels.scene.field(positions_m, points_m, 2 * np.pi * freq_hz / 299_792_458.0, freq_hz,
+                                       observer_pattern=pattern)
+
+    def _chip_of(self, field: np.ndarray) -> np.ndarray:
+        """Chip power (dBm) for reader fields at tags, on the budget's reference (`ChannelLevelTce`'s)."""
+        from polo.sdr.emulator.measure import REFERENCE_POSITION_M
+        from polo.sdr.emulator.scene import Scene
+
+        if self._illumination_ref is None:
+            self._illumination_ref = float(abs(self.levels.illumination(np.array([REFERENCE_POSITION_M]),
+                                                                        Scene("reference"))[0]))
+        return self.levels.config.chip_power_ref_dbm + 20.0 * np.log10(np.abs(field) / self._illumination_ref
+                                                                        + 1e-30)
 
     def _cached(self, key: tuple[Any, ...], compute: Callable[[], np.ndarray]) -> np.ndarray:
         # The tags and the scene change rarely against the rounds: the link is evaluated once per placement.
@@ -218,12 +357,15 @@ class LlrpReaderEmulator:
             value = self._link_cache[key] = compute()
         return value
 
-    def _chip_dbm(self, positions_m: np.ndarray) -> np.ndarray:
-        """Power at each tag's chip (B,) at the budget's transmit power."""
+    def _chip_dbm(self, positions_m: np.ndarray, t_s: float = 0.0) -> np.ndarray:
+        """Power at each tag's chip (B,) at the budget's transmit power (from the carried antenna at ``t_s``)."""
+        if self.antenna is not None:
+            mid_hz = float(np.mean(self.plan.centres_hz))
+            return self._chip_of(self._carried_field(positions_m, self.antenna.at(np.array([t_s])), mid_hz)[:, 0])
         return self._cached(("chip", positions_m.tobytes()), lambda: self.levels.chip_power_dbm(positions_m))
 
-    def _phases(self, positions_m: np.ndarray, freq_hz: float) -> np.ndarray:
-        """The reader's phase report of each tag (B,) on the channel at ``freq_hz``, 4096 steps per 2 pi."""
+    def _round_trip(self, positions_m: np.ndarray, freq_hz: float) -> np.ndarray:
+        """-arg(E^2) (B,) of each tag from the fixed reader antenna on the channel at ``freq_hz``."""
         from polo.sdr.emulator.measure import panel_pattern
 
         cfg = self.levels.config
@@ -236,9 +378,7 @@ class LlrpReaderEmulator:
                                         observer_pattern=pattern)[:, 0]
             return -np.angle(e * e)
 
-        phi = self._cached(("phase", positions_m.tobytes(), freq_hz), round_trip)
-        phi = phi + READER_PHASE_OFFSET_RAD + self._rng.normal(0.0, PHASE_NOISE_RAD, phi.size)
-        return np.round(np.mod(phi, 2 * np.pi) / (2 * np.pi) * 4096).astype(int) % 4096
+        return self._cached(("phase", positions_m.tobytes(), freq_hz), round_trip)
 
     def _channel_at(self, spec: _RoSpec, t_s: float) -> int:
         """The 1-based channel the reader is on at ``t_s``: its hop sequence, a dwell of the region's maximum."""
@@ -689,7 +829,7 @@ class LlrpReaderEmulator:
         if not tags:
             return
         pos = np.array([t.position_m for t in tags], dtype=float)
-        chip = self._chip_dbm(pos) + (reader.tx_power_dbm - BUDGET_TX_POWER_DBM)
+        chip = self._chip_dbm(pos, (t0_s + end_s) / 2) + (reader.tx_power_dbm - BUDGET_TX_POWER_DBM)
         self.world.plan(t0_s, end_s, tags, chip >= self.levels.config.tag_sensitivity_dbm, self._rng)
 
     def _flush_locked(self) -> None:

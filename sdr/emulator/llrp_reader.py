@@ -50,8 +50,7 @@ from polo.errors import PoloError
 from polo.reader import wire
 from polo.reader.wire import Param
 from polo.sdr.emulator.live import EmulatedWorld
-from polo.sdr.emulator.phase_reader import Drive, Odometry
-from polo.sdr.emulator.phase_reader import _path as drive_path
+from polo.sdr.emulator.phase_reader import Drive, Odometry, drive_path
 from polo.sdr.emulator.reader import BUDGET_TX_POWER_DBM, ReaderConfig, ReaderSchedule, TagSpec
 from polo.sdr.gen2.commands import MEMBANK_EPC, Select
 from polo.sdr.gen2.regions import ChannelPlan, channel_plan

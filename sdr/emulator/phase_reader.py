@@ -117,7 +117,7 @@ class PhaseRun:
     drift_end_m: np.ndarray = field(default_factory=lambda: np.zeros(2))
 
 
-def _path(drive: Drive, rng: np.random.Generator, dt_s: float = 1e-3) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def drive_path(drive: Drive, rng: np.random.Generator, dt_s: float = 1e-3) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Times (K,), true antenna positions (K, 2), distance driven (K,) of the pass."""
     v, a, length = drive.speed_m_s, drive.accel_m_s2, drive.length_m
     ramp = min(v / a, np.sqrt(length / a))
@@ -147,7 +147,7 @@ def simulate_pass(scene: Scene, tags_m: dict[str, np.ndarray], drive: Drive, odo
     plan = channel_plan(config.region)
     centres = plan.centres_hz
     dwell = config.dwell_s if config.dwell_s is not None else plan.max_dwell_s
-    t_path, true_path, dist = _path(drive, rng)
+    t_path, true_path, dist = drive_path(drive, rng)
     duration = float(t_path[-1])
     epcs = list(tags_m)
     tag_xy = np.array([np.asarray(tags_m[e], dtype=float)[:2] for e in epcs])

@@ -70,7 +70,8 @@ class SlotAlignment:
     ``levels[k]`` is the settled carrier level (``guard_samples`` after the start and ``tail_samples`` before
     the end excluded: the channel filter smears each step over its length on both sides),
     ``carrier_phase[k]`` the unit phasor of the carrier's deviation from that state's mean level: the common
-    phase (residual CFO, phase noise) of everything received in that slot.
+    phase (residual CFO, phase noise) of everything received in that slot (for a slot mostly covered by the
+    reader's commands, or leaving the block, that of the surrounding frame's clean slots, as its level).
     """
 
     period_samples: float
@@ -197,7 +198,7 @@ def align_slots(x: np.ndarray, plan: SlotPlan, sample_rate_hz: float, busy: np.n
     mostly_free = inside & (n_free >= 0.5 * (b - a))
     levels = np.where(mostly_free, levels, state_levels[state] * local)
     ratio = levels / state_levels[state]
-    phase = np.where(valid, ratio / np.maximum(np.abs(ratio), 1e-30), 1.0)
+    phase = ratio / np.maximum(np.abs(ratio), 1e-30)
     return SlotAlignment(
         period_samples=period,
         first_start=first + k0 * period,
@@ -226,8 +227,8 @@ def _slot_grid(x: np.ndarray, busy: np.ndarray, nominal: float, tolerance: float
     e = kernels.edge_energy(x, busy, dec, width, width + 2)
     period, first = _periodicity(e, nominal / dec, tolerance)
     offsets = np.arange(-width, width + 1)
-    period, first, _ = _refine_edges(lambda centre, mid: (e[centre[:, None] + offsets], e[mid]), e.size,
-                                     period, first, width)
+    fit = _refine_edges(lambda centre, mid: (e[centre[:, None] + offsets], e[mid]), e.size, period, first, width)
+    period, first = fit.period, fit.first
     # Block d covers samples d*dec .. d*dec + dec - 1: a boundary between blocks d-1 and d is at d*dec - 0.5.
     return period * dec, first * dec - 0.5 * (dec > 1)
 
@@ -239,13 +240,13 @@ def track_slot_grid(x: np.ndarray, busy: np.ndarray, nominal: float,
     predicted boundaries and midpoints, a window that touches the reader's commands left out, instead of
     over the whole block for the periodicity search. Raises :class:`NoSwitchingError` when the edges are not
     where predicted."""
-    period, first, contrast = _track(x, busy, nominal, predicted)
+    fit = _track(x, busy, nominal, predicted)
     # A steady clock stays within a small fraction of a sample of its prediction, with the windows on the
     # edges (the search's peak stands 6 times over the spectrum's median; edges 4 times over the midpoints
     # here); otherwise (the board restarted, its clock changed) the slots are searched for again.
-    if contrast < 4.0 or _moved(period, first, predicted):
+    if fit.contrast < 4.0 or _moved(fit, predicted):
         raise NoSwitchingError("the slots moved from the previous block's grid: searching again")
-    return period, first
+    return fit.period, fit.first
 
 
 def grid_moved(x: np.ndarray, busy: np.ndarray, nominal: float, predicted: tuple[float, float]) -> bool:
@@ -253,19 +254,32 @@ def grid_moved(x: np.ndarray, busy: np.ndarray, nominal: float, predicted: tuple
     predicted grid: the board restarted. Edges a strong tag's modulation blurs, or too few to fit (the reader
     stopped), do not count as moved."""
     try:
-        period, first, contrast = _track(x, busy, nominal, predicted)
+        fit = _track(x, busy, nominal, predicted)
     except NoSwitchingError:
         return False
-    return contrast >= 4.0 and _moved(period, first, predicted)
+    return fit.contrast >= 4.0 and _moved(fit, predicted)
 
 
-def _moved(period: float, first: float, predicted: tuple[float, float]) -> bool:
-    return abs(period - predicted[0]) > 1e-3 * predicted[0] or abs(first - predicted[1]) > 1.0
+# A grid off its prediction by more than this many standard errors (and more than a sample, or 0.1 % of the
+# period) has moved: 4 standard errors leave a steady grid's fit inside the bound but for one in 16 000.
+MOVED_SE = 4.0
 
 
-def _track(x: np.ndarray, busy: np.ndarray, nominal: float,
-           predicted: tuple[float, float]) -> tuple[float, float, float]:
-    """(period, first boundary, edge contrast) refined from a prediction."""
+def _moved(fit: EdgeFit, predicted: tuple[float, float]) -> bool:
+    """Whether the fitted grid is off the predicted one by more than the fit's own standard errors allow (and
+    by more than a sample at the first boundary, or 0.1 % in period). The first boundary is extrapolated from
+    the edges' centroid, so its error adds the period's times the distance: on a short window (an eighth of a
+    block) that alone is most of a sample. At 6 m the edges stand over 1000 times above the floor and the
+    errors are hundredths of a sample; a strong FM0 tag at 1 m (FM0 320 kHz at 4 MS/s) blurs them to a contrast
+    of 5-15 and shifts the fitted first boundary of a short window by up to 1.2 samples with a standard error
+    of 0.5-0.9 (measured), inside four standard errors."""
+    se_first = float(np.hypot(fit.se_samples, fit.k_mean * fit.se_period))
+    return (abs(fit.period - predicted[0]) > max(1e-3 * predicted[0], MOVED_SE * fit.se_period)
+            or abs(fit.first - predicted[1]) > max(1.0, MOVED_SE * se_first))
+
+
+def _track(x: np.ndarray, busy: np.ndarray, nominal: float, predicted: tuple[float, float]) -> EdgeFit:
+    """The grid refined from a prediction, in samples of ``x``."""
     dec = _edge_decimation(nominal)
     width = max(4, int(nominal / dec // 8))
     n = x.size // dec
@@ -277,9 +291,9 @@ def _track(x: np.ndarray, busy: np.ndarray, nominal: float,
 
     period, first = predicted[0] / dec, (predicted[1] + 0.5 * (dec > 1)) / dec
     # A thousand edges pin the grid far below a sample; the search's own fit uses all of them.
-    period, first, contrast = _refine_edges(energy, n, period, first, width,
-                                            every=max(1, int(n / period) // 1024))
-    return period * dec, first * dec - 0.5 * (dec > 1), contrast
+    fit = _refine_edges(energy, n, period, first, width, every=max(1, int(n / period) // 1024))
+    return EdgeFit(fit.period * dec, fit.first * dec - 0.5 * (dec > 1), fit.contrast, fit.k_mean,
+                   fit.se_samples * dec, fit.se_period * dec)
 
 
 @lru_cache(maxsize=8)
@@ -318,13 +332,28 @@ def _periodicity(e: np.ndarray, nominal: float, tolerance: float) -> tuple[float
 EdgeEnergy = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
 
 
+@dataclass(frozen=True)
+class EdgeFit:
+    """The slot grid fitted on the edges: boundary k at ``first + period k``. ``contrast``: the edge energy per
+    sample of the windows over that at the midpoints (near 1 when the windows miss the edges). ``k_mean``: the
+    weighted centroid of the fitted slot numbers, where the fitted boundary is best known; ``se_samples`` and
+    ``se_period``: the standard errors of the boundary there and of the period (the sandwich estimator, from
+    the edges' own scatter about the line: a strong tag's modulation blurs the edges and spreads it)."""
+
+    period: float
+    first: float
+    contrast: float
+    k_mean: float
+    se_samples: float
+    se_period: float
+
+
 def _refine_edges(energy: EdgeEnergy, size: int, period: float, first: float, width: int,
-                  every: int = 1) -> tuple[float, float, float]:
+                  every: int = 1) -> EdgeFit:
     """Weighted LS fit of measured edge centroids against the slot number (two passes, on every
     ``every``-th boundary). ``energy(centre, mid)`` gives the edge energy within ``width`` of each
     predicted boundary, (boundaries, 2 width + 1), and at the midpoints between them (the floor), in a
-    stream of ``size``. Returns (period, first, contrast): the contrast is the edge energy per sample of
-    the windows over that at the midpoints in the last pass (near 1 when the windows miss the edges)."""
+    stream of ``size``; the contrast and the standard errors are those of the last pass."""
     offsets = np.arange(-width, width + 1)
     for _ in range(2):
         k = np.arange(int(np.ceil((width - first) / period)), int((size - width - 1 - first) // period), every)
@@ -342,10 +371,13 @@ def _refine_edges(energy: EdgeEnergy, size: int, period: float, first: float, wi
         k_mean = float(weight @ k) / total
         m_mean = float(weight @ measured) / total
         dk = k - k_mean
-        period = float(weight @ (dk * (measured - m_mean))) / float(weight @ (dk * dk))
+        sdk2 = float(weight @ (dk * dk))
+        period = float(weight @ (dk * (measured - m_mean))) / sdk2
         first = m_mean - period * k_mean
     contrast = float(np.mean(strength)) / max(float(np.mean(mid)) * win.shape[1], 1e-300)
-    return period, first, contrast
+    wr2 = (weight * (measured - first - period * k)) ** 2
+    return EdgeFit(period, first, contrast, k_mean, float(np.sqrt(wr2.sum())) / total,
+                   float(np.sqrt(wr2 @ (dk * dk))) / sdk2)
 
 
 def _has_marker(levels: np.ndarray, clean: np.ndarray, k: np.ndarray, elements: int) -> bool:
@@ -383,31 +415,40 @@ def grouped_mean(index: np.ndarray, values: np.ndarray, weights: np.ndarray, siz
     return sums / np.maximum(total, 1e-300), total
 
 
+# Frames apart that the fold's spread pairs slots over: a few milliseconds, far shorter than the background's
+# drift, and enough pairs when the reader's commands leave a position clean only every other frame or so.
+FOLD_LAGS = 3
+
+
 def _fold(levels: np.ndarray, valid: np.ndarray, position: np.ndarray, n_frame: int) -> tuple[np.ndarray, float]:
     """Mean level per frame position, and the standard error of those means.
 
-    The spread is measured between consecutive frames (same position, one frame apart), so that the
-    background's slow drift (people walking through the reader's field move the carrier over a capture)
-    does not count as noise; with the wrong frame length the pairs mix states and the spread is large. It is
-    the median of the squared differences (scaled to their mean for Gaussian noise: an exponential's median
-    is ln 2 of its mean), so the few frames a board restart shifts within the block do not make the
-    switching look like noise.
+    The spread is measured between nearby frames (same position, one to ``FOLD_LAGS`` frames apart), so that
+    the background's slow drift (people walking through the reader's field move the carrier over a capture)
+    does not count as noise; with the wrong frame length the pairs mix states and the spread is large. Pairs
+    further apart than one frame count too: when the reader's rounds repeat every 2.5 frames (FM0 320 kHz at
+    Tari 12.5 us) a position is rarely clean in two consecutive frames. It is the median of the squared
+    differences (scaled to their mean for Gaussian noise: an exponential's median is ln 2 of its mean), so the
+    few frames a board restart shifts within the block do not make the switching look like noise. Positions
+    without a pair are left out; with none at all the spread is unknown (infinite).
     """
     w = valid.astype(float)
     mean, cnt = grouped_mean(position, levels, w, n_frame)
     if np.any(cnt == 0):
         raise NoSwitchingError("no clean carrier in some slot positions: capture longer or check the reader")
-    paired = (w[n_frame:] * w[:-n_frame]) > 0
-    d2 = np.abs(levels[n_frame:] - levels[:-n_frame]) ** 2
-    first = position[:-n_frame][paired]
+    lags = [n_frame * j for j in range(1, FOLD_LAGS + 1) if n_frame * j < levels.size]
+    paired = [(w[lag:] * w[:-lag]) > 0 for lag in lags]
+    d2 = np.concatenate([np.abs(levels[lag:] - levels[:-lag])[p] ** 2 for lag, p in zip(lags, paired, strict=True)])
+    first = np.concatenate([position[:-lag][p] for lag, p in zip(lags, paired, strict=True)]).astype(np.int64)
     # The medians of all positions from one sort by (position, d2): the middle one or two of each run.
-    ranked = d2[paired][np.lexsort((d2[paired], first))]
+    ranked = d2[np.lexsort((d2, first))]
     size = np.bincount(first, minlength=n_frame)
     begin = np.cumsum(size) - size
     has = size > 0
-    var = np.full(n_frame, np.inf)
-    var[has] = (ranked[(begin + (size - 1) // 2)[has]] + ranked[(begin + size // 2)[has]]) / 2 / (2 * np.log(2))
-    return mean, float(np.sqrt(np.max(var / cnt)))
+    if not has.any():
+        return mean, np.inf
+    var = (ranked[(begin + (size - 1) // 2)[has]] + ranked[(begin + size // 2)[has]]) / 2 / (2 * np.log(2))
+    return mean, float(np.sqrt(np.max(var / cnt[has])))
 
 
 def _frame_shift(folded: np.ndarray, frame: tuple[int, ...], plan: SlotPlan) -> tuple[int, tuple[str, ...]]:

@@ -143,23 +143,27 @@ def _moving_phasor(z: np.ndarray, group: np.ndarray, half: int) -> np.ndarray:
 
 
 def packet_differences(fits: list[SlotFits], elements: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Eq. 7 inside each packet: the inverse-variance means of its slots per state, h_hat(t_i) - h_hat(t_0).
+    """Inside each packet: the inverse-variance means of its slots per state, relative to its reference state
+    (t_0 when it fitted a t_0 slot, else its lowest state): eq. 7's h_hat(t_i) - h_hat(t_0) when t_0 is there.
 
-    Returns (diff, var, seen), each (packets, elements): the differences, their variances, and whether
-    the packet fitted both t_i and t_0 (all False without a t_0 slot). One pass over all packets' slots.
+    Returns (diff, var, seen), each (packets, elements + 1) over the states 0..N: the differences (0 at the
+    reference), each state mean's own variance, and which states the packet fitted (the reference is the
+    first True). One pass over all packets' slots.
     """
     rows = len(fits)
     if rows == 0:
-        return np.zeros((0, elements), dtype=complex), np.zeros((0, elements)), np.zeros((0, elements), dtype=bool)
+        return (np.zeros((0, elements + 1), dtype=complex), np.zeros((0, elements + 1)),
+                np.zeros((0, elements + 1), dtype=bool))
     size = elements + 2
     cell = np.repeat(np.arange(rows), [f.n for f in fits]) * size + np.concatenate([f.state for f in fits])
     b = np.concatenate([f.b for f in fits])
     wgt = 1.0 / np.maximum(np.concatenate([f.var for f in fits]), 1e-300)
 
     mean, den = (v.reshape(rows, size)[:, : elements + 1] for v in grouped_mean(cell, b, wgt, rows * size))
-    seen = (den[:, 1:] > 0) & (den[:, :1] > 0)
-    diff = np.where(seen, mean[:, 1:] - mean[:, :1], 0)
-    var = np.where(seen, 1.0 / np.maximum(den[:, 1:], 1e-300) + 1.0 / np.maximum(den[:, :1], 1e-300), 0.0)
+    seen = den > 0
+    ref = mean[np.arange(rows), np.argmax(seen, axis=1)]
+    diff = np.where(seen, mean - ref[:, None], 0)
+    var = np.where(seen, 1.0 / np.maximum(den, 1e-300), 0.0)
     return diff, var, seen
 
 
@@ -172,6 +176,14 @@ class TceAccumulator:
     the inverse-variance means of its slots, and those differences are averaged over packets. Averaging the
     states over all packets first would mix different packet weights into t_i and t_0, and the difference
     (a few percent of h_hat) would inherit the packets' scale spread many times over.
+
+    A reply shorter than the frame (FM0 640 kHz: 0.2 ms, 4 of the 13 slots) may miss t_0, and the elements
+    furthest from t_0 in the frame (5-8) are then never in a packet with it. Once a packet without t_0 came,
+    every packet's state means are solved together instead: the weighted LS of diff[p, s] = a_p + h_s (h_0 =
+    0), each packet with its own offset a_p (its h_hat(t_r)), so that h_i - h_0 is still formed only from
+    differences inside packets, chained through the states the packets share; the noise is the LS
+    propagation scaled by the fit's reduced chi-square (when over 1: the packets scatter more than their
+    slots' fits say, e.g. phase noise at the BLF).
     """
 
     elements: int
@@ -183,12 +195,15 @@ class TceAccumulator:
     _power: np.ndarray = field(init=False)
     _var: np.ndarray = field(init=False)
     _count: np.ndarray = field(init=False)
+    _rows: list[tuple[np.ndarray, np.ndarray]] = field(init=False)
+    _short: bool = field(init=False, default=False)
 
     def __post_init__(self) -> None:
         self._sum = np.zeros(self.elements, dtype=np.complex128)
         self._power = np.zeros(self.elements)
         self._var = np.zeros(self.elements)
         self._count = np.zeros(self.elements, dtype=np.int64)
+        self._rows = []
 
     def add(self, fits: SlotFits) -> None:
         """One packet's slot fits (see :func:`packet_differences` for many at once)."""
@@ -197,42 +212,87 @@ class TceAccumulator:
 
     def add_packet(self, diff: np.ndarray, var: np.ndarray, seen: np.ndarray, time_s: float,
                    end_sample: int | None = None) -> None:
-        """One packet's eq. 7 differences (N,), their variances and which elements it saw (``end_sample``: where
-        the packet's reply ends); a packet that saw none (no t_0 slot fitted) contributes nothing and is not
-        counted either."""
-        if not seen.any():
+        """One packet's row of :func:`packet_differences` (``end_sample``: where the packet's reply ends); a
+        packet that saw fewer than two states contributes nothing and is not counted either."""
+        if np.count_nonzero(seen) < 2:
             return
         self.packets += 1
         self.end_sample = end_sample
         if self.first_time_s is None:
             self.first_time_s = time_s
-        self._sum[seen] += diff[seen]
-        self._power[seen] += np.abs(diff[seen]) ** 2
-        self._var[seen] += var[seen]
-        self._count[seen] += 1
+        # Every packet's state means and their weights (0 where not seen), for the joint solution.
+        self._rows.append((diff.astype(np.complex128), np.where(seen, 1.0 / np.maximum(var, 1e-300), 0.0)))
+        self._short |= not seen[0]
+        if seen[0]:
+            at = seen[1:]
+            self._sum[at] += diff[1:][at]
+            self._power[at] += np.abs(diff[1:][at]) ** 2
+            self._var[at] += var[1:][at] + var[0]
+            self._count[at] += 1
+
+    def _joint(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(h, noise std, which elements are estimated) from all packets' state means: the weighted LS of
+        diff[p, s] = a_p + h_s with h_0 = 0, a_p eliminated per packet (P = W - w w^T / sum w)."""
+        d = np.stack([row[0] for row in self._rows])
+        w = np.stack([row[1] for row in self._rows])
+        h = np.zeros(self.elements, dtype=np.complex128)
+        noise = np.full(self.elements, np.inf)
+        # The states a chain of packets ties to t_0: those of every packet that shares one with them.
+        seen = np.zeros(self.elements + 1, dtype=bool)
+        seen[0] = True
+        touched = w > 0
+        for _ in range(self.elements + 1):
+            more = touched[(touched & seen).any(axis=1)].any(axis=0) | seen
+            if np.array_equal(more, seen):
+                break
+            seen = more
+        seen = seen[1:]
+        unknown = np.flatnonzero(seen) + 1
+        total = w.sum(axis=1)
+        wu = w[:, unknown]
+        normal = np.diag(wu.sum(axis=0)) - (wu / total[:, None]).T @ wu
+        rhs = (wu * d[:, unknown]).sum(axis=0) - (wu / total[:, None]).T @ (w * d).sum(axis=1)
+        if unknown.size == 0 or np.linalg.matrix_rank(normal) < unknown.size:
+            return h, noise, np.zeros(self.elements, dtype=bool)
+        cov = np.linalg.inv(normal)
+        h[unknown - 1] = cov @ rhs
+        # Residuals about each packet's fitted offset: chi-square with sum (states - 1) - N degrees of freedom.
+        full = np.concatenate([[0.0], h])
+        r = np.where(w > 0, d - full, 0)
+        r -= ((w * r).sum(axis=1) / total)[:, None]
+        dof = int(np.count_nonzero(w)) - len(self._rows) - unknown.size
+        chi2 = float((w * np.abs(r) ** 2).sum()) / max(dof, 1)
+        noise[unknown - 1] = np.sqrt(np.diag(cov).real * max(chi2, 1.0))
+        return h, noise, seen
+
+    def _estimate(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(h, noise std, which elements are estimated)."""
+        if self._short:
+            return self._joint()
+        seen = self._count > 0
+        n = self._count
+        h = np.where(seen, self._sum / np.maximum(n, 1), 0)
+        # The scatter of the packets' differences, as the channel-level model reports it: it holds every
+        # error that varies from packet to packet (phase noise at the BLF, which the LS residual cannot tell
+        # from the tag's modulation, as much as white noise); the LS propagation where a state was seen only
+        # once.
+        scatter = np.maximum(self._power / np.maximum(n, 1) - np.abs(h) ** 2, 0.0) / np.maximum(n - 1, 1)
+        return h, np.where(n >= 2, np.sqrt(scatter), np.sqrt(self._var)), seen
 
     @property
     def complete(self) -> bool:
-        return bool(np.all(self._count > 0))
+        return bool(np.all(self._estimate()[2]))
 
     def snapshot(self, extra_flags: tuple[str, ...] = ()) -> ChannelSnapshot:
-        """h_i = mean over packets of h_hat(t_i) - h_hat(t_0); an element never observed together with t_0
-        gives zeros and the "invalid" flag (never NaN)."""
+        """h_i = mean over packets of h_hat(t_i) - h_hat(t_0) (or the joint solution); an element tied to t_0
+        by no packets gives zeros and the "invalid" flag (never NaN)."""
         flags = list(extra_flags)
-        if not self.complete:
-            missing = (np.flatnonzero(self._count == 0) + 1).tolist()
+        h, noise, seen = self._estimate()
+        if not seen.all():
+            missing = (np.flatnonzero(~seen) + 1).tolist()
             flags += ["invalid", f"missing-states:{','.join(map(str, missing))}"]
             h = np.zeros(self.elements, dtype=np.complex128)
             noise = np.full(self.elements, np.inf)
-        else:
-            h = self._sum / self._count
-            # The scatter of the packets' differences, as the channel-level model reports it: it holds every
-            # error that varies from packet to packet (phase noise at the BLF, which the LS residual cannot
-            # tell from the tag's modulation, as much as white noise); the LS propagation where a state
-            # was seen only once.
-            n = self._count
-            scatter = np.maximum(self._power / n - np.abs(h) ** 2, 0.0) / np.maximum(n - 1, 1)
-            noise = np.where(n >= 2, np.sqrt(scatter), np.sqrt(self._var))
         return ChannelSnapshot(
             epc=self.epc,
             h=h,

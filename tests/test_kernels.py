@@ -107,17 +107,19 @@ def ref_edge_windows(x: np.ndarray, busy: np.ndarray, dec: int, centre: np.ndarr
 
 
 def ref_fold_noise(levels: np.ndarray, valid: np.ndarray, position: np.ndarray, n_frame: int) -> float:
-    w = valid.astype(float)
-    _, cnt = grouped_mean(position, levels, w, n_frame)
-    paired = (w[n_frame:] * w[:-n_frame]) > 0
-    d2 = np.abs(levels[n_frame:] - levels[:-n_frame]) ** 2
-    first = position[:-n_frame]
-    var = np.full(n_frame, np.inf)
+    """Per position: the median squared difference of its valid slots 1-3 frames apart, over 2 ln 2 and the
+    position's count; the worst position with any pair."""
+    _, cnt = grouped_mean(position, levels, valid.astype(float), n_frame)
+    var = []
     for p in range(n_frame):
-        at = d2[paired & (first == p)]
-        if at.size:
-            var[p] = np.median(at) / (2 * np.log(2))
-    return float(np.sqrt(np.max(var / cnt)))
+        at = []
+        for lag in (1, 2, 3):
+            i = np.arange(levels.size - lag * n_frame)
+            i = i[(position[i] == p) & valid[i] & valid[i + lag * n_frame]]
+            at.extend(np.abs(levels[i + lag * n_frame] - levels[i]) ** 2)
+        if at:
+            var.append(np.median(at) / (2 * np.log(2)) / cnt[p])
+    return float(np.sqrt(max(var))) if var else np.inf
 
 
 def ref_frame_shift(folded: np.ndarray, frame: tuple[int, ...], plan: SlotPlan) -> tuple[int, tuple[str, ...]]:
@@ -209,20 +211,14 @@ def ref_carrier_model(al: SlotAlignment, y: np.ndarray, span: int, phases: int =
 
 def ref_decoder_baseband(y: np.ndarray, al: SlotAlignment, busy: np.ndarray, span: int) -> tuple[np.ndarray,
                                                                                                np.ndarray]:
-    lengths = np.diff(al.starts)
-    a = int(al.starts[0])
-    b = min(a + int(lengths.sum()), y.size)
-    x = ref_carrier_model(al, y, span)
-    np.subtract(y, x, out=x)
-    gain = np.where(al.valid, np.conj(al.carrier_phase), 0).astype(np.complex64)
-    x[a:b] *= np.repeat(gain, lengths)[: b - a]
-    x[:a] = 0
-    x[b:] = 0
-    np.copyto(x, 0, where=busy)
-    blank = busy.copy()
-    blank[a:b] |= np.repeat(~al.valid, lengths)[: b - a]
-    blank[:a] = True
-    blank[b:] = True
+    """Per sample: its slot by search; off the grid or busy blanked (zero), else the carrier model removed and
+    the slot's phase undone, whether the slot is valid or not (its level and phase then from the neighbours)."""
+    n = np.arange(y.size)
+    slot = np.searchsorted(al.starts, n, side="right") - 1
+    on_grid = (slot >= 0) & (slot < al.n_slots)
+    blank = busy | ~on_grid
+    phase = al.carrier_phase[np.clip(slot, 0, al.n_slots - 1)]
+    x = np.where(blank, 0, (y - ref_carrier_model(al, y, span)) * np.conj(phase)).astype(np.complex64)
     return x, blank
 
 
@@ -414,8 +410,8 @@ def test_edge_windows_are_the_reference(room: dict) -> None:
     np.testing.assert_allclose(win, ref_win, rtol=0, atol=1e-5 * ref_win.max())
     np.testing.assert_allclose(floor, ref_floor, rtol=0, atol=1e-5 * ref_win.max())
     tracked = _track(y, busy, room["nominal"], (al.period_samples * (1 + 2e-5), al.first_start + 0.4))
-    assert tracked[0] == pytest.approx(al.period_samples, rel=1e-5) and tracked[1] == pytest.approx(al.first_start,
-                                                                                                   abs=0.05)
+    assert tracked.period == pytest.approx(al.period_samples, rel=1e-5)
+    assert tracked.first == pytest.approx(al.first_start, abs=0.05) and tracked.se_samples < 0.05
 
 
 def test_fold_medians_are_the_reference(room: dict) -> None:
@@ -425,12 +421,17 @@ def test_fold_medians_are_the_reference(room: dict) -> None:
         position = np.mod(np.arange(al.levels.size), n_frame)
         valid = al.valid & (rng.random(al.levels.size) > 0.1)
         noise = _fold(al.levels, valid, position, n_frame)[1]
-        assert noise == ref_fold_noise(al.levels, valid, position, n_frame)
-    # A position with no pair one frame apart has no spread (infinite noise), as in the reference.
-    valid = np.ones(al.levels.size, dtype=bool)
-    valid[np.flatnonzero(np.mod(np.arange(valid.size), 13) == 5)[1::2]] = False
-    position = np.mod(np.arange(valid.size), 13)
-    assert _fold(al.levels, valid, position, 13)[1] == ref_fold_noise(al.levels, valid, position, 13) == np.inf
+        assert noise == pytest.approx(ref_fold_noise(al.levels, valid, position, n_frame), rel=1e-12)
+    # A position clean only every other frame (the reader's rounds every 2.5 frames) is spread by its pairs two
+    # frames apart; one clean only every fourth frame has no pair and is left out, as in the reference.
+    position = np.mod(np.arange(al.levels.size), 13)
+    frame = np.arange(al.levels.size) // 13
+    valid = al.valid & ~((position == 5) & (frame % 2 == 1)) & ~((position == 7) & (frame % 4 != 0))
+    noise = _fold(al.levels, valid, position, 13)[1]
+    assert np.isfinite(noise) and noise == pytest.approx(ref_fold_noise(al.levels, valid, position, 13), rel=1e-12)
+    # No position clean in two frames within three: no spread (infinite noise).
+    sparse = al.valid & (frame % 4 == 0)
+    assert _fold(al.levels, sparse, position, 13)[1] == ref_fold_noise(al.levels, sparse, position, 13) == np.inf
 
 
 def test_frame_shift_is_the_reference(room: dict) -> None:
@@ -469,8 +470,16 @@ def test_decoder_baseband_is_the_reference(room: dict) -> None:
     ref_x, ref_blank = ref_decoder_baseband(y, al, busy, span)
     assert x.dtype == np.complex64 and np.array_equal(blank, ref_blank) and 0.2 < blank.mean() < 0.8
     np.testing.assert_allclose(x, ref_x, rtol=0, atol=1e-6 * np.abs(al.levels).max())
-    # The slots' carrier removed: what is left is far below the carrier.
+    # The slots' carrier removed: what is left is far below the carrier, in the slots the reader's commands
+    # made invalid too (their free samples are kept: a reply starts there T1 after the command).
     assert np.abs(x[~blank]).mean() < 0.05 * np.abs(al.levels).mean()
+    grid = slice(int(al.starts[0]), int(al.starts[-1]))
+    assert np.array_equal(blank[grid], busy[grid])
+    in_invalid = np.zeros(y.size, dtype=bool)
+    for k in np.flatnonzero(~al.valid):
+        in_invalid[max(al.starts[k], 0) : al.starts[k + 1]] = True
+    kept = in_invalid & ~blank
+    assert kept.any() and np.abs(x[kept]).mean() < 0.05 * np.abs(al.levels).mean()
 
 
 def test_dc_and_image_is_the_reference(room: dict) -> None:

@@ -30,6 +30,7 @@ from polo.sdr.frontend import CarrierEstimate, FrontEnd, FrontEndConfig, check_r
 from polo.sdr.gen2.batch import _Rows
 from polo.sdr.gen2.rf_modes import RfMode, reader_modes
 from polo.sdr.gen2.tag_encoding import reply_waveforms
+from polo.sdr.tce import SlotFits, TceAccumulator
 
 # The N210's rates are 100 MHz / even decimation: 25 (4), 12.5 (8), 6.25 (16), 3.57 (28) and 3.125 MS/s (32)
 # span them; 4 MS/s (100 MHz / 25) is POLO's default.
@@ -58,20 +59,11 @@ def position() -> np.ndarray:
     return far_position_m(np.deg2rad([10.0]), DISTANCE_M)[0]
 
 
-BLANKED_PREAMBLE = pytest.mark.xfail(strict=False, reason=(
-    "FM0 640 kHz at Tari 6.25 us: T1 is 15.6 us, so a reply starts inside the slot the ACK covered; below about "
-    "5 MS/s that slot is marked invalid and blanked whole (receiver decoder_baseband), which blanks the reply's "
-    "first 5 us: its preamble, about one reply in 13 lost"))
-
-
 @pytest.mark.parametrize("fs", RATES_HZ, ids=lambda f: f"{f / 1e6:.3g}MSps")
 @pytest.mark.parametrize("mode", [pytest.param(m, id=m.name) for m in reader_modes()])
-def test_every_mode_decodes_at_every_rate(physics: ArrayPhysics, mode: RfMode, fs: float,
-                                          request: pytest.FixtureRequest) -> None:
+def test_every_mode_decodes_at_every_rate(physics: ArrayPhysics, mode: RfMode, fs: float) -> None:
     """Decode success against the replies the emulated tag sent (ground truth the receiver never sees); a rate
     that cannot carry the mode's BLF is refused up front in one line instead."""
-    if mode.m == 1 and mode.blf_hz >= 640e3 and 2 * 2.75 * mode.blf_hz <= fs < 5e6:
-        request.applymarker(BLANKED_PREAMBLE)
     reader = reader_of(mode)
     if fs < 2 * 2.75 * mode.blf_hz:
         with pytest.raises(PoloError, match="cannot carry BLF"):
@@ -82,9 +74,7 @@ def test_every_mode_decodes_at_every_rate(physics: ArrayPhysics, mode: RfMode, f
     st = chain.last_result.status if chain.last_result else None
     assert st is not None and chain.last_sent >= 8
     assert (st.epc_replies - st.crc_failures) / chain.last_sent >= 0.99, st.problems
-    if mode.m > 1:
-        # FM0 at 640 kHz: see test_tce_noise_per_mode_within_twice_miller4.
-        assert snap.valid, snap.flags
+    assert snap.valid, snap.flags
 
 
 @pytest.mark.parametrize("fs", (4e6, 25e6), ids=("4MSps", "25MSps"))
@@ -120,16 +110,53 @@ def reference_noise_rad(physics: ArrayPhysics) -> float:
     return _phase_noise(physics, REFERENCE)
 
 
-@pytest.mark.parametrize("mode", [
-    pytest.param(reader_modes()[0], marks=pytest.mark.xfail(strict=True, reason=(
-        "the emulated reader's rounds repeat with a fixed period, so FM0 640 kHz replies (0.2 ms, a third of a "
-        "TCE frame) always land on the same slots and elements 4-8 are never seen (missing-states): needs the "
-        "reader's round gap to vary as a real reader's does"))),
-    *reader_modes()[1:],
-], ids=lambda m: m.name)
+@pytest.mark.parametrize("mode", reader_modes(), ids=lambda m: m.name)
 def test_tce_noise_per_mode_within_twice_miller4(physics: ArrayPhysics, reference_noise_rad: float,
                                                  mode: RfMode) -> None:
     assert _phase_noise(physics, reader_of(mode)) <= 2.0 * reference_noise_rad
+
+
+def _short_packets(h_true: np.ndarray, starts: np.ndarray, length: int, rng: np.random.Generator,
+                   noise: float) -> list[SlotFits]:
+    """Replies covering ``length`` consecutive slots of the frame 0, 1..N, marker from each start: the tag's
+    b per slot is h_hat(t_s) = common + h_s (h_0 = 0), plus complex noise of std ``noise``."""
+    n = h_true.size
+    frame = np.arange(n + 2)
+    full = np.concatenate([[0.0], h_true, [h_true.sum()]]) + (3.0 - 1.0j)
+    fits = []
+    for start in starts:
+        state = frame[np.mod(start + np.arange(length), n + 2)]
+        b = full[state] + noise * (rng.standard_normal(length) + 1j * rng.standard_normal(length)) / np.sqrt(2)
+        fits.append(SlotFits(state=state, b=b, var=np.full(length, noise**2), time_s=0.0))
+    return fits
+
+
+def test_replies_shorter_than_the_frame_are_chained_to_t0() -> None:
+    """Replies of 4 slots in a frame of 13 (FM0 640 kHz): elements 5-8 are never in a packet with t_0; the
+    packets' own differences, solved together, still give every h_i = h_hat(t_i) - h_hat(t_0) (the truth
+    the packets were drawn from), within the noise the snapshot reports."""
+    rng = np.random.default_rng(6)
+    h_true = 0.05 * (rng.standard_normal(11) + 1j * rng.standard_normal(11))
+    acc = TceAccumulator(11, "TAG")
+    for fits in _short_packets(h_true, rng.integers(0, 13, 400), 4, rng, 1e-3):
+        acc.add(fits)
+    snap = acc.snapshot()
+    assert snap.valid and snap.packets == 400
+    z = np.abs(snap.h - h_true) / snap.noise_std
+    assert np.all(z < 4.0) and np.all(snap.noise_std < 2e-4)
+    # No packet ever saw t_0: nothing ties the states to it.
+    blind = TceAccumulator(11, "TAG")
+    for fits in _short_packets(h_true, rng.integers(1, 9, 50), 4, rng, 1e-3):
+        blind.add(fits)
+    assert not blind.snapshot().valid
+    # Replies over whole frames: eq. 8 as before, the mean of the packets' differences.
+    whole = TceAccumulator(11, "TAG")
+    packets = _short_packets(h_true, rng.integers(0, 13, 5), 26, rng, 1e-3)
+    for fits in packets:
+        whole.add(fits)
+    means = [[np.mean(f.b[f.state == s]) for s in range(12)] for f in packets]
+    expect = np.mean([np.subtract(m[1:], m[0]) for m in means], axis=0)
+    np.testing.assert_allclose(whole.snapshot().h, expect, rtol=0, atol=1e-12)
 
 
 @pytest.mark.parametrize("fs", (25e6, 100e6 / 6, 12.5e6), ids=("25MSps", "16.7MSps", "12.5MSps"))

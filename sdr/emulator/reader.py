@@ -37,7 +37,11 @@ class ReaderConfig:
 
     Tari 12.5 us, RTcal 2.75 Tari, TRcal = DR / BLF with DR = 64/3, modulation depth 90 %. ``t2_tpri``: the
     reader's turnaround after a reply, inside Gen2's 3-20 Tpri. ``t3_s``: extra wait in an empty slot.
-    ``round_gap_s``: CW-only time between rounds (the reader's own processing / reporting).
+    ``round_gap_s``: CW-only time between rounds (the reader's own processing / reporting), lengthened at every
+    round by a uniform draw in [0, ``round_gap_jitter_s``] from the inventory's rng: a real reader's round timing
+    follows its firmware loop (reporting, host traffic), not a fixed clock, so its rounds do not repeat with an
+    exact period. The 0-200 us range (up to the gap again) is an assumption, not measured on a reader; any
+    spread keeps the rounds from locking to the TCE frame, since the offsets add up over the rounds.
     ``selects``: the Selects sent before every Query (none: no selection); ``sel``, ``session``, ``target``: the
     Query's fields; ``dual_target``: alternate the Target every round; ``reselect_s``: the Selects go out before
     the first round and again before the first round this long after (the flags they set persist in between);
@@ -55,6 +59,7 @@ class ReaderConfig:
     t2_tpri: float = 10.0
     t3_s: float = 20e-6
     round_gap_s: float = 200e-6
+    round_gap_jitter_s: float = 200e-6
     selects: tuple[Select, ...] = ()
     sel: int = 0
     session: int = 0
@@ -317,4 +322,4 @@ def inventory(
             bits = tags[tag].reply_bits
             replies.append(ReplyEvent(t, tag, "EPC", bits))
             t += fmt.reply_s(bits.size) + t2
-        t += cfg.round_gap_s
+        t += cfg.round_gap_s + rng.uniform(0.0, cfg.round_gap_jitter_s)

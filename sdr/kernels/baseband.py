@@ -13,17 +13,17 @@ ROTATOR_BLOCK = 4096
 
 
 @numba.njit(cache=True, nogil=True)
-def _residual(y: np.ndarray, model: np.ndarray, starts: np.ndarray, gain: np.ndarray, valid: np.ndarray,
+def _residual(y: np.ndarray, model: np.ndarray, starts: np.ndarray, gain: np.ndarray,
               busy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """((y - model) gain[k] over slot k, 0 elsewhere; blank: busy, off the slots or in a slot not valid)."""
+    """((y - model) gain[k] over slot k, 0 elsewhere; blank: busy or off the slots)."""
     n = y.size
     x = np.zeros(n, dtype=np.complex64)
     blank = np.ones(n, dtype=np.bool_)
-    # Each slot's gain and flag laid out first, so that the pass over the samples is one flat (vector) loop.
+    # Each slot's gain laid out first, so that the pass over the samples is one flat (vector) loop.
     for k in range(gain.size):
         lo, hi = min(max(starts[k], 0), n), min(max(starts[k + 1], 0), n)
         x[lo:hi] = gain[k]
-        blank[lo:hi] = not valid[k]
+        blank[lo:hi] = False
     for i in range(n):
         x[i] = (y[i] - model[i]) * x[i] * (not busy[i])
         blank[i] |= busy[i]
@@ -33,9 +33,13 @@ def _residual(y: np.ndarray, model: np.ndarray, starts: np.ndarray, gain: np.nda
 def decoder_baseband(y: np.ndarray, al: SlotAlignment, busy: np.ndarray, span: int) -> tuple[np.ndarray,
                                                                                            np.ndarray]:
     """The decoder's input: the modelled carrier (slot levels and their transients) removed and each slot's
-    common phase undone; reader commands and samples outside the slot grid blanked (``blank`` True)."""
-    gain = np.where(al.valid, np.conj(al.carrier_phase), 0).astype(np.complex64)
-    return _residual(y, carrier_model(al, y, span), al.starts, gain, al.valid, busy)
+    common phase undone; reader commands and samples outside the slot grid blanked (``blank`` True).
+
+    A slot the reader's commands mostly cover (not ``valid``) keeps its samples outside the commands: its level
+    and phase come from its neighbours (:func:`polo.sdr.slots.align_slots`). A reply starts T1 after a command,
+    15.6 us with FM0 640 kHz at Tari 6.25 us, so inside the slot the command ended in: blanking that slot whole
+    would cut the reply's preamble."""
+    return _residual(y, carrier_model(al, y, span), al.starts, np.conj(al.carrier_phase).astype(np.complex64), busy)
 
 
 @numba.njit(cache=True, nogil=True, fastmath={"reassoc"})

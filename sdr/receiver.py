@@ -62,7 +62,7 @@ LINK_WATCH_S = 0.025
 # reader's CFO drifts by Hz).
 HOP_MIN_HZ = 50e3
 # Where the USRP's passband ends, as a share of the rate from the centre (the N210 DDC's halfbands lose 1 dB at
-# 0.43 of the rate: `polo.sdr.emulator.usrp.N210Ddc`).
+# 0.43 of the rate: `polo.sdr.emulator.radio.N210Ddc`).
 EDGE_OF_BAND = 0.4
 # A carrier absent this long (and back) was away, not hopping (hop gaps are < 1 ms).
 ABSENT_S = 5e-3

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from polo.sdr.emulator.usrp import UsrpImpairments, apply_impairments
+from polo.sdr.emulator.radio import UsrpImpairments, apply_impairments
 from polo.sdr.frontend import FrontEnd, FrontEndConfig, NoCarrierError
 
 FS = 4e6

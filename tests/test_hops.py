@@ -14,10 +14,10 @@ from polo.array import load_array
 from polo.errors import PoloError
 from polo.sdr.emulator.measure import ChannelLevelTce, MeasurementConfig, physics_at
 from polo.sdr.emulator.physics import ArrayPhysics
+from polo.sdr.emulator.radio import LARGE_HB_ODD, SMALL_HB_ODD, EmulatedSource, N210Ddc, _halfband_taps
 from polo.sdr.emulator.reader import TagSpec
 from polo.sdr.emulator.scene import Scene
 from polo.sdr.emulator.signal_chain import DEFAULT_EPC
-from polo.sdr.emulator.usrp import LARGE_HB_ODD, SMALL_HB_ODD, EmulatedSource, N210Ddc, _halfband_taps
 from polo.sdr.emulator.wideband import HopConfig, HoppingCapture, hop_dwells, hopping_capture
 from polo.sdr.frontend import FrontEndConfig
 from polo.sdr.gen2.regions import channel_plan

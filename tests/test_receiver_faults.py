@@ -8,12 +8,12 @@ import pytest
 from polo.array import load_array
 from polo.sdr.emulator.measure import ChannelLevelTce, MeasurementConfig
 from polo.sdr.emulator.physics import ArrayPhysics
+from polo.sdr.emulator.radio import EmulatedSource, StreamFaults, apply_impairments
 from polo.sdr.emulator.reader import TagSpec, inventory
 from polo.sdr.emulator.scene import make_scene
 from polo.sdr.emulator.signal import render
 from polo.sdr.emulator.signal_chain import DEFAULT_EPC, SignalChainConfig, SignalChainTce, board_timeline
 from polo.sdr.emulator.timeline import SwitchTimeline
-from polo.sdr.emulator.usrp import EmulatedSource, StreamFaults, apply_impairments
 from polo.sdr.receiver import Receiver, ReceiverResult
 
 TAG_POS = (0.5, 1.4, 0.0)

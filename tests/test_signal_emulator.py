@@ -6,11 +6,11 @@ import pytest
 from polo.array import load_array
 from polo.sdr.emulator.measure import MeasurementConfig
 from polo.sdr.emulator.physics import ArrayPhysics
+from polo.sdr.emulator.radio import EmulatedSource, StreamFaults, UsrpImpairments, apply_impairments
 from polo.sdr.emulator.reader import ReaderConfig, TagSpec, inventory
 from polo.sdr.emulator.scene import make_scene
 from polo.sdr.emulator.signal import SignalConfig, frame_timeline, render
 from polo.sdr.emulator.signal_chain import SignalChainTce
-from polo.sdr.emulator.usrp import EmulatedSource, StreamFaults, UsrpImpairments, apply_impairments
 from polo.sdr.gen2.crc import crc16_ok
 from polo.sdr.gen2.pie import PieTiming, pie_segments
 from polo.sdr.gen2.timing import t1_limits_s, t2_limits_s

@@ -10,10 +10,10 @@ from polo.array import load_array
 from polo.calibration.procedure import far_position_m
 from polo.sdr.emulator.measure import MeasurementConfig
 from polo.sdr.emulator.physics import UNIT_SEED, ArrayPhysics
+from polo.sdr.emulator.radio import UsrpImpairments
 from polo.sdr.emulator.reader import TagSpec
 from polo.sdr.emulator.scene import Scene, make_scene
 from polo.sdr.emulator.signal_chain import DEFAULT_EPC, SignalChainConfig, SignalChainTce
-from polo.sdr.emulator.usrp import UsrpImpairments
 from polo.sdr.receiver import Receiver
 from polo.sdr.slots import NoSwitchingError, _slot_grid, reader_activity, track_slot_grid
 

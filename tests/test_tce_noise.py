@@ -7,9 +7,9 @@ import pytest
 from polo.array import load_array
 from polo.calibration.procedure import far_position_m
 from polo.sdr.emulator.physics import UNIT_SEED, ArrayPhysics
+from polo.sdr.emulator.radio import UsrpImpairments
 from polo.sdr.emulator.scene import make_scene
 from polo.sdr.emulator.signal_chain import SignalChainConfig, SignalChainTce
-from polo.sdr.emulator.usrp import UsrpImpairments
 
 
 @pytest.mark.parametrize("impairments", [UsrpImpairments(), UsrpImpairments.ideal()], ids=["default", "ideal"])

@@ -7,7 +7,7 @@ import time
 
 import numpy as np
 
-from polo.sdr.emulator.usrp import EmulatedSource
+from polo.sdr.emulator.radio import EmulatedSource
 from polo.sdr.sources.threaded import ThreadedSource
 
 FS = 1e6

@@ -387,9 +387,9 @@ def run_bench_e2e(args: argparse.Namespace) -> int:
     from polo.sdr.emulator.live import EmulatedRadio, EmulatedWorld
     from polo.sdr.emulator.llrp_reader import LlrpReaderEmulator
     from polo.sdr.emulator.physics import UNIT_SEED, ArrayPhysics
+    from polo.sdr.emulator.radio import EmulatedSource
     from polo.sdr.emulator.scene import make_scene
     from polo.sdr.emulator.signal_chain import SignalChainConfig
-    from polo.sdr.emulator.usrp import EmulatedSource
     from polo.sdr.receiver import Receiver, ReceiverConfig
     from polo.sdr.sources.threaded import ThreadedSource
     from polo.session import SessionConfig, slot_plan

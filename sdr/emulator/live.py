@@ -28,12 +28,12 @@ import numpy as np
 
 from polo.sdr.emulator.board import EmulatedBoard
 from polo.sdr.emulator.physics import ArrayPhysics
+from polo.sdr.emulator.radio import ImpairedReceiver
 from polo.sdr.emulator.reader import BUDGET_TX_POWER_DBM, Population, ReaderConfig, ReaderSchedule, TagSpec, inventory
 from polo.sdr.emulator.robot import scene_seen_from
 from polo.sdr.emulator.scene import Scene
 from polo.sdr.emulator.signal import render
 from polo.sdr.emulator.signal_chain import SignalChainConfig
-from polo.sdr.emulator.usrp import ImpairedReceiver
 from polo.sdr.sources.base import Chunk
 
 

@@ -25,7 +25,7 @@ Link budget at the reference point, 922 MHz (lambda = 0.325 m):
   carrier and backscatter alike: the receiver removes what moves slower than a slot with the carrier
   phase it tracks in every slot (`polo.sdr.tce`), but the skirt at the backscatter offsets (BLF) is
   indistinguishable from the tag's own modulation and adds to the floor. The signal-level emulator
-  models it as Wiener phase noise (`polo.sdr.emulator.usrp`, -140 dBc/Hz at 250 kHz), which this
+  models it as Wiener phase noise (`polo.sdr.emulator.radio`, -140 dBc/Hz at 250 kHz), which this
   channel-level model leaves out; measured at 4 m it raises the TCE phase noise 1.3-1.6x.
   What stays, relative to the carrier, in this model:
     ADC: 14-bit N210 (ADS62P44, 73 dBFS SNR over 50 MHz), carrier 10 dB below full scale: -140 dBc/Hz

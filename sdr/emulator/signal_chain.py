@@ -18,11 +18,11 @@ from polo.link.config import SlotConfig
 from polo.sdr.emulator.board import BoardClock, EmulatedBoard
 from polo.sdr.emulator.measure import ChannelLevelTce, MeasurementConfig
 from polo.sdr.emulator.physics import ArrayPhysics
+from polo.sdr.emulator.radio import UsrpImpairments, apply_impairments
 from polo.sdr.emulator.reader import ReaderConfig, TagSpec, inventory
 from polo.sdr.emulator.scene import Scene
 from polo.sdr.emulator.signal import SignalConfig, render
 from polo.sdr.emulator.timeline import SwitchTimeline
-from polo.sdr.emulator.usrp import UsrpImpairments, apply_impairments
 from polo.sdr.frontend import FrontEndConfig
 from polo.sdr.receiver import Receiver, ReceiverConfig, ReceiverResult
 from polo.sdr.slots import SlotPlan

@@ -12,7 +12,7 @@ Each dwell is the emulator's own signal (`polo.sdr.emulator.signal.render`) with
 field solved at that channel's frequency (`polo.sdr.emulator.measure.physics_at`: the wires keep their lengths),
 rendered over the dwell's time interval on the board's one switch timeline: the board's clock does not hop.
 The USRP is centred on the band (or wherever ``center_hz`` says) at ``sample_rate_hz``; each dwell goes through
-the N210 DDC's response around its channel (`polo.sdr.emulator.usrp.N210Ddc.channel_taps`) and is moved to its
+the N210 DDC's response around its channel (`polo.sdr.emulator.radio.N210Ddc.channel_taps`) and is moved to its
 offset at the output rate, where what lies past the output Nyquist folds over; the radio's impairments
 (phase noise, DC, IQ imbalance, noise, sc16) then run continuously over the whole capture. The noise is white
 at the output: the aliased noise of the halfbands' transition bands fills their roll-off, to within the
@@ -32,12 +32,12 @@ from scipy import signal as sps
 from polo.errors import PoloError
 from polo.sdr.emulator.measure import ChannelLevelTce, HopSchedule, physics_at
 from polo.sdr.emulator.physics import ArrayPhysics
+from polo.sdr.emulator.radio import EmulatedSource, ImpairedReceiver, N210Ddc
 from polo.sdr.emulator.reader import ReaderSchedule, ReplyEvent, TagSpec, inventory
 from polo.sdr.emulator.scene import Scene
 from polo.sdr.emulator.signal import reader_envelope, render
 from polo.sdr.emulator.signal_chain import DEFAULT_EPC, SignalChainConfig, board_timeline
 from polo.sdr.emulator.timeline import SwitchTimeline
-from polo.sdr.emulator.usrp import EmulatedSource, ImpairedReceiver, N210Ddc
 from polo.sdr.frontend import FrontEndConfig, rotator
 from polo.sdr.gen2.regions import ChannelPlan, channel_plan
 from polo.sdr.receiver import Receiver, ReceiverConfig, ReceiverResult

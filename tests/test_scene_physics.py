@@ -13,7 +13,7 @@ from polo.sdr.emulator.scene import (
     PLASTERBOARD,
     SPEED_OF_LIGHT_M_S,
     Body,
-    Ceiling,
+    Horizontal,
     Scene,
     Wall,
     dipole_ez,
@@ -106,7 +106,7 @@ def test_p2040_materials_and_slabs():
 
 
 def test_metal_ceiling_is_a_positive_image():
-    scene = Scene("lid", ceiling=Ceiling(2.0, METAL))
+    scene = Scene("lid", ceiling=Horizontal(2.0, METAL))
     src, pts = np.array([[0.5, 2.0, 0.0]]), np.array([[0.0, 0.0, 0.1]])
     image = np.array([0.5, 2.0, 4.0])
     d_los, d_img = pts - src[0], pts - image

@@ -100,22 +100,9 @@ class Wall:
 
 
 @dataclass(frozen=True)
-class Floor:
-    """The horizontal floor/ground at z = -height_m (the array and the tags are at z ~ 0)."""
-
-    height_m: float
-    material: Material
-    thickness_m: float | None = None
-    scattering: float = 0.0
-
-    def reflection(self, cos_i: np.ndarray, frequency_hz: float) -> np.ndarray:
-        return np.sqrt(1.0 - self.scattering**2) * slab(fresnel_tm, cos_i, self.material.permittivity(frequency_hz),
-                                                        self.thickness_m, frequency_hz)
-
-
-@dataclass(frozen=True)
-class Ceiling:
-    """The horizontal ceiling at z = +height_m above the array."""
+class Horizontal:
+    """A horizontal surface ``height_m`` from the array's plane (the array and the tags are at z ~ 0): the floor
+    or ground below it (`Scene.floor`, at z = -height_m) or the ceiling above it (`Scene.ceiling`, z = +height_m)."""
 
     height_m: float
     material: Material
@@ -217,8 +204,8 @@ class Scene:
     name: str
     walls: tuple[Wall, ...] = ()
     wall_order: int = 1
-    floor: Floor | None = None
-    ceiling: Ceiling | None = None
+    floor: Horizontal | None = None
+    ceiling: Horizontal | None = None
     scatterers: tuple[Body, ...] = ()
     people: tuple[Walker, ...] = ()
     los_loss_db: float = 0.0
@@ -618,10 +605,10 @@ def make_scene(name: str, *, seed: int = 0) -> Scene:
     rng = np.random.default_rng([seed, SCENE_NAMES.index(name) if name in SCENE_NAMES else 99])
     h = ARRAY_HEIGHT_M
     concrete = (CONCRETE, STRUCTURAL_M, WALL_SCATTERING)
-    floor = Floor(h, *concrete)
+    floor = Horizontal(h, *concrete)
     if name == "outdoor":
         return Scene(
-            name, floor=Floor(h, MEDIUM_DRY_GROUND),
+            name, floor=Horizontal(h, MEDIUM_DRY_GROUND),
             people=_walkers(rng, 1, (-8.0, 8.0), (3.0, 12.0)),
             bounds_m=((-30.0, 30.0), (-30.0, 30.0)),
             description="open ground, no walls; one passer-by",
@@ -630,7 +617,7 @@ def make_scene(name: str, *, seed: int = 0) -> Scene:
         x0, x1, y0, y1 = HALL_M
         return Scene(
             name, walls=_walls_box(x0, x1, y0, y1, (concrete,) * 4), wall_order=2,
-            floor=floor, ceiling=Ceiling(3.0 - h, *concrete),
+            floor=floor, ceiling=Horizontal(3.0 - h, *concrete),
             scatterers=_bodies_along_walls(rng, 6, HALL_M, CUPBOARD_M, h),
             people=_walkers(rng, 2, (x0 + 0.5, x1 - 0.5), (y0 + 0.5, y1 - 0.5)),
             # nlos: an obstacle (box, cabinet, person) next to the tag shadows its LOS ray only;
@@ -644,7 +631,7 @@ def make_scene(name: str, *, seed: int = 0) -> Scene:
         partition = (PLASTERBOARD, 0.025, WALL_SCATTERING)
         return Scene(
             name, walls=_walls_box(x0, x1, y0, y1, (partition, partition, concrete, (GLASS, 0.010, 0.0))), wall_order=2,
-            floor=floor, ceiling=Ceiling(3.0 - h, *concrete),
+            floor=floor, ceiling=Horizontal(3.0 - h, *concrete),
             scatterers=_bodies_along_walls(rng, 4, HALL_M, FILING_CABINET_M, h),
             people=_walkers(rng, 3, (x0 + 0.5, x1 - 0.5), (y0 + 0.5, y1 - 0.5)),
             bounds_m=((x0, x1), (y0, y1)), diffuse_seed=seed,
@@ -654,7 +641,7 @@ def make_scene(name: str, *, seed: int = 0) -> Scene:
         x0, x1 = -1.2, 1.2
         return Scene(
             name, walls=_walls_box(x0, x1, -10.0, 30.0, (concrete,) * 4)[:2], wall_order=2,
-            floor=floor, ceiling=Ceiling(2.7 - h, *concrete),
+            floor=floor, ceiling=Horizontal(2.7 - h, *concrete),
             people=_walkers(rng, 2, (x0 + 0.4, x1 - 0.4), (1.0, 15.0)),
             bounds_m=((x0, x1), (-10.0, 30.0)), diffuse_seed=seed,
             description="2.4 m concrete corridor with a ceiling, second-order wall images, 2 people",
@@ -668,7 +655,7 @@ def make_scene(name: str, *, seed: int = 0) -> Scene:
             for side in (-1.0, 1.0) for y in np.arange(y0, y1 + 1e-9, SHELF_BAY_M) + rng.uniform(0, SHELF_BAY_M))
         return Scene(
             name, walls=_walls_box(-back, back, y0, y1, ((METAL, None, WALL_SCATTERING),) * 4)[:2], wall_order=2,
-            floor=floor, ceiling=Ceiling(8.0 - h, METAL, None, WALL_SCATTERING),
+            floor=floor, ceiling=Horizontal(8.0 - h, METAL, None, WALL_SCATTERING),
             scatterers=uprights,
             people=_walkers(rng, 2, (-a + 0.4, a - 0.4), (1.0, 15.0)),
             bounds_m=((-a, a), (y0, y1)), diffuse_seed=seed,

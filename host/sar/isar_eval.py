@@ -1,0 +1,137 @@
+"""ISAR-SAR's set-ups on the emulator, and the errors against its ground truth (ISAR-SAR Sec. IV-V).
+
+Straight line (Sec. IV, Fig. 4.1): two rows of reference tags 1.2 m and 2.0 m from a 3 m path, a row of
+targets between them at 1.6 m, 0.4 m apart within rows, the rows' first tags 0.1 / 0.2 / 0.3 m along the path
+from its start. L shape (Sec. V): the same rows (one tag shorter, so the second leg clears them), a 3 m leg
+along +x, then a 2 m leg along +y with the antenna turned towards the tags. The reader is a European
+(ETSI, four channels: the paper's lab is in the UK) Impinj-class reader on a robot at 0.1 m/s (the paper's
+robot: 5 cm/s); odometry has Part 1's error model with along-track drift up to 5 % of the distance driven.
+The turn is two emulated passes: the second's odometry carries the first's accumulated drift. Only this
+module and the emulator see the truth.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from polo.errors import PoloError
+from polo.sar.evaluation import measure_aoa_response
+from polo.sar.isar_sar import IsarSarConfig, IsarSarResult, isar_sar, sar_targets
+from polo.sar.reports import concat
+from polo.sdr.emulator.phase_reader import Drive, Odometry, PhaseReaderConfig, PhaseRun, simulate_pass
+from polo.sdr.emulator.scene import make_scene
+
+PATHS = ("line", "lshape")
+ROW_DISTANCES_M = (1.2, 1.6, 2.0)
+ROW_OFFSETS_M = (0.1, 0.2, 0.3)
+TAG_SPACING_M = 0.4
+START_M = (-1.5, 0.0)
+SPEED_M_S = 0.1
+DRIFT_PER_M = 0.05
+READER = PhaseReaderConfig(region="etsi")
+
+
+@dataclass(frozen=True)
+class IsarRun:
+    """An emulated run: the log, the reference tags' known places, the initial pose, and the truth."""
+
+    run: PhaseRun
+    references_m: dict[str, np.ndarray]
+    targets_m: dict[str, np.ndarray]
+    start_m: np.ndarray
+
+
+def _tags(seed: int, per_row: int) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    references: dict[str, np.ndarray] = {}
+    targets: dict[str, np.ndarray] = {}
+    for row, (distance, offset) in enumerate(zip(ROW_DISTANCES_M, ROW_OFFSETS_M, strict=True)):
+        for i in range(per_row):
+            xy = np.array([START_M[0] + offset + TAG_SPACING_M * i, START_M[1] + distance])
+            epc = f"15A{row}{seed:04X}{i:04X}"
+            (targets if row == 1 else references)[epc] = xy
+    return references, targets
+
+
+def isar_run(seed: int, path: str = "line", *, drift_per_m: float = DRIFT_PER_M, scene: str = "room",
+             speed_m_s: float = SPEED_M_S, config: PhaseReaderConfig = READER) -> IsarRun:
+    """One emulated run of ``path`` ('line' or 'lshape') in the emulated ``scene``, along-track odometry drift
+    up to ``drift_per_m`` of the distance driven."""
+    rng = np.random.default_rng([seed, 1401])
+    room = make_scene(scene, seed=seed)
+    references, targets = _tags(seed, 8 if path == "line" else 7)
+    tags = {**references, **targets}
+    first = Drive(start_m=START_M, length_m=3.0, speed_m_s=speed_m_s)
+    run = simulate_pass(room, tags, first, Odometry(drift_m=drift_per_m * first.length_m), config, rng)
+    if path == "lshape":
+        corner = (START_M[0] + first.length_m, START_M[1])
+        second = Drive(start_m=corner, direction_rad=np.pi / 2, length_m=2.0, speed_m_s=speed_m_s,
+                       boresight_rad=np.pi)
+        leg = simulate_pass(room, tags, second, Odometry(drift_m=drift_per_m * second.length_m), config, rng)
+        shift = float(run.reports.t_s[-1]) + 0.5
+        r2 = replace(leg.reports, t_s=leg.reports.t_s + shift, x_m=leg.reports.x_m + run.drift_end_m[0],
+                     y_m=leg.reports.y_m + run.drift_end_m[1])
+        run = PhaseRun(reports=concat([run.reports, r2]), tags_m=run.tags_m,
+                       true_antenna_m=np.concatenate([run.true_antenna_m, leg.true_antenna_m]),
+                       drift_end_m=run.drift_end_m + leg.drift_end_m)
+    return IsarRun(run, references, targets, np.asarray(START_M, dtype=float))
+
+
+@dataclass(frozen=True)
+class IsarEvaluation:
+    """Per-run errors and the report."""
+
+    trajectory_mae_m: np.ndarray
+    target_errors_m: np.ndarray
+    odometry_target_errors_m: np.ndarray
+    report: dict
+
+
+def trajectory_mae_m(result: IsarSarResult, run: IsarRun) -> float:
+    """Mean distance between the estimated and the true antenna position over all reads (Table II 'Total')."""
+    return float(np.mean(np.linalg.norm(result.antenna_m - run.run.true_antenna_m, axis=1)))
+
+
+def _target_errors(positions_m: dict[str, np.ndarray], run: IsarRun) -> np.ndarray:
+    return np.array([np.linalg.norm(positions_m[e] - run.targets_m[e]) for e in run.targets_m])
+
+
+def evaluate_isar(path: str, seed: int, seeds: int, *, config: IsarSarConfig | None = None,
+                  progress: Callable[[str], None] | None = None) -> IsarEvaluation:
+    """ISAR-SAR and SAR on the raw odometry path on the same runs of seeds seed .. seed + seeds - 1; ISAR
+    uses the AoA phase response measured by PEC's procedure (Part 1) unless ``config`` says otherwise."""
+    if path not in PATHS:
+        raise PoloError(f"unknown path {path!r}; choose one of {', '.join(PATHS)}")
+    if config is None:
+        config = IsarSarConfig(response=measure_aoa_response(seed))
+    mae, errors, odo_errors, seconds = [], [], [], []
+    for s in range(seed, seed + seeds):
+        run = isar_run(s, path)
+        reports = run.run.reports
+        t0 = time.process_time()
+        result = isar_sar(reports, run.references_m, run.start_m, config, start_t_s=0.0)
+        seconds.append(time.process_time() - t0)
+        mae.append(trajectory_mae_m(result, run))
+        errors.append(_target_errors(result.targets_m, run))
+        odo = sar_targets(reports, reports.positions_m, result.segments, set(run.targets_m), config)
+        odo_errors.append(_target_errors(odo, run))
+        if progress is not None:
+            progress(f"isar {path}: seed {s} done ({s - seed + 1}/{seeds})")
+    err, odo_err = np.concatenate(errors), np.concatenate(odo_errors)
+    report = {
+        "path": path,
+        "trajectory_mae_m": float(np.mean(mae)),
+        "target_mean_error_m": float(err.mean()),
+        "odometry_sar_target_mean_error_m": float(odo_err.mean()),
+        "target_median_error_m": float(np.median(err)),
+        "odometry_sar_target_median_error_m": float(np.median(odo_err)),
+        "isar_sar_cpu_s_mean": float(np.mean(seconds)),
+        "n": int(err.size),
+        "seeds": seeds,
+        "paper_trajectory_mae_m": 0.05,
+        "paper_target_mean_error_m": 0.15 if path == "line" else 0.06,
+    }
+    return IsarEvaluation(np.array(mae), err, odo_err, report)

@@ -168,11 +168,13 @@ def simulate_pass(scene: Scene, tags_m: dict[str, np.ndarray], drive: Drive, odo
     pattern = config.antenna.pattern(drive.boresight_rad)
     tag_3d = np.concatenate([tag_xy, np.full((len(epcs), 1), height_m)], axis=1)
     ant_3d = np.concatenate([antenna, np.full((t.size, 1), height_m)], axis=1)
+    # Each read needs only its own tag's field: one solve per (channel, tag), not every tag at every read.
     for c in np.unique(channel):
-        rows = np.flatnonzero(channel == c)
         k = 2.0 * np.pi * centres[c] / SPEED_OF_LIGHT_M_S
-        fields = scene.field(tag_3d, ant_3d[rows], k, float(centres[c]), observer_pattern=pattern)
-        h[rows] = fields[tag_of[rows], np.arange(rows.size)]
+        for tag in np.unique(tag_of[channel == c]):
+            rows = np.flatnonzero((channel == c) & (tag_of == tag))
+            h[rows] = scene.field(tag_3d[tag : tag + 1], ant_3d[rows], k, float(centres[c]),
+                                  observer_pattern=pattern)[0]
     wavelength = SPEED_OF_LIGHT_M_S / freq
     one_way_db = 20.0 * np.log10(np.abs(h) * wavelength / (4.0 * np.pi) + 1e-30)
     forward_dbm = config.tx_power_dbm + config.antenna.gain_dbi + config.tag_gain_dbi + one_way_db

@@ -12,7 +12,7 @@ from polo.localize.equivalent_array import EquivalentArray
 from polo.localize.nrp import LocationFix
 
 
-def _pyplot():
+def pyplot():
     import matplotlib
 
     matplotlib.use("Agg")
@@ -21,10 +21,10 @@ def _pyplot():
     return plt
 
 
-def _save(fig, path: Path) -> Path:
+def save_figure(fig, path: Path) -> Path:
     fig.tight_layout()
     fig.savefig(path, dpi=120)
-    _pyplot().close(fig)
+    pyplot().close(fig)
     return path
 
 
@@ -35,7 +35,7 @@ def _cdf(ax, errors: np.ndarray, label: str) -> None:
 
 def error_cdf(path: Path, curves: dict[str, np.ndarray], xlabel: str, title: str) -> Path:
     """Error CDFs side by side (POLO Fig. 22, 25)."""
-    plt = _pyplot()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(5, 3.5))
     for label, errors in curves.items():
         _cdf(ax, errors, label)
@@ -44,11 +44,11 @@ def error_cdf(path: Path, curves: dict[str, np.ndarray], xlabel: str, title: str
     ax.set_title(title)
     ax.grid(alpha=0.3)
     ax.legend()
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def music_spectrum(path: Path, fix: DirectionFix, truth_rad: float) -> Path:
-    plt = _pyplot()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(5, 3.5))
     spectrum_db = 10 * np.log10(fix.spectrum / np.max(fix.spectrum))
     ax.plot(np.rad2deg(fix.grid_theta_rad), spectrum_db)
@@ -57,12 +57,12 @@ def music_spectrum(path: Path, fix: DirectionFix, truth_rad: float) -> Path:
     ax.set_xlabel("direction (deg)")
     ax.set_ylabel("MUSIC spectrum (dB)")
     ax.legend()
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def similarity_map(path: Path, calibration: Calibration, fix: LocationFix, truth_m: np.ndarray) -> Path:
     """Gamma(x_l, y_l) over the reference grid (POLO Fig. 15)."""
-    plt = _pyplot()
+    plt = pyplot()
     cim = calibration.cim_near
     fig, ax = plt.subplots(figsize=(4.5, 4))
     mesh = ax.pcolormesh(cim.y_m, cim.x_m, fix.gamma, shading="nearest", vmin=0, vmax=1)
@@ -72,12 +72,12 @@ def similarity_map(path: Path, calibration: Calibration, fix: LocationFix, truth
     ax.set_ylabel("x (m, away from the array)")
     fig.colorbar(mesh, ax=ax, label="Gamma")
     ax.legend(loc="lower right")
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def equivalent_spacing(path: Path, equivalent: EquivalentArray) -> Path:
     """d_v(theta) (POLO Fig. 20)."""
-    plt = _pyplot()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(5, 3.5))
     ax.plot(np.rad2deg(equivalent.theta_rad), 100 * equivalent.spacing_v_m)
     ax.axhline(100 * equivalent.spacing_m, color="k", ls="--", lw=0.8, label="physical spacing")
@@ -85,4 +85,4 @@ def equivalent_spacing(path: Path, equivalent: EquivalentArray) -> Path:
     ax.set_ylabel("d_v (cm)")
     ax.grid(alpha=0.3)
     ax.legend()
-    return _save(fig, path)
+    return save_figure(fig, path)

@@ -1,4 +1,4 @@
-"""Progress of long work (calibrations, recordings): counts and the time left, through rich.
+"""Progress of long work (the calibration's placements): counts and the time left, through rich.
 
 On a terminal the bar is redrawn in place; in ``lines`` mode (an operator typing between steps, so no live
 display can own the terminal) each step prints one line; elsewhere (a pipe, CI) it is quiet and only messages

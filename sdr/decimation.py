@@ -1,9 +1,10 @@
-"""Half-band pre-decimation of wide captures: the front end's first stages at 12.5-25 MS/s.
+"""Half-band pre-decimation: the front end's first stages whenever its decimation is even and the halved rate
+stays ``HALFBAND_MARGIN`` times over the band it keeps (at the N210's top rates above all).
 
 At the N210's top rates the channel filter's overlap-save transforms every input sample, which made the front
 end the receiver's costliest stage (about 0.5 s of CPU per second of a 25 MS/s capture). The tag's band is a
 few hundred kHz wide, so the rate is first halved by half-band filters (a short symmetric FIR whose every other
-tap is zero: about five products per output) while the band the output keeps stays far from their transition,
+tap is zero: 4.5 products per output) while the band the output keeps stays far from their transition,
 and the channel filter then runs at the lower rate. DC and IQ correction and the mixing of the carrier to 0 Hz
 are fused into the first pass (compiled loops, numba), so the input is read once. On the shared 2-core machine
 this was written on, the cascade measured no faster than the single overlap-save (0.52 against 0.48 s of CPU
@@ -22,7 +23,7 @@ import numpy as np
 from scipy import signal
 
 # Half-band taps (Kaiser window, beta 8): nonzero at the centre and the odd offsets up to 7, so 4.5 products per
-# output; 78 dB down over the alias band below.
+# output; 78 dB down over the alias band below. The compiled stages below are unrolled for exactly this length.
 HALFBAND_TAPS = 15
 HALFBAND_BETA = 8.0
 # A half-band stage is used while its output rate stays this many times over the channel's one-sided band: what

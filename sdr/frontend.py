@@ -145,7 +145,8 @@ class FrontEnd:
 
     def __init__(self, config: FrontEndConfig = FrontEndConfig()) -> None:
         self.config = config
-        # At 12.5-25 MS/s the rate is first halved by half-band stages (:mod:`polo.sdr.decimation`) and the
+        # Where the decimation is even and the halved rate stays clear of the band (:mod:`polo.sdr.decimation`:
+        # at the top rates above all), the rate is first halved by half-band stages and the
         # channel filter runs after them, with as many taps less as keep the cascade's span that of
         # ``filter_taps`` input samples (a slot's step is smeared over it).
         self.stages = halfband_stages(config.sample_rate_hz, config.decimation, config.bandwidth_hz)

@@ -17,11 +17,27 @@ def calibration():  # type: ignore[no-untyped-def]
     return prepare(ARRAY, "outdoor", 23).calibration
 
 
+def _assert_same(a: object, b: object) -> None:
+    """Equal reports: the same keys, counts and lists, floats to rounding (processes may sum in another order)."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        assert a.keys() == b.keys()
+        for k in a:
+            _assert_same(a[k], b[k])
+    elif isinstance(a, list | tuple) and isinstance(b, list | tuple):
+        assert len(a) == len(b)
+        for x, y in zip(a, b, strict=True):
+            _assert_same(x, y)
+    elif isinstance(a, float) or isinstance(b, float):
+        assert a == pytest.approx(b, rel=1e-9, abs=1e-12, nan_ok=True)
+    else:
+        assert a == b
+
+
 def test_rooms_report_the_spread_and_do_not_depend_on_the_worker_count(calibration) -> None:  # type: ignore[no-untyped-def]
     tasks = [RoomsTask("far", ARRAY, "outdoor", 40 + i, 5, 8, calibration) for i in range(3)]
     results, report = evaluate_rooms(tasks, workers=1)
     _, parallel = evaluate_rooms(tasks, workers=2)
-    assert parallel == report
+    _assert_same(parallel, report)
     assert report["n"] == 15 and report["seeds"] == 3 and report["room_seeds"] == [40, 41, 42]
     rooms = report["room_mean_error_deg"]
     assert len(rooms) == 3 and len(report["ssde_paper_room_mean_error_deg"]) == 3
@@ -49,3 +65,14 @@ def test_bad_diversity_options_are_one_line_errors() -> None:
         Diversity(hop="mars")
     with pytest.raises(PoloError, match="seeds"):
         evaluate_rooms([])
+
+
+def test_generated_arrays_stay_inside_the_generalisation_ranges() -> None:
+    from polo.evaluation import generated_array
+
+    rng = np.random.default_rng(5)
+    for _ in range(6):
+        array = generated_array(rng)
+        assert 6 <= array.count <= 11 and 860e6 <= array.frequency_hz <= 960e6
+        spacing = np.diff(array.element_positions_m[:, 0])
+        assert np.allclose(spacing, spacing[0]) and 0.06 - 1e-9 <= spacing[0] <= 0.10 + 1e-9

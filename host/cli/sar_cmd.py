@@ -103,7 +103,7 @@ def run_locate(args: argparse.Namespace) -> int:
             fix = locate_pec(aperture, zone, response, PecConfig(compensate=args.method == "pec"))
         fixes.append(fix)
         if args.plot:
-            _plot(Path(args.plot), aperture, zone, fix, response)
+            _plot(Path(args.plot), aperture, zone, fix)
     if not fixes:
         raise PoloError(f"{args.log}: no tag could be located ({unlocated[0]['reason']})")
     report = {"method": args.method, "aoa_calibrated": not response.is_identity,
@@ -121,12 +121,12 @@ def run_locate(args: argparse.Namespace) -> int:
     return 0
 
 
-def _plot(out: Path, aperture, zone, fix, response) -> None:
-    from polo.plots import _pyplot, _save
+def _plot(out: Path, aperture, zone, fix) -> None:
+    from polo.plots import pyplot, save_figure
     from polo.sar.hologram import hologram
 
     out.mkdir(parents=True, exist_ok=True)
-    plt = _pyplot()
+    plt = pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(9, 3.5))
     extent = (zone.lateral_m[0], zone.lateral_m[-1], zone.radial_m[0], zone.radial_m[-1])
     for ax, image, title in ((axes[0], hologram(aperture, zone), "hologram"), (axes[1], fix.image, fix.method)):
@@ -135,7 +135,7 @@ def _plot(out: Path, aperture, zone, fix, response) -> None:
         ax.set_xlabel("lateral (m)")
         ax.set_ylabel("radial (m)")
         ax.set_title(f"{title}, {aperture.epc}")
-    _save(fig, out / f"sar_{aperture.epc}.png")
+    save_figure(fig, out / f"sar_{aperture.epc}.png")
 
 
 def _static_pose(text: str) -> PoseLog:

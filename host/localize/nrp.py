@@ -151,10 +151,6 @@ class Nrp:
             raise EstimationError("no measured reference point near this location; the near model does not cover it")
         return acc / total
 
-    def delta_at(self, x_m: float, y_m: float) -> np.ndarray:
-        """Coupling offset phasors exp(j phi_delta) (eq. 21) at any point, interpolated."""
-        return unit_phasors(self.coupling_at(x_m, y_m))
-
     def estimate(self, snapshot: ChannelSnapshot) -> LocationFix:
         return self.estimate_calibrated(self.ccc.calibrate(snapshot))
 

@@ -28,7 +28,6 @@ from polo.reader import wire
 LLRP_PORT = 5084
 CONNECT_TIMEOUT_S = 5.0
 IMPINJ_DUAL_TARGET = 2   # ImpinjInventorySearchMode: tags read in one round answer in the next
-IMPINJ_PEN = 25882       # Impinj's IANA private enterprise number (LLRP's DeviceManufacturerName)
 BUSY = "another client holds the reader"
 BUSY_RETRIES, BUSY_WAIT_S = 10, 0.1
 DROP_NOTE = "the reads stop, the run goes on with whatever the reader does"
@@ -206,7 +205,6 @@ class LlrpReader:
         self.accepted_at: float | None = None      # time.monotonic() when the reader accepted the ROSpec
         self.accepted_utc: str | None = None
         self._reads: queue.SimpleQueue[TagRead] = queue.SimpleQueue()
-        self._listeners: list[Callable[[TagRead], None]] = []
         self._report_listeners: list[Callable[[list[dict[str, Any]]], None]] = []
         self._client: Any = None
         self._refusal: str | None = None
@@ -337,8 +335,6 @@ class LlrpReader:
                 continue
             kept.append(report)
             self._reads.put(read)
-            for listener in list(self._listeners):
-                listener(read)
         for report_listener in list(self._report_listeners) if kept else []:
             report_listener(kept)
 
@@ -438,7 +434,7 @@ class LlrpReader:
         content = {"EnableROSpecID": True, "EnableAntennaID": True, "EnableChannelIndex": True,
                    "EnablePeakRSSI": True, "EnableFirstSeenTimestamp": True, "EnableLastSeenTimestamp": True,
                    "EnableTagSeenCount": True}
-        impinj = caps.manufacturer == IMPINJ_PEN
+        impinj = caps.manufacturer == wire.IMPINJ_PEN
         options: dict[str, Any] = {
             "start_inventory": True, "reconnect": False, "reset_on_connect": True, "keepalive_interval": 5000,
             "session": want.session, "tag_population": 4, "report_every_n_tags": 1, "tx_power": power_index,
@@ -471,9 +467,6 @@ class LlrpReader:
         return applied
 
     # -- reads -----------------------------------------------------------------------------------------------
-    def add_listener(self, listener: Callable[[TagRead], None]) -> None:
-        self._listeners.append(listener)
-
     def add_report_listener(self, listener: Callable[[list[dict[str, Any]]], None]) -> None:
         """``listener`` gets each RO_ACCESS_REPORT's tag reports as sllurp decoded them (values unconverted)."""
         self._report_listeners.append(listener)

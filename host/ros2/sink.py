@@ -267,9 +267,3 @@ class Ros2Sink:
 def _fixed(message: Any) -> Callable[[int], Any]:
     """A message builder for a message whose stamp is already set."""
     return lambda _ns: message
-
-
-def open_ros2_sink(args: argparse.Namespace, emit: Callable[[str], None]) -> Ros2Sink | None:
-    """The sink of ``args`` (None without ``--ros2`` and ``--bag``); validate first with `ros2_options_from`."""
-    options = ros2_options_from(args)
-    return None if options is None else Ros2Sink(options, emit)

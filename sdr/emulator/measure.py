@@ -57,6 +57,7 @@ BLF with pilot) lasts about 2.4 ms, i.e. 4 TCE rounds of 12 slots; a reader deli
 
 from __future__ import annotations
 
+import weakref
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -142,19 +143,21 @@ class HopSchedule:
         return np.where(crosses, (self.dwell_index(start) + 1) * self.dwell_s, start)
 
 
-_AT_FREQUENCY: dict[tuple[int, float], ArrayPhysics] = {}
+# Per physics object (weakly: an id() would be reused by the next object once this one is gone).
+_AT_FREQUENCY: weakref.WeakKeyDictionary[ArrayPhysics, dict[float, ArrayPhysics]] = weakref.WeakKeyDictionary()
 
 
 def physics_at(physics: ArrayPhysics, frequency_hz: float) -> ArrayPhysics:
     """The same physical array (wire lengths, receiver) solved at another carrier; memoised per carrier."""
     if frequency_hz == physics.array.frequency_hz:
         return physics
-    key = (id(physics), float(frequency_hz))
-    if key not in _AT_FREQUENCY:
-        structure = WireStructure(physics.structure.dipoles, float(frequency_hz))
-        _AT_FREQUENCY[key] = ArrayPhysics(replace(physics.array, frequency_hz=float(frequency_hz)),
-                                          physics.element_lengths_m, structure, NPortModel.from_structure(structure))
-    return _AT_FREQUENCY[key]
+    solved = _AT_FREQUENCY.setdefault(physics, {})
+    f = float(frequency_hz)
+    if f not in solved:
+        structure = WireStructure(physics.structure.dipoles, f)
+        solved[f] = ArrayPhysics(replace(physics.array, frequency_hz=f), physics.element_lengths_m, structure,
+                                 NPortModel.from_structure(structure))
+    return solved[f]
 
 
 class ChannelLevelTce:

@@ -195,7 +195,6 @@ class Nak:
 
 
 # Gen2 Table 6.29: Select's Target field (the four sessions' inventoried flags, or the SL flag).
-SELECT_TARGETS = {0: "S0", 1: "S1", 2: "S2", 3: "S3", 4: "SL"}
 # Gen2 memory banks; the EPC bank holds StoredCRC (bits 0x00-0x0F), PC (0x10-0x1F), then the EPC from 0x20.
 MEMBANK_EPC = 1
 EPC_POINTER_BITS = 0x20

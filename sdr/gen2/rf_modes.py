@@ -9,7 +9,6 @@ from functools import cache
 from polo.errors import PoloError
 from polo.hw import data_path
 from polo.sdr.gen2.pie import PieTiming
-from polo.sdr.gen2.tag_encoding import ReplyFormat
 
 
 @dataclass(frozen=True)
@@ -33,9 +32,6 @@ class RfMode:
     def timing(self) -> PieTiming:
         """The Query's PIE timing, with TRcal = DR / BLF."""
         return PieTiming(tari_s=self.tari_s, rtcal_s=self.rtcal_s, trcal_s=self.dr / self.blf_hz)
-
-    def reply_format(self, trext: bool = False) -> ReplyFormat:
-        return ReplyFormat(blf_hz=self.blf_hz, m=self.m, trext=trext)
 
 
 @cache

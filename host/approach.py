@@ -30,7 +30,7 @@ from polo.calibration.model import Calibration
 from polo.errors import PoloError
 from polo.evaluation import EvaluationSetup, channel_meter, place_far_objects, prepare
 from polo.localize.doa import DirectionFix
-from polo.localize.fusion import Bearing, FusedPosition, FusionConfig, fuse_bearings
+from polo.localize.fusion import Bearing, FusedPosition, FusionConfig, fuse_bearings, wrap_rad
 from polo.localize.locator import Fix, Locator
 from polo.localize.losnlos import recognise_los
 from polo.localize.nrp import LocationFix
@@ -307,10 +307,6 @@ class TrialResult:
     rejected: int = 0
 
 
-def _wrap(a: float) -> float:
-    return float((a + np.pi) % (2 * np.pi) - np.pi)
-
-
 def run_trial(setup: EvaluationSetup, locator: Locator, object_xy_m: np.ndarray, rng: np.random.Generator, *,
               packets: int = 8, max_steps: int = 100, max_time_s: float = 180.0,
               config: ApproachConfig = ApproachConfig(), robot_config: RobotConfig = RobotConfig()) -> TrialResult:
@@ -341,8 +337,8 @@ def run_trial(setup: EvaluationSetup, locator: Locator, object_xy_m: np.ndarray,
         if cmd.phase == "far" and fix is not None and fix.direction is not None and cmd.fused is not None \
                 and cmd.fused.observable and np.hypot(*rel) >= FAR_RANGE_M:
             truth = float(np.arctan2(rel[0], rel[1]))  # true heading is 0: body bearing = world bearing
-            single.append(abs(_wrap(fix.direction.theta_rad - truth)))
-            fused.append(abs(_wrap(cmd.fused.bearing_from(odo.xy_m) - odo.heading_rad - truth)))
+            single.append(abs(float(wrap_rad(fix.direction.theta_rad - truth))))
+            fused.append(abs(float(wrap_rad(cmd.fused.bearing_from(odo.xy_m) - odo.heading_rad - truth))))
             steered.append(controller.fused_usable(odo.xy_m))
         move = robot.drive(cmd.body_direction_rad(odo.heading_rad), cmd.distance_m)
         t += move.duration_s

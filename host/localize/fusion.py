@@ -72,8 +72,9 @@ def _not_observable(n: int, reason: str, position: np.ndarray | None = None, cov
                          np.full((2, 2), np.nan) if cov is None else cov, used, rejected, n, False, reason)
 
 
-def _wrap(a: np.ndarray) -> np.ndarray:
-    return (a + np.pi) % (2 * np.pi) - np.pi
+def wrap_rad(a: np.ndarray | float) -> np.ndarray:
+    """Angles folded into [-pi, pi)."""
+    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
 
 
 def _start_point(poses: np.ndarray, bearings: np.ndarray, min_crossing_rad: float) -> np.ndarray | None:
@@ -82,7 +83,7 @@ def _start_point(poses: np.ndarray, bearings: np.ndarray, min_crossing_rad: floa
     points = []
     for i in range(len(bearings)):
         for j in range(i + 1, len(bearings)):
-            if abs(_wrap(bearings[i] - bearings[j])) < min_crossing_rad:
+            if abs(wrap_rad(bearings[i] - bearings[j])) < min_crossing_rad:
                 continue
             a = np.column_stack([u[i], -u[j]])
             if abs(np.linalg.det(a)) < 1e-9:
@@ -105,7 +106,7 @@ def _sigmas(p: np.ndarray, poses: np.ndarray, covs: np.ndarray, base_var: np.nda
 def _residuals(q: np.ndarray, poses: np.ndarray, angles: np.ndarray, sigma: np.ndarray) -> np.ndarray:
     """Normalised bearing residuals of a candidate point ``q``."""
     d = q - poses
-    return np.asarray(_wrap(np.arctan2(d[:, 0], d[:, 1]) - angles) / sigma)
+    return np.asarray(wrap_rad(np.arctan2(d[:, 0], d[:, 1]) - angles) / sigma)
 
 
 def fuse_bearings(bearings: Sequence[Bearing], config: FusionConfig = FusionConfig()) -> FusedPosition:
@@ -132,7 +133,7 @@ def fuse_bearings(bearings: Sequence[Bearing], config: FusionConfig = FusionConf
             p = fit.x
             sigma = _sigmas(p, poses[idx], covs[idx], base_var[idx])
         d = p - poses[idx]
-        normalised = _wrap(np.arctan2(d[:, 0], d[:, 1]) - angles[idx]) / sigma
+        normalised = wrap_rad(np.arctan2(d[:, 0], d[:, 1]) - angles[idx]) / sigma
         worst = int(np.argmax(np.abs(normalised)))
         if idx.size > 2 and abs(normalised[worst]) > config.gate:
             rejected.append(active.pop(worst))

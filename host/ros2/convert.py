@@ -35,6 +35,7 @@ import numpy as np
 
 from polo.errors import PoloError
 from polo.fixes import fix_line
+from polo.localize.fusion import wrap_rad
 from polo.ros2 import messages as m
 
 # Variance (m^2 or rad^2) of the components a fix does not measure, so that consumers weighting by covariance
@@ -193,7 +194,7 @@ def array_pose(odometry: m.Odometry, mount: Mount) -> ArrayPose:
     xy = np.array([p.x + c * mount.x_m - s * mount.y_m, p.y + s * mount.x_m + c * mount.y_m])
     cov = np.asarray(odometry.pose.covariance, dtype=float).reshape(6, 6)
     heading = -(yaw + mount.yaw_rad)
-    return ArrayPose(xy, float((heading + math.pi) % (2 * math.pi) - math.pi), cov[:2, :2].copy(),
+    return ArrayPose(xy, float(wrap_rad(heading)), cov[:2, :2].copy(),
                      math.sqrt(max(cov[5, 5], 0.0)), time_ns(odometry.header.stamp) / 1e9,
                      odometry.header.frame_id or "odom")
 

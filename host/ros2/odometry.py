@@ -16,6 +16,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from polo.localize.fusion import wrap_rad
 from polo.ros2.convert import ArrayPose
 
 
@@ -65,7 +66,7 @@ class OdometryWatch:
                 return pose
             dt = pose.stamp_s - previous.stamp_s
             moved = float(np.hypot(*(pose.xy_m - previous.xy_m)))
-            turned = abs((pose.heading_rad - previous.heading_rad + math.pi) % (2 * math.pi) - math.pi)
+            turned = abs(float(wrap_rad(pose.heading_rad - previous.heading_rad)))
             if dt < 0:
                 why = f"its stamp went back {-dt:.3f} s"
             elif moved > lim.max_speed_m_s * dt + lim.slack_m:

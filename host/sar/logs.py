@@ -49,6 +49,7 @@ import numpy as np
 
 from polo.calibration.fileformat import write_atomically
 from polo.errors import PoloError
+from polo.localize.fusion import wrap_rad
 from polo.sar.reports import COLUMNS, FLOAT_COLUMNS, REQUIRED, PhaseReports
 
 SCHEMA_VERSION = 1
@@ -216,7 +217,7 @@ class PoseLog:
             return np.interp(t, self.t_s, v)
 
         pos = np.stack([at(self.positions_m[:, 0]), at(self.positions_m[:, 1])], axis=-1)
-        heading = np.mod(at(self.heading_rad) + np.pi, 2 * np.pi) - np.pi
+        heading = wrap_rad(at(self.heading_rad))
         cov = np.stack([np.stack([at(self.covariances_m2[:, i, j]) for j in range(2)], axis=-1)
                         for i in range(2)], axis=-2)
         return pos, heading, cov

@@ -183,6 +183,9 @@ PEER = textwrap.dedent('''
         writer = DataWriter(dp, Topic(dp, "rt/odom", Odometry), qos=qos())
         while writer.get_publication_matched_status().current_count == 0:
             time.sleep(0.02)
+        # Matching is asymmetric: the reader may learn of this writer later, and a best-effort reader drops
+        # what comes before.
+        time.sleep(0.5)
         print("ready", flush=True)
         zero = [0.0] * 36
         for k, (x, y, yaw) in enumerate(json.loads(sys.argv[3])):
@@ -195,6 +198,7 @@ PEER = textwrap.dedent('''
                                   TwistWithCovariance(Twist(Vector3(0, 0, 0), Vector3(0, 0, 0)), zero)))
             time.sleep(0.05)
         print("done", flush=True)
+        time.sleep(0.5)  # the last samples leave before the participant goes away
     elif mode == "rival":
         writer = DataWriter(dp, Topic(dp, "rt/polo/fixes", String), qos=qos())
         end = time.time() + float(sys.argv[3])
@@ -313,8 +317,11 @@ def test_odometry_drives_array_poses_and_its_faults_are_health_lines() -> None:
     path = [(0.02 * k, 0.0, yaw) for k in range(20)] + [(3.0, 0.0, yaw)]  # 1 m/s, then a 2.6 m jump
     sink.subscribe_odometry(poses.append)
     peer = _peer("odom", str(domain), json.dumps(path))
-    peer.communicate(timeout=20)
-    time.sleep(0.3)
+    assert peer.stdout is not None
+    assert peer.stdout.readline().strip() == "done"
+    deadline = time.monotonic() + 0.8  # the listener thread may still be delivering on a loaded machine
+    while len(poses) < len(path) and time.monotonic() < deadline:
+        time.sleep(0.02)
     assert len(poses) == len(path)
     first = poses[0]
     # The array centre: 0.3 m ahead of the base along its heading; broadside facing the base's +x.
@@ -326,6 +333,7 @@ def test_odometry_drives_array_poses_and_its_faults_are_health_lines() -> None:
     assert [p.jumped for p in poses] == [False] * 20 + [True]
     assert sum("jumped" in line for line in lines) == 1
     assert sink.odometry.latest() is not None
+    peer.communicate(timeout=20)
     time.sleep(1.2)
     assert sink.odometry.latest() is None
     assert any("stopped" in line for line in lines)

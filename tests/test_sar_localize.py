@@ -8,6 +8,7 @@ import numpy as np
 from scipy.optimize import approx_fprime
 
 from polo.cli.main import main
+from polo.sar import model, pec_kernels
 from polo.sar.aoa import PhaseResponse, fit_response
 from polo.sar.aperture import Zone, build_aperture
 from polo.sar.hologram import locate_hologram
@@ -61,11 +62,15 @@ def test_hologram_and_pec_locate_without_drift():
     assert np.all(np.mean(pec_errors, axis=0) < [0.04, 0.10])
 
 
-def test_stwgp_finds_the_single_column():
+def test_stwgp_finds_the_single_column_whatever_each_channels_offset():
     rng = np.random.default_rng(0)
     a = np.exp(1j * rng.uniform(0, 2 * np.pi, (20, 300)))
-    r = stwgp(a, 0.8 * a[:, 123], 1.0, 3)
-    assert int(np.argmax(np.abs(r))) == 123
+    group = np.repeat([0, 1, 2, 3], 5)
+    for offsets in (np.zeros(4), rng.uniform(0, 2 * np.pi, 4)):
+        r = stwgp(a, 0.8 * a[:, 123] * np.exp(1j * offsets[group]), group, 1.0, 3)
+        assert r.shape == (4, 300) and int(np.argmax(np.linalg.norm(r, axis=0))) == 123
+        # one coefficient per channel: each channel's own offset is in its r
+        np.testing.assert_allclose(np.angle(r[:, 123] * np.exp(-1j * offsets)), 0.0, atol=1e-6)
 
 
 def test_aperture_error_gradient_is_analytic():
@@ -75,17 +80,18 @@ def test_aperture_error_gradient_is_analytic():
     k = np.where(np.arange(m) < 4, 19.0, 19.2)
     ref = np.array([0, 0, 0, 0, 4, 4, 4, 4])
     cells = np.c_[rng.uniform(0, 1, s), rng.uniform(0.3, 0.7, s)]
-    r = rng.normal(size=s) + 1j * rng.normal(size=s)
+    r_rows = rng.normal(size=(m, s)) + 1j * rng.normal(size=(m, s))
     sig = np.exp(1j * rng.uniform(0, 6, m))
     response = PhaseResponse((0.0, 0.1, 1.2, 0.3), 0.2, 2.9)
-    prior = ErrorPrior(np.array([1e-4, 2e-4]), rng.uniform(0, 0.05, (m, 2)))
-    x = rng.normal(0, 0.01, 2 * (m - 1))
+    growth = np.cumsum(rng.uniform(0, 0.01, (m, 2)), axis=0)
+    prior = ErrorPrior(growth - growth[0])
+    x = rng.normal(0, 1.0, 2)
+    for misfit in (model.misfit_gradient, pec_kernels.misfit_gradient):
+        def loss(v, misfit=misfit):
+            return aperture_error_loss(v, antenna, k, ref, cells, r_rows, sig, response, prior, 0.1, misfit)
 
-    def loss(v):
-        return aperture_error_loss(v, antenna, k, ref, cells, r, sig, response, prior, 0.1)
-
-    numeric = approx_fprime(x, lambda v: loss(v)[0], 1e-7)
-    np.testing.assert_allclose(loss(x)[1], numeric, rtol=1e-4, atol=1e-3 * np.abs(numeric).max())
+        numeric = approx_fprime(x, lambda v, loss=loss: loss(v)[0], 1e-7)
+        np.testing.assert_allclose(loss(x)[1], numeric, rtol=1e-4, atol=1e-3 * np.abs(numeric).max())
 
 
 def test_cli_simulate_then_locate(tmp_path, capsys):

@@ -23,7 +23,7 @@ from polo.sar.aoa import PhaseResponse, load_response, save_response
 from polo.sar.aperture import Zone, build_aperture
 from polo.sar.hologram import locate_hologram
 from polo.sar.logs import PoseLog, log_format, read_log, read_pose_log, write_log
-from polo.sar.pec import PecConfig, locate_pec
+from polo.sar.pec import PecConfig, locate_pass
 
 METHODS = ("pec", "pec-nocomp", "hologram")
 CHECKPOINT_S = 1.0       # how often the log on disk catches up with the reads while recording
@@ -40,6 +40,8 @@ def register(tree: CommandTree) -> None:
     locate.add_argument("--side", choices=("left", "right"), default=None,
                         help="side of the path the tags are on, when the log has no antenna heading")
     locate.add_argument("--radial-max-m", type=float, default=1.5, help="search zone depth from the path (m)")
+    locate.add_argument("--per-channel", action="store_true",
+                        help="PEC: keep each channel apart (eq. 12) instead of joining them through the reader's delay")
     locate.add_argument("--plot", metavar="DIR", default=None, help="write hologram and PEC maps as PNG here")
     locate.add_argument("--json", action="store_true", help="print one JSON object")
     locate.set_defaults(handler=run_locate)
@@ -89,24 +91,27 @@ def run_locate(args: argparse.Namespace) -> int:
     response = load_response(args.aoa) if args.aoa else PhaseResponse()
     if args.radial_max_m <= 0.1:
         raise PoloError("--radial-max-m must exceed 0.1 m (the zone starts 0.1 m from the path)")
-    fixes, unlocated = [], []
+    apertures, unlocated = [], []
     for epc in reports.epcs():
         try:
-            aperture = build_aperture(reports, epc, side=args.side)
+            apertures.append(build_aperture(reports, epc, side=args.side))
         except EstimationError as exc:
             unlocated.append({"epc": epc, "reason": str(exc)})
-            continue
-        zone = Zone.around(aperture, radial_m=(0.1, args.radial_max_m))
-        if args.method == "hologram":
-            fix = locate_hologram(aperture, zone)
-        else:
-            fix = locate_pec(aperture, zone, response, PecConfig(compensate=args.method == "pec"))
-        fixes.append(fix)
-        if args.plot:
-            _plot(Path(args.plot), aperture, zone, fix)
+    zones = [Zone.around(ap, radial_m=(0.1, args.radial_max_m)) for ap in apertures]
+    channels: dict[str, Any] = {"joined": False, "delay_m": None, "note": "per channel (hologram)"}
+    if args.method == "hologram":
+        fixes = [locate_hologram(ap, zone) for ap, zone in zip(apertures, zones, strict=True)]
+    else:
+        result = locate_pass(apertures, zones, response,
+                             PecConfig(compensate=args.method == "pec", coherent_channels=not args.per_channel))
+        fixes = result.fixes
+        channels = {"joined": result.delay_m is not None, "delay_m": result.delay_m, "note": result.note}
+    if args.plot:
+        for ap, zone, fix in zip(apertures, zones, fixes, strict=True):
+            _plot(Path(args.plot), ap, zone, fix)
     if not fixes:
         raise PoloError(f"{args.log}: no tag could be located ({unlocated[0]['reason']})")
-    report = {"method": args.method, "aoa_calibrated": not response.is_identity,
+    report = {"method": args.method, "aoa_calibrated": not response.is_identity, "channels": channels,
               "tags": [f.to_json() for f in fixes], "unlocated": unlocated}
     if args.json:
         emit_json(report)
@@ -118,6 +123,7 @@ def run_locate(args: argparse.Namespace) -> int:
                   f"(+-{j['sigma_y_m']:.3f}), {j['reads']} reads{flag}")
         for u in unlocated:
             print(f"{u['epc']}: not located: {u['reason']}")
+        print(channels["note"])
     return 0
 
 

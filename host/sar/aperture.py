@@ -51,7 +51,7 @@ class Aperture:
 
     @property
     def channels(self) -> int:
-        return int(np.unique(self.reference).size)
+        return int(np.unique(self.wavenumber_rad_m).size)
 
     @property
     def relative_signal(self) -> np.ndarray:

@@ -16,7 +16,7 @@ import numpy as np
 from polo.sar.aoa import PhaseResponse, fit_response
 from polo.sar.aperture import Zone, build_aperture
 from polo.sar.hologram import locate_hologram
-from polo.sar.pec import PecConfig, locate_pec
+from polo.sar.pec import PecConfig, locate_pass, locate_pec
 from polo.sdr.emulator.phase_reader import (
     AOA_CALIBRATION_TAG_M,
     Drive,
@@ -64,19 +64,19 @@ def evaluate_pec(seed: int, seeds: int, *, response: PhaseResponse | None = None
     """PEC, PEC without compensation and the hologram on the same runs of seeds seed .. seed + seeds - 1."""
     response = measure_aoa_response(seed) if response is None else response
     methods: dict[str, Callable] = {
-        "pec": lambda ap, zone: locate_pec(ap, zone, response, PecConfig()),
-        "nocomp": lambda ap, zone: locate_pec(ap, zone, response, PecConfig(compensate=False)),
-        "hologram": locate_hologram,
+        "pec": lambda aps, zones: locate_pass(aps, zones, response, PecConfig()).fixes,
+        "nocomp": lambda aps, zones: locate_pass(aps, zones, response, PecConfig(compensate=False)).fixes,
+        "hologram": lambda aps, zones: [locate_hologram(ap, zone) for ap, zone in zip(aps, zones, strict=True)],
     }
     errors: dict[str, list] = {m: [] for m in methods}
     for s in range(seed, seed + seeds):
         run = shelf_run(s)
-        for epc, truth in run.tags_m.items():
-            aperture = build_aperture(run.reports, epc)
-            zone = Zone.around(aperture, radial_m=ZONE_RADIAL_M)
-            for name, locate in methods.items():
-                fix = locate(aperture, zone)
-                errors[name].append(np.abs(fix.position_m - truth))
+        apertures = [build_aperture(run.reports, epc) for epc in run.tags_m]
+        zones = [Zone.around(ap, radial_m=ZONE_RADIAL_M) for ap in apertures]
+        truth = np.array(list(run.tags_m.values()))
+        for name, locate in methods.items():
+            positions = np.array([fix.position_m for fix in locate(apertures, zones)])
+            errors[name].extend(np.abs(positions - truth))
         if progress is not None:
             progress(f"pec: seed {s} done ({s - seed + 1}/{seeds})")
     arrays = {m: np.array(v) for m, v in errors.items()}
@@ -96,7 +96,9 @@ def evaluate_pec(seed: int, seeds: int, *, response: PhaseResponse | None = None
 
 
 def bench_pec_fix(repeats: int = 5, seed: int = 0) -> dict:
-    """CPU time of one PEC fix (PEC Sec. IV-C1): 20 aperture points, a 100 x 100 grid, 5 iterations."""
+    """CPU time of one PEC fix (PEC Sec. IV-C1): 20 aperture points, a 100 x 100 grid, 5 iterations.
+    ``pec_fix_ms``: the whole fix of a tag (`locate_pass`: the per-channel fix, the channel delay, Algorithm 1);
+    ``algorithm1_ms``: Algorithm 1 alone."""
     rng = np.random.default_rng(seed)
     run = simulate_pass(make_scene("outdoor", seed=seed).without_multipath(), {"BE0C": np.array([0.1, 0.5])},
                         Drive(start_m=(-0.5, 0.0)), Odometry(), PhaseReaderConfig(reads_per_s=30.0), rng)
@@ -105,11 +107,15 @@ def bench_pec_fix(repeats: int = 5, seed: int = 0) -> dict:
     zone = Zone.around(aperture, radial_m=ZONE_RADIAL_M, shape=(100, 100))
     response = PhaseResponse((0.0, 0.0, 1.0), 0.25, 2.9)
     config = PecConfig(iterations=5, tolerance=0.0)
-    locate_pec(aperture, zone, response, config)
-    times = []
-    for _ in range(repeats):
+    times: dict[str, list[float]] = {"pec_fix_ms": [], "algorithm1_ms": []}
+    for repeat in range(repeats + 1):
         t0 = time.process_time()
+        locate_pass([aperture], [zone], response, config)
+        t1 = time.process_time()
         locate_pec(aperture, zone, response, config)
-        times.append(time.process_time() - t0)
-    return {"pec_fix_ms": 1e3 * float(np.median(times)), "aperture_points": aperture.size,
+        t2 = time.process_time()
+        if repeat:   # the first run loads the compiled kernels
+            times["pec_fix_ms"].append(1e3 * (t1 - t0))
+            times["algorithm1_ms"].append(1e3 * (t2 - t1))
+    return {**{k: float(np.median(v)) for k, v in times.items()}, "aperture_points": aperture.size,
             "grid_cells": int(np.prod(zone.shape)), "iterations": config.iterations, "paper_fix_ms": 1500.0}

@@ -62,3 +62,19 @@ def psi_gradient(antenna_m: np.ndarray, wavenumber_rad_m: np.ndarray, cells_m: n
         grad[..., 0] += slope * abs_y
         grad[..., 1] -= slope * rx * np.sign(ry)
     return value, grad
+
+
+def misfit_gradient(antenna_m: np.ndarray, wavenumber_rad_m: np.ndarray, reference: np.ndarray,
+                    cells_m: np.ndarray, r_rows: np.ndarray, s: np.ndarray, response: PhaseResponse
+                    ) -> tuple[float, np.ndarray]:
+    """||A(e) r - s||^2 (PEC eq. 15) on the support cells (T, 2) with r per read (M, T), and its gradient
+    (M, 2) with respect to the antenna positions (eq. 18-22). With relative phase a read's model also moves
+    with its channel reference's position, so the reference collects the opposite terms."""
+    value, grad_psi = psi_gradient(antenna_m, wavenumber_rad_m, cells_m, response)
+    ar = np.exp(-1j * (value - value[reference])) * r_rows
+    misfit = ar.sum(axis=1) - s
+    # dL/dPhi(m, i) = 2 Re{conj(l_m) d(a r)/dPhi} = 2 Re{-j conj(l_m) a(m, i) r_i}
+    g = 2.0 * (-1j * misfit.conj()[:, None] * ar).real
+    h = g.copy()
+    np.add.at(h, reference, -g)
+    return float(np.vdot(misfit, misfit).real), np.einsum("mi,mic->mc", h, grad_psi)

@@ -67,7 +67,7 @@ def _noise_only_pass(seed: int, tags: int = 6) -> pr.PhaseRun:
 
 
 def test_one_delay_joins_the_channels_and_beats_the_per_channel_model():
-    lateral = {"coherent": [], "per_channel": []}
+    lateral: dict[str, list[float]] = {"coherent": [], "per_channel": []}
     for seed in (3, 4):
         run = _noise_only_pass(seed)
         apertures = [build_aperture(run.reports, epc) for epc in run.tags_m]

@@ -1,8 +1,13 @@
 """The calibration file: a versioned, self-describing NumPy ``.npz`` (no pickle), written atomically.
 
 Layout: one ``meta`` entry (UTF-8 JSON: format name and version, the calibration's metadata, near/far rule,
-distances, and a SHA-256 of every array) and one entry per array. Loading checks the format, every checksum
-and, when asked, that the file belongs to the array in use.
+distances, the calibrated channels, and a SHA-256 of every array) and one entry per array. Loading checks the
+format, every checksum and, when asked, that the file belongs to the array in use.
+
+A calibration over several reader channels (version 4) lists them in ``channels_hz`` and stores each one's CCC
+reference and far model in ``channels_ccc_h0`` (C, N) and ``channels_far_h`` (C, L, N), on the one far grid;
+the file's own channel (``metadata.frequency_hz``) is among them and its row equals ``ccc_h0`` and ``far_h``.
+With ``channels_near`` true, ``channels_near_h`` (C, Gx, Gy, N) holds each channel's near model too.
 """
 
 from __future__ import annotations
@@ -25,6 +30,7 @@ from polo.calibration.model import (
     Calibration,
     CalibrationMetadata,
     CccReference,
+    ChannelModel,
     CimFar,
     CimNear,
     NearFarRule,
@@ -38,15 +44,19 @@ FORMAT_NAME = "polo-calibration"
 # geometry-free (plane-wave) far model. Version 1 files are refused: their far model holds the 3 m wavefront.
 # Version 3: the integrity hash covers the metadata too (``meta_sha256``). Version 2 files are still read: every
 # array must carry its digest and every value is range-checked, but their metadata has no hash of its own.
-FORMAT_VERSION = 3
-READABLE_VERSIONS = (2, 3)
+# Version 4: a CCC reference and far model per reader channel (``channels_hz`` in the metadata, the two channel
+# entries only when there are channels). Versions 2 and 3 are read as one-channel calibrations.
+FORMAT_VERSION = 4
+READABLE_VERSIONS = (2, 3, 4)
 ARRAY_NAMES = ("ccc_h0", "far_theta_rad", "far_h", "near_x_m", "near_y_m", "near_h", "near_valid")
+CHANNEL_ARRAY_NAMES = ("channels_ccc_h0", "channels_far_h")
+CHANNEL_NEAR_NAME = "channels_near_h"
 _NPY_MAGIC = b"\x93NUMPY"
 _ZIP_MAGIC = b"PK\x03\x04"
 
 
 def _arrays(cal: Calibration) -> dict[str, np.ndarray]:
-    return {
+    out = {
         "ccc_h0": cal.ccc.h0.astype(np.complex128),
         "far_theta_rad": cal.cim_far.theta_rad.astype(np.float64),
         "far_h": cal.cim_far.h.astype(np.complex128),
@@ -55,6 +65,18 @@ def _arrays(cal: Calibration) -> dict[str, np.ndarray]:
         "near_h": cal.cim_near.h.astype(np.complex128),
         "near_valid": cal.cim_near.valid.astype(np.bool_),
     }
+    if cal.channels:
+        grids = [c.cim_far.theta_rad for c in cal.channels]
+        if not all(np.array_equal(g, cal.cim_far.theta_rad) for g in grids):
+            raise CalibrationError("every channel's far model must be on the same direction grid")
+        out["channels_ccc_h0"] = np.stack([c.ccc.h0 for c in cal.channels]).astype(np.complex128)
+        out["channels_far_h"] = np.stack([c.cim_far.h for c in cal.channels]).astype(np.complex128)
+        near = [c.cim_near for c in cal.channels]
+        if any(n is not None for n in near):
+            if not all(n is not None and n.h.shape == cal.cim_near.h.shape for n in near):
+                raise CalibrationError("either every channel has a near model on the file's grid or none has")
+            out[CHANNEL_NEAR_NAME] = np.stack([n.h for n in near if n is not None]).astype(np.complex128)
+    return out
 
 
 def _metadata_json(md: CalibrationMetadata) -> dict:
@@ -86,6 +108,8 @@ def save_calibration(cal: Calibration, path: str | Path) -> Path:
         # JSON has no infinity: a plane-wave far model is written as null.
         "far_distance_m": cal.cim_far.distance_m if np.isfinite(cal.cim_far.distance_m) else None,
         "near_far": dataclasses.asdict(cal.near_far),
+        "channels_hz": [float(c.channel_hz) for c in cal.channels],
+        "channels_near": CHANNEL_NEAR_NAME in arrays,
         "sha256": {name: _digest(a) for name, a in arrays.items()},
         "shapes": {name: list(a.shape) for name, a in arrays.items()},
     }
@@ -222,6 +246,41 @@ def _check_arrays(contents: dict[str, np.ndarray]) -> None:
         raise _Bad("entry 'far_theta_rad' holds directions beyond +-90 degrees")
 
 
+def _channels_from(value: object) -> list[float]:
+    if not isinstance(value, list):
+        raise _Bad(f"'channels_hz' is {type(value).__name__}, not a list of carriers")
+    channels = [_number(v, "channels_hz", 1e8, 6e9) for v in value]
+    if any(b <= a for a, b in zip(channels, channels[1:], strict=False)):
+        raise _Bad("'channels_hz' is not in increasing order")
+    return channels
+
+
+def _channel_models(contents: dict[str, np.ndarray], channels_hz: list[float], md: CalibrationMetadata,
+                    ccc_distance_m: float, far_distance_m: float, near: bool) -> tuple[ChannelModel, ...]:
+    """Each channel's CCC reference, far and (``near``) near model; the file's own channel must be one of them,
+    with the file's own models."""
+    if not channels_hz:
+        return ()
+    h0s, fars = contents["channels_ccc_h0"], contents["channels_far_h"]
+    c, n, far, own_near = len(channels_hz), contents["ccc_h0"].size, contents["far_h"], contents["near_h"]
+    wanted = [("channels_ccc_h0", h0s, (c, n)), ("channels_far_h", fars, (c, *far.shape))]
+    if near:
+        wanted.append((CHANNEL_NEAR_NAME, contents[CHANNEL_NEAR_NAME], (c, *own_near.shape)))
+    for name, a, shape in wanted:
+        if a.dtype.kind != "c" or a.shape != shape or not np.all(np.isfinite(a)):
+            raise _Bad(f"entry '{name}' is not {shape} finite complex values, one row per channel")
+    if not np.all(np.abs(h0s) > 0):
+        raise _Bad("entry 'channels_ccc_h0' holds a zero reference (the calibration divides by it)")
+    own = [k for k, f in enumerate(channels_hz) if f == md.frequency_hz]
+    same = bool(own) and np.array_equal(h0s[own[0]], contents["ccc_h0"]) and np.array_equal(fars[own[0]], far)
+    if not same or (near and not np.array_equal(contents[CHANNEL_NEAR_NAME][own[0]], own_near)):
+        raise _Bad("the file's own channel is missing from 'channels_hz' or its models differ from the file's")
+    theta, x, y, valid = (contents[k] for k in ("far_theta_rad", "near_x_m", "near_y_m", "near_valid"))
+    return tuple(ChannelModel(f, CccReference(h0s[k], ccc_distance_m), CimFar(theta, fars[k], far_distance_m),
+                              CimNear(x, y, contents[CHANNEL_NEAR_NAME][k], valid) if near else None)
+                 for k, f in enumerate(channels_hz))
+
+
 def _read_head(path: Path, redo: str) -> bytes:
     """The file's first bytes, or a one-line refusal of what is not a readable file."""
     if path.is_dir():
@@ -275,8 +334,15 @@ def load_calibration(path: str | Path, array: ArrayDefinition | None = None) -> 
         )
     if version >= 3 and meta.get("meta_sha256") != _meta_digest(meta):
         raise CalibrationError(f"{path}: the metadata is damaged or was edited (its SHA-256 does not match); {redo}")
+    try:
+        channels_hz = _channels_from(meta.get("channels_hz")) if version >= 4 else []
+    except _Bad as exc:
+        raise CalibrationError(f"{path}: {exc}; {redo}") from None
+    channels_near = version >= 4 and meta.get("channels_near") is True and bool(channels_hz)
+    names = (set(ARRAY_NAMES) | (set(CHANNEL_ARRAY_NAMES) if channels_hz else set())
+             | ({CHANNEL_NEAR_NAME} if channels_near else set()))
     digests = meta.get("sha256")
-    if not isinstance(digests, dict) or set(digests) != set(ARRAY_NAMES):
+    if not isinstance(digests, dict) or set(digests) != names:
         raise CalibrationError(f"{path}: the arrays' SHA-256 list is missing or incomplete; {redo}")
     for name, digest in digests.items():
         if name not in contents or _digest(contents[name]) != digest:
@@ -288,6 +354,7 @@ def load_calibration(path: str | Path, array: ArrayDefinition | None = None) -> 
         far_distance = meta.get("far_distance_m")
         far_distance_m = np.inf if far_distance is None else _number(far_distance, "far_distance_m", 0.1, 1000.0)
         _check_arrays(contents)
+        channels = _channel_models(contents, channels_hz, md, ccc_distance, far_distance_m, channels_near)
     except _Bad as exc:
         raise CalibrationError(f"{path}: {exc}; {redo}") from None
     cal = Calibration(
@@ -301,6 +368,7 @@ def load_calibration(path: str | Path, array: ArrayDefinition | None = None) -> 
             valid=contents["near_valid"],
         ),
         near_far=rule,
+        channels=channels,
     )
     n = md.n_elements
     shapes_ok = (cal.ccc.h0.shape == (n,) and cal.cim_far.h.shape == (cal.cim_far.theta_rad.size, n)

@@ -79,6 +79,13 @@ class Identity:
             return f"board configuration ({other.switch.describe()}), not ({self.switch.describe()})"
         if other.frequency_hz != self.frequency_hz:
             return f"carrier {other.frequency_hz / 1e6:.3f} MHz, not {self.frequency_hz / 1e6:.3f} MHz"
+        if other.plan.channels_hz != self.plan.channels_hz:
+            def mhz(plan: CalibrationPlan) -> str:
+                ch = plan.channels_hz
+                return (f"{len(ch)} channels {ch[0] / 1e6:.3f}-{ch[-1] / 1e6:.3f} MHz" if ch
+                        else "one channel")
+
+            return f"{mhz(other.plan)}, not {mhz(self.plan)}"
         if other.plan != self.plan:
             names = [f.name for f in dataclasses.fields(CalibrationPlan)
                      if getattr(other.plan, f.name) != getattr(self.plan, f.name)]
@@ -244,11 +251,12 @@ class Journal:
                                                                                                  JournalContents]:
         """Open an existing journal for more placements; a journal of another identity is refused untouched."""
         path = Path(path)
-        contents = read_journal(path, placements)
-        why = identity.mismatch(contents.identity)
+        # The identity first: another plan's records would otherwise read as damage to this one's.
+        why = identity.mismatch(read_journal(path).identity)
         if why is not None:
             raise CalibrationError(f"journal {path} was made with {why}; resume with the same settings or "
                                    "start a new calibration with another --out")
+        contents = read_journal(path, placements)
         if contents.torn_line is not None:
             # Appending after a torn line would glue the next record to it; the torn bytes were never accepted.
             os.truncate(path, contents.intact_bytes)

@@ -6,6 +6,10 @@ really there), collects ``packets`` EPC replies of the calibration tag from the 
 snapshot with the decode rate it saw (replies with a good CRC over all replies); it raises
 :class:`polo.errors.DeviceError` when the board or the radio is lost, which stops the procedure with the journal
 intact. The emulators, which take the position, plug in through :class:`SnapshotMeterAdapter`.
+
+A calibration over several reader channels needs a :class:`ChannelMeter`, which measures on a given channel:
+the channel-level emulator does (its meter's ``at_channel``); a meter without ``measure_on`` measures on one
+channel only and the procedure refuses a plan of several.
 """
 
 from __future__ import annotations
@@ -15,6 +19,7 @@ from typing import Protocol
 
 import numpy as np
 
+from polo.errors import CalibrationError
 from polo.sdr.snapshot import ChannelSnapshot
 
 
@@ -30,6 +35,14 @@ class Meter(Protocol):
     """Measures the tag the positioner placed at ``position_m`` (3,), world frame, from ``packets`` packets."""
 
     def measure(self, position_m: np.ndarray, packets: int, rng: np.random.Generator) -> Measurement:
+        ...
+
+
+class ChannelMeter(Meter, Protocol):
+    """A :class:`Meter` that can also measure with the reader on ``channel_hz``."""
+
+    def measure_on(self, channel_hz: float, position_m: np.ndarray, packets: int,
+                   rng: np.random.Generator) -> Measurement:
         ...
 
 
@@ -54,3 +67,12 @@ class SnapshotMeterAdapter:
         status = getattr(result, "status", None)
         rate = getattr(status, "decode_success", None)
         return Measurement(snap, None if rate is None else float(rate))
+
+    def measure_on(self, channel_hz: float, position_m: np.ndarray, packets: int,
+                   rng: np.random.Generator) -> Measurement:
+        """The measurement with the emulated reader fixed on ``channel_hz`` (the meter's ``at_channel``)."""
+        at = getattr(self.meter, "at_channel", None)
+        if at is None:
+            raise CalibrationError(f"{type(self.meter).__name__} emulates one reader channel only; calibrate "
+                                   "several channels at channel level (without --emulated)")
+        return SnapshotMeterAdapter(at(channel_hz)).measure(position_m, packets, rng)

@@ -6,7 +6,7 @@ Arrays use the array frame of :mod:`polo.array`; the near model's grid is in the
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -23,6 +23,14 @@ def wavefront(array: ArrayDefinition, position_m: np.ndarray) -> np.ndarray:
     pos = np.asarray(position_m, dtype=float)
     centre = np.linalg.norm(pos, axis=-1)
     return array.ideal_channel(pos) * np.exp(1j * array.wavenumber_rad_m * centre)[..., None]
+
+
+def at_channel(array: ArrayDefinition, channel_hz: float | None) -> ArrayDefinition:
+    """The same physical array on carrier ``channel_hz`` (None: its own): wavelength and wavenumber follow the
+    carrier, the element positions do not."""
+    if channel_hz is None or channel_hz == array.frequency_hz:
+        return array
+    return replace(array, frequency_hz=float(channel_hz))
 
 
 def plane_wave(array: ArrayDefinition, theta_rad: np.ndarray) -> np.ndarray:
@@ -211,11 +219,80 @@ class CalibrationMetadata:
 
 
 @dataclass(frozen=True)
+class ChannelModel:
+    """The CCC reference (eq. 9), the far model and, when measured on this channel too, the near model (III-D2)
+    on one reader channel: the coupling, the reference and the wavefront all change with the carrier."""
+
+    channel_hz: float
+    ccc: CccReference
+    cim_far: CimFar
+    cim_near: CimNear | None = None
+
+
+# A snapshot this close to a calibrated channel is on it (receivers report the plan's centres; 1 kHz also
+# covers a centre estimated from the samples).
+CHANNEL_MATCH_HZ = 1e3
+
+
+@dataclass(frozen=True)
+class FarChoice:
+    """The far model a snapshot on ``snapshot_hz`` is located with: the channel ``channel_hz`` whose model it
+    is, and ``flags`` ("channel_not_calibrated": the nearest calibrated channel stands in; "channel_unknown": the
+    snapshot carries no channel and the file's own is used)."""
+
+    channel_hz: float
+    ccc: CccReference
+    cim_far: CimFar
+    flags: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
 class Calibration:
-    """Everything the localizers need from the one-time outdoor calibration."""
+    """Everything the localizers need from the one-time outdoor calibration.
+
+    ``ccc`` and ``cim_far`` are measured on ``metadata.frequency_hz``, the near model and the near/far rule too;
+    ``channels`` holds a CCC reference and far model per channel of a hopping reader (empty: one channel), the
+    file's own among them, in increasing frequency.
+    """
 
     metadata: CalibrationMetadata
     ccc: CccReference
     cim_far: CimFar
     cim_near: CimNear
     near_far: NearFarRule
+    channels: tuple[ChannelModel, ...] = ()
+
+    @property
+    def channels_hz(self) -> np.ndarray:
+        """The calibrated channels (C,); the file's own frequency alone for a one-channel calibration."""
+        if not self.channels:
+            return np.array([self.metadata.frequency_hz])
+        return np.array([c.channel_hz for c in self.channels])
+
+    def far_model(self, channel_hz: float | None) -> FarChoice:
+        """The CCC reference and far model for a snapshot on ``channel_hz``: that channel's, or the nearest
+        calibrated channel's, flagged, never silently another channel's."""
+        own = self.metadata.frequency_hz
+        if channel_hz is None:
+            return FarChoice(own, self.ccc, self.cim_far, ("channel_unknown",) if self.channels else ())
+        models = self.channels or (ChannelModel(own, self.ccc, self.cim_far),)
+        k = int(np.argmin(np.abs(self.channels_hz - channel_hz)))
+        m = models[k]
+        off = abs(m.channel_hz - channel_hz) > CHANNEL_MATCH_HZ
+        return FarChoice(m.channel_hz, m.ccc, m.cim_far, ("channel_not_calibrated",) if off else ())
+
+    def near_model(self, channel_hz: float | None) -> tuple[Calibration, float, tuple[str, ...]]:
+        """This calibration as seen from a snapshot on ``channel_hz``: the CCC reference, far and near models of
+        the nearest channel that has a near model, that channel, and the flags of the choice (as
+        :meth:`far_model`)."""
+        own = self.metadata.frequency_hz
+        with_near = [c for c in self.channels if c.cim_near is not None]
+        if channel_hz is None:
+            return self, own, ("channel_unknown",) if self.channels else ()
+        if not with_near:
+            return self, own, ("channel_not_calibrated",) if abs(channel_hz - own) > CHANNEL_MATCH_HZ else ()
+        m = min(with_near, key=lambda c: abs(c.channel_hz - channel_hz))
+        off = abs(m.channel_hz - channel_hz) > CHANNEL_MATCH_HZ
+        view = replace(self, ccc=m.ccc, cim_far=m.cim_far, cim_near=self.cim_near if m.cim_near is None
+                       else m.cim_near)
+        return view, m.channel_hz, ("channel_not_calibrated",) if off else ()

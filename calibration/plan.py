@@ -3,6 +3,11 @@
 The plan is fixed by its parameters alone: the CCC reference, a monotone sweep of the far arc, a serpentine
 over the near grid (each placement next to the previous one), and the near/far training placements on a
 regular layout a person with a tag on a pole can reproduce.
+
+With several reader channels (``channels_hz``, beyond the paper's one), the CCC reference and every far
+placement are measured on each channel before the tag moves on (one placement per position and channel, so a
+journal resumes at the very channel it stopped on); the near grid and the training stay on the plan's own
+channel ``frequency_hz`` (the near grid on every channel too with ``near_on_channels``).
 """
 
 from __future__ import annotations
@@ -15,6 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from polo.array import ArrayDefinition, paper_to_world
+from polo.errors import CalibrationError
 
 STEPS = ("ccc", "far", "near", "nearfar")
 
@@ -49,6 +55,41 @@ class CalibrationPlan:
     # The near/far rule judges operating snapshots, so it is trained on snapshots of the same quality.
     near_far_training_packets: int = 8
     frequency_hz: float | None = None  # the reader's channel; None: the array definition's frequency
+    # The channels a hopping reader visits (increasing); the CCC and the far arc are measured on each. Empty: one
+    # channel. When given, ``frequency_hz`` must be one of them (the near grid's and the training's channel).
+    channels_hz: tuple[float, ...] = ()
+    # The near grid on every channel too (its coupling changes over a band as the far arc's does); False: on
+    # ``frequency_hz`` only.
+    near_on_channels: bool = False
+
+    def __post_init__(self) -> None:
+        ch = np.asarray(self.channels_hz, dtype=float)
+        if ch.size == 0:
+            if self.near_on_channels:
+                raise CalibrationError("the near grid on every channel needs the channels (--channels)")
+            return
+        if np.any(np.diff(ch) <= 0) or not np.all((ch >= 1e8) & (ch <= 6e9)):
+            raise CalibrationError("the calibration channels must be distinct carriers of 100 MHz..6 GHz in "
+                                   "increasing order; give them as a list of MHz or a plan of hw/regions.toml")
+        if self.frequency_hz is None or float(self.frequency_hz) not in self.channels_hz:
+            raise CalibrationError(f"the near grid's channel {self.frequency_hz} is not one of the calibration "
+                                   "channels; pick --channel-mhz among --channels")
+
+    @property
+    def far_channels_hz(self) -> tuple[float | None, ...]:
+        """The channel of each CCC and far placement at one position (None: the one channel of the plan)."""
+        return tuple(self.channels_hz) if self.channels_hz else (None,)
+
+    @property
+    def near_channel_hz(self) -> float | None:
+        """The channel the training (and, without ``near_on_channels``, the near grid) is measured on (None: the
+        one channel of the plan)."""
+        return self.frequency_hz if self.channels_hz else None
+
+    @property
+    def near_channels_hz(self) -> tuple[float | None, ...]:
+        """The channel of each near placement at one position."""
+        return self.far_channels_hz if self.near_on_channels else (self.near_channel_hz,)
 
     def far_theta_rad(self) -> np.ndarray:
         n = int(round((self.far_theta_max_deg - self.far_theta_min_deg) / self.far_theta_step_deg)) + 1
@@ -67,12 +108,14 @@ class CalibrationPlan:
     def as_dict(self) -> dict:
         d = dataclasses.asdict(self)
         d["near_far_far_distances_m"] = list(self.near_far_far_distances_m)
+        d["channels_hz"] = list(self.channels_hz)
         return d
 
     @classmethod
     def from_dict(cls, d: dict) -> CalibrationPlan:
         d = dict(d)
         d["near_far_far_distances_m"] = tuple(d["near_far_far_distances_m"])
+        d["channels_hz"] = tuple(float(f) for f in d.get("channels_hz", ()))  # journals before channels: one
         return cls(**d)
 
 
@@ -80,7 +123,8 @@ class CalibrationPlan:
 class Placement:
     """One position of the tag: ``step`` is one of STEPS; ``role`` says which range a near/far training
     placement stands for ("near", "far"), empty otherwise; ``grid`` indexes the model it feeds: (l,) on the
-    far arc, (ix, iy) on the near grid."""
+    far arc, (ix, iy) on the near grid; ``channel_hz`` is the reader channel it is measured on (None: the plan
+    has one channel)."""
 
     index: int
     step: str
@@ -92,6 +136,7 @@ class Placement:
     near_x_m: float | None = None
     near_y_m: float | None = None
     grid: tuple[int, ...] = ()
+    channel_hz: float | None = None
 
     @property
     def position(self) -> np.ndarray:
@@ -99,9 +144,10 @@ class Placement:
 
     def describe(self) -> str:
         """Where to put the tag, in the operator's words and the paper's frames (degrees, metres)."""
+        on = "" if self.channel_hz is None else f", channel {self.channel_hz / 1e6:.3f} MHz"
         if self.theta_deg is not None:
-            return f"θ = {self.theta_deg:+.1f}°, {self.distance_m:.2f} m from the array centre"
-        return f"x = {self.near_x_m:.3f} m out from the array, y = {self.near_y_m:+.3f} m along it"
+            return f"θ = {self.theta_deg:+.1f}°, {self.distance_m:.2f} m from the array centre{on}"
+        return f"x = {self.near_x_m:.3f} m out from the array, y = {self.near_y_m:+.3f} m along it{on}"
 
 
 def far_position_m(theta_rad: np.ndarray, distance_m: np.ndarray | float) -> np.ndarray:
@@ -118,17 +164,17 @@ def near_position_m(x_m: np.ndarray, y_m: np.ndarray) -> np.ndarray:
 
 
 def _far(index: int, step: str, role: str, theta_deg: float, distance_m: float, packets: int,
-         grid: tuple[int, ...] = ()) -> Placement:
+         grid: tuple[int, ...] = (), channel_hz: float | None = None) -> Placement:
     pos = far_position_m(np.deg2rad(theta_deg), distance_m)
     return Placement(index, step, role, (float(pos[0]), float(pos[1]), 0.0), packets, float(theta_deg),
-                     float(distance_m), grid=grid)
+                     float(distance_m), grid=grid, channel_hz=channel_hz)
 
 
 def _near(index: int, step: str, role: str, x_m: float, y_m: float, packets: int,
-          grid: tuple[int, ...] = ()) -> Placement:
+          grid: tuple[int, ...] = (), channel_hz: float | None = None) -> Placement:
     pos = near_position_m(np.asarray(x_m), np.asarray(y_m))
     return Placement(index, step, role, (float(pos[0]), float(pos[1]), 0.0), packets, near_x_m=float(x_m),
-                     near_y_m=float(y_m), grid=grid)
+                     near_y_m=float(y_m), grid=grid, channel_hz=channel_hz)
 
 
 def serpentine(rows: int, cols: int) -> list[tuple[int, int]]:
@@ -157,26 +203,32 @@ def near_far_training_points(plan: CalibrationPlan) -> tuple[np.ndarray, np.ndar
 
 
 def make_plan(plan: CalibrationPlan) -> list[Placement]:
-    """Every placement of the calibration, in measuring order: CCC, far arc, near grid, near/far training."""
-    out: list[Placement] = [_far(0, "ccc", "", 0.0, plan.ccc_distance_m, plan.packets)]
+    """Every placement of the calibration, in measuring order: CCC, far arc, near grid, near/far training;
+    the CCC and each far direction once per channel, one after the other."""
+    channels = plan.far_channels_hz
+    out: list[Placement] = [_far(c, "ccc", "", 0.0, plan.ccc_distance_m, plan.packets, channel_hz=f)
+                            for c, f in enumerate(channels)]
     for k, theta in enumerate(np.rad2deg(plan.far_theta_rad())):
-        out.append(_far(len(out), "far", "", float(theta), plan.far_distance_m, plan.packets, (k,)))
+        for f in channels:
+            out.append(_far(len(out), "far", "", float(theta), plan.far_distance_m, plan.packets, (k,), f))
     xs, ys = plan.near_axes_m()
     valid = plan.near_valid()
+    near_f = plan.near_channel_hz
     for ix, iy in serpentine(xs.size, ys.size):
         if valid[ix, iy]:
-            out.append(_near(len(out), "near", "", float(xs[ix]), float(ys[iy]), plan.packets, (ix, iy)))
+            for f in plan.near_channels_hz:
+                out.append(_near(len(out), "near", "", float(xs[ix]), float(ys[iy]), plan.packets, (ix, iy), f))
     near_pts, far_theta, far_dist = near_far_training_points(plan)
     packets = plan.near_far_training_packets
     for x, y in near_pts:
-        out.append(_near(len(out), "nearfar", "near", float(x), float(y), packets))
+        out.append(_near(len(out), "nearfar", "near", float(x), float(y), packets, channel_hz=near_f))
     for theta, dist in zip(np.rad2deg(far_theta), far_dist, strict=True):
-        out.append(_far(len(out), "nearfar", "far", float(theta), float(dist), packets))
+        out.append(_far(len(out), "nearfar", "far", float(theta), float(dist), packets, channel_hz=near_f))
     return out
 
 
 CSV_FIELDS = ("index", "step", "role", "x_m", "y_m", "z_m", "theta_deg", "distance_m", "near_x_m", "near_y_m",
-              "packets")
+              "packets", "channel_mhz")
 
 
 def plan_csv(placements: list[Placement]) -> str:
@@ -190,9 +242,41 @@ def plan_csv(placements: list[Placement]) -> str:
 
     for p in placements:
         writer.writerow([p.index, p.step, p.role, *(f"{v:.4f}" for v in p.position_m), fmt(p.theta_deg),
-                         fmt(p.distance_m), fmt(p.near_x_m), fmt(p.near_y_m), p.packets])
+                         fmt(p.distance_m), fmt(p.near_x_m), fmt(p.near_y_m), p.packets,
+                         "" if p.channel_hz is None else f"{p.channel_hz / 1e6:.4f}"])
     return buffer.getvalue()
 
 
 def channel_frequency_hz(plan: CalibrationPlan, array: ArrayDefinition) -> float:
     return array.frequency_hz if plan.frequency_hz is None else float(plan.frequency_hz)
+
+
+def resolve_channels(spec: str, near_channel_mhz: float | None, array: ArrayDefinition) -> tuple[tuple[float, ...],
+                                                                                                 float]:
+    """``--channels``: a plan key of ``hw/regions.toml`` (``fcc``) or a comma-separated list of MHz, as the
+    increasing channels (Hz) and the near grid's channel: ``near_channel_mhz`` if given, else the channel
+    nearest the array's design frequency."""
+    from polo.sdr.gen2.regions import channel_plans
+
+    plans = channel_plans()
+    if spec in plans:
+        channels = np.asarray(plans[spec].centres_hz, dtype=float)
+    else:
+        try:
+            channels = np.array([float(v) * 1e6 for v in spec.split(",") if v.strip()])
+        except ValueError:
+            raise CalibrationError(f"--channels {spec!r} is neither a channel plan ({', '.join(sorted(plans))}) "
+                                   "nor a comma-separated list of MHz such as 915.25,920.25") from None
+        if channels.size == 0:
+            raise CalibrationError("--channels is empty; give a channel plan such as fcc or a list of MHz")
+        channels = np.unique(channels)
+    if near_channel_mhz is not None:
+        near = float(near_channel_mhz) * 1e6
+        match = np.flatnonzero(np.abs(channels - near) < 1.0)
+        if match.size == 0:
+            raise CalibrationError(f"--channel-mhz {near_channel_mhz:g} is not one of the --channels; pick one "
+                                   "of them for the near grid")
+        near = float(channels[match[0]])
+    else:
+        near = float(channels[int(np.argmin(np.abs(channels - array.frequency_hz)))])
+    return tuple(float(f) for f in channels), near

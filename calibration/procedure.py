@@ -12,6 +12,11 @@ The far model is stored geometry-free: every far placement is divided by the kno
 position and multiplied by the plane wave of its direction, so the stored coupling does not depend on the 3 m
 it was measured at (inside the 0.8 m aperture's Fraunhofer distance, 2 D^2 / lambda = 3.9 m); the CCC reference
 stays as measured (eq. 9), so every calibrated channel keeps dividing out its broadside wavefront.
+
+With several reader channels (:class:`~polo.calibration.plan.CalibrationPlan` ``channels_hz``) each far
+placement is checked against the CCC reference and the neighbour of its own channel, the tag is moved once per
+position (every channel is measured before it moves on), and each channel's CCC reference and far model are
+built at its own wavelength; the near model and the near/far rule come from the plan's own channel.
 """
 
 from __future__ import annotations
@@ -20,7 +25,7 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import TextIO
+from typing import TextIO, cast
 
 import numpy as np
 
@@ -28,13 +33,15 @@ from polo import __version__
 from polo.array import ArrayDefinition
 from polo.calibration.checks import QualityLimits, assess, correlation, phase_disagreement_rad
 from polo.calibration.journal import Identity, Journal, Record
-from polo.calibration.meter import Meter, SnapshotMeter, SnapshotMeterAdapter
+from polo.calibration.meter import ChannelMeter, Measurement, Meter, SnapshotMeter, SnapshotMeterAdapter
 from polo.calibration.model import (
     Calibration,
     CalibrationMetadata,
     CccReference,
+    ChannelModel,
     CimFar,
     CimNear,
+    at_channel,
     plane_wave,
     wavefront,
 )
@@ -89,10 +96,11 @@ class MemoryJournal:
 
 def _coupling(array: ArrayDefinition, h0: np.ndarray | None, record_h: np.ndarray,
               placement: Placement) -> np.ndarray | None:
-    """CCC-calibrated channel without its position's wavefront (the coupling), or None before the CCC."""
+    """CCC-calibrated channel without its position's wavefront at its channel (the coupling), or None before the
+    CCC."""
     if h0 is None:
         return None
-    return record_h / h0 / wavefront(array, placement.position)
+    return record_h / h0 / wavefront(at_channel(array, placement.channel_hz), placement.position)
 
 
 @dataclass(frozen=True)
@@ -121,25 +129,33 @@ class Session:
         """Measure every placement of ``steps`` not yet in ``records``, journaling each as it is accepted."""
         placements = self.placements
         wanted = [p for p in placements if p.step in set(steps) and p.index not in records]
-        ccc = next((records[p.index] for p in placements if p.step == "ccc" and p.index in records), None)
-        if wanted and wanted[0].step != "ccc" and ccc is None:
+        references = [p for p in placements if p.step == "ccc"]
+        if any(p.step != "ccc" for p in wanted) and any(p.index not in records and p not in wanted
+                                                        for p in references):
             raise CalibrationError("measure the CCC reference first (`polo calibrate ccc`): every other placement "
                                    "is checked against it")
+        if any(p.channel_hz is not None for p in wanted) and not callable(getattr(self.meter, "measure_on", None)):
+            raise CalibrationError("this meter measures on one reader channel only; calibrate several channels on "
+                                   "the channel-level emulator, or with one --channel-mhz")
         bar = TaskProgress("calibration", len(placements), done=len(records), stream=self.bar_stream,
                            mode=self.bar_mode if self.bar_stream is not None else "quiet")
-        h0 = None if ccc is None else ccc.snapshot.h
+        h0 = {p.channel_hz: records[p.index].snapshot.h for p in references if p.index in records}
         retried = 0
+        at: tuple[float, float, float] | None = None  # where the tag stands: channels of one position, one move
         for p in wanted:
-            self.positioner.move_to(p, len(placements))
-            neighbour = self._neighbour(p, placements, records, h0)
+            if p.position_m != at:
+                self.positioner.move_to(p, len(placements))
+                at = p.position_m
+            neighbour = self._neighbour(p, placements, records, h0.get(p.channel_hz))
             previous: np.ndarray | None = None  # coupling of the last attempt, when only the neighbour objected
             for attempt in range(self.limits.max_attempts):
                 if previous is not None:
                     self.positioner.move_to(p, len(placements))  # placed again: a repeat must not be the same slip
                 rng = np.random.default_rng([self.identity.seed, p.index, attempt])
-                m = self.meter.measure(p.position, p.packets, rng)
+                m = self._measure(p, rng)
                 training = p.step == "nearfar"
-                coupling = _coupling(self.array, h0, m.snapshot.h, p) if m.snapshot.valid else None
+                coupling = (_coupling(self.array, h0.get(p.channel_hz), m.snapshot.h, p) if m.snapshot.valid
+                            else None)
                 q = assess(m, p.packets, self.limits, check_snr=not training, coupling=coupling,
                            neighbour=neighbour)
                 silent = training and not m.snapshot.valid
@@ -160,7 +176,7 @@ class Session:
                     f"{self.limits.max_attempts} times: {'; '.join(q.problems)}; check the tag, reader and "
                     "antenna, then continue with --resume (the journal keeps the rest)")
             if p.step == "ccc":
-                h0 = records[p.index].snapshot.h
+                h0[p.channel_hz] = records[p.index].snapshot.h
             bar.advance("" if attempt == 0 else f"(accepted after {attempt + 1} attempts)",
                         description=STEP_NAMES[p.step])
         bar.close()
@@ -169,12 +185,20 @@ class Session:
                       f"{len(records)} of {len(placements)} in the journal")
         return records
 
+    def _measure(self, p: Placement, rng: np.random.Generator) -> Measurement:
+        if p.channel_hz is None:
+            return self.meter.measure(p.position, p.packets, rng)
+        return cast(ChannelMeter, self.meter).measure_on(p.channel_hz, p.position, p.packets, rng)
+
     def _neighbour(self, p: Placement, placements: list[Placement], records: dict[int, Record],
                    h0: np.ndarray | None) -> np.ndarray | None:
-        """The coupling of the adjacent placement already accepted: the plan's order puts it just before."""
+        """The coupling of the adjacent placement on the same channel already accepted: the plan's order puts
+        it just before (``stride`` placements before, one per channel)."""
         if p.step not in ("far", "near") or h0 is None:
             return None
-        for j in (p.index - 1, p.index + 1):
+        plan = self.identity.plan
+        stride = len(plan.far_channels_hz if p.step == "far" else plan.near_channels_hz)
+        for j in (p.index - stride, p.index + stride):
             if 0 <= j < len(placements) and placements[j].step == p.step and j in records:
                 if max(abs(a - b) for a, b in zip(p.grid, placements[j].grid, strict=True)) <= 1:
                     return _coupling(self.array, h0, records[j].snapshot.h, placements[j])
@@ -192,22 +216,13 @@ def build_calibration(array: ArrayDefinition, identity: Identity, records: dict[
         raise CalibrationError(f"the calibration is incomplete: {len(missing)} of {len(placements)} placements "
                                f"({', '.join(STEP_NAMES[s] for s in steps)}) are not measured; continue with --resume")
     by_step: dict[str, list[Placement]] = {s: [p for p in placements if p.step == s] for s in STEPS}
-    ccc = CccReference(h0=records[0].snapshot.h, distance_m=plan.ccc_distance_m)
+    models = [_channel_model(array, plan, by_step, records, f, limits) for f in plan.far_channels_hz]
+    own = models[plan.far_channels_hz.index(plan.near_channel_hz)]
+    ccc, cim_far = own.ccc, own.cim_far
 
-    far = by_step["far"]
-    theta = np.deg2rad(np.array([p.theta_deg for p in far], dtype=float))
-    h_far = ccc.apply(np.stack([records[p.index].snapshot.h for p in far]))
-    # h^c carries the placement's wavefront over the CCC reference's: both are known, and replaced by a plane wave.
-    geometry = np.stack([wavefront(array, p.position) for p in far]) / wavefront(array, placements[0].position)
-    cim_far = CimFar(theta, h_far / geometry * plane_wave(array, theta), np.inf)
-
-    xs, ys = plan.near_axes_m()
-    valid = plan.near_valid()
-    h_near = np.ones(valid.shape + (array.count,), dtype=complex)
-    for p in by_step["near"]:
-        h_near[p.grid] = ccc.apply(records[p.index].snapshot.h)
-    cim_near = CimNear(xs, ys, h_near, valid)
-    _validate(array, ccc, cim_far, cim_near, limits)
+    near = {f: _near_model(array, plan, [p for p in by_step["near"] if p.channel_hz == f], records,
+                           models[plan.far_channels_hz.index(f)].ccc, limits) for f in plan.near_channels_hz}
+    cim_near = near[plan.near_channel_hz]
 
     nrp = Nrp(array, ccc, cim_near, NrpConfig(cancel_paths=0))
     train = [(p, records[p.index]) for p in by_step["nearfar"] if records[p.index].status == "ok"]
@@ -230,21 +245,67 @@ def build_calibration(array: ArrayDefinition, identity: Identity, records: dict[
         switch=identity.switch,
         protocol_definition_hash=identity.protocol_definition_hash,
     )
-    return Calibration(metadata, ccc, cim_far, cim_near, rule)
+    channels = tuple(ChannelModel(float(f), m.ccc, m.cim_far, near.get(f) if plan.near_on_channels else None)
+                     for f, m in zip(plan.channels_hz, models, strict=False))
+    return Calibration(metadata, ccc, cim_far, cim_near, rule, channels)
 
 
-def _validate(array: ArrayDefinition, ccc: CccReference, far: CimFar, near: CimNear, limits: QualityLimits) -> None:
-    redo = "check the set-up (reflectors, tag orientation) and calibrate again"
+_REDO = "check the set-up (reflectors, tag orientation) and calibrate again"
+
+
+def _channel_model(array: ArrayDefinition, plan: CalibrationPlan, by_step: dict[str, list[Placement]],
+                   records: dict[int, Record], channel_hz: float | None, limits: QualityLimits) -> ChannelModel:
+    """The CCC reference (eq. 9) and the geometry-free far model of one channel, validated, at its wavelength."""
+    on = at_channel(array, channel_hz)
+    ref = next(p for p in by_step["ccc"] if p.channel_hz == channel_hz)
+    far = [p for p in by_step["far"] if p.channel_hz == channel_hz]
+    ccc = CccReference(h0=records[ref.index].snapshot.h, distance_m=plan.ccc_distance_m)
+    theta = np.deg2rad(np.array([p.theta_deg for p in far], dtype=float))
+    h_far = ccc.apply(np.stack([records[p.index].snapshot.h for p in far]))
+    # h^c carries the placement's wavefront over the CCC reference's: both are known, and replaced by a plane wave.
+    geometry = np.stack([wavefront(on, p.position) for p in far]) / wavefront(on, ref.position)
+    cim_far = CimFar(theta, h_far / geometry * plane_wave(on, theta), np.inf)
+    where = "" if channel_hz is None else f" on {channel_hz / 1e6:.3f} MHz"
+    _validate_far(ccc, cim_far, limits, where)
+    return ChannelModel(on.frequency_hz, ccc, cim_far)
+
+
+def _validate_far(ccc: CccReference, far: CimFar, limits: QualityLimits, where: str) -> None:
     if not (np.all(np.isfinite(ccc.h0)) and np.all(np.abs(ccc.h0) > 0)):
-        raise CalibrationError(f"the CCC reference has a silent or invalid element; {redo}")
-    models = [far.h, near.h[near.valid]]
-    if not all(np.all(np.isfinite(h)) for h in models):
-        raise CalibrationError(f"a model holds NaN or inf; {redo}")
+        raise CalibrationError(f"the CCC reference{where} has a silent or invalid element; {_REDO}")
+    if not np.all(np.isfinite(far.h)):
+        raise CalibrationError(f"the far model{where} holds NaN or inf; {_REDO}")
     far_corr = correlation(far.h[1:], far.h[:-1])
     if far_corr.size and float(far_corr.min()) < limits.min_model_correlation:
         lo, hi = np.rad2deg(far.theta_rad[int(np.argmin(far_corr)) + np.array([0, 1])])
-        raise CalibrationError(f"the far model changes abruptly between {lo:+.0f} and {hi:+.0f} deg (correlation "
-                               f"{far_corr.min():.2f}); {redo}")
+        raise CalibrationError(f"the far model{where} changes abruptly between {lo:+.0f} and {hi:+.0f} deg "
+                               f"(correlation {far_corr.min():.2f}); {_REDO}")
+    # The far arc passes 0 deg: geometry-free, its coupling there must be the CCC reference's, i.e. all ones.
+    zero = int(np.argmin(np.abs(far.theta_rad)))
+    if abs(far.theta_rad[zero]) < np.deg2rad(1.5):
+        g = far.h[zero] / np.mean(far.h[zero])
+        if float(np.max(np.abs(np.angle(g)))) > 0.3 or float(np.max(np.abs(np.abs(g) - 1.0))) > 0.3:
+            raise CalibrationError(f"the far arc at 0 deg{where} disagrees with the CCC reference (the tag moved, or "
+                                   f"the reference was measured elsewhere); {_REDO}")
+
+
+def _near_model(array: ArrayDefinition, plan: CalibrationPlan, near: list[Placement], records: dict[int, Record],
+                ccc: CccReference, limits: QualityLimits) -> CimNear:
+    """The CCC-calibrated near model of one channel's near placements, validated."""
+    xs, ys = plan.near_axes_m()
+    valid = plan.near_valid()
+    h_near = np.ones(valid.shape + (array.count,), dtype=complex)
+    for p in near:
+        h_near[p.grid] = ccc.apply(records[p.index].snapshot.h)
+    cim_near = CimNear(xs, ys, h_near, valid)
+    where = "" if near[0].channel_hz is None else f" on {near[0].channel_hz / 1e6:.3f} MHz"
+    _validate_near(array, cim_near, limits, where)
+    return cim_near
+
+
+def _validate_near(array: ArrayDefinition, near: CimNear, limits: QualityLimits, where: str) -> None:
+    if not np.all(np.isfinite(near.h[near.valid])):
+        raise CalibrationError(f"the near model{where} holds NaN or inf; {_REDO}")
     coupling = near.h * np.conj(array.ideal_channel(near.points_world_m))
     for axis in (0, 1):
         a = np.moveaxis(coupling, axis, 0)
@@ -252,15 +313,8 @@ def _validate(array: ArrayDefinition, ccc: CccReference, far: CimFar, near: CimN
         both = ok[1:] & ok[:-1]
         corr = correlation(a[1:][both], a[:-1][both])
         if corr.size and float(corr.min()) < limits.min_model_correlation:
-            raise CalibrationError(f"the near model changes abruptly between adjacent reference points "
-                                   f"(correlation {corr.min():.2f}); {redo}")
-    # The far arc passes 0 deg: geometry-free, its coupling there must be the CCC reference's, i.e. all ones.
-    zero = int(np.argmin(np.abs(far.theta_rad)))
-    if abs(far.theta_rad[zero]) < np.deg2rad(1.5):
-        g = far.h[zero] / np.mean(far.h[zero])
-        if float(np.max(np.abs(np.angle(g)))) > 0.3 or float(np.max(np.abs(np.abs(g) - 1.0))) > 0.3:
-            raise CalibrationError("the far arc at 0 deg disagrees with the CCC reference (the tag moved, or the "
-                                   f"reference was measured elsewhere); {redo}")
+            raise CalibrationError(f"the near model{where} changes abruptly between adjacent reference points "
+                                   f"(correlation {corr.min():.2f}); {_REDO}")
 
 
 def run_calibration(

@@ -2,10 +2,11 @@
 
 ``polo calibrate --out FILE`` runs every step and writes the file; ``polo calibrate STEP`` runs one step
 (``plan``, ``ccc``, ``far``, ``near``, ``nearfar``, ``finish``) on the journal ``FILE.journal.jsonl``;
-``--resume`` continues an interrupted run. Measurements come from the emulator's outdoor scene through the
-signal chain (``--emulated``) or at channel level (``--channel-level``, the default when no other source is
-named, fast enough for tests and the demo), or from the live session (``--live``); the tag is moved by the
-emulator, a person (``--operator``) or a ``--positioner CMD`` hook.
+``--resume`` continues an interrupted run; ``--channels fcc`` (a plan of ``hw/regions.toml``) or a list of MHz
+measures the CCC reference and the far arc on every channel a hopping reader visits. Measurements come from
+the emulator's outdoor scene through the signal chain (``--emulated``) or at channel level (``--channel-level``,
+the default when no other source is named, fast enough for tests and the demo), or from the live session
+(``--live``); the tag is moved by the emulator, a person (``--operator``) or a ``--positioner CMD`` hook.
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ from polo.calibration.fileformat import load_calibration, save_calibration, writ
 from polo.calibration.journal import Identity, Journal, JournalContents, read_journal
 from polo.calibration.meter import Meter, SnapshotMeterAdapter
 from polo.calibration.model import SwitchConfiguration, protocol_hash_text
-from polo.calibration.plan import STEPS, CalibrationPlan, make_plan, plan_csv
+from polo.calibration.plan import STEPS, CalibrationPlan, make_plan, plan_csv, resolve_channels
 from polo.calibration.positioner import AutomaticPositioner, CommandPositioner, OperatorPositioner, Positioner
 from polo.calibration.procedure import STEP_NAMES, Session, build_calibration, journal_path_for
 from polo.cli.common import (
@@ -36,6 +37,7 @@ from polo.cli.common import (
 from polo.cli.main import CommandTree, add_array_option
 from polo.cli.usrp_args import add_usrp_arguments
 from polo.errors import CalibrationError, DeviceError, PoloError
+from polo.sdr.emulator.measure import ChannelLevelTce
 from polo.sdr.emulator.physics import UNIT_SEED, ArrayPhysics
 from polo.sdr.emulator.scene import make_scene
 
@@ -57,7 +59,13 @@ def _options(p: argparse.ArgumentParser, suppress: bool) -> None:
     p.add_argument("--seed", type=non_negative_int, default=d(0),
                    help="seed of the emulated scene and measurement noise")
     p.add_argument("--channel-mhz", type=positive_float, default=d(None),
-                   help="the reader channel the calibration is for (default: the array definition's frequency)")
+                   help="the reader channel the calibration is for (default: the array definition's frequency); "
+                        "with --channels, the one the near grid is measured on")
+    p.add_argument("--channels", metavar="PLAN|LIST", default=d(None),
+                   help="measure the CCC reference and the far arc on every channel of a hopping reader: a plan of "
+                        "hw/regions.toml (fcc, china, etsi) or MHz separated by commas")
+    p.add_argument("--near-channels", action="store_true", default=d(False),
+                   help="with --channels, measure the near grid on every channel too (else on --channel-mhz only)")
     p.add_argument("--emulated", action="store_true", default=d(False),
                    help="measure on the emulated outdoor scene through the signal chain (board, IQ, receiver)")
     p.add_argument("--channel-level", action="store_true", default=d(False),
@@ -95,27 +103,66 @@ def register(tree: CommandTree) -> None:
     plot.add_argument("file", metavar="FILE")
     plot.add_argument("--out", metavar="DIR", required=True, dest="plot_dir", help="folder for the PNG files")
     plot.add_argument("--array", metavar="FILE", default=argparse.SUPPRESS)
+    ranges = steps.add_parser("range-check", help="far error at fixed ranges: the 3 m model against an oracle "
+                                                  "measured at each range (emulated)")
+    ranges.add_argument("--ranges-m", type=_floats, default=(2.0, 4.0, 6.0), help="ranges, m, separated by commas")
+    hops = steps.add_parser("hop-check", help="far error on a hopping reader's snapshots: a file per channel "
+                                              "against a file of one channel (emulated)")
+    hops.add_argument("--hop", metavar="PLAN", default="fcc", help="channel plan of hw/regions.toml")
+    hops.add_argument("--scene", default="room", help="emulated scene of the objects")
+    for sp in (ranges, hops):
+        sp.add_argument("--seed", type=non_negative_int, default=argparse.SUPPRESS, help="first seed (default 0)")
+        sp.add_argument("--seeds", type=positive_int, default=5, help="seeds --seed, --seed + 1, ...")
+        sp.add_argument("--points", type=positive_int, default=40, help="objects per seed (and range)")
+        sp.add_argument("--packets", type=positive_int, default=8, help="packets per snapshot")
+        sp.add_argument("--json", action="store_true", help="print one JSON object")
+        sp.add_argument("--array", metavar="FILE", default=argparse.SUPPRESS)
+    ranges.add_argument("--free-space", action="store_true", help="calibrate and place the objects in free space")
     p.set_defaults(handler=run, action=None)
 
 
-def _plan(args: argparse.Namespace) -> CalibrationPlan:
+def _floats(text: str) -> tuple[float, ...]:
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a list of numbers separated by commas") from None
+    if not values or not all(np.isfinite(v) and v > 0.5 for v in values):
+        raise argparse.ArgumentTypeError(f"{text!r}: every range must be a number of metres beyond 0.5")
+    return values
+
+
+def _plan(args: argparse.Namespace, array: ArrayDefinition) -> CalibrationPlan:
     if args.seed < 0:
         raise CalibrationError(f"--seed must be 0 or more, got {args.seed}")
     frequency_hz = None if args.channel_mhz is None else args.channel_mhz * 1e6
+    channels: tuple[float, ...] = ()
+    if getattr(args, "channels", None):
+        channels, frequency_hz = resolve_channels(args.channels, args.channel_mhz, array)
+    elif getattr(args, "near_channels", False):
+        raise CalibrationError("--near-channels needs --channels (the channels to measure the near grid on)")
     return CalibrationPlan(packets=args.packets, near_far_training_packets=args.training_packets,
-                           frequency_hz=frequency_hz)
+                           frequency_hz=frequency_hz, channels_hz=channels,
+                           near_on_channels=bool(getattr(args, "near_channels", False)))
 
 
-def _emulated_meter(array: ArrayDefinition, args: argparse.Namespace, signal: bool) -> Meter:
+def _emulated_meter(array: ArrayDefinition, args: argparse.Namespace, signal: bool,
+                    channel_hz: float | None = None) -> Meter:
+    """The emulated outdoor scene's meter, with the reader on ``channel_hz`` (None: the array's frequency; the
+    channels of a several-channel plan are set per placement)."""
     from polo.evaluation import channel_meter, signal_meter
 
     physics = ArrayPhysics.build(array, seed=UNIT_SEED)
-    factory = signal_meter if signal else channel_meter
-    return SnapshotMeterAdapter(factory(physics, make_scene("outdoor", seed=args.seed)))
+    scene = make_scene("outdoor", seed=args.seed)
+    if channel_hz is None or channel_hz == array.frequency_hz:
+        return SnapshotMeterAdapter((signal_meter if signal else channel_meter)(physics, scene))
+    if signal:
+        raise CalibrationError(f"the emulated signal chain runs on the array's {array.frequency_hz / 1e6:.3f} MHz; "
+                               "calibrate another --channel-mhz at channel level (without --emulated)")
+    return SnapshotMeterAdapter(ChannelLevelTce(physics, scene, channel_hz=channel_hz))
 
 
 def _source(array: ArrayDefinition, args: argparse.Namespace) -> tuple[Meter, Positioner, Identity]:
-    plan = _plan(args)
+    plan = _plan(args, array)
     if args.live:
         if args.emulated or args.channel_level:
             raise CalibrationError("choose one of --live, --emulated and --channel-level")
@@ -131,6 +178,9 @@ def _source(array: ArrayDefinition, args: argparse.Namespace) -> tuple[Meter, Po
                                   else OperatorPositioner())
         return meter, positioner, identity
     signal = args.emulated and not args.channel_level
+    if signal and plan.channels_hz:
+        raise CalibrationError("the emulated signal chain runs on one reader channel; calibrate --channels at "
+                               "channel level (without --emulated)")
     method = "emulated signal chain" if signal else "channel-level emulator"
     identity = Identity.make(array, plan, seed=args.seed, method=method, scene="outdoor",
                              switch=SwitchConfiguration.default(array.count),
@@ -141,7 +191,8 @@ def _source(array: ArrayDefinition, args: argparse.Namespace) -> tuple[Meter, Po
         positioner = OperatorPositioner()
     else:
         positioner = AutomaticPositioner()
-    return _emulated_meter(array, args, signal), positioner, identity
+    single = None if plan.channels_hz else plan.frequency_hz
+    return _emulated_meter(array, args, signal, single), positioner, identity
 
 
 def _paths(args: argparse.Namespace) -> tuple[Path | None, Path]:
@@ -177,8 +228,10 @@ def run(args: argparse.Namespace) -> int:
         return _run_check(args)
     if args.action == "plot":
         return _run_plot(args)
+    if args.action in ("range-check", "hop-check"):
+        return _run_comparison(args)
     array = array_from(args)
-    plan = _plan(args)
+    plan = _plan(args, array)
     placements = make_plan(plan)
     if args.plan_only or args.action == "plan":
         counts = {s: sum(p.step == s for p in placements) for s in STEPS}
@@ -240,7 +293,8 @@ def _finish(array: ArrayDefinition, out: Path | None, journal_path: Path, identi
              f"{statuses.count('silent')} training placements unanswered, worst element SNR {min(snr):.1f} dB, "
              f"near/far rule {cal.near_far.count_threshold:g} points above Gamma {cal.near_far.gamma_level:g} "
              f"({cal.near_far.training_accuracy:.0%} of the training placements right)")
-    progress(f"wrote {path} (array {array.name}, {cal.metadata.method})")
+    channels = f", {len(cal.channels)} channels" if cal.channels else ""
+    progress(f"wrote {path} (array {array.name}, {cal.metadata.method}{channels})")
     return 0
 
 
@@ -265,4 +319,26 @@ def _run_plot(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     for path in coupling_figures(array, cal, out):
         progress(f"wrote {path}")
+    return 0
+
+
+def _run_comparison(args: argparse.Namespace) -> int:
+    """``range-check`` (is the far model geometry-free?) and ``hop-check`` (what a model per channel buys)."""
+    array = array_from(args)
+    first = getattr(args, "seed", 0)
+    seeds = tuple(range(first, first + args.seeds))
+    if args.action == "range-check":
+        from polo.calibration.range_check import RangeCheck, range_check
+
+        check = RangeCheck(ranges_m=args.ranges_m, seeds=seeds, points=args.points, packets=args.packets,
+                           multipath=not args.free_space)
+        report = range_check(array, check, progress=progress)
+    else:
+        from polo.calibration.hop_check import HopCheck, hop_check
+        from polo.sdr.gen2.regions import channel_plan
+
+        channel_plan(args.hop)  # a one-line error naming the known plans
+        report = hop_check(array, HopCheck(hop=args.hop, scene=args.scene, seeds=seeds, points=args.points,
+                                           packets=args.packets), progress=progress)
+    emit_report(report, args.json)
     return 0

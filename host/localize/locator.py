@@ -1,11 +1,18 @@
-"""The POLO localization pipeline of Fig. 7 on one snapshot: CCC, near/far decision, then SSDE or NRP."""
+"""The POLO localization pipeline of Fig. 7 on one snapshot: CCC, near/far decision, then SSDE or NRP.
+
+A hopping reader's snapshots carry their channel: the far fix uses the CCC reference and far model of that
+channel (:meth:`polo.calibration.model.Calibration.far_model`), at that channel's wavelength; a channel the file
+does not hold is served by the nearest one and the fix is flagged ("channel_not_calibrated"). The near fix
+likewise uses the near model of the snapshot's channel when the file has one per channel, else the file's own
+(flagged when the snapshot is on another channel); the near/far rule is the file's own channel's.
+"""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 from polo.array import ArrayDefinition
-from polo.calibration.model import Calibration
+from polo.calibration.model import Calibration, at_channel
 from polo.errors import CalibrationError
 from polo.localize.doa import DirectionFix, SsdeConfig
 from polo.localize.nrp import LocationFix, Nrp, NrpConfig
@@ -24,7 +31,7 @@ class Fix:
 
 
 class Locator:
-    """SSDE and NRP built once for an array and its calibration."""
+    """SSDE and NRP built once for an array and its calibration (SSDE once per calibrated channel, when used)."""
 
     def __init__(self, array: ArrayDefinition, calibration: Calibration, ssde: SsdeConfig = SsdeConfig(),
                  nrp: NrpConfig = NrpConfig()):
@@ -35,15 +42,48 @@ class Locator:
             )
         self.array = array
         self.calibration = calibration
-        self.ssde = Ssde(array, calibration.ccc, calibration.cim_far, ssde)
-        self.nrp = Nrp.from_calibration(array, calibration, nrp)
+        self.ssde_config = ssde
+        self.ssde = self._far_ssde(calibration.metadata.frequency_hz)
+        self._by_channel: dict[float, Ssde] = {calibration.far_model(None).channel_hz: self.ssde}
+        self.nrp_config = nrp
+        self.nrp = Nrp.from_calibration(at_channel(array, calibration.metadata.frequency_hz), calibration, nrp)
+        self._nrp_by_channel: dict[float, Nrp] = {}
+
+    def _far_ssde(self, channel_hz: float) -> Ssde:
+        choice = self.calibration.far_model(channel_hz)
+        return Ssde(at_channel(self.array, choice.channel_hz), choice.ccc, choice.cim_far, self.ssde_config)
+
+    def ssde_for(self, channel_hz: float | None) -> tuple[Ssde, tuple[str, ...]]:
+        """SSDE on the model of the snapshot's channel, and the flags of that choice."""
+        choice = self.calibration.far_model(channel_hz)
+        if choice.channel_hz not in self._by_channel:
+            self._by_channel[choice.channel_hz] = self._far_ssde(choice.channel_hz)
+        return self._by_channel[choice.channel_hz], choice.flags
+
+    def nrp_for(self, channel_hz: float | None) -> tuple[Nrp, tuple[str, ...]]:
+        """NRP on the near model of the snapshot's channel (the file's own without one per channel), and the
+        flags of that choice."""
+        view, f, flags = self.calibration.near_model(channel_hz)
+        if view is self.calibration:
+            return self.nrp, flags
+        if f not in self._nrp_by_channel:
+            self._nrp_by_channel[f] = Nrp.from_calibration(at_channel(self.array, f), view, self.nrp_config)
+        return self._nrp_by_channel[f], flags
 
     def is_near(self, snapshot: ChannelSnapshot) -> bool:
-        """POLO III-G on the snapshot's similarity map."""
-        gamma = self.nrp.similarity(self.calibration.ccc.calibrate(snapshot))
-        return self.calibration.near_far.is_near(gamma)
+        """POLO III-G on the snapshot's similarity map (its channel's near model and CCC reference)."""
+        nrp, _ = self.nrp_for(snapshot.channel_hz)
+        return self.calibration.near_far.is_near(nrp.similarity(nrp.ccc.calibrate(snapshot)))
 
     def locate(self, snapshot: ChannelSnapshot) -> Fix:
         if self.is_near(snapshot):
-            return Fix(snapshot.epc, True, None, self.nrp.estimate(snapshot))
-        return Fix(snapshot.epc, False, self.ssde.estimate(snapshot), None)
+            nrp, flags = self.nrp_for(snapshot.channel_hz)
+            location = nrp.estimate(snapshot)
+            if flags:
+                location = replace(location, flags=location.flags + flags)
+            return Fix(snapshot.epc, True, None, location)
+        ssde, flags = self.ssde_for(snapshot.channel_hz)
+        direction = ssde.estimate(snapshot)
+        if flags:
+            direction = replace(direction, flags=direction.flags + flags)
+        return Fix(snapshot.epc, False, direction, None)

@@ -46,7 +46,9 @@ A hopping reader (``hop``: a :class:`HopSchedule` from a regional plan, ``hw/reg
 on the channel of its time: the array, the scene and the reader's field are all solved at that carrier (the
 array's wires keep their physical lengths, so its coupling changes with frequency as the real one does), and
 each snapshot is tagged with its ``channel_hz``. The reader pauses its inventory around a hop, so the packets
-of one snapshot never straddle one: a snapshot that would is started at the next dwell instead.
+of one snapshot never straddle one: a snapshot that would is started at the next dwell instead. A reader held
+on one channel (``channel_hz``, or :meth:`ChannelLevelTce.at_channel`: what a calibration over a hopping
+reader's channels measures with) is solved at that carrier the same way.
 
 The slot and packet numbers: 50 us slots (POLO section III-B); a 5 us guard drops the switching
 transient (BF1101WR switches in nanoseconds; the USRP's decimation filters ring for about 10 samples at
@@ -164,11 +166,15 @@ class ChannelLevelTce:
     """TCE estimates for object tags in one scene, with noise and background drift."""
 
     def __init__(self, physics: ArrayPhysics, scene: Scene, config: MeasurementConfig = MeasurementConfig(),
-                 hop: HopSchedule | None = None) -> None:
+                 hop: HopSchedule | None = None, channel_hz: float | None = None) -> None:
+        if hop is not None and channel_hz is not None:
+            raise PoloError("a reader either hops or stays on one channel: give hop or channel_hz, not both")
         self.physics = physics
         self.scene = scene if config.drift else scene.without_drift()
         self.config = config
         self.hop = hop
+        self.channel_hz = None if channel_hz is None else float(channel_hz)
+        self._at_channel: dict[float, ChannelLevelTce] = {}
         n = physics.array.count
         self.states = np.vstack([np.zeros(n, dtype=bool), np.eye(n, dtype=bool)])
         ref_scene = Scene("reference")       # the SNR is defined in free space, whatever the scene
@@ -176,6 +182,13 @@ class ChannelLevelTce:
         self._illumination_ref = abs(self.illumination(ref_pos[None, :], ref_scene)[0])
         self.reference_amplitude = self.tag_amplitude(ref_pos, ref_scene)
         self.sigma_w = self.reference_amplitude * 10.0 ** (-config.snr_db / 20.0) if config.noise else 0.0
+
+    def at_channel(self, channel_hz: float) -> ChannelLevelTce:
+        """This measurement (physics, scene, config) with the reader held on ``channel_hz``; memoised."""
+        f = float(channel_hz)
+        if f not in self._at_channel:
+            self._at_channel[f] = ChannelLevelTce(self.physics, self.scene, self.config, channel_hz=f)
+        return self._at_channel[f]
 
     def tag_amplitude(self, tag_position_m: np.ndarray, scene: Scene | None = None) -> float:
         """|tag signal| at the receiver in t_0 (all shorted) for a tag at ``tag_position_m`` (3,): the budget's
@@ -230,6 +243,8 @@ class ChannelLevelTce:
         if self.hop is not None:
             starts = self.hop.within_dwell(starts, (packets - 1) / rate)
             channels = self.hop.channel_hz(starts)
+        elif self.channel_hz is not None:
+            channels = np.full(b, self.channel_hz)
         packet_times = starts[:, None] + np.arange(packets)[None, :] / rate
         amp = np.empty(b, dtype=complex)
         h_t = np.empty((b, packets, self.states.shape[0]), dtype=complex)

@@ -1,20 +1,20 @@
-"""Half-band pre-decimation: the front end's first stages whenever its decimation is even and the halved rate
-stays ``HALFBAND_MARGIN`` times over the band it keeps (at the N210's top rates above all).
+"""The front end's decimator (correction, mixing and a polyphase FIR fused in one compiled pass) and the
+half-band design of its taps at the N210's top rates.
 
-At the N210's top rates the channel filter's overlap-save transforms every input sample, which made the front
-end the receiver's costliest stage (about 0.5 s of CPU per second of a 25 MS/s capture). The tag's band is a
-few hundred kHz wide, so the rate is first halved by half-band filters (a short symmetric FIR whose every other
-tap is zero: 4.5 products per output) while the band the output keeps stays far from their transition,
-and the channel filter then runs at the lower rate. DC and IQ correction and the mixing of the carrier to 0 Hz
-are fused into the first pass (compiled loops, numba), so the input is read once. On the shared 2-core machine
-this was written on, the cascade measured no faster than the single overlap-save (0.52 against 0.48 s of CPU
-per second at 25 MS/s): the compiled loops ran at 5-14 ns per sample there against 1.5 ns for the same loop
-timed alone, so the gain is still to be measured on a quiet machine.
+The channel filter is a low-pass whose output is kept at one sample in ``decimation``: a polyphase (direct,
+decimating) FIR computes only those outputs, each a dot product of the taps with the input window around it,
+so its cost is taps / decimation products per input sample whatever the decimation. The samples are
+corrected (DC, IQ) and mixed to 0 Hz in cache-sized chunks just before the products, so the input is read
+once and no full-rate array is written. Timed alone on the shared 2-core machine (CPU time, 4 M samples of
+an emulated capture), it takes 2.3 ns per input sample at 25 MS/s and 3.3 ns at 4 MS/s, where the
+half-band passes and an overlap-save FFT after them took 7.3 ns at 25 MS/s and the overlap-save FFT alone
+11 ns at 4 MS/s.
 
-A cascade of filters and decimators is one filter at the input rate followed by one decimator (the noble
-identities: H2(z) after decimation by 2 is H2(z^2) before it), so the front end's ``taps`` stay the
-equivalent input-rate filter (:func:`cascade_taps`) that the TCE references and the noise model use.
-"""
+Where the decimation is even and the halved rate stays ``HALFBAND_MARGIN`` times over the band, the taps are
+those of half-band stages followed by a shorter channel filter (the noble identities: H2(z) after decimation
+by 2 is H2(z^2) before it, :func:`cascade_taps`): at 25 MS/s they reach 78 dB of alias rejection where a
+windowed sinc of the same span stops near 53 dB. :func:`predecimate` runs the stages themselves, as
+separate passes."""
 
 from __future__ import annotations
 
@@ -187,3 +187,94 @@ def predecimate(x: np.ndarray, stages: int, dc: complex = 0j, cross: float = 0.0
     for _ in range(stages - 1):
         zr, zi = _halfband(zr, zi, hb)
     return _joined(zr, zi)
+
+
+# Outputs per chunk of :func:`_mix_decimate`: its corrected and mixed input, (chunk - 1) decimation + taps
+# samples, stays in the CPU's cache.
+CHUNK_OUTPUTS = 256
+
+
+@numba.njit(cache=True, nogil=True, fastmath=True)
+def _mix_decimate(x: np.ndarray, dc_re: float, dc_im: float, cross: float, scale: float, omega: float,
+                  start: float, taps_reversed: np.ndarray, d: int, y: np.ndarray) -> None:
+    """y[j] = sum_m h[m] z[j d + c - m] (c = (taps - 1) / 2, z zero outside x) for z the corrected input
+    (x - dc, Q' = scale (Q - cross I)) times exp(-j omega (start + n)); ``x`` interleaved float32.
+
+    Per chunk of outputs, z over the chunk's input window is built in two small split buffers (its phasor
+    the chunk's own, from its absolute sample count, times a table of the tone), then each output is the dot
+    product of the reversed taps with a contiguous window (a vector reduction: a loop over outputs with
+    strided input, or the taps' symmetry read backwards, each ran 2.5-6 times slower; four outputs per pass
+    on indices instead of views did not vectorise)."""
+    n = x.size // 2
+    taps = taps_reversed.size
+    c = (taps - 1) // 2
+    n_out = y.size
+    width = (CHUNK_OUTPUTS - 1) * d + taps
+    br = np.zeros(width, dtype=np.float32)
+    bi = np.zeros(width, dtype=np.float32)
+    tab_re = np.empty(width, dtype=np.float32)
+    tab_im = np.empty(width, dtype=np.float32)
+    for t in range(width):
+        tab_re[t] = np.cos(omega * t)
+        tab_im[t] = -np.sin(omega * t)
+    dr, di = np.float32(dc_re), np.float32(dc_im)
+    cr, sc = np.float32(cross), np.float32(scale)
+    two_pi = 2.0 * np.pi
+    for j0 in range(0, n_out, CHUNK_OUTPUTS):
+        # Buffer entry t is z at input index first + t.
+        first = j0 * d - c
+        phase = np.mod(omega * (start + first), two_pi)
+        ar, ai = np.float32(np.cos(phase)), np.float32(-np.sin(phase))
+        lo, hi = max(0, -first), max(0, min(width, n - first))
+        br[:lo] = 0
+        bi[:lo] = 0
+        br[hi:] = 0
+        bi[hi:] = 0
+        # On views: flat loops over distinct arrays, which the compiler vectorises.
+        xs = x[2 * (first + lo) : 2 * (first + hi)]
+        zr, zi = br[lo:hi], bi[lo:hi]
+        tr, ti = tab_re[lo:hi], tab_im[lo:hi]
+        for t in range(hi - lo):
+            re = xs[2 * t] - dr
+            im = sc * ((xs[2 * t + 1] - di) - cr * re)
+            pr = ar * tr[t] - ai * ti[t]
+            pi = ar * ti[t] + ai * tr[t]
+            zr[t] = re * pr - im * pi
+            zi[t] = re * pi + im * pr
+        outputs = min(CHUNK_OUTPUTS, n_out - j0)
+        for j in range(0, outputs - 1, 2):
+            # Two outputs per pass share the taps' loads (a quarter faster than one).
+            ur, ui = br[j * d : j * d + taps], bi[j * d : j * d + taps]
+            vr, vi = br[j * d + d : j * d + d + taps], bi[j * d + d : j * d + d + taps]
+            s0r = s0i = s1r = s1i = np.float32(0.0)
+            for m in range(taps):
+                h = taps_reversed[m]
+                s0r += h * ur[m]
+                s0i += h * ui[m]
+                s1r += h * vr[m]
+                s1i += h * vi[m]
+            y[j0 + j] = complex(s0r, s0i)
+            y[j0 + j + 1] = complex(s1r, s1i)
+        if outputs % 2:
+            j = outputs - 1
+            ur, ui = br[j * d : j * d + taps], bi[j * d : j * d + taps]
+            s0r = s0i = np.float32(0.0)
+            for m in range(taps):
+                s0r += taps_reversed[m] * ur[m]
+                s0i += taps_reversed[m] * ui[m]
+            y[j0 + j] = complex(s0r, s0i)
+
+
+def mix_decimate(x: np.ndarray, taps: np.ndarray, decimation: int, dc: complex = 0j, cross: float = 0.0,
+                 scale: float = 1.0, omega: float = 0.0, start: float = 0.0) -> np.ndarray:
+    """``x`` corrected (DC, IQ: :meth:`polo.sdr.frontend.FrontEnd.correct`), mixed by exp(-j omega (start + n)),
+    filtered by the odd-length ``taps`` about their centre (zeros beyond the ends of x) and decimated: output
+    j is input sample j ``decimation`` (complex64, ceil(len(x) / decimation) samples)."""
+    h = np.ascontiguousarray(np.asarray(taps, dtype=np.float32)[::-1])
+    xf = np.ascontiguousarray(x, dtype=np.complex64).view(np.float32)
+    # Allocated here, not in the compiled loop: numpy asks the kernel for huge pages on large arrays, where
+    # the compiled runtime's own 4 kB pages cost a page fault each on first write.
+    y = np.empty(-(-xf.size // 2 // decimation), dtype=np.complex64)
+    _mix_decimate(xf, float(np.real(dc)), float(np.imag(dc)), float(cross), float(scale), float(omega),
+                  float(start), h, int(decimation), y)
+    return y

@@ -23,7 +23,9 @@ from scipy import signal
 
 from polo.errors import PoloError
 from polo.peaks import parabolic_offset
-from polo.sdr.decimation import HALFBAND_TAPS, cascade_taps, halfband_stages, predecimate
+from polo.sdr.decimation import HALFBAND_TAPS, cascade_taps, halfband_stages, mix_decimate
+from polo.sdr.kernels import tce as tce_kernels
+from polo.sdr.kernels.baseband import dc_and_iq_moments
 
 
 class NoCarrierError(PoloError):
@@ -80,7 +82,7 @@ class FrontEndConfig:
         check_rate_carries(sample_rate_hz, blf_hz)
         decimation = max(1, int(sample_rate_hz // max(MIN_OUTPUT_RATE_HZ, 8 * blf_hz)))
         out = sample_rate_hz / decimation
-        # The overlap-save filter's cost hardly depends on the taps.
+        # The decimating FIR costs taps / decimation products per input sample: about 16 at every rate.
         return cls(sample_rate_hz=sample_rate_hz, decimation=decimation,
                    bandwidth_hz=min(0.4 * out, max(2.5 * blf_hz, 0.1 * out)),
                    filter_taps=max(33, 16 * decimation + 1))
@@ -128,13 +130,9 @@ def rotator(n: int, omega: float, start: float = 0) -> np.ndarray:
     return (outer.astype(np.complex64)[:, None] * inner[None, :]).ravel()[:n]
 
 
-def _iq_moments(z: np.ndarray) -> tuple[float, float]:
-    """(cross, scale) with Q' = scale (Q - cross I) uncorrelated with I and of I's power."""
-    i = z.real.astype(np.float64)
-    q = z.imag.astype(np.float64)
-    a = float(i @ i)
-    c = float(i @ q)
-    b = float(q @ q)
+def _iq_correction(a: float, c: float, b: float) -> tuple[float, float]:
+    """(cross, scale) with Q' = scale (Q - cross I) uncorrelated with I and of I's power, from the moments
+    a = sum I^2, c = sum I Q, b = sum Q^2."""
     cross = c / a
     rest = b - c * c / a
     return cross, float(np.sqrt(a / rest)) if rest > 0 else 1.0
@@ -146,27 +144,20 @@ class FrontEnd:
     def __init__(self, config: FrontEndConfig = FrontEndConfig()) -> None:
         self.config = config
         # Where the decimation is even and the halved rate stays clear of the band (:mod:`polo.sdr.decimation`:
-        # at the top rates above all), the rate is first halved by half-band stages and the
-        # channel filter runs after them, with as many taps less as keep the cascade's span that of
-        # ``filter_taps`` input samples (a slot's step is smeared over it).
+        # at the top rates above all), the taps are half-band stages' followed by a channel filter at the
+        # halved rate, with as many taps less as keep the cascade's span that of ``filter_taps`` input samples
+        # (a slot's step is smeared over it).
         self.stages = halfband_stages(config.sample_rate_hz, config.decimation, config.bandwidth_hz)
         pre = 1 << self.stages
         mid_rate_hz = config.sample_rate_hz / pre
         span = (config.filter_taps - 1 - (HALFBAND_TAPS - 1) * (pre - 1)) // pre
         final_taps = config.filter_taps if pre == 1 else max(3, span | 1)
         self._final = signal.firwin(final_taps, config.bandwidth_hz / (mid_rate_hz / 2)).astype(np.float32)
-        # The whole cascade as one input-rate filter: what the TCE references and the noise model see.
-        self.taps = self._final if pre == 1 else cascade_taps(self.stages, self._final.astype(np.float64)).astype(
-            np.float32)
-        d = self._final_decimation = config.decimation // pre
-        # Overlap-save frames: a multiple of the decimation, at least 1024 and four times the taps' span; the
-        # 1 / decimation of the spectral fold is taken into the taps' spectrum.
-        self._lead = -(-(self._final.size - 1) // d) * d
-        self._fft_len = d << max(int(np.ceil(np.log2(max(1024, 4 * self._lead) / d))), 0)
-        self._spectrum_at_dc = self._moved_spectrum(0.0)
-        # Zeros either side of a block before the half-band stages, a whole number of outputs: the stages' own
-        # tails then reach the channel filter, so the cascade equals :attr:`taps` up to the block's ends.
-        self._pad = -(-(self.taps.size // 2) // config.decimation) * config.decimation if self.stages else 0
+        # The whole cascade as one input-rate filter, run as one decimating FIR (:func:`mix_decimate`); also
+        # what the TCE references and the noise model see.
+        taps = self._final if pre == 1 else cascade_taps(self.stages, self._final.astype(np.float64))
+        self.taps = np.asarray(taps, dtype=np.float32)
+        self._step = np.cumsum(self.taps.astype(np.float64))
 
     @property
     def noise_excess(self) -> float:
@@ -208,8 +199,8 @@ class FrontEnd:
         rotating = cycles >= 20
         if rotating:
             whole = int(round(np.floor(cycles) / abs(coarse_hz) * cfg.sample_rate_hz))
-            dc = complex(np.mean(x[:whole]))
-            cross, scale = _iq_moments(x[::3] - dc)
+            dc, a, c, b = dc_and_iq_moments(np.ascontiguousarray(x, dtype=np.complex64), whole, 3)
+            cross, scale = _iq_correction(a, c, b)
         else:
             # A carrier near 0 Hz and the DC offset are one constant: keep both (the slot levels absorb it).
             dc, cross, scale = 0j, 0.0, 1.0
@@ -219,9 +210,9 @@ class FrontEnd:
                                rotating=rotating)
 
     @staticmethod
-    def correct(x: np.ndarray, dc: complex, cross: float, scale: float, out: np.ndarray | None = None) -> np.ndarray:
-        """DC removed and IQ imbalance undone: Q' = scale * (Q - cross * I) (complex64, into ``out`` if given)."""
-        z = np.subtract(np.asarray(x, dtype=np.complex64), np.complex64(dc), out=out)
+    def correct(x: np.ndarray, dc: complex, cross: float, scale: float) -> np.ndarray:
+        """DC removed and IQ imbalance undone: Q' = scale * (Q - cross * I) (complex64)."""
+        z = np.subtract(np.asarray(x, dtype=np.complex64), np.complex64(dc))
         if cross == 0.0 and scale == 1.0:
             return z
         q = z.imag  # a view: corrected in place
@@ -268,104 +259,41 @@ class FrontEnd:
 
     def channel_filter(self, x: np.ndarray) -> np.ndarray:
         """Linear-phase low-pass around the carrier, delay compensated, decimated: output sample j is input
-        sample j * decimation (complex64); the filter is :attr:`taps` (the half-band stages and the channel
-        filter after them)."""
-        x = np.asarray(x, dtype=np.complex64)
-        if self.stages == 0:
-            return self._decimating_filter(x)
-        return self._trim(self._decimating_filter(predecimate(x, self.stages, pad=self._pad)), x.size)
-
-    def _trim(self, y: np.ndarray, n: int) -> np.ndarray:
-        """The outputs of a block of ``n`` input samples out of those of the block padded by ``_pad``."""
-        first = self._pad // self.config.decimation
-        return y[first : first + -(-n // self.config.decimation)]
-
-    def _moved_spectrum(self, omega: float) -> np.ndarray:
-        """Spectrum of the channel filter's taps moved to ``omega`` (rad per sample at its input) about their
-        centre, over the fold's 1 / decimation (one short FFT per block: the carrier's frequency is refined in
-        every block)."""
-        centre = (self._final.size - 1) // 2
-        taps = self._final * np.exp(1j * omega * (np.arange(self._final.size) - centre))
-        return (sfft.fft(taps, self._fft_len) / self._final_decimation).astype(np.complex64)
-
-    def _decimating_filter(self, x: np.ndarray, omega: float = 0.0, dc: complex = 0j, cross: float = 0.0,
-                           scale: float = 1.0) -> np.ndarray:
-        """:meth:`channel_filter` of x (complex64) after :meth:`correct` with ``dc``, ``cross``, ``scale``,
-        centred on ``omega`` rad per input sample: the output is still to be mixed down by omega.
-
-        Overlap-save that computes only the kept samples: each frame's spectrum is folded to 1/decimation of
-        its length before the inverse FFT (aliasing in frequency is decimation in time), which halves the
-        inverse transforms at decimation 2. Filtering with the taps moved to the carrier and mixing the
-        output is filtering the mixed input: the mixer then runs at the output rate. After half-band stages,
-        x is at their output rate and only the channel filter's own decimation is left.
-        """
-        d = self._final_decimation
-        size, lead = self._fft_len, self._lead
-        n = x.size
-        n_out = -(-n // d)
-        if n_out == 0:
-            return np.zeros(0, dtype=np.complex64)
-        # A frame's outputs from circular index `lead` (the first multiple of d past the wrapped part) on;
-        # the input is delayed so that they are the kept samples half + j * d.
-        step = size - lead
-        frames = -(-n_out // (step // d))
-        xp = np.empty((frames - 1) * step + size, dtype=np.complex64)
-        delay = lead - (self._final.size - 1) // 2
-        xp[:delay] = 0
-        self.correct(x, dc, cross, scale, out=xp[delay : delay + n])
-        xp[delay + n :] = 0
-        view = np.lib.stride_tricks.as_strided(xp, (frames, size), (step * xp.itemsize, xp.itemsize),
-                                               writeable=False)
-        spec = sfft.fft(view, axis=1)
-        spec *= self._spectrum_at_dc if omega == 0.0 else self._moved_spectrum(omega)
-        part = size // d
-        folded = spec[:, :part]
-        for i in range(1, d):
-            folded += spec[:, i * part : (i + 1) * part]
-        y = sfft.ifft(folded, axis=1, overwrite_x=True)
-        return np.ascontiguousarray(y[:, lead // d :].ravel()[:n_out])
+        sample j * decimation (complex64); the filter is :attr:`taps` (zeros beyond the ends of x)."""
+        return mix_decimate(x, self.taps, self.config.decimation)
 
     def filter_waveform(self, w: np.ndarray) -> np.ndarray:
         """A real reference waveform sampled at the input rate through the same filter and decimation."""
         return self.filter_waveforms([w])[0]
 
     def filter_waveforms(self, waves: list[np.ndarray]) -> list[np.ndarray]:
-        """:meth:`filter_waveform` of every waveform, in one pass of the channel filter (single precision: the
-        waveforms are +-1 chips, and the LS fits against them need nothing near 1e-7).
-
-        The taps are real, so two waveforms go through at once as the real and imaginary parts of one
-        signal; the waveforms of each part lie end to end, each at a multiple of the decimation and
-        followed by more zeros than the taps span, so no output sees a neighbour.
-        """
-        if not waves:
-            return []
+        """:meth:`filter_waveform` of every waveform (each zero beyond its ends), computed at the output rate
+        from the waveforms' jumps (:func:`polo.sdr.kernels.tce.filtered_jumps`): the re-encoded replies are
+        piecewise constant, so an output costs a few products per chip edge in the taps' span, not one
+        per tap (single precision out: the LS fits against them need nothing near 1e-7)."""
         d = self.config.decimation
-        gap = -(-self.taps.size // d) * d
-        spans = np.array([-(-w.size // d) * d + gap for w in waves])
-        lane = np.arange(len(waves)) % 2
-        offset = np.zeros(len(waves), dtype=np.int64)
-        for k in (0, 1):
-            offset[k::2] = np.cumsum(spans[k::2]) - spans[k::2]
-        x = np.zeros(int(np.max(offset + spans)), dtype=np.complex64)
-        parts = (x.real, x.imag)
-        for w, k, o in zip(waves, lane.tolist(), offset.tolist(), strict=True):
-            parts[k][o : o + w.size] = w
-        y = self.channel_filter(x)
-        out = (y.real, y.imag)
-        return [out[k][o // d : o // d + -(-w.size // d)]
-                for w, k, o in zip(waves, lane.tolist(), offset.tolist(), strict=True)]
+        # One call per waveform: cheaper than joining them (a copy of every input-rate sample).
+        out = []
+        for w in waves:
+            flat = np.ascontiguousarray(w).reshape(-1)
+            out.append(tce_kernels.filtered_jumps(*tce_kernels.wave_jumps(flat), flat.size, self._step, d))
+        return out
+
+    def filter_steps(self, starts: list[np.ndarray], levels: list[np.ndarray], lengths: list[int]) -> list[np.ndarray]:
+        """:meth:`filter_waveforms` of waveforms given by their steps, never sampled at the input rate: wave r
+        holds ``levels[r][i]`` from input sample ``starts[r][i]`` (ascending, >= 0) to the next start and is
+        zero before the first and from ``lengths[r]`` on (the chips of a re-encoded reply and where each
+        begins)."""
+        d = self.config.decimation
+        return [tce_kernels.filtered_jumps(*tce_kernels.step_jumps(np.asarray(s, dtype=np.int64),
+                                                                   np.asarray(v, dtype=np.float64), int(n)),
+                                           int(n), self._step, d)
+                for s, v, n in zip(starts, levels, lengths, strict=True)]
 
     def process(self, samples: np.ndarray, start_sample: int, carrier: CarrierEstimate) -> np.ndarray:
-        """DC and IQ imbalance removed, carrier at 0 Hz, channel filtered and decimated (complex64); the mixer's
-        phase counts from sample 0 of the capture (each slot's carrier phase is measured again downstream)."""
+        """DC and IQ imbalance removed, carrier at 0 Hz, channel filtered and decimated (complex64), in one
+        pass (:func:`polo.sdr.decimation.mix_decimate`); the mixer's phase counts from sample 0 of the capture
+        (each slot's carrier phase is measured again downstream)."""
         omega = 2 * np.pi * carrier.freq_hz / self.config.sample_rate_hz
-        if self.stages:
-            # Corrected and mixed to 0 Hz in the half-band stages' first pass, at the input rate.
-            z = predecimate(samples, self.stages, carrier.dc, carrier.iq_cross, carrier.iq_scale, omega,
-                            start_sample, self._pad)
-            return self._trim(self._decimating_filter(z), len(samples))
-        y = self._decimating_filter(np.asarray(samples, dtype=np.complex64), omega, carrier.dc, carrier.iq_cross,
-                                    carrier.iq_scale)
-        d = self.config.decimation
-        y *= rotator(y.size, -omega * d, start_sample / d)
-        return y
+        return mix_decimate(samples, self.taps, self.config.decimation, carrier.dc, carrier.iq_cross,
+                            carrier.iq_scale, omega, start_sample)

@@ -191,19 +191,9 @@ class TceAccumulator:
     packets: int = 0
     first_time_s: float | None = None
     end_sample: int | None = None  # one past the last sample of the last packet, on the source's clock
-    _sum: np.ndarray = field(init=False)
-    _power: np.ndarray = field(init=False)
-    _var: np.ndarray = field(init=False)
-    _count: np.ndarray = field(init=False)
-    _rows: list[tuple[np.ndarray, np.ndarray]] = field(init=False)
-    _short: bool = field(init=False, default=False)
-
-    def __post_init__(self) -> None:
-        self._sum = np.zeros(self.elements, dtype=np.complex128)
-        self._power = np.zeros(self.elements)
-        self._var = np.zeros(self.elements)
-        self._count = np.zeros(self.elements, dtype=np.int64)
-        self._rows = []
+    # Every counted packet's row of packet_differences, reduced when an estimate is asked for (a few
+    # array operations per packet on 9-element rows cost more than the stacked rows' once per snapshot).
+    _rows: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = field(init=False, default_factory=list)
 
     def add(self, fits: SlotFits) -> None:
         """One packet's slot fits (see :func:`packet_differences` for many at once)."""
@@ -220,21 +210,19 @@ class TceAccumulator:
         self.end_sample = end_sample
         if self.first_time_s is None:
             self.first_time_s = time_s
-        # Every packet's state means and their weights (0 where not seen), for the joint solution.
-        self._rows.append((diff.astype(np.complex128), np.where(seen, 1.0 / np.maximum(var, 1e-300), 0.0)))
-        self._short |= not seen[0]
-        if seen[0]:
-            at = seen[1:]
-            self._sum[at] += diff[1:][at]
-            self._power[at] += np.abs(diff[1:][at]) ** 2
-            self._var[at] += var[1:][at] + var[0]
-            self._count[at] += 1
+        self._rows.append((diff, var, seen))
+
+    def _stacked(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(diff, var, seen) of every counted packet, (packets, elements + 1) each."""
+        diff, var, seen = zip(*self._rows, strict=True)
+        return np.stack(diff), np.stack(var), np.stack(seen)
 
     def _joint(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(h, noise std, which elements are estimated) from all packets' state means: the weighted LS of
         diff[p, s] = a_p + h_s with h_0 = 0, a_p eliminated per packet (P = W - w w^T / sum w)."""
-        d = np.stack([row[0] for row in self._rows])
-        w = np.stack([row[1] for row in self._rows])
+        d, var, seen_rows = self._stacked()
+        d = d.astype(np.complex128)
+        w = np.where(seen_rows, 1.0 / np.maximum(var, 1e-300), 0.0)
         h = np.zeros(self.elements, dtype=np.complex128)
         noise = np.full(self.elements, np.inf)
         # The states a chain of packets ties to t_0: those of every packet that shares one with them.
@@ -267,17 +255,25 @@ class TceAccumulator:
 
     def _estimate(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(h, noise std, which elements are estimated)."""
-        if self._short:
+        if not self._rows:
+            return (np.zeros(self.elements, dtype=np.complex128), np.full(self.elements, np.inf),
+                    np.zeros(self.elements, dtype=bool))
+        diff, var, seen_rows = self._stacked()
+        if not seen_rows[:, 0].all():
             return self._joint()
-        seen = self._count > 0
-        n = self._count
-        h = np.where(seen, self._sum / np.maximum(n, 1), 0)
+        at = seen_rows[:, 1:]
+        n = at.sum(axis=0)
+        seen = n > 0
+        d = np.where(at, diff[:, 1:], 0).astype(np.complex128)
+        h = d.sum(axis=0) / np.maximum(n, 1)
         # The scatter of the packets' differences, as the channel-level model reports it: it holds every
         # error that varies from packet to packet (phase noise at the BLF, which the LS residual cannot tell
         # from the tag's modulation, as much as white noise); the LS propagation where a state was seen only
         # once.
-        scatter = np.maximum(self._power / np.maximum(n, 1) - np.abs(h) ** 2, 0.0) / np.maximum(n - 1, 1)
-        return h, np.where(n >= 2, np.sqrt(scatter), np.sqrt(self._var)), seen
+        power = (np.abs(d) ** 2).sum(axis=0)
+        scatter = np.maximum(power / np.maximum(n, 1) - np.abs(h) ** 2, 0.0) / np.maximum(n - 1, 1)
+        ls_var = np.where(at, var[:, 1:] + var[:, :1], 0.0).sum(axis=0)
+        return h, np.where(n >= 2, np.sqrt(scatter), np.sqrt(ls_var)), seen
 
     @property
     def complete(self) -> bool:

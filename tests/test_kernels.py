@@ -9,12 +9,14 @@ import pytest
 
 import polo.sdr.receiver as receiver_module
 from polo.array import load_array
+from polo.sdr.decimation import mix_decimate
 from polo.sdr.emulator.physics import UNIT_SEED, ArrayPhysics
 from polo.sdr.emulator.reader import TagSpec
 from polo.sdr.emulator.scene import make_scene
 from polo.sdr.emulator.signal_chain import DEFAULT_EPC, SignalChainTce
-from polo.sdr.frontend import rotator
+from polo.sdr.frontend import CarrierEstimate, FrontEnd, FrontEndConfig, _iq_correction, rotator
 from polo.sdr.gen2.chips import block_any, block_mean
+from polo.sdr.gen2.tag_encoding import reply_waveforms
 from polo.sdr.kernels import baseband
 from polo.sdr.kernels import slots as kernels
 from polo.sdr.receiver import Receiver
@@ -35,6 +37,25 @@ from polo.sdr.slots import (
 from polo.sdr.tce import _moving_phasor, fit_slots_many
 
 # -- the numpy references ---------------------------------------------------------------------------------------
+
+
+def ref_mix_decimate(x: np.ndarray, taps: np.ndarray, d: int, dc: complex, cross: float, scale: float, omega: float,
+                     start: float) -> np.ndarray:
+    """Corrected, mixed at the input rate (double precision), convolved with the taps about their centre,
+    every d-th output kept (what the front end did with an overlap-save FFT)."""
+    z = x.astype(np.complex128) - dc
+    z = z.real + 1j * scale * (z.imag - cross * z.real)
+    z *= np.exp(-1j * omega * (start + np.arange(x.size)))
+    h = taps.astype(np.float64)
+    return np.convolve(z, h)[(h.size - 1) // 2 :][: x.size][::d]
+
+
+def ref_filtered_wave(w: np.ndarray, taps: np.ndarray, d: int) -> np.ndarray:
+    h = taps.astype(np.float64)
+    if w.size == 0:
+        return np.zeros(0)
+    return np.convolve(w.astype(np.float64), h)[(h.size - 1) // 2 :][: w.size][::d]
+
 
 
 def ref_reader_activity(x: np.ndarray, max_gap: int, margin: int = 8) -> np.ndarray:
@@ -516,3 +537,71 @@ def test_slot_fits_are_the_reference(room: dict) -> None:
     moved = [-waves[0].size // 2, y.size - waves[-1].size // 3]
     assert _compare_fits((y, [waves[0], waves[-1]], moved, al), kwargs) > 0
     assert fit_slots_many(y, [], [], al, **kwargs) == []
+
+
+@pytest.mark.parametrize(("fs", "blf"), [(25e6, 250e3), (4e6, 250e3), (12.5e6, 640e3), (100e6 / 28, 40e3)])
+def test_mix_decimate_is_the_reference(fs: float, blf: float) -> None:
+    """The front end's fused correction, mixing and decimating FIR against numpy, block ends included (blocks
+    shorter than a chunk and than the taps too)."""
+    fe = FrontEnd(FrontEndConfig.for_reply(fs, blf))
+    d = fe.config.decimation
+    rng = np.random.default_rng(3)
+    omega = 2 * np.pi * 1.234e6 / fs
+    for n in (200_003, 1001, fe.taps.size // 2, 7):
+        x = (rng.standard_normal(n) + 1j * rng.standard_normal(n)).astype(np.complex64) + 3.0
+        args = (0.1 + 0.05j, 0.01, 1.02, omega, 987_654_321.0)
+        y = mix_decimate(x, fe.taps, d, *args)
+        ref = ref_mix_decimate(x, fe.taps, d, *args)
+        assert y.dtype == np.complex64 and y.shape == ref.shape == (-(-n // d),)
+        np.testing.assert_allclose(y, ref, rtol=0, atol=2e-6 * np.abs(ref).max())
+    # The front end's own path: the carrier estimate's terms, the phase counted from the capture's start.
+    carrier = CarrierEstimate(freq_hz=-2.5e5, peak_over_median_db=50.0, dc=0.2j, iq_cross=-0.02, iq_scale=0.99,
+                              rotating=True)
+    y = fe.process(x := x[:1001], 5000, carrier)
+    ref = ref_mix_decimate(x, fe.taps, d, 0.2j, -0.02, 0.99, 2 * np.pi * -2.5e5 / fs, 5000)
+    np.testing.assert_allclose(y, ref, rtol=0, atol=2e-6 * np.abs(ref).max())
+
+
+@pytest.mark.parametrize(("fs", "blf", "m"), [(25e6, 250e3, 4), (4e6, 250e3, 4), (4e6, 640e3, 1),
+                                              (100e6 / 28, 40e3, 2)])
+def test_references_from_jumps_are_the_reference(fs: float, blf: float, m: int) -> None:
+    """The TCE references at the output rate (from the waveforms' jumps, or from their steps) against the
+    waveforms sampled at the input rate and convolved with the taps; cut replies and an empty one too."""
+    fe = FrontEnd(FrontEndConfig.for_reply(fs, blf))
+    d = fe.config.decimation
+    rng = np.random.default_rng(4)
+    bits = [rng.integers(0, 2, 128) for _ in range(5)]
+    waves = reply_waveforms(bits, blf_hz=[blf] * 5, m=m, trext=bool(m % 2), sample_rate_hz=fs,
+                            time_offset_s=list(rng.uniform(-1 / fs, 1 / fs, 5)))
+    waves = [w[: w.size - 7 * k] for k, w in enumerate(waves)] + [waves[0][:0], 0.5 - waves[1][:333]]
+    starts = [np.concatenate([[0], np.flatnonzero(np.diff(w)) + 1]).astype(np.int64)[: w.size] for w in waves]
+    levels = [w[s] for w, s in zip(waves, starts, strict=True)]
+    # Steps past the wave's length are cut off, as a reply cut by the block's end.
+    longer = [np.concatenate([s, [w.size, w.size + 5]]) for w, s in zip(waves, starts, strict=True)]
+    more = [np.concatenate([v, [1.0, -1.0]]) for v in levels]
+    for got in (fe.filter_waveforms(waves), fe.filter_steps(starts, levels, [w.size for w in waves]),
+                fe.filter_steps(longer, more, [w.size for w in waves])):
+        for out, w in zip(got, waves, strict=True):
+            ref = ref_filtered_wave(w, fe.taps, d)
+            assert out.shape == ref.shape
+            np.testing.assert_allclose(out, ref, rtol=0, atol=1e-6)
+    assert fe.filter_waveforms([]) == [] and fe.filter_steps([], [], []) == []
+
+
+def test_dc_and_iq_moments_are_the_reference() -> None:
+    """The front end's first DC and IQ estimates: the mean over whole carrier cycles and the second moments of
+    every third sample about it (numpy in double precision), and the carrier's imbalance undone by them."""
+    rng = np.random.default_rng(5)
+    n = 300_001
+    t = np.arange(n)
+    iq = np.exp(2j * np.pi * 0.0123 * t) + 0.01 * (rng.standard_normal(n) + 1j * rng.standard_normal(n))
+    x = (iq.real + 1j * (0.9 * iq.imag + 0.05 * iq.real) + (0.02 - 0.03j)).astype(np.complex64)
+    whole = 299_000
+    dc, a, c, b = baseband.dc_and_iq_moments(x, whole, 3)
+    ref_dc = np.mean(x[:whole].astype(np.complex128))
+    z = x[::3].astype(np.complex128) - ref_dc
+    assert abs(dc - ref_dc) < 1e-9
+    np.testing.assert_allclose([a, c, b], [z.real @ z.real, z.real @ z.imag, z.imag @ z.imag], rtol=1e-9)
+    cross, scale = _iq_correction(a, c, b)
+    q = scale * (z.imag - cross * z.real)
+    assert abs(np.mean(z.real * q)) < 1e-12 and abs(np.mean(q**2) / np.mean(z.real**2) - 1) < 1e-9

@@ -324,12 +324,14 @@ def run_bench_rx(args: argparse.Namespace) -> int:
         samples = chain.capture((tag,), args.seconds, np.random.default_rng(args.seed))
     progress(f"timing the receiver ({args.repeats} runs, the fastest kept)")
     best: tuple[float, float, Receiver, ReceiverResult] | None = None
+    least_cpu_s = np.inf
     for _ in range(args.repeats):
         rx = Receiver(receiver_config)
         t0 = time.process_time()
         w0 = time.perf_counter()
         result = rx.process(samples, center_freq_hz=centre_hz)
         run = (time.perf_counter() - w0, time.process_time() - t0, rx, result)
+        least_cpu_s = min(least_cpu_s, run[1])
         if best is None or run[0] < best[0]:
             best = run
     assert best is not None
@@ -345,6 +347,11 @@ def run_bench_rx(args: argparse.Namespace) -> int:
         "samples": int(samples.size),
         "wall_s": wall_s,
         "cpu_s": cpu_s,
+        # The same factors from the least CPU time of the runs: what one free core would give, where a
+        # machine shared with other work stretches the wall time.
+        "cpu_s_per_s": least_cpu_s / seconds,
+        "cpu_realtime_factor": samples.size / least_cpu_s / 4e6,
+        "capture_cpu_realtime_factor": seconds / least_cpu_s,
         "repeats": args.repeats,
         # Where the time goes: milliseconds per second of capture, stage by stage (the fastest run).
         "stage_ms_per_s": {k: 1e3 * v / seconds for k, v in sorted(rx.stage_s.items(), key=lambda kv: -kv[1])},

@@ -1,5 +1,6 @@
-"""The receiver's passes between slot alignment and the decoder: the DC offset and IQ image fitted against the
-slot levels and subtracted, and the decoder's baseband (the carrier model removed, each slot's phase undone)."""
+"""The receiver's passes for the DC offset and IQ imbalance and the decoder's baseband: the front end's first
+DC and IQ estimates (block moments), the residual DC offset and IQ image fitted against the slot levels and
+subtracted, and the decoder's baseband (the carrier model removed, each slot's phase undone)."""
 
 from __future__ import annotations
 
@@ -12,22 +13,46 @@ from polo.sdr.slots import SlotAlignment, carrier_model
 ROTATOR_BLOCK = 4096
 
 
-@numba.njit(cache=True, nogil=True)
-def _residual(y: np.ndarray, model: np.ndarray, starts: np.ndarray, gain: np.ndarray,
-              busy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """((y - model) gain[k] over slot k, 0 elsewhere; blank: busy or off the slots)."""
+@numba.njit(cache=True, nogil=True, fastmath={"reassoc"})
+def dc_and_iq_moments(x: np.ndarray, whole: int, stride: int) -> tuple[complex, float, float, float]:
+    """(mean of x[:whole]; sum I^2, sum I Q, sum Q^2 of x[::stride] less that mean), in double precision
+    (``x`` complex64; the block's moments in two flat passes, no corrected copy)."""
+    sr = si = 0.0
+    for i in range(whole):
+        sr += x[i].real
+        si += x[i].imag
+    dr, di = sr / max(whole, 1), si / max(whole, 1)
+    a = c = b = 0.0
+    for i in range(0, x.size, stride):
+        re = x[i].real - dr
+        im = x[i].imag - di
+        a += re * re
+        c += re * im
+        b += im * im
+    return complex(dr, di), a, c, b
+
+
+@numba.njit(cache=True, nogil=True, fastmath=True)
+def _residual(y: np.ndarray, model: np.ndarray, starts: np.ndarray, gain: np.ndarray, busy: np.ndarray,
+              x: np.ndarray, blank: np.ndarray) -> None:
+    """x = (y - model) gain[k] over slot k, 0 elsewhere; blank: busy or off the slots (both written whole)."""
     n = y.size
-    x = np.zeros(n, dtype=np.complex64)
-    blank = np.ones(n, dtype=np.bool_)
-    # Each slot's gain laid out first, so that the pass over the samples is one flat (vector) loop.
+    lo, hi = min(max(starts[0], 0), n), min(max(starts[gain.size], 0), n)
+    x[:lo] = 0
+    x[hi:] = 0
+    blank[:lo] = True
+    blank[hi:] = True
     for k in range(gain.size):
         lo, hi = min(max(starts[k], 0), n), min(max(starts[k + 1], 0), n)
-        x[lo:hi] = gain[k]
-        blank[lo:hi] = False
-    for i in range(n):
-        x[i] = (y[i] - model[i]) * x[i] * (not busy[i])
-        blank[i] |= busy[i]
-    return x, blank
+        gr, gi = np.float32(gain[k].real), np.float32(gain[k].imag)
+        # On views of one slot: flat loops over distinct arrays, which the compiler vectorises.
+        ys, ms, bs, xs, bl = y[lo:hi], model[lo:hi], busy[lo:hi], x[lo:hi], blank[lo:hi]
+        for i in range(hi - lo):
+            keep = np.float32(1.0) - np.float32(bs[i])
+            dr = (ys[i].real - ms[i].real) * keep
+            di = (ys[i].imag - ms[i].imag) * keep
+            xs[i] = complex(dr * gr - di * gi, dr * gi + di * gr)
+            bl[i] = bs[i]
 
 
 def decoder_baseband(y: np.ndarray, al: SlotAlignment, busy: np.ndarray, span: int) -> tuple[np.ndarray,
@@ -39,7 +64,13 @@ def decoder_baseband(y: np.ndarray, al: SlotAlignment, busy: np.ndarray, span: i
     and phase come from its neighbours (:func:`polo.sdr.slots.align_slots`). A reply starts T1 after a command,
     15.6 us with FM0 640 kHz at Tari 6.25 us, so inside the slot the command ended in: blanking that slot whole
     would cut the reply's preamble."""
-    return _residual(y, carrier_model(al, y, span), al.starts, np.conj(al.carrier_phase).astype(np.complex64), busy)
+    # The outputs allocated by numpy, which asks the kernel for huge pages on large arrays (the compiled
+    # runtime's 4 kB pages cost a page fault each on first write).
+    x = np.empty(y.size, dtype=np.complex64)
+    blank = np.empty(y.size, dtype=bool)
+    _residual(y, carrier_model(al, y, span), al.starts, np.conj(al.carrier_phase).astype(np.complex64), busy, x,
+              blank)
+    return x, blank
 
 
 @numba.njit(cache=True, nogil=True, fastmath={"reassoc"})

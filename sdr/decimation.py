@@ -13,8 +13,7 @@ half-band passes and an overlap-save FFT after them took 7.3 ns at 25 MS/s and t
 Where the decimation is even and the halved rate stays ``HALFBAND_MARGIN`` times over the band, the taps are
 those of half-band stages followed by a shorter channel filter (the noble identities: H2(z) after decimation
 by 2 is H2(z^2) before it, :func:`cascade_taps`): at 25 MS/s they reach 78 dB of alias rejection where a
-windowed sinc of the same span stops near 53 dB. :func:`predecimate` runs the stages themselves, as
-separate passes."""
+windowed sinc of the same span stops near 53 dB."""
 
 from __future__ import annotations
 
@@ -66,127 +65,6 @@ def cascade_taps(stages: int, final: np.ndarray) -> np.ndarray:
     spread = np.zeros((final.size - 1) * (1 << stages) + 1)
     spread[:: 1 << stages] = final
     return np.convolve(taps, spread)
-
-
-# Input samples per pass of the fused first stage: its corrected and mixed input stays in the CPU's cache.
-CHUNK_SAMPLES = 4096
-
-
-@numba.njit(cache=True, nogil=True)
-def _halfband_edge(z: np.ndarray, j: int, h: np.ndarray) -> np.float32:
-    """Output j of :func:`_halfband` on one real part near the ends (zeros beyond them)."""
-    n = z.size
-    acc = np.float32(0.0)
-    for m in range(15):
-        i = 2 * j + 7 - m
-        if 0 <= i < n:
-            acc += h[m] * z[i]
-    return acc
-
-
-@numba.njit(cache=True, nogil=True, fastmath=True)
-def _halfband(zr: np.ndarray, zi: np.ndarray, h: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Output j = sum_m h[m] z[2 j + 7 - m] (zeros beyond z's ends) of z = zr + j zi (float32 parts), over the
-    15 taps' nonzero ones (the centre and the odd offsets), written out on split parts: a loop over the taps,
-    interleaved (re, im) samples or an output array passed in (which the compiler cannot tell from the input)
-    each kept it from vectorising (4-20 times slower)."""
-    n = zr.size
-    n_out = (n + 1) // 2
-    outr = np.empty(n_out, dtype=np.float32)
-    outi = np.empty(n_out, dtype=np.float32)
-    h0, h1, h3, h5, h7 = h[7], h[8], h[10], h[12], h[14]
-    j0, j1 = min(4, n_out), max(min(4, n_out), (n - 8) // 2 + 1)
-    for j in range(j0, j1):
-        i = 2 * j
-        outr[j] = (h0 * zr[i] + h1 * (zr[i - 1] + zr[i + 1]) + h3 * (zr[i - 3] + zr[i + 3])
-                   + h5 * (zr[i - 5] + zr[i + 5]) + h7 * (zr[i - 7] + zr[i + 7]))
-        outi[j] = (h0 * zi[i] + h1 * (zi[i - 1] + zi[i + 1]) + h3 * (zi[i - 3] + zi[i + 3])
-                   + h5 * (zi[i - 5] + zi[i + 5]) + h7 * (zi[i - 7] + zi[i + 7]))
-    for j in range(n_out):
-        if j0 <= j < j1:
-            continue
-        outr[j] = _halfband_edge(zr, j, h)
-        outi[j] = _halfband_edge(zi, j, h)
-    return outr, outi
-
-
-@numba.njit(cache=True, nogil=True, fastmath=True)
-def _mix_halfband(x: np.ndarray, dc_re: float, dc_im: float, cross: float, scale: float, omega: float,
-                  start: float, pad: int, h: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The first half-band stage of z = (x - dc, Q' = scale (Q - cross I)) exp(-j omega (start + n)), with
-    ``pad`` zeros either side of x (``x`` interleaved float32): output j = sum_m h[m] z[2 j + 7 - m], as its
-    real and imaginary parts.
-
-    In chunks: each chunk's z (with the taps' reach either side) is built in a small buffer, its phasor the
-    chunk's own (from its absolute sample count) times a table of the tone over a chunk, so no loop carries a
-    recurrence; the input is read once and no full-rate array is written.
-    """
-    n = x.size // 2
-    total = n + 2 * pad
-    n_out = (total + 1) // 2
-    outr = np.empty(n_out, dtype=np.float32)
-    outi = np.empty(n_out, dtype=np.float32)
-    width = CHUNK_SAMPLES + 16
-    tab_re = np.empty(width, dtype=np.float32)
-    tab_im = np.empty(width, dtype=np.float32)
-    for t in range(width):
-        tab_re[t] = np.cos(omega * t)
-        tab_im[t] = -np.sin(omega * t)
-    br = np.zeros(width, dtype=np.float32)
-    bi = np.zeros(width, dtype=np.float32)
-    dr, di = np.float32(dc_re), np.float32(dc_im)
-    cr, sc = np.float32(cross), np.float32(scale)
-    h0, h1, h3, h5, h7 = h[7], h[8], h[10], h[12], h[14]
-    two_pi = 2.0 * np.pi
-    for a in range(0, total, CHUNK_SAMPLES):
-        # Buffer entry t is z at padded index a - 7 + t, i.e. x[a - 7 + t - pad], zero outside x.
-        first = a - 7 - pad
-        phase = np.mod(omega * (start + first), two_pi)
-        ar, ai = np.float32(np.cos(phase)), np.float32(-np.sin(phase))
-        lo, hi = max(0, -first), max(0, min(width, n - first))
-        br[:lo] = 0
-        bi[:lo] = 0
-        br[hi:] = 0
-        bi[hi:] = 0
-        for t in range(lo, hi):
-            re = x[2 * (first + t)] - dr
-            im = sc * ((x[2 * (first + t) + 1] - di) - cr * re)
-            pr = ar * tab_re[t] - ai * tab_im[t]
-            pi = ar * tab_im[t] + ai * tab_re[t]
-            br[t] = re * pr - im * pi
-            bi[t] = re * pi + im * pr
-        j0 = a // 2
-        for j in range(j0, min((a + CHUNK_SAMPLES) // 2, n_out)):
-            # The centre, padded index 2 j, is buffer entry 2 j - a + 7.
-            i = 2 * (j - j0) + 7
-            outr[j] = (h0 * br[i] + h1 * (br[i - 1] + br[i + 1]) + h3 * (br[i - 3] + br[i + 3])
-                       + h5 * (br[i - 5] + br[i + 5]) + h7 * (br[i - 7] + br[i + 7]))
-            outi[j] = (h0 * bi[i] + h1 * (bi[i - 1] + bi[i + 1]) + h3 * (bi[i - 3] + bi[i + 3])
-                       + h5 * (bi[i - 5] + bi[i + 5]) + h7 * (bi[i - 7] + bi[i + 7]))
-    return outr, outi
-
-
-@numba.njit(cache=True, nogil=True)
-def _joined(zr: np.ndarray, zi: np.ndarray) -> np.ndarray:
-    out = np.empty(zr.size, dtype=np.complex64)
-    for i in range(zr.size):
-        out[i] = complex(zr[i], zi[i])
-    return out
-
-
-def predecimate(x: np.ndarray, stages: int, dc: complex = 0j, cross: float = 0.0, scale: float = 1.0,
-                omega: float = 0.0, start: float = 0.0, pad: int = 0) -> np.ndarray:
-    """``x`` corrected (DC, IQ), mixed by exp(-j omega (start + n)), ``pad`` zeros put either side (a multiple
-    of 2^stages: the stages' tails past the block's ends, which the filters after them need to equal the
-    cascade) and through ``stages`` half-band stages: output j is padded input sample j 2^stages
-    (complex64)."""
-    hb = halfband_taps().astype(np.float32)
-    xf = np.ascontiguousarray(x, dtype=np.complex64).view(np.float32)
-    zr, zi = _mix_halfband(xf, float(np.real(dc)), float(np.imag(dc)), float(cross), float(scale), float(omega),
-                           float(start), int(pad), hb)
-    for _ in range(stages - 1):
-        zr, zi = _halfband(zr, zi, hb)
-    return _joined(zr, zi)
 
 
 # Outputs per chunk of :func:`_mix_decimate`: its corrected and mixed input, (chunk - 1) decimation + taps

@@ -20,7 +20,7 @@ from polo.calibration.procedure import far_position_m
 from polo.cli.main import main
 from polo.cli.rx_eval import phase_noise_rad
 from polo.errors import PoloError
-from polo.sdr.decimation import cascade_taps, halfband_stages, predecimate
+from polo.sdr.decimation import cascade_taps, halfband_stages
 from polo.sdr.emulator.physics import UNIT_SEED, ArrayPhysics
 from polo.sdr.emulator.reader import ReaderConfig
 from polo.sdr.emulator.scene import make_scene
@@ -179,7 +179,6 @@ def test_halfband_stages_equal_the_cascade_filter(fs: float) -> None:
     assert y.shape == ref.shape
     assert np.max(np.abs(y - ref)) < 1e-5 * np.max(np.abs(ref))
     assert np.allclose(taps, cascade_taps(fe.stages, fe._final.astype(np.float64)), atol=1e-7)
-    assert predecimate(x, fe.stages).size == -(-n // (1 << fe.stages))
 
 
 @pytest.mark.parametrize(("fs", "blf"), [(4e6, 250e3), (25e6, 250e3), (4e6, 40e3), (100e6 / 28, 640e3),

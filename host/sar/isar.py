@@ -24,10 +24,13 @@ import numpy as np
 
 from polo.array import SPEED_OF_LIGHT_M_S
 from polo.errors import EstimationError
+from polo.protocol.phase_reports import PhaseReports
 from polo.sar.aoa import PhaseResponse
-from polo.sar.reports import PhaseReports
+from polo.sar.kernels import psi_at
 
 MIN_REFERENCE_TAGS = 3
+# a reference tag read fewer times than this over the pass is left out: a handful of reads ties down no epoch
+MIN_REFERENCE_READS = 8
 
 
 @dataclass(frozen=True)
@@ -38,8 +41,8 @@ class IsarConfig:
     epoch_s: float
     l_range_m: tuple[float, float]
     theta_range_rad: tuple[float, float]
-    l_steps: int = 15
-    theta_steps: int = 15
+    l_steps: int = 11
+    theta_steps: int = 11
 
     def steps_m(self) -> np.ndarray:
         """The hypothetical steps v_j (J, 2) of eq. 15."""
@@ -78,12 +81,15 @@ class ReferenceReads:
 
     @classmethod
     def from_reports(cls, reports: PhaseReports, references_m: dict[str, np.ndarray]) -> ReferenceReads:
-        """The reads of the known tags in ``reports``; EstimationError with fewer than three read tags."""
-        known = np.isin(reports.epc, list(references_m))
-        seen = sorted(set(reports.epc[known].tolist()))
-        if len(seen) < MIN_REFERENCE_TAGS:
-            raise EstimationError(f"ISAR needs reads of at least {MIN_REFERENCE_TAGS} reference tags at known "
-                                  f"places; {len(seen)} were read (place more reference tags or drive closer)")
+        """The reads of the known tags read at least ``MIN_REFERENCE_READS`` times in ``reports``;
+        EstimationError with fewer than three such tags."""
+        epcs, counts = np.unique(reports.epc[np.isin(reports.epc, list(references_m))], return_counts=True)
+        seen = epcs[counts >= MIN_REFERENCE_READS]
+        if seen.size < MIN_REFERENCE_TAGS:
+            raise EstimationError(f"ISAR needs at least {MIN_REFERENCE_TAGS} reference tags at known places read "
+                                  f"{MIN_REFERENCE_READS} times or more; {seen.size} were (of {len(references_m)} "
+                                  "known; place more reference tags, drive closer or slower)")
+        known = np.isin(reports.epc, seen)
         r = reports.select(known)
         tag_m = np.array([np.asarray(references_m[e], dtype=float)[:2] for e in r.epc])
         key = np.char.add(r.epc.astype(str), np.round(r.channel_hz).astype(np.int64).astype(str))
@@ -94,24 +100,6 @@ class ReferenceReads:
 
 
 @numba.njit(cache=True, nogil=True, fastmath=True)
-def _psi(ax, ay, tx, ty, k2, ux, uy, coef, theta_lo, theta_hi):  # pragma: no cover
-    """Round-trip phase 2 k d + p(theta) (eq. 21 without phi_0, which the relative phase cancels)."""
-    rx = tx - ax
-    ry = ty - ay
-    value = k2 * np.sqrt(rx * rx + ry * ry)
-    degree = coef.shape[0]
-    if degree:
-        along = rx * ux + ry * uy
-        across = ry * ux - rx * uy
-        u = min(max(np.arctan2(abs(across), along), theta_lo), theta_hi) - np.pi / 2
-        p = coef[degree - 1]
-        for c in range(degree - 2, -1, -1):
-            p = p * u + coef[c]
-        value += p
-    return value
-
-
-@numba.njit(cache=True, nogil=True, fastmath=True)
 def _scores(steps, start, fraction, k, tag, ref_pos, ref_fraction, moving, measured, ux, uy, coef, theta_lo,
             theta_hi, out):  # pragma: no cover
     """P_{t,j} of eq. 25 for every hypothetical step j (eq. 16-24)."""
@@ -119,17 +107,17 @@ def _scores(steps, start, fraction, k, tag, ref_pos, ref_fraction, moving, measu
     anchored_psi = np.zeros(n)
     for r in range(n):
         if not moving[r]:
-            anchored_psi[r] = _psi(ref_pos[r, 0], ref_pos[r, 1], tag[r, 0], tag[r, 1], 2.0 * k[r], ux, uy, coef,
+            anchored_psi[r] = psi_at(ref_pos[r, 0], ref_pos[r, 1], tag[r, 0], tag[r, 1], 2.0 * k[r], ux, uy, coef,
                                    theta_lo, theta_hi)
     for j in range(steps.shape[0]):
         re = 0.0
         im = 0.0
         for r in range(n):
             k2 = 2.0 * k[r]
-            phi = _psi(start[0] + fraction[r] * steps[j, 0], start[1] + fraction[r] * steps[j, 1], tag[r, 0],
+            phi = psi_at(start[0] + fraction[r] * steps[j, 0], start[1] + fraction[r] * steps[j, 1], tag[r, 0],
                        tag[r, 1], k2, ux, uy, coef, theta_lo, theta_hi) - measured[r]
             if moving[r]:
-                phi -= _psi(start[0] + ref_fraction[r] * steps[j, 0], start[1] + ref_fraction[r] * steps[j, 1],
+                phi -= psi_at(start[0] + ref_fraction[r] * steps[j, 0], start[1] + ref_fraction[r] * steps[j, 1],
                             tag[r, 0], tag[r, 1], k2, ux, uy, coef, theta_lo, theta_hi)
             else:
                 phi -= anchored_psi[r]

@@ -6,8 +6,10 @@ from its start. L shape (Sec. V): the same rows (one tag shorter, so the second 
 along +x, then a 2 m leg along +y with the antenna turned towards the tags. The reader is a European
 (ETSI, four channels: the paper's lab is in the UK) Impinj-class reader on a robot at 0.1 m/s (the paper's
 robot: 5 cm/s); odometry has Part 1's error model with along-track drift up to 5 % of the distance driven.
-The turn is two emulated passes: the second's odometry carries the first's accumulated drift. Only this
-module and the emulator see the truth.
+The turn is two emulated passes: the second's odometry carries the first's accumulated drift. On the same
+runs: ISAR-SAR, the joint estimator (`polo.sar.joint`), PEC (`polo.sar.pec`, with its own compensation, on the
+first straight leg's odometry) and SAR on the raw odometry path. Only this module and the emulator see the
+truth.
 """
 
 from __future__ import annotations
@@ -18,14 +20,22 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from polo.errors import PoloError
+from polo.errors import EstimationError, PoloError
+from polo.protocol.phase_reports import concat
+from polo.sar.aoa import PhaseResponse
+from polo.sar.aperture import Zone, build_aperture
 from polo.sar.evaluation import measure_aoa_response
 from polo.sar.isar_sar import IsarSarConfig, IsarSarResult, isar_sar, sar_targets
-from polo.sar.reports import concat
+from polo.sar.joint import JointConfig, JointResult, joint_estimate
+from polo.sar.pec import locate_pec
 from polo.sdr.emulator.phase_reader import Drive, Odometry, PhaseReaderConfig, PhaseRun, simulate_pass
 from polo.sdr.emulator.scene import make_scene
 
 PATHS = ("line", "lshape")
+# PEC's search zone around the target row (radial from the path, m) and its grid (m): PEC builds a dense
+# measurement matrix, so its grid is ISAR-SAR's coarse one
+PEC_RADIAL_M = (0.8, 2.4)
+PEC_SPACING_M = 0.03
 ROW_DISTANCES_M = (1.2, 1.6, 2.0)
 ROW_OFFSETS_M = (0.1, 0.2, 0.3)
 TAG_SPACING_M = 0.4
@@ -87,51 +97,121 @@ class IsarEvaluation:
     trajectory_mae_m: np.ndarray
     target_errors_m: np.ndarray
     odometry_target_errors_m: np.ndarray
+    joint_target_errors_m: np.ndarray
+    pec_target_errors_m: np.ndarray
     report: dict
 
 
-def trajectory_mae_m(result: IsarSarResult, run: IsarRun) -> float:
+def trajectory_mae_m(result: IsarSarResult | JointResult, run: IsarRun) -> float:
     """Mean distance between the estimated and the true antenna position over all reads (Table II 'Total')."""
     return float(np.mean(np.linalg.norm(result.antenna_m - run.run.true_antenna_m, axis=1)))
 
 
+def pec_targets(run: IsarRun, result: IsarSarResult, response: PhaseResponse) -> dict[str, np.ndarray]:
+    """PEC (Algorithm 1, with its own aperture error compensation) per target on the raw odometry of the
+    path's first straight leg (PEC localizes along a straight path)."""
+    leg = run.run.reports.select(result.segments[0].mask(run.run.reports))
+    out = {}
+    for epc in run.targets_m:
+        try:
+            aperture = build_aperture(leg, epc)
+        except EstimationError:
+            continue
+        zone = Zone.around(aperture, radial_m=PEC_RADIAL_M, spacing_m=PEC_SPACING_M)
+        out[epc] = locate_pec(aperture, zone, response).position_m
+    return out
+
+
 def _target_errors(positions_m: dict[str, np.ndarray], run: IsarRun) -> np.ndarray:
-    return np.array([np.linalg.norm(positions_m[e] - run.targets_m[e]) for e in run.targets_m])
+    """Each target's error; a target a method could not place counts as NaN (reported by ``n``)."""
+    return np.array([np.linalg.norm(positions_m[e] - run.targets_m[e]) if e in positions_m else np.nan
+                     for e in run.targets_m])
 
 
 def evaluate_isar(path: str, seed: int, seeds: int, *, config: IsarSarConfig | None = None,
+                  joint: JointConfig = JointConfig(), pec: bool = True,
                   progress: Callable[[str], None] | None = None) -> IsarEvaluation:
-    """ISAR-SAR and SAR on the raw odometry path on the same runs of seeds seed .. seed + seeds - 1; ISAR
-    uses the AoA phase response measured by PEC's procedure (Part 1) unless ``config`` says otherwise."""
+    """ISAR-SAR, the joint estimator, PEC (``pec``) and SAR on the raw odometry path on the same runs of seeds
+    seed .. seed + seeds - 1; ISAR and the joint estimate use the AoA phase response measured by PEC's procedure
+    (Part 1) unless ``config`` says otherwise."""
     if path not in PATHS:
         raise PoloError(f"unknown path {path!r}; choose one of {', '.join(PATHS)}")
     if config is None:
         config = IsarSarConfig(response=measure_aoa_response(seed))
-    mae, errors, odo_errors, seconds = [], [], [], []
+    mae, joint_mae, seconds, joint_seconds = [], [], [], []
+    errors: dict[str, list[np.ndarray]] = {"isar": [], "odo": [], "joint": [], "pec": []}
+    sigma, flagged = [], []
     for s in range(seed, seed + seeds):
         run = isar_run(s, path)
         reports = run.run.reports
         t0 = time.process_time()
         result = isar_sar(reports, run.references_m, run.start_m, config, start_t_s=0.0)
         seconds.append(time.process_time() - t0)
+        t0 = time.process_time()
+        fused = joint_estimate(reports, run.references_m, run.start_m, result, config, joint, start_t_s=0.0)
+        joint_seconds.append(time.process_time() - t0)
         mae.append(trajectory_mae_m(result, run))
-        errors.append(_target_errors(result.targets_m, run))
+        joint_mae.append(trajectory_mae_m(fused, run))
+        errors["isar"].append(_target_errors(result.targets_m, run))
+        errors["joint"].append(_target_errors(fused.targets_m, run))
+        sigma.append([np.sqrt(np.trace(fused.target_covariance_m2[e])) if e in fused.targets_m else np.nan
+                      for e in run.targets_m])
+        flagged.append([bool(fused.reasons.get(e)) for e in run.targets_m])
         odo = sar_targets(reports, reports.positions_m, result.segments, set(run.targets_m), config)
-        odo_errors.append(_target_errors(odo, run))
+        errors["odo"].append(_target_errors(odo, run))
+        if pec:
+            errors["pec"].append(_target_errors(pec_targets(run, result, config.response), run))
         if progress is not None:
             progress(f"isar {path}: seed {s} done ({s - seed + 1}/{seeds})")
-    err, odo_err = np.concatenate(errors), np.concatenate(odo_errors)
+    err = {k: np.concatenate(v) if v else np.zeros(0) for k, v in errors.items()}
+    sd = np.concatenate([np.asarray(x, dtype=float) for x in sigma])
+    low = np.concatenate([np.asarray(f, dtype=bool) for f in flagged])
     report = {
         "path": path,
         "trajectory_mae_m": float(np.mean(mae)),
-        "target_mean_error_m": float(err.mean()),
-        "odometry_sar_target_mean_error_m": float(odo_err.mean()),
-        "target_median_error_m": float(np.median(err)),
-        "odometry_sar_target_median_error_m": float(np.median(odo_err)),
+        "joint_trajectory_mae_m": float(np.mean(joint_mae)),
+        "target_mean_error_m": float(np.nanmean(err["isar"])),
+        "joint_target_mean_error_m": float(np.nanmean(err["joint"])),
+        "odometry_sar_target_mean_error_m": float(np.nanmean(err["odo"])),
+        "pec_target_mean_error_m": float(np.nanmean(err["pec"])) if pec else None,
+        "target_median_error_m": float(np.nanmedian(err["isar"])),
+        "joint_target_median_error_m": float(np.nanmedian(err["joint"])),
+        "odometry_sar_target_median_error_m": float(np.nanmedian(err["odo"])),
+        "pec_target_median_error_m": float(np.nanmedian(err["pec"])) if pec else None,
+        "joint_gain_over_isar_sar": float(np.nanmean(err["isar"]) / np.nanmean(err["joint"])),
+        "joint_target_sigma_m_mean": float(np.nanmean(sd)),
+        "joint_targets_within_2_sigma": float(np.nanmean(err["joint"] <= 2.0 * sd)),
+        "joint_low_confidence_targets": int(low.sum()),
+        "joint_confident_target_mean_error_m": float(np.nanmean(err["joint"][~low])) if (~low).any() else None,
+        "joint_low_confidence_target_mean_error_m": float(np.nanmean(err["joint"][low])) if low.any() else None,
         "isar_sar_cpu_s_mean": float(np.mean(seconds)),
-        "n": int(err.size),
+        "joint_cpu_s_mean": float(np.mean(joint_seconds)),
+        "n": int(np.isfinite(err["isar"]).sum()),
+        "joint_n": int(np.isfinite(err["joint"]).sum()),
+        "targets": int(err["isar"].size),
         "seeds": seeds,
         "paper_trajectory_mae_m": 0.05,
         "paper_target_mean_error_m": 0.15 if path == "line" else 0.06,
     }
-    return IsarEvaluation(np.array(mae), err, odo_err, report)
+    return IsarEvaluation(np.array(mae), err["isar"], err["odo"], err["joint"], err["pec"], report)
+
+
+def bench_isar(repeats: int = 3, seed: int = 0) -> dict:
+    """CPU time (``time.process_time``: one core, the compiled kernels loaded) of the whole ISAR-SAR loop on the
+    straight-line set-up (ISAR-SAR Sec. IV), and of the joint estimate after it; medians over ``repeats``."""
+    config = IsarSarConfig(response=measure_aoa_response(seed))
+    run = isar_run(seed, "line")
+    reports = run.run.reports
+    result = isar_sar(reports, run.references_m, run.start_m, config, start_t_s=0.0)
+    joint_estimate(reports, run.references_m, run.start_m, result, config, start_t_s=0.0)
+    loop, joint = [], []
+    for _ in range(repeats):
+        t0 = time.process_time()
+        result = isar_sar(reports, run.references_m, run.start_m, config, start_t_s=0.0)
+        loop.append(time.process_time() - t0)
+        t0 = time.process_time()
+        joint_estimate(reports, run.references_m, run.start_m, result, config, start_t_s=0.0)
+        joint.append(time.process_time() - t0)
+    return {"isar_run_s": float(np.median(loop)), "joint_run_s": float(np.median(joint)), "reads": len(reports),
+            "reference_tags": len(run.references_m), "targets": len(run.targets_m), "repeats": repeats,
+            "clock": "process_time", "paper_run_s": 180.0}

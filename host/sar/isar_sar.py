@@ -8,6 +8,20 @@ error E is needed). A later segment starts where the earlier one ended. Targets 
 (eq. 1-13) on the kept trajectory: one hologram per segment on a common grid, multiplied (eq. 12), the
 maximum is the tag (eq. 13). The step ranges are scaled by the odometry's mean speed and the direction range
 is centred on the odometry's direction of each segment: odometry sets the scale, ISAR the positions.
+
+Where this departs from the paper, and why:
+- SAR uses the antenna's AoA phase response (PEC eq. 13), as ISAR does (eq. 21): on the L's second leg the
+  nearer targets are seen up to ~75 deg off broadside, where the phase centre's response is of the order of
+  a radian (the emulated antenna's: 0.9 rad at 45 deg); on the emulated L (seeds 0-3) the targets' mean error
+  went from 5.4 to 3.7 cm.
+- The target zone keeps cells in front of every segment but within reach of any one: the L's far tags lie
+  farther from its second leg than from its first, and an intersection of reaches cut them out (20-44 cm errors).
+- The coarse grid is scored on every ``coarse_stride``-th read (the main lobe is as wide, the sidelobes a
+  little higher), the fine boxes on every read, in two steps (3 cm -> 1 cm -> 5 mm): the same fixes at a
+  fraction of the CPU time.
+- A reference tag that lands on its search box's edge, or a segment whose reference tags land on average
+  more than ``max_reference_error_m`` off, is reported in ``IsarSarResult.reasons`` (a wrong known place, a
+  moved tag, or a path that turns more than the step search allows).
 """
 
 from __future__ import annotations
@@ -15,35 +29,39 @@ from __future__ import annotations
 import itertools
 from dataclasses import dataclass, field, replace
 
-import numba
 import numpy as np
 
 from polo.array import SPEED_OF_LIGHT_M_S
 from polo.errors import EstimationError, PoloError
+from polo.protocol.phase_reports import PhaseReports
 from polo.sar.aoa import PhaseResponse
 from polo.sar.aperture import Aperture, build_aperture
+from polo.sar.hologram import hologram_cells
 from polo.sar.isar import IsarConfig, ReferenceReads, Trajectory, isar
-from polo.sar.reports import PhaseReports
 
 
 @dataclass(frozen=True)
 class IsarSarConfig:
     """The loop's grid (step range factors of the odometry's step, direction half-widths), the epoch, the SAR
-    grids (coarse, fine, m), the reach of the target search zone in front of the antenna and its nearest
-    range (m), the reference tags' search box half-width (m), and the turn (rad) and the corner's offset from
-    the chord (m) that split a path."""
+    grids (coarse, fine, m) and the thinning of the reads for the coarse one, the reach of the target search
+    zone in front of the antenna and its nearest range (m), the reference tags' search box half-width (m), the
+    turn (rad) and the corner's offset from the chord (m) that split a path, the loop's residual above which the
+    trajectory is flagged (m), and the antenna's AoA phase
+    response (PEC eq. 13), used by ISAR and by SAR alike."""
 
     epoch_s: float = 0.25
     l_min_factors: tuple[float, ...] = (0.9, 0.95)
     l_max_factors: tuple[float, ...] = (1.05, 1.1)
     theta_half_widths_rad: tuple[float, ...] = tuple(np.deg2rad([1.0, 3.0]))
     coarse_m: float = 0.03
+    coarse_stride: int = 6
     fine_m: float = 0.005
     reach_m: float = 2.6
     min_range_m: float = 0.3
-    reference_box_m: float = 0.3
+    reference_box_m: float = 0.2
     split_turn_rad: float = np.deg2rad(30.0)
     split_offset_m: float = 0.15
+    max_reference_error_m: float = 0.1
     response: PhaseResponse = field(default_factory=PhaseResponse)
 
 
@@ -64,7 +82,8 @@ class Segment:
 @dataclass(frozen=True)
 class IsarSarResult:
     """The segments, each one's kept trajectory, its ISAR parameters and its reference tags' mean SAR error
-    (m, the loop's residual), the antenna position of every read (N, 2) and the targets' positions."""
+    (m, the loop's residual), the antenna position of every read (N, 2), the targets' positions, and why the
+    trajectory is low-confidence (empty when the loop's residual is small)."""
 
     segments: list[Segment]
     trajectories: list[Trajectory]
@@ -72,6 +91,11 @@ class IsarSarResult:
     reference_error_m: list[float]
     antenna_m: np.ndarray
     targets_m: dict[str, np.ndarray]
+    reasons: tuple[str, ...] = ()
+
+    @property
+    def low_confidence(self) -> bool:
+        return bool(self.reasons)
 
 
 def split_path(reports: PhaseReports, turn_rad: float = np.deg2rad(30.0), offset_m: float = 0.15) -> list[Segment]:
@@ -113,67 +137,47 @@ def _turn(u: np.ndarray, v: np.ndarray) -> float:
     return float(abs(np.arctan2(u[0] * v[1] - u[1] * v[0], u @ v)))
 
 
-@numba.njit(cache=True, nogil=True, fastmath=True)
-def _hologram(positions, k2, reference, group, groups, measured, cells, out):  # pragma: no cover
-    acc = np.empty(groups, dtype=np.complex128)
-    d_ref = np.empty(groups)
-    first = np.empty(groups, dtype=np.int64)
-    for m in range(positions.shape[0]):
-        first[group[m]] = reference[m]
-    for i in range(cells.shape[0]):
-        acc[:] = 0.0
-        cx = cells[i, 0]
-        cy = cells[i, 1]
-        # each channel's reference distance once: every read on that channel shares it
-        for g in range(groups):
-            r = first[g]
-            d_ref[g] = np.sqrt((cx - positions[r, 0]) ** 2 + (cy - positions[r, 1]) ** 2)
-        for m in range(positions.shape[0]):
-            d = np.sqrt((cx - positions[m, 0]) ** 2 + (cy - positions[m, 1]) ** 2)
-            phi = k2[m] * (d - d_ref[group[m]]) - measured[m]
-            acc[group[m]] += complex(np.cos(phi), -np.sin(phi))
-        total = 0.0
-        for g in range(groups):
-            total += abs(acc[g])
-        out[i] = total / positions.shape[0]
-
-
-def hologram_cells(aperture: Aperture, cells_m: np.ndarray) -> np.ndarray:
-    """The per-channel hologram of `polo.sar.hologram` (eq. 10-11 per channel, magnitudes summed over channels)
-    on arbitrary cells (C, 2) in the antenna positions' frame, so that segments' maps share one grid; (C,) in
-    [0, 1]."""
-    _, group = np.unique(aperture.reference, return_inverse=True)
-    out = np.empty(cells_m.shape[0])
-    _hologram(np.ascontiguousarray(aperture.positions_m), 2.0 * aperture.wavenumber_rad_m,
-              aperture.reference.astype(np.int64), group.astype(np.int64), int(group.max()) + 1,
-              aperture.phase_rad - aperture.phase_rad[aperture.reference], np.ascontiguousarray(cells_m), out)
-    return out
-
-
 def _box(centre_m: np.ndarray, half_m: float, spacing_m: float) -> np.ndarray:
-    axis = np.arange(-half_m, half_m + spacing_m / 2, spacing_m)
+    """A square grid ``spacing_m`` apart, symmetric about ``centre_m``, at least ``half_m`` to each side."""
+    axis = spacing_m * np.arange(-np.ceil(half_m / spacing_m - 1e-9), np.ceil(half_m / spacing_m - 1e-9) + 1)
     gx, gy = np.meshgrid(centre_m[0] + axis, centre_m[1] + axis)
     return np.stack([gx.ravel(), gy.ravel()], axis=-1)
 
 
-def _locate(apertures: list[Aperture], cells_m: np.ndarray, fine_m: float, coarse_m: float) -> np.ndarray:
-    """argmax of the product of the segments' holograms (eq. 12-13), coarse grid then a fine box."""
-    def product(cells: np.ndarray) -> np.ndarray:
+def _locate(apertures: list[tuple[Aperture, Aperture]], cells_m: np.ndarray, config: IsarSarConfig) -> np.ndarray:
+    """argmax of the product of the segments' holograms (eq. 12-13, with ISAR's AoA response: eq. 21's phase
+    model): on the coarse grid from the thinned apertures, then on a fine box from every read."""
+    def product(cells: np.ndarray, which: int) -> np.ndarray:
         p = np.ones(cells.shape[0])
-        for ap in apertures:
-            p *= hologram_cells(ap, cells)
+        for pair in apertures:
+            p *= hologram_cells(pair[which], cells, config.response)
         return p
 
-    coarse = cells_m[int(np.argmax(product(cells_m)))]
-    fine = _box(coarse, coarse_m, fine_m)
-    return fine[int(np.argmax(product(fine)))]
+    best = cells_m[int(np.argmax(product(cells_m, 0)))]
+    # two refinements (coarse -> twice fine -> fine): a third of the cells of one fine box of the coarse cell
+    for half, spacing in ((config.coarse_m, 2.0 * config.fine_m), (2.0 * config.fine_m, config.fine_m)):
+        box = _box(best, half, spacing)
+        best = box[int(np.argmax(product(box, 1)))]
+    return best
 
 
-def _apertures(reports: PhaseReports, epc: str, segments: list[Segment]) -> list[Aperture]:
+def _aperture_pair(reports: PhaseReports, epc: str, stride: int) -> tuple[Aperture, Aperture]:
+    """Tag ``epc``'s aperture thinned to every ``stride``-th read (for the coarse grid: the main lobe is as
+    wide with fewer reads, the sidelobes a little higher) and whole; EstimationError when too few reads."""
+    full = build_aperture(reports, epc)
+    tag = reports.tag(epc)
+    try:
+        return build_aperture(tag.select(np.arange(len(tag)) % stride == 0), epc), full
+    except EstimationError:
+        return full, full
+
+
+def _apertures(reports: PhaseReports, epc: str, segments: list[Segment], stride: int
+               ) -> list[tuple[Aperture, Aperture]]:
     out = []
     for seg in segments:
         try:
-            out.append(build_aperture(reports.select(seg.mask(reports)), epc))
+            out.append(_aperture_pair(reports.select(seg.mask(reports)), epc, stride))
         except EstimationError:
             continue
     return out
@@ -181,13 +185,16 @@ def _apertures(reports: PhaseReports, epc: str, segments: list[Segment]) -> list
 
 def _zone(antenna_m: np.ndarray, reports: PhaseReports, segments: list[Segment], config: IsarSarConfig
           ) -> np.ndarray:
-    """Target search cells: in front of every segment's antenna (its boresight side, both sides without a
-    heading), from ``min_range_m`` to ``reach_m``, on the coarse grid."""
+    """Target search cells on the coarse grid: on the boresight side of every segment (both sides without a
+    heading) at least ``min_range_m`` from it, and within ``reach_m`` of at least one segment (a tag
+    in front of the L's first leg can lie farther than that from its second leg: every segment must see it
+    from the front, not from near)."""
     lo = antenna_m.min(axis=0) - config.reach_m
     hi = antenna_m.max(axis=0) + config.reach_m
     gx, gy = np.meshgrid(np.arange(lo[0], hi[0], config.coarse_m), np.arange(lo[1], hi[1], config.coarse_m))
     cells = np.stack([gx.ravel(), gy.ravel()], axis=-1)
-    keep = np.ones(cells.shape[0], dtype=bool)
+    front = np.ones(cells.shape[0], dtype=bool)
+    near = np.zeros(cells.shape[0], dtype=bool)
     for seg in segments:
         p = antenna_m[seg.mask(reports)]
         u = np.array([np.cos(seg.direction_rad), np.sin(seg.direction_rad)])
@@ -200,8 +207,10 @@ def _zone(antenna_m: np.ndarray, reports: PhaseReports, segments: list[Segment],
             depth = np.abs(depth)
         along = (cells - p[0]) @ u
         span = (p - p[0]) @ u
-        keep &= (depth >= config.min_range_m) & (depth <= config.reach_m)
-        keep &= (along >= span.min() - config.reach_m / 2) & (along <= span.max() + config.reach_m / 2)
+        front &= depth >= config.min_range_m
+        near |= ((depth <= config.reach_m) & (along >= span.min() - config.reach_m / 2)
+                 & (along <= span.max() + config.reach_m / 2))
+    keep = front & near
     if not keep.any():
         raise PoloError("the target search zone is empty: the path's segments face away from each other")
     return cells[keep]
@@ -214,26 +223,39 @@ def sar_targets(reports: PhaseReports, antenna_m: np.ndarray, segments: list[Seg
     cells = _zone(antenna_m, reports, segments, config)
     out = {}
     for epc in sorted(epcs):
-        apertures = _apertures(moved, epc, segments)
+        apertures = _apertures(moved, epc, segments, config.coarse_stride)
         if apertures:
-            out[epc] = _locate(apertures, cells, config.fine_m, config.coarse_m)
+            out[epc] = _locate(apertures, cells, config)
     return out
 
 
-def _reference_error(reports: PhaseReports, positions_m: np.ndarray, references_m: dict[str, np.ndarray],
-                     config: IsarSarConfig) -> float:
-    """Mean distance of the reference tags' SAR positions from their known places (Sec. III-C's check)."""
+def sar_refine(reports: PhaseReports, antenna_m: np.ndarray, segments: list[Segment],
+               around_m: dict[str, np.ndarray], half_m: float, config: IsarSarConfig = IsarSarConfig()
+               ) -> dict[str, np.ndarray]:
+    """SAR of each tag of ``around_m`` in a box of half-width ``half_m`` around its given position."""
+    moved = replace(reports, x_m=antenna_m[:, 0].copy(), y_m=antenna_m[:, 1].copy())
+    out = {}
+    for epc, centre in around_m.items():
+        apertures = _apertures(moved, epc, segments, config.coarse_stride)
+        if apertures:
+            out[epc] = _locate(apertures, _box(np.asarray(centre, dtype=float), half_m, config.coarse_m), config)
+    return out
+
+
+def _reference_errors(reports: PhaseReports, positions_m: np.ndarray, references_m: dict[str, np.ndarray],
+                      config: IsarSarConfig) -> dict[str, float]:
+    """Each reference tag's distance (m) between its SAR position and its known place (Sec. III-C's check)."""
     moved = replace(reports, x_m=positions_m[:, 0].copy(), y_m=positions_m[:, 1].copy())
-    errors = []
+    errors = {}
     for epc, known in references_m.items():
         try:
-            ap = build_aperture(moved, epc)
+            pair = _aperture_pair(moved, epc, config.coarse_stride)
         except EstimationError:
             continue
         known = np.asarray(known, dtype=float)[:2]
         cells = _box(known, config.reference_box_m, config.coarse_m)
-        errors.append(np.linalg.norm(_locate([ap], cells, config.fine_m, config.coarse_m) - known))
-    return float(np.mean(errors)) if errors else float("inf")
+        errors[epc] = float(np.linalg.norm(_locate([pair], cells, config) - known))
+    return errors
 
 
 def isar_sar(reports: PhaseReports, references_m: dict[str, np.ndarray], start_m: np.ndarray,
@@ -245,6 +267,7 @@ def isar_sar(reports: PhaseReports, references_m: dict[str, np.ndarray], start_m
     segments = split_path(reports, config.split_turn_rad, config.split_offset_m)
     antenna = np.full((len(reports), 2), np.nan)
     trajectories, parameters, residuals = [], [], []
+    misplaced: list[str] = []
     position = np.asarray(start_m, dtype=float)
     t_start = float(reports.t_s[0]) if start_t_s is None else start_t_s
     odo = reports.positions_m
@@ -259,20 +282,30 @@ def isar_sar(reports: PhaseReports, references_m: dict[str, np.ndarray], start_m
                 reports))[-1]]
         speed = np.linalg.norm(part.positions_m[-1] - part.positions_m[0]) / max(seg.t1_s - seg.t0_s, 1e-9)
         step = speed * config.epoch_s
-        best: tuple[float, Trajectory, IsarConfig] | None = None
+        best: tuple[float, Trajectory, IsarConfig, dict[str, float]] | None = None
         for lo, hi, w in itertools.product(config.l_min_factors, config.l_max_factors, config.theta_half_widths_rad):
             isar_config = IsarConfig(config.epoch_s, (lo * step, hi * step),
                                      (seg.direction_rad - w, seg.direction_rad + w))
             trajectory = isar(reads, position, t0, seg.t1_s, isar_config, config.response)
-            error = _reference_error(part, trajectory.at(part.t_s), references_m, config)
+            each = _reference_errors(part, trajectory.at(part.t_s), references_m, config)
+            error = float(np.mean(list(each.values()))) if each else float("inf")
             if best is None or error < best[0]:
-                best = (error, trajectory, isar_config)
+                best = (error, trajectory, isar_config, each)
         assert best is not None
         residuals.append(best[0])
+        off = {e: d for e, d in best[3].items() if d >= 0.9 * config.reference_box_m}
+        misplaced.extend(f"reference tag {e} was not found within {config.reference_box_m} m of its known place "
+                         f"(segment {i + 1}, {d:.2f} m off): check its position, or leave it out"
+                         for e, d in sorted(off.items()))
         trajectories.append(best[1])
         parameters.append(best[2])
         antenna[mask] = best[1].at(reports.t_s[mask])
         position = best[1].at(np.array([seg.t1_s]))[0]
     targets = set(reports.epcs()) - set(references_m)
+    misplaced.extend(f"segment {i + 1}: the reference tags land {e:.3f} m from their known places on the best "
+                     f"trajectory (more than {config.max_reference_error_m} m): a known position may be wrong, a "
+                     "reference tag moved, or the path turns more than the step search allows"
+                     for i, e in enumerate(residuals) if not e <= config.max_reference_error_m)
+    reasons = tuple(misplaced)
     return IsarSarResult(segments, trajectories, parameters, residuals, antenna,
-                         sar_targets(reports, antenna, segments, targets, config))
+                         sar_targets(reports, antenna, segments, targets, config), reasons)

@@ -1,5 +1,6 @@
 """A corpus of bad inputs (calibration files, array files, arguments, recordings): each is refused in one line
-with exit 2 (or, for a recording that is only damaged, reported in ``problems``), and nothing is written or lost.
+with exit 2 (a recording whose bits are damaged, its length and content right, is reported in ``problems``), and
+nothing is written or lost.
 
 The cases are generated below from a few good inputs, each broken one way; hypothesis feeds the metadata readers
 arbitrary JSON. ``CORPUS`` lists every generated case (``test_corpus_size`` counts them).
@@ -20,6 +21,7 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from test_sources_sigmf import reader_signal
 
 from polo.array import load_array, parse_array
 from polo.calibration import fileformat
@@ -571,18 +573,53 @@ def test_recording(tmp_path: Path, what: str, edit: Any, word: str, capsys: pyte
     assert snapshot(tmp_path) == before
 
 
-def test_data_longer_than_declared_is_a_problem(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    base = _recording(tmp_path, data_extra=np.zeros(500, np.complex64).tobytes())
-    src = SigmfSource(base)
-    assert any("longer than declared" in p and "20500" in p for p in src.problems)
-    assert main(["replay", str(base), "--json"]) == 0
-    out = json.loads(capsys.readouterr().out)
-    assert any("longer than declared" in p for p in out["problems"])
+def _content(x: np.ndarray, declared: dict[str, Any] | None = None, cut_bytes: int = 0) -> Any:
+    """A recording of the reader signal ``x`` whose metadata then declares ``declared`` or whose data loses its
+    last ``cut_bytes``."""
+    def make(folder: Path) -> Path:
+        base = folder / "rec"
+        with SigmfWriter(base, sample_rate_hz=4e6, center_freq_hz=922e6) as w:
+            w.write(x)
+        meta_path = base.with_suffix(".sigmf-meta")
+        meta = json.loads(meta_path.read_text())
+        meta["global"].update(declared or {})
+        meta_path.write_text(json.dumps(meta))
+        data = base.with_suffix(".sigmf-data")
+        if cut_bytes:
+            data.write_bytes(data.read_bytes()[:-cut_bytes])
+        return base
+    return make
 
 
-def test_header_bytes_up_to_the_end_of_the_file_is_an_empty_recording(tmp_path: Path) -> None:
+_SIGNAL = reader_signal(4e6, seconds=0.005)
+CONTENT_CASES: list[tuple[str, Any, str]] = [
+    ("datatype ci16 for cf32", _content(_SIGNAL, {"core:datatype": "ci16_le"}), "core:datatype"),
+    ("datatype ci8 for cf32", _content(_SIGNAL, {"core:datatype": "ci8"}), "core:datatype"),
+    ("datatype cf64 for cf32", _content(_SIGNAL, {"core:datatype": "cf64_le"}), "core:datatype"),
+    ("rate half the real one", _content(_SIGNAL, {"core:sample_rate": 2e6}), "core:sample_rate"),
+    ("rate three times the real one", _content(_SIGNAL, {"core:sample_rate": 12e6}), "core:sample_rate"),
+    ("rate 10 % high", _content(_SIGNAL, {"core:sample_rate": 4.4e6}), "core:sample_rate"),
+    ("data shorter than declared", _content(_SIGNAL, cut_bytes=8 * 500), "shorter"),
+    ("data with a partial last sample", _content(_SIGNAL, cut_bytes=3), "whole number"),
+    ("data longer than declared", _content(_SIGNAL, {"polo:sample_count": _SIGNAL.size - 500}), "longer"),
+]
+
+
+@pytest.mark.parametrize(("what", "make", "word"), CONTENT_CASES, ids=[c[0] for c in CONTENT_CASES])
+def test_recording_content(tmp_path: Path, what: str, make: Any, word: str,
+                           capsys: pytest.CaptureFixture[str]) -> None:
+    base = make(tmp_path)
+    before = snapshot(tmp_path)
+    for command in (["replay", str(base), "--json"], ["decode", str(base), "--json"]):
+        code, err = run(command, capsys)
+        assert_refused(code, err, word)
+    assert snapshot(tmp_path) == before
+
+
+def test_header_bytes_up_to_the_end_of_the_file_is_refused_as_shorter(tmp_path: Path) -> None:
     base = _recording(tmp_path, _c("core:header_bytes", 20000 * 8))
-    assert SigmfSource(base).sample_count == 0
+    with pytest.raises(RecordingError, match=r"shorter than its metadata declares \(0 samples"):
+        SigmfSource(base)
 
 
 @settings(max_examples=100, deadline=None)
@@ -630,7 +667,7 @@ def test_sigmf_global_reader_never_crashes(tmp_path: Path, key: str, value: Any)
 CORPUS = ([f"calibration value {f}={v!r}" for f, v in CAL_VALUES] + [f"calibration {t}" for t in CAL_TAMPER]
           + [f"calibration array {n} {h}" for n, h in CAL_ARRAYS] + [f"calibration file {k}" for k in CAL_FILES]
           + [f"array {c[0]}" for c in ARRAY_CASES] + [" ".join(a) for a in ARG_CASES]
-          + [f"recording {c[0]}" for c in REC_CASES] + ["recording longer than declared"])
+          + [f"recording {c[0]}" for c in REC_CASES] + [f"recording {c[0]}" for c in CONTENT_CASES])
 
 
 def test_corpus_size() -> None:

@@ -17,7 +17,7 @@ import pytest
 
 from polo.array import load_array
 from polo.errors import DeviceError, PoloError
-from polo.reader import wire
+from polo.protocol import llrp_wire as wire
 from polo.reader.control import ReaderRequest
 from polo.reader.llrp import LlrpReader, ReaderSettings, parse_host
 from polo.reader.select import pick, seen_tags
@@ -171,6 +171,19 @@ def test_malformed_messages_cost_only_themselves(emulator: LlrpReaderEmulator) -
         reads = reader.drain()
     assert sum("malformed" in line for line in lines) >= 1
     assert len(reads) == emulator.reported > 10
+
+
+def test_a_header_shorter_than_llrps_is_one_line_from_the_shared_framing(emulator: LlrpReaderEmulator) -> None:
+    lines: list[str] = []
+    with LlrpReader("127.0.0.1", emulator.port, health=lines.append) as reader:
+        reader.start(ReaderSettings())
+        emulator.inject(wire.HEADER.pack((1 << 10) | 61, 4, 0))
+        deadline = time.monotonic() + 5.0
+        while not any("shorter than LLRP's 10-byte header" in line for line in lines) and time.monotonic() < deadline:
+            time.sleep(0.02)
+        reader.stop()
+    assert any("malformed" in line and "message length 4 is shorter than LLRP's 10-byte header" in line
+               for line in lines), lines
 
 
 def _recv_message(sock: socket.socket) -> wire.Message:

@@ -1,4 +1,4 @@
-"""polo record / replay round trip, a truncated recording, and the eval tce / bench rx commands."""
+"""polo record / replay round trip, a truncated recording refused, and the eval tce / bench rx commands."""
 
 import json
 import os
@@ -36,17 +36,17 @@ def test_replay_gives_snapshots(recording: str, capsys: pytest.CaptureFixture[st
     assert out["status"]["decode_success"] == 1.0
 
 
-def test_truncated_recording_is_reported_and_still_used(recording: str, tmp_path, capsys) -> None:
+def test_truncated_recording_is_refused_in_one_line(recording: str, tmp_path, capsys) -> None:
     cut = str(tmp_path / "cut")
     for ext in (".sigmf-meta", ".sigmf-data"):
         with open(recording + ext, "rb") as src, open(cut + ext, "wb") as dst:
             data = src.read()
-            dst.write(data if ext == ".sigmf-meta" else data[: len(data) * 2 // 3 + 3])
+            dst.write(data if ext == ".sigmf-meta" else data[: len(data) * 2 // 3 // 8 * 8])
     assert os.path.getsize(cut + ".sigmf-data") < os.path.getsize(recording + ".sigmf-data")
-    assert main(["replay", cut, "--packets", "4", "--json"]) == 0
-    out = json.loads(capsys.readouterr().out)
-    assert any("truncated" in p for p in out["problems"])
-    assert len(out["snapshots"]) >= 2
+    assert main(["replay", cut, "--packets", "4", "--json"]) == 2
+    captured = capsys.readouterr()
+    err = captured.err.strip().splitlines()
+    assert captured.out == "" and len(err) == 1 and "shorter than its metadata declares" in err[0]
 
 
 def test_missing_recording_is_one_line_error(tmp_path, capsys) -> None:

@@ -1,5 +1,6 @@
 """Recordings that would not fit, and names that must not collide: refused first, or stopped with the data kept."""
 
+import json
 import os
 import shutil
 from collections import namedtuple
@@ -67,3 +68,39 @@ def test_each_wrong_kind_of_file_gets_its_own_message(good, spoil, message) -> N
     spoil(*recording_paths(good))
     with pytest.raises(RecordingError, match=message):
         SigmfSource(good)
+
+
+def test_a_killed_recording_at_the_path_is_refused_before_the_rendering(tmp_path, capsys) -> None:
+    part = tmp_path / "r.sigmf-data.part"
+    part.write_bytes(np.ones(300, np.complex64).tobytes())
+    assert main(["record", "--out", str(tmp_path / "r"), "--duration-s", "0.01"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "holds 300 samples of a recording that was killed" in err[0], err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["r.sigmf-data.part"]
+    assert part.read_bytes() == np.ones(300, np.complex64).tobytes()
+
+
+def test_ctrl_c_before_the_first_sample_leaves_an_older_recording(good) -> None:
+    before = {p: open(p, "rb").read() for p in (good + ".sigmf-meta", good + ".sigmf-data")}
+    with pytest.raises(KeyboardInterrupt):
+        with SigmfWriter(good, sample_rate_hz=1e6, center_freq_hz=915e6):
+            raise KeyboardInterrupt
+    assert {p: open(p, "rb").read() for p in before} == before
+    assert sorted(os.listdir(os.path.dirname(good))) == ["good.sigmf-data", "good.sigmf-meta"]
+
+
+def test_ctrl_c_between_a_chunks_write_and_its_count_keeps_a_valid_recording(tmp_path) -> None:
+    """Ctrl-C can land after a chunk's bytes reached the file and before the writer counted them (seen in `polo
+    run --record`): the kept recording is cut to what was counted, its hash and annotations agree."""
+    chunk = (np.arange(1000) * (1 + 1j)).astype(np.complex64)
+    with pytest.raises(KeyboardInterrupt):
+        with SigmfWriter(tmp_path / "r", sample_rate_hz=1e6, center_freq_hz=915e6) as writer:
+            writer.write(chunk)
+            writer.annotate(500, 10, "tag EPC")
+            writer._fh.write(chunk[:300].tobytes() + b"\x01\x02")     # the uncounted part of the next chunk
+            writer.annotate(1200, 10, "tag EPC")                      # about samples that are not kept
+            raise KeyboardInterrupt
+    kept = SigmfSource(tmp_path / "r")
+    assert kept.sample_count == 1000 and kept.problems == []
+    np.testing.assert_array_equal(kept.read_all(), chunk)
+    assert [a["core:sample_start"] for a in json.loads((tmp_path / "r.sigmf-meta").read_text())["annotations"]] == [500]

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 from polo.errors import EstimationError, PoloError
+from polo.protocol.phase_reports import PhaseReport, PhaseReports
 from polo.sar.aperture import Zone, build_aperture
 from polo.sar.hologram import locate_hologram
 from polo.sar.logs import read_log, write_log
-from polo.sar.reports import PhaseReport, PhaseReports
 
 
 def _reports(n: int = 12, length_m: float = 1.0) -> PhaseReports:

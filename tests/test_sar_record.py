@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from polo.cli.main import main
-from polo.reader import wire
+from polo.protocol import llrp_wire as wire
 from polo.reader.reports import stream_tag_reports
 from polo.sar.logs import PoseLog, read_log, read_pose_log
 from polo.sdr.emulator.llrp_reader import LlrpReaderEmulator, ReaderIdentity, ShelfPass

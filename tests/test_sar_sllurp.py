@@ -55,3 +55,35 @@ def test_missing_phase_and_bad_channel_are_one_line():
         reports_from_sllurp([without], plan.centres_hz, _poses)
     with pytest.raises(PoloError, match="outside the reader's 4-channel table"):
         reports_from_sllurp([report], channel_plan("etsi").centres_hz, _poses)
+
+
+def test_the_reader_client_and_the_phase_log_convert_a_report_alike():
+    """One conversion: the survey's `TagRead` and the phase log hold the same time, phase and RSSI for a report
+    whose first and last seen differ (the last one is its time)."""
+    from polo.reader.llrp import _read
+
+    t0 = 1_700_000_000_000_000
+    report = _tag_report("e2801160600002084f2b0a01", 3, 3000, -6125, t0)
+    read = _read(report)
+    log = reports_from_sllurp([report], channel_plan("fcc").centres_hz, _poses)
+    assert read is not None and read.epc_hex == log.epc[0]
+    assert read.time_s == pytest.approx(log.t_s[0]) and log.t_s[0] == pytest.approx((t0 + 150) * 1e-6)
+    assert read.phase_rad == pytest.approx(log.phase_rad[0]) == pytest.approx(3000 / 4096 * 2 * np.pi)
+    assert read.rssi_dbm == pytest.approx(log.rssi_dbm[0]) == pytest.approx(-61.25)
+
+
+def test_a_phase_angle_outside_impinj_range_is_one_line():
+    report = _tag_report("e2801160600002084f2b0a01", 3, 4096, -6050, 1)
+    with pytest.raises(PoloError, match="tag report 1: ImpinjRFPhaseAngle 4096 is outside 0-4095"):
+        reports_from_sllurp([report], channel_plan("fcc").centres_hz, _poses)
+
+
+def test_the_emulated_reader_encodes_what_the_host_decodes():
+    """The emulator's 4096-step encoding and the host's decoding meet within half a step, wrapped."""
+    from polo.protocol.impinj import phase_rad, phase_steps
+
+    phase = np.random.default_rng(3).uniform(-20.0, 20.0, 1000)
+    decoded = phase_rad(phase_steps(phase))
+    assert decoded.min() >= 0.0 and decoded.max() < 2 * np.pi
+    error = np.angle(np.exp(1j * (decoded - phase)))
+    assert np.abs(error).max() <= np.pi / 4096 + 1e-12

@@ -1,18 +1,22 @@
-"""Pieces shared by the command modules: JSON output, progress lines, array and calibration options."""
+"""Pieces shared by the command modules: JSON output, array and calibration options, argument types. Output
+paths and status lines are `polo.output`'s (the command modules use them from here too)."""
 
 from __future__ import annotations
 
 import argparse
 import json
 import math
-import os
 import sys
-from pathlib import Path
 
 from polo.array import ArrayDefinition, load_array
 from polo.calibration.fileformat import load_calibration
 from polo.calibration.model import Calibration
 from polo.errors import PoloError
+from polo.output import check_output_folder, check_output_path, progress
+
+__all__ = ["add_calibration_option", "array_from", "calibration_from", "check_output_folder", "check_output_path",
+           "duration_s", "element_order", "emit_json", "emit_report", "finite_float", "finite_floats",
+           "non_negative_float", "non_negative_int", "plot_folder", "positive_float", "positive_int", "progress"]
 
 
 def emit_json(obj: dict) -> None:
@@ -32,11 +36,6 @@ def emit_report(report: dict, as_json: bool, keys: list[str] | None = None) -> N
         print(f"{key:>28}: {value:.4g}" if isinstance(value, float) else f"{key:>28}: {value}")
 
 
-def progress(message: str) -> None:
-    """Progress goes to stderr so stdout stays machine-readable."""
-    print(f"polo: {message}", file=sys.stderr, flush=True)
-
-
 def array_from(args: argparse.Namespace) -> ArrayDefinition:
     return load_array(args.array)
 
@@ -49,18 +48,6 @@ def calibration_from(args: argparse.Namespace, array: ArrayDefinition) -> Calibr
 def add_calibration_option(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--calibration", metavar="FILE", default=None,
                         help="calibration file (default: calibrate on the emulated outdoor scene first)")
-
-
-def check_output_path(path: str) -> Path:
-    """Refuse an output path that cannot be written, before any long work starts."""
-    out = Path(path)
-    if out.is_dir():
-        raise PoloError(f"{out} is a folder; give a file name inside it, e.g. {out / 'out.npz'}")
-    if not out.parent.is_dir():
-        raise PoloError(f"folder {out.parent} does not exist; create it or choose another path")
-    if not os.access(out.parent, os.W_OK):
-        raise PoloError(f"folder {out.parent} is not writable; choose another path")
-    return out
 
 
 def _int(text: str) -> int:
@@ -139,13 +126,20 @@ def element_order(text: str) -> str:
 def finite_floats(text: str) -> str:
     """An argparse type: comma-separated finite numbers (e.g. ``-50,0,50`` or an ``X,Y`` pair); returned as
     given, for the command to split."""
-    for part in text.split(","):
-        if not part.strip():
-            continue
+    for part in filter(str.strip, text.split(",")):
         try:
-            value = float(part)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"'{text}' must be comma-separated numbers, e.g. 1.1,3.4") from None
-        if not math.isfinite(value):
-            raise argparse.ArgumentTypeError(f"'{text}' holds {part.strip()}; give finite numbers")
+            _float(part)
+        except argparse.ArgumentTypeError:
+            raise argparse.ArgumentTypeError(f"'{text}' holds {part.strip()!r}: give comma-separated finite numbers, "
+                                             "e.g. 1.1,3.4") from None
+    return text
+
+
+def plot_folder(text: str) -> str:
+    """An argparse type: a folder for figures (``--plot DIR``), checked before any work, so a file in its place
+    or a folder that cannot be made or written is refused at once, not after the computation."""
+    try:
+        check_output_folder(text)
+    except PoloError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
     return text

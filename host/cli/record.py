@@ -3,8 +3,9 @@
 A recording is self-describing (`polo.recording`): the array definition's hash and name, the board's switch
 configuration and the reply format, so ``polo replay`` rebuilds the same receiver. A recording made by
 `polo run --record` also holds the run's own receiver settings, and ``polo replay --calibration`` then writes
-the very JSON Lines fixes the live run wrote. A truncated or corrupt recording is reported in ``problems`` and
-whatever is readable is still processed.
+the very JSON Lines fixes the live run wrote. A recording whose length, datatype or rate its content contradicts
+is refused in one line (`polo.sdr.sources.sigmf_io`); one whose bits are damaged (its SHA-512) is reported in
+``problems`` and still processed.
 """
 
 from __future__ import annotations
@@ -101,13 +102,14 @@ def _record_emulator(args: argparse.Namespace, array: ArrayDefinition, writer_cl
     chain = SignalChainTce(ArrayPhysics.build(array, seed=UNIT_SEED), make_scene(args.scene, seed=args.seed), cfg)
     theta = np.deg2rad(args.theta_deg)
     tag = TagSpec(DEFAULT_EPC, (args.range_m * np.sin(theta), args.range_m * np.cos(theta), 0.0), cfg.tag_blf_error)
-    progress(f"rendering {args.duration_s:g} s of emulated IQ ({args.scene})")
-    samples = chain.capture((tag,), args.duration_s, np.random.default_rng(args.seed))
-    fs = cfg.signal.sample_rate_hz
     meta = recording_metadata(array, switch, source="emulator", gain_db=None, reply=cfg.reader.reply_format)
     meta["polo:emulator"] = {"scene": args.scene, "seed": args.seed}
-    with writer_cls(args.out, sample_rate_hz=fs, center_freq_hz=array.frequency_hz, extra_global=meta,
-                    description="POLO emulated capture") as writer:
+    # The writer claims the path first: one it cannot have (another recording's, a killed one's) is refused
+    # before the rendering, not after.
+    with writer_cls(args.out, sample_rate_hz=cfg.signal.sample_rate_hz, center_freq_hz=array.frequency_hz,
+                    extra_global=meta, description="POLO emulated capture") as writer:
+        progress(f"rendering {args.duration_s:g} s of emulated IQ ({args.scene})")
+        samples = chain.capture((tag,), args.duration_s, np.random.default_rng(args.seed))
         for i in range(0, samples.size, 1 << 18):
             writer.write(samples[i : i + (1 << 18)])
     progress(f"wrote {samples.size} samples to {writer.meta_path}")

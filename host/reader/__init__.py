@@ -1,2 +1,3 @@
-"""Reader control over LLRP: the client (`polo.reader.llrp`), find-then-select (`polo.reader.select`) and LLRP's
-binary framing for the emulated reader (`polo.reader.wire`)."""
+"""Reader control over LLRP: the client (`polo.reader.llrp`), find-then-select (`polo.reader.select`), the
+survey and selection around a run (`polo.reader.control`) and a reader's tag reports as a stream
+(`polo.reader.reports`). LLRP's framing is `polo.protocol.llrp_wire`, shared with the emulated reader."""

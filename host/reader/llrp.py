@@ -5,14 +5,13 @@ sllurp (`sllurp.llrp.LLRPReaderClient`) runs the LLRP state machine; this module
 against what the reader reports before it asks for them (so a mode that is not in the reader's
 UHFC1G2RFModeTable or a fixed channel where the region requires hopping is one clear line, not a refused
 ROSpec), and reads each received message on its own, so a malformed message costs that message only (sllurp's
-own receive path drops the rest of the buffer with it). Units sllurp passes through are converted here:
-Impinj's phase angle 0-4095 is 2 pi, Impinj's peak RSSI is dBm x 100, LLRP's timestamps are microseconds.
+own receive path drops the rest of the buffer with it). The values sllurp passes through unconverted (Impinj's
+phase angle and peak RSSI, LLRP's microsecond timestamps) are converted by `polo.protocol.impinj`.
 """
 
 from __future__ import annotations
 
 import logging
-import math
 import queue
 import struct
 import threading
@@ -23,7 +22,8 @@ from datetime import UTC, datetime
 from typing import Any
 
 from polo.errors import DeviceError, PoloError
-from polo.reader import wire
+from polo.protocol import llrp_wire as wire
+from polo.protocol.impinj import TagReportError, tag_values
 
 LLRP_PORT = 5084
 CONNECT_TIMEOUT_S = 5.0
@@ -170,18 +170,12 @@ def _status_text(lmsg: Any) -> str:
 
 
 def _read(report: dict[str, Any]) -> TagRead | None:
-    epc = report.get("EPC") or report.get("EPC-96")
-    if epc is None:
+    values = tag_values(report)
+    if values.epc_hex is None:
         return None
-    epc_hex = (epc.decode() if isinstance(epc, bytes) else str(epc)).upper()
-    first = report.get("FirstSeenTimestampUTC") or report.get("LastSeenTimestampUTC")
-    rssi = report.get("ImpinjPeakRSSI")
-    phase = report.get("ImpinjRFPhaseAngle")
-    return TagRead(epc_hex=epc_hex, time_s=float(first) * 1e-6 if first is not None else time.time(),
-                   rssi_dbm=float(rssi) / 100.0 if rssi is not None else (
-                       float(report["PeakRSSI"]) if "PeakRSSI" in report else None),
-                   channel_index=int(report["ChannelIndex"]) if "ChannelIndex" in report else None,
-                   phase_rad=float(phase) * 2 * math.pi / 4096.0 if phase is not None else None)
+    # A reader that stamps neither time (the ROSpec asks for both) is timed by the report's arrival here.
+    return TagRead(epc_hex=values.epc_hex, time_s=time.time() if values.time_s is None else values.time_s,
+                   rssi_dbm=values.rssi_dbm, channel_index=values.channel_index, phase_rad=values.phase_rad)
 
 
 class LlrpReader:
@@ -330,7 +324,11 @@ class LlrpReader:
     def _on_reports(self, _client: Any, reports: Any) -> None:
         kept = []
         for report in reports if isinstance(reports, list) else [reports]:
-            read = _read(report)
+            try:
+                read = _read(report)
+            except TagReportError as exc:
+                self.malformed(f"a tag report: {exc}")
+                continue
             if read is None:
                 continue
             kept.append(report)
@@ -566,11 +564,11 @@ def _client_class() -> type:
 
         def _receive(self, data: bytes) -> None:
             self._buffer += data
-            while len(self._buffer) >= 10:
-                word, length, _ = struct.unpack("!HII", self._buffer[:10])
-                mtype = word & 0x3FF
-                if length < 10:
-                    self._owner.malformed(f"a header claiming {length} bytes; the rest of this read is lost")
+            while len(self._buffer) >= wire.HEADER.size:
+                try:
+                    mtype, length, _ = wire.split_header(self._buffer[: wire.HEADER.size])
+                except wire.WireError as exc:
+                    self._owner.malformed(f"{exc}; the rest of this read is lost")
                     self._buffer = b""
                     return
                 if len(self._buffer) < length:
@@ -581,7 +579,7 @@ def _client_class() -> type:
                         # sllurp's decoder takes a parameter longer than its message as far as it goes; the
                         # framing is checked first (a reader's messages are parameters only, LLRP 1.0.1
                         # section 16), so a damaged report is dropped, not read with made-up fields.
-                        for _ in wire.parse_params(raw[10:]):
+                        for _ in wire.parse_params(raw[wire.HEADER.size :]):
                             pass
                     lmsg = llrp.LLRPMessage(msgbytes=raw)
                 except (LLRPError, wire.WireError, KeyError, IndexError, ValueError, TypeError, struct.error) as exc:

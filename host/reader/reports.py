@@ -19,8 +19,8 @@ from typing import Any
 import numpy as np
 
 from polo.errors import PoloError
+from polo.protocol.llrp_wire import IMPINJ_PEN
 from polo.reader.llrp import CONNECT_TIMEOUT_S, LLRP_PORT, AppliedSettings, LlrpReader, ReaderSettings
-from polo.reader.wire import IMPINJ_PEN
 from polo.sdr.gen2.regions import channel_plan
 
 POLL_S = 0.05

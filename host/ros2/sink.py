@@ -18,8 +18,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from polo.cli.common import check_output_path, progress
 from polo.errors import PoloError
+from polo.output import check_output_path, progress
 from polo.ros2 import require
 from polo.ros2.qos import TopicQos
 

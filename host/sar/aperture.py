@@ -15,7 +15,7 @@ import numpy as np
 
 from polo.array import SPEED_OF_LIGHT_M_S
 from polo.errors import EstimationError
-from polo.sar.reports import PhaseReports
+from polo.protocol.phase_reports import PhaseReports
 
 MIN_READS = 4
 

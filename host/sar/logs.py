@@ -1,6 +1,6 @@
 """Phase logs on disk: CSV or JSON Lines, one tag read per row, written atomically.
 
-Schema (version 1), one column / key per `polo.sar.reports.PhaseReport` field:
+Schema (version 1), one column / key per `polo.protocol.phase_reports.PhaseReport` field:
 
 =============  ========  ==========================================================================
 column         unit      meaning
@@ -50,7 +50,14 @@ import numpy as np
 from polo.calibration.fileformat import write_atomically
 from polo.errors import PoloError
 from polo.localize.fusion import wrap_rad
-from polo.sar.reports import COLUMNS, FLOAT_COLUMNS, REQUIRED, PhaseReports
+from polo.protocol.phase_reports import (
+    COLUMNS,
+    FLOAT_COLUMNS,
+    REQUIRED,
+    PhaseReports,
+    float_columns,
+    require_columns,
+)
 
 SCHEMA_VERSION = 1
 _JSONL = (".jsonl", ".ndjson")
@@ -167,18 +174,9 @@ class PoseLog:
     @classmethod
     def from_columns(cls, columns: Mapping[str, np.ndarray | list], *, where: str = "poses") -> PoseLog:
         """Poses from pose-log columns, validated (one clear line for what is wrong)."""
-        missing = [c for c in POSE_REQUIRED if c not in columns]
-        if missing:
-            raise PoloError(f"{where}: missing column(s) {', '.join(missing)}; a pose log needs "
-                            f"{', '.join(POSE_REQUIRED)} (see polo.sar.logs)")
+        require_columns(columns, POSE_REQUIRED, where, "pose log")
         n = len(columns["t_s"])
-        values = {}
-        for name in POSE_COLUMNS:
-            try:
-                values[name] = (np.asarray(columns[name], dtype=float).reshape(n) if name in columns
-                                else np.full(n, np.nan))
-            except ValueError:
-                raise PoloError(f"{where}: column {name} holds a value that is not a number; fix that row") from None
+        values = float_columns(columns, POSE_COLUMNS, n, where)
         if n < 2:
             raise PoloError(f"{where}: {n} pose(s); odometry needs at least two, or give --static X,Y,HEADING")
         for name in POSE_REQUIRED:

@@ -1,9 +1,8 @@
 """Phase reports from a live reader: sllurp's tag-report dictionaries to `PhaseReports`.
 
 sllurp calls its tag-report callback with a list of TagReportData dictionaries, values passed through from
-LLRP unconverted: ``EPC`` (hex bytes), ``ChannelIndex`` (1-based index into the reader's frequency table),
-``PeakRSSI`` (dBm, integer), the Impinj extensions ``ImpinjRFPhaseAngle`` (0-4095 for 2 pi) and
-``ImpinjPeakRSSI`` (dBm x 100), and ``FirstSeenTimestampUTC`` / ``LastSeenTimestampUTC`` (microseconds).
+LLRP unconverted; `polo.protocol.impinj.tag_values` converts them (the same conversion as the reader client's,
+with its one timestamp rule). ``ChannelIndex`` is a 1-based index into the reader's frequency table.
 The reader knows nothing of the robot: the antenna pose at each read comes from ``pose_at`` (odometry).
 """
 
@@ -14,29 +13,27 @@ from collections.abc import Callable, Sequence
 import numpy as np
 
 from polo.errors import PoloError
+from polo.protocol.impinj import TagReportError, TagValues, tag_values
+from polo.protocol.phase_reports import PhaseReports, concat
 from polo.sar.logs import PoseLog
-from polo.sar.reports import IMPINJ_PHASE_STEPS, PhaseReports, concat
 
 PoseSource = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray, np.ndarray]]
 """Times (N,) s -> positions (N, 2) m, headings (N,) rad, covariances (N, 2, 2) m^2 (NaN where unknown)."""
 
 
-def _epc(value: object) -> str:
-    if isinstance(value, (bytes, bytearray)):
-        return value.decode("ascii").upper()
-    return str(value).upper()
-
-
-def _stamp_us(report: dict, n: int) -> int:
-    stamp = report.get("LastSeenTimestampUTC", report.get("FirstSeenTimestampUTC"))
-    if stamp is None or "EPC" not in report:
+def _values(report: dict, n: int) -> TagValues:
+    try:
+        values = tag_values(report)
+    except TagReportError as exc:
+        raise PoloError(f"tag report {n}: {exc}") from None
+    if values.time_s is None or values.epc_hex is None:
         raise PoloError(f"tag report {n} lacks an EPC or a timestamp; enable FirstSeenTimestamp in the ROSpec")
-    return int(stamp)
+    return values
 
 
 def report_times_s(tag_reports: Sequence[dict]) -> np.ndarray:
-    """Each report's time (s; UTC for an LLRP reader): its last-seen timestamp, else its first-seen one."""
-    return np.array([_stamp_us(r, n) for n, r in enumerate(tag_reports, start=1)], dtype=np.int64) * 1e-6
+    """Each report's time (s, the reader's UTC clock; `polo.protocol.impinj` says which timestamp)."""
+    return np.array([_values(r, n).time_s for n, r in enumerate(tag_reports, start=1)], dtype=float)
 
 
 def reports_from_sllurp(tag_reports: Sequence[dict], channels_hz: Sequence[float] | np.ndarray, pose_at: PoseSource
@@ -44,34 +41,25 @@ def reports_from_sllurp(tag_reports: Sequence[dict], channels_hz: Sequence[float
     """Convert sllurp TagReportData dictionaries; ``channels_hz`` is the reader's frequency table (LLRP
     ChannelIndex 1 is its first entry; for a regional plan, `ChannelPlan.centres_hz`)."""
     table = np.asarray(channels_hz, dtype=float)
-    epc, t_us, channel, phase, rssi = [], [], [], [], []
-    for n, report in enumerate(tag_reports, start=1):
-        if "ImpinjRFPhaseAngle" not in report:
+    values = [_values(r, n) for n, r in enumerate(tag_reports, start=1)]
+    for n, v in enumerate(values, start=1):
+        if v.phase_rad is None:
             raise PoloError(f"tag report {n} has no ImpinjRFPhaseAngle; enable Impinj phase reporting "
                             "(ImpinjEnableRFPhaseAngle) in the reader's ROSpec")
-        if "ChannelIndex" not in report:
+        if v.channel_index is None:
             raise PoloError(f"tag report {n} has no ChannelIndex; enable EnableChannelIndex in the ROSpec")
-        stamp = _stamp_us(report, n)
-        index = int(report["ChannelIndex"])
-        if not 1 <= index <= table.size:
-            raise PoloError(f"tag report {n}: ChannelIndex {index} is outside the reader's {table.size}-channel "
-                            "table; give the region the reader is configured for")
-        angle = int(report["ImpinjRFPhaseAngle"])
-        if not 0 <= angle < IMPINJ_PHASE_STEPS:
-            raise PoloError(f"tag report {n}: ImpinjRFPhaseAngle {angle} is outside 0-4095")
-        epc.append(_epc(report["EPC"]))
-        t_us.append(stamp)
-        channel.append(table[index - 1])
-        phase.append(angle * 2.0 * np.pi / IMPINJ_PHASE_STEPS)
-        rssi.append(report["ImpinjPeakRSSI"] / 100.0 if "ImpinjPeakRSSI" in report
-                    else float(report.get("PeakRSSI", np.nan)))
-    t_s = np.asarray(t_us, dtype=np.int64) * 1e-6
+        if not 1 <= v.channel_index <= table.size:
+            raise PoloError(f"tag report {n}: ChannelIndex {v.channel_index} is outside the reader's {table.size}-"
+                            "channel table; give the region the reader is configured for")
+    t_s = np.array([v.time_s for v in values], dtype=float)
     order = np.argsort(t_s, kind="stable")
     t_s = t_s[order]
     pos, heading, cov = pose_at(t_s)
+    rssi = np.array([np.nan if v.rssi_dbm is None else v.rssi_dbm for v in values], dtype=float)
     return PhaseReports.from_columns({
-        "epc": np.asarray(epc, dtype=str)[order], "t_s": t_s, "channel_hz": np.asarray(channel)[order],
-        "phase_rad": np.asarray(phase)[order], "rssi_dbm": np.asarray(rssi, dtype=float)[order],
+        "epc": np.array([v.epc_hex for v in values], dtype=str)[order], "t_s": t_s,
+        "channel_hz": table[np.array([v.channel_index for v in values], dtype=int) - 1][order],
+        "phase_rad": np.array([v.phase_rad for v in values], dtype=float)[order], "rssi_dbm": rssi[order],
         "x_m": pos[:, 0], "y_m": pos[:, 1], "heading_rad": heading,
         "cov_xx_m2": cov[:, 0, 0], "cov_xy_m2": cov[:, 0, 1], "cov_yy_m2": cov[:, 1, 1]}, where="LLRP tag reports")
 

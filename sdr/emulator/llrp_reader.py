@@ -47,8 +47,9 @@ from typing import Any
 import numpy as np
 
 from polo.errors import PoloError
-from polo.reader import wire
-from polo.reader.wire import Param
+from polo.protocol import impinj
+from polo.protocol import llrp_wire as wire
+from polo.protocol.llrp_wire import Param
 from polo.sdr.emulator.live import EmulatedWorld
 from polo.sdr.emulator.phase_reader import Drive, Odometry, drive_path
 from polo.sdr.emulator.reader import BUDGET_TX_POWER_DBM, ReaderConfig, ReaderSchedule, TagSpec
@@ -297,7 +298,7 @@ class LlrpReaderEmulator:
         chip = chip + (reader.tx_power_dbm - BUDGET_TX_POWER_DBM)
         rssi = RSSI_STEP_DB * np.round((2 * chip + MODULATION_DB - reader.tx_power_dbm) / RSSI_STEP_DB)
         phi = round_trip + READER_PHASE_OFFSET_RAD + self._rng.normal(0.0, PHASE_NOISE_RAD, round_trip.size)
-        phase = np.round(np.mod(phi, 2 * np.pi) / (2 * np.pi) * 4096).astype(int) % 4096
+        phase = impinj.phase_steps(phi)
         reads = [Read(r.start_s, tags[r.tag].epc_hex, float(rs), int(ph), int(ch))
                  for r, rs, ph, ch in zip(epcs, rssi, phase, channels, strict=True)]
         with self._lock:
@@ -857,7 +858,7 @@ class LlrpReaderEmulator:
         if spec.impinj_phase:
             parts.append(wire.impinj("ImpinjRFPhaseAngle", struct.pack("!H", read.phase)))
         if spec.impinj_rssi:
-            parts.append(wire.impinj("ImpinjPeakRSSI", struct.pack("!h", int(round(read.rssi_dbm * 100)))))
+            parts.append(wire.impinj("ImpinjPeakRSSI", struct.pack("!h", impinj.rssi_centi_dbm(read.rssi_dbm))))
         return wire.tlv("TagReportData", b"", *parts)
 
     def _utc_us(self, t_s: float) -> int:

@@ -30,7 +30,8 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from polo.array import SPEED_OF_LIGHT_M_S
-from polo.sar.reports import IMPINJ_PHASE_STEPS, PhaseReports
+from polo.protocol.impinj import quantised_phase_rad
+from polo.protocol.phase_reports import PhaseReports
 from polo.sdr.emulator.scene import Scene
 from polo.sdr.gen2.regions import channel_plan
 
@@ -185,9 +186,8 @@ def simulate_pass(scene: Scene, tags_m: dict[str, np.ndarray], drive: Drive, odo
     reader_offset = rng.uniform(0, 2 * np.pi) + 2.0 * np.pi * freq * 2.0 * config.cable_delay_s
     tag_offset = rng.uniform(0, 2 * np.pi, len(epcs))[tag_of] + rng.normal(
         0.0, config.tag_slope_rad_per_hz, len(epcs))[tag_of] * (freq - centres.mean())
-    phase = -np.angle(h * h) + reader_offset + tag_offset + rng.normal(0.0, config.phase_sigma_rad, t.size)
-    step = 2.0 * np.pi / IMPINJ_PHASE_STEPS
-    phase = (np.round(np.mod(phase, 2.0 * np.pi) / step) % IMPINJ_PHASE_STEPS) * step
+    phase = quantised_phase_rad(-np.angle(h * h) + reader_offset + tag_offset
+                                + rng.normal(0.0, config.phase_sigma_rad, t.size))
     driven = np.interp(t, t_path, dist)
     fraction = driven / drive.length_m
     u = np.array([np.cos(drive.direction_rad), np.sin(drive.direction_rad)])

@@ -5,13 +5,23 @@ samples written (so truncation is detected exactly), and an annotation labelled 
 (length 0) says samples were dropped just before k. Other ``polo:*`` global fields carry the capture's
 gain, array definition hash and switch configuration (see ``metadata``).
 
-A recording that is truncated (data shorter than declared or a partial last sample) or corrupt (SHA-512
-mismatch) is opened anyway: the problems are listed in ``problems`` and in ``metadata["problems"]``, and
-every whole sample that is there is delivered.
+What the content can check is checked when a recording is opened, each mismatch one line
+(`RecordingError`): a data file longer or shorter than the metadata declares (``polo:sample_count``, capture
+and annotation positions) or not a whole number of samples; a declared datatype the content does not look like
+(NaN, or values that change like random bits where another datatype reads a smooth signal: read as the wrong
+datatype, a sample's low-order bytes become values of their own); a declared sample rate the reader's commands
+contradict (every Gen2 reader command starts with a 12.5 us +- 5 % delimiter, so its length in samples gives
+the real rate). A data file whose SHA-512 does not match the metadata (damaged bits, the length right) is
+opened anyway: the problem is listed in ``problems`` and in ``metadata["problems"]``.
+
+The writer streams into ``NAME.sigmf-data.part``, held under an exclusive lock (``flock``) while it writes, and
+renames it into place at the end. A ``.part`` that nobody holds is what a killed recording left: the next
+recording to that name says so and leaves it for the user to keep or delete.
 """
 
 from __future__ import annotations
 
+import fcntl
 import hashlib
 import json
 import os
@@ -24,6 +34,7 @@ from typing import Any
 import numpy as np
 
 from polo.errors import RecordingError
+from polo.sdr.gen2.timing import DELIMITER_S
 from polo.sdr.sources.base import Chunk
 
 # SigMF datatype -> (numpy scalar type of one component pair, scale to full scale 1.0)
@@ -42,6 +53,16 @@ BYTES_PER_SAMPLE = 8  # cf32_le, what the writer stores
 # Free space a recording leaves on its disk: below it, the writer stops and keeps what it has.
 DISK_RESERVE_BYTES = 64 * 1024 * 1024
 _DISK_CHECK_BYTES = 256 * 1024 * 1024  # how often (in bytes written) a long recording looks at the free space
+# The content checks look at the recording's first samples: the datatype's at enough for stable statistics, the
+# rate's at enough for tens of reader commands up to 25 MS/s (a reader sends one about every millisecond).
+DATATYPE_PROBE_SAMPLES = 1 << 16
+RATE_PROBE_SAMPLES = 1 << 19
+# A reading of the samples this smooth (`roughness`; white noise is 1) is a signal, not random bits.
+SMOOTH_ROUGHNESS = 0.1
+# The declared rate may differ from the one the reader's delimiters give by Gen2's +-5 %, 1 % of measurement and
+# half a sample of the delimiter's length (its two edges are located to a fraction of a sample).
+RATE_TOLERANCE = 0.06
+MIN_COMMANDS = 3
 
 
 class DiskFullError(RecordingError):
@@ -145,6 +166,128 @@ def _precheck(meta_path: Path) -> None:
                 _check_whole(name, f"an annotation's {key}", a[key])
 
 
+def _as_samples(data: bytes, datatype: str) -> np.ndarray:
+    """The whole samples in ``data`` read as ``datatype``, complex128, unscaled."""
+    component = np.dtype(_DATATYPES[datatype][0])
+    size = 2 * component.itemsize
+    with np.errstate(all="ignore"):   # another datatype's bytes may read as NaN; the caller looks for them
+        pairs = np.frombuffer(data[: len(data) - len(data) % size], dtype=component).astype(np.float64)
+        return pairs[0::2] + 1j * pairs[1::2]
+
+
+def roughness(x: np.ndarray) -> float | None:
+    """How much the samples ``x`` change from one to the next: mean |x[n+1] - x[n]|^2 / (2 mean |x|^2), about 1
+    for white noise and far below for a sampled signal with a carrier (None: no power, or values that are not
+    finite numbers)."""
+    with np.errstate(all="ignore"):
+        power = float(np.mean(np.abs(x) ** 2)) if x.size > 1 else 0.0
+        if not (np.isfinite(power) and power > 0.0):
+            return None
+        return float(np.mean(np.abs(np.diff(x)) ** 2) / (2.0 * power))
+
+
+def _datatype_problem(data: bytes, datatype: str) -> str | None:
+    """Why the bytes ``data`` are not IQ of ``datatype`` (another datatype's bytes), or None.
+
+    Read as the wrong datatype, a recording's low-order bytes land in the values as random bits: they change
+    like white noise from sample to sample, while the right datatype shows the carrier's smooth signal.
+    """
+    x = _as_samples(data, datatype)
+    if not np.all(np.isfinite(x)):
+        return "holds values that are not finite numbers (NaN or infinite)"
+    declared = roughness(x)
+    if declared is None:
+        return None
+    others = {d: roughness(_as_samples(data, d)) for d in _DATATYPES if d != datatype}
+    smooth = {d: r for d, r in others.items() if r is not None and r < SMOOTH_ROUGHNESS and r < 0.5 * declared}
+    if not smooth:
+        return None
+    best = min(smooth, key=lambda d: smooth[d])
+    like = ", like random bits" if declared > 0.5 else ""
+    return f"changes {declared / smooth[best]:.0f} times more from one sample to the next than read as {best}{like}"
+
+
+def delimiter_rate_hz(x: np.ndarray) -> float | None:
+    """The sample rate the reader's commands in ``x`` imply: the median length, in samples, of their delimiters
+    over Gen2's 12.5 us (None: fewer than :data:`MIN_COMMANDS` commands found).
+
+    A command is found without assuming a rate: a low pulse (the delimiter), then two rising-edge intervals in
+    RTcal / Tari = 2.5-3 (data-0, RTcal), each with a low pulse of at most about half a Tari, and a delimiter
+    0.5-2 Tari long (12.5 us against Tari 6.25-25 us). Edges are located at the envelope's mid level.
+    """
+    env = np.abs(x).astype(np.float64)
+    if env.size < 16:
+        return None
+    high, low_level = np.percentile(env, [90.0, 0.5])
+    if high <= 0.0 or high - low_level < 0.3 * high:
+        return None
+    threshold = 0.5 * (high + low_level)
+    step = np.diff((env < threshold).astype(np.int8))
+
+    def edges(kind: int) -> np.ndarray:
+        idx = np.flatnonzero(step == kind) + 1
+        before, after = env[idx - 1], env[idx]
+        return idx - 1 + np.clip((before - threshold) / np.where(before != after, before - after, 1.0), 0.0, 1.0)
+
+    falls, rises = edges(1), edges(-1)
+    pair = np.searchsorted(rises, falls)
+    keep = pair < rises.size
+    falls, rises = falls[keep], rises[pair[keep]]
+    if rises.size < 4:
+        return None
+    low = rises - falls
+    period = np.diff(rises)
+    tari, rtcal, delim = period[:-2], period[1:-1], low[:-3]
+    ok = ((rtcal >= 2.45 * tari) & (rtcal <= 3.05 * tari) & (delim >= 0.45 * tari) & (delim <= 2.1 * tari)
+          & (low[1:-2] <= 0.55 * tari) & (low[2:-1] <= 0.55 * tari) & (period[2:] <= 3.05 * rtcal))
+    found = delim[ok]
+    if found.size < MIN_COMMANDS:
+        return None
+    median = float(np.median(found))
+    if np.mean(np.abs(found / median - 1.0) < 0.05) < 0.5:   # no consistent delimiter length: not commands
+        return None
+    return median / DELIMITER_S
+
+
+def _check_datatype(name: str, datatype: str, data: bytes) -> None:
+    """Refuse a recording whose first samples (``data``, bytes) contradict its declared datatype."""
+    why = _datatype_problem(data, datatype)
+    if why is not None:
+        raise RecordingError(f"{name}: read as {datatype} the data {why}: the declared core:datatype is likely "
+                             "wrong; fix it or re-record")
+
+
+def _check_rate(name: str, probe: np.ndarray, rate_hz: float) -> None:
+    """Refuse a recording whose first samples ``probe`` hold reader commands that contradict its declared rate."""
+    implied = delimiter_rate_hz(probe)
+    tolerance = RATE_TOLERANCE + 0.5 / (implied * DELIMITER_S) if implied is not None else 0.0
+    if implied is not None and abs(implied / rate_hz - 1.0) > tolerance:
+        twice = any(abs(implied / rate_hz - f) < tolerance * f for f in (0.5, 2.0))
+        hint = " (or core:datatype, if its sample size is half or twice the right one)" if twice else ""
+        raise RecordingError(f"{name}: the reader's commands say the sample rate is {implied / 1e6:.4g} MS/s (their "
+                             f"12.5 us delimiters last {implied * DELIMITER_S:.1f} samples), not the declared "
+                             f"{rate_hz / 1e6:.4g} MS/s: fix core:sample_rate{hint} or re-record")
+
+
+def _check_length(name: str, n: int, declared: object, captures: list[dict], annotations: list[dict]) -> None:
+    """Refuse data longer or shorter than the metadata says (``polo:sample_count``, capture and annotation
+    positions)."""
+    if isinstance(declared, int) and not isinstance(declared, bool) and declared != n:
+        what = "shorter" if declared > n else "longer"
+        advice = ("copy the recording again or re-record it" if declared > n
+                  else "data was appended after the recording closed; give the recording as written")
+        raise RecordingError(f"{name}: the data is {what} than its metadata declares ({n} samples, "
+                             f"polo:sample_count {declared}): {advice}")
+    starts = [("capture", int(c.get("core:sample_start", 0))) for c in captures]
+    starts += [("annotation", int(a.get("core:sample_start", 0))) for a in annotations]
+    beyond = [(what, at) for what, at in starts if at > n]
+    if beyond:
+        what, at = max(beyond, key=lambda w: w[1])
+        article = "an" if what == "annotation" else "a"
+        raise RecordingError(f"{name}: the data is shorter than its metadata declares ({article} {what} at sample "
+                             f"{at}, {n} samples present): copy the recording again or re-record it")
+
+
 class SigmfSource:
     """Samples of a single-channel SigMF recording, in chunks, as complex64."""
 
@@ -184,15 +327,17 @@ class SigmfSource:
             raise RecordingError(f"{meta_path.name}: core:header_bytes {offset} lies beyond the {size}-byte data "
                                  "file; fix the capture's core:header_bytes or give the matching .sigmf-data")
         self._n = (size - offset) // sample_bytes
+        with data_path.open("rb") as fh:
+            fh.seek(offset)
+            head = fh.read(DATATYPE_PROBE_SAMPLES * sample_bytes)
+        # A wrong datatype also makes the length wrong: it is named first, being the cause.
+        _check_datatype(meta_path.name, datatype, head)
         if (size - offset) % sample_bytes:
-            self.problems.append(f"truncated: partial last sample, {self._n} whole samples readable")
-        declared = glob.get("polo:sample_count")
-        if isinstance(declared, int) and not isinstance(declared, bool):
-            if declared > self._n:
-                self.problems.append(f"truncated: {self._n} of {declared} samples present")
-            elif declared < self._n:
-                self.problems.append(f"longer than declared: {self._n} samples present, {declared} declared "
-                                     "(polo:sample_count); data was appended after the recording closed")
+            raise RecordingError(f"{data_path.name}: its {size - offset} bytes of samples are not a whole number of "
+                                 f"{datatype} samples ({sample_bytes} bytes each): the declared core:datatype is "
+                                 "wrong or the file is cut short; fix the metadata or copy the recording again")
+        _check_length(meta_path.name, self._n, glob.get("polo:sample_count"), self._captures,
+                      [dict(a) for a in self._sigmf.get_annotations()])
         sha = glob.get("core:sha512")
         if verify_checksum and isinstance(sha, str) and size <= _HASH_LIMIT_BYTES:
             digest = hashlib.sha512()
@@ -221,6 +366,7 @@ class SigmfSource:
         )
         self._pos = 0
         self.meta_path, self.data_path = meta_path, data_path
+        _check_rate(meta_path.name, self._convert(0, min(self._n, RATE_PROBE_SAMPLES)), self._rate)
 
     @property
     def sample_rate_hz(self) -> float:
@@ -285,6 +431,32 @@ class SigmfSource:
         return value if isinstance(value, str) else None
 
 
+def _claim(part: Path, meta_path: Path) -> Any:
+    """Open the recording's ``.part`` for writing, exclusively locked for as long as it is open; a ``.part``
+    another recording holds, or one a killed recording left (nobody holds it), is refused untouched."""
+    left = meta_path.with_name(meta_path.name + ".part")
+    if left.exists():
+        raise RecordingError(f"{left} is left by a recording killed while it closed: its data is "
+                             f"{part.with_suffix('')}; rename it to {meta_path.name} to keep that recording, or "
+                             "delete it")
+    try:
+        fd = os.open(part, os.O_RDWR | os.O_CREAT | os.O_EXCL, 0o666)
+    except FileExistsError:
+        fd = os.open(part, os.O_RDONLY)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise RecordingError(f"another recording is writing {part.with_suffix('')} now: wait for it to end or "
+                                 "choose another --out") from None
+        finally:
+            os.close(fd)
+        raise RecordingError(f"{part} holds {part.stat().st_size // BYTES_PER_SAMPLE} samples of a recording that "
+                             "was killed (no metadata was written): delete it, or move it away, to record here"
+                             ) from None
+    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    return os.fdopen(fd, "wb")
+
+
 class SigmfWriter:
     """Streams complex64 chunks into a SigMF recording, written atomically on :meth:`close`.
 
@@ -293,8 +465,9 @@ class SigmfWriter:
     with ``os.replace``. A chunk whose ``start_sample`` is not the one after the previous (samples were
     dropped) opens a new capture segment with its ``core:global_index``. Interrupting a recording (Ctrl-C)
     keeps what was recorded, as a valid shorter recording, and so does a disk that fills up (the writer stops
-    while some space is left); any other error discards it. ``expected_samples`` refuses at once a recording its
-    disk cannot hold.
+    while some space is left); any other error, or an interruption before the first sample, discards it.
+    ``expected_samples`` refuses at once a recording its disk cannot hold. The data's temporary is claimed
+    (locked) when the writer is made, so a path it cannot have is refused before any work.
     """
 
     def __init__(
@@ -314,10 +487,11 @@ class SigmfWriter:
         self._unchecked_bytes = 0
         self._tmp_data = self.data_path.with_name(self.data_path.name + ".part")
         self._tmp_notes = self.meta_path.with_name(self.meta_path.name + ".annotations.part")
-        self._fh = self._tmp_data.open("wb")
+        self._fh = _claim(self._tmp_data, self.meta_path)
         self._notes = self._tmp_notes.open("w")
-        self._hash = hashlib.sha512()
-        self._count = 0
+        # The data's hash and sample count change together, in one assignment: an interruption (Ctrl-C) between
+        # a chunk's write and its bookkeeping leaves them agreeing, and `close` cuts the file to the count.
+        self._written: tuple[Any, int] = (hashlib.sha512(), 0)
         self._next: int | None = None
         self._freq = float(center_freq_hz)
         self._captures: list[dict[str, Any]] = []
@@ -336,7 +510,7 @@ class SigmfWriter:
 
     @property
     def sample_count(self) -> int:
-        return self._count
+        return self._written[1]
 
     def update_global(self, fields: dict[str, Any]) -> None:
         """Global fields known only as the recording goes (the reader's link parameters, the final status)."""
@@ -345,17 +519,18 @@ class SigmfWriter:
     def write(self, samples: np.ndarray, *, overflow_before: bool = False, start_sample: int | None = None) -> None:
         """Append ``samples``; ``start_sample`` is their index on the source's clock (a jump opens a segment),
         ``overflow_before`` marks samples lost just before them when the clock does not show it."""
-        index = self._count if start_sample is None else int(start_sample)
+        count = self._written[1]
+        index = count if start_sample is None else int(start_sample)
         if not self._captures or (self._next is not None and index != self._next):
-            capture: dict[str, Any] = {"core:sample_start": self._count, "core:global_index": index,
+            capture: dict[str, Any] = {"core:sample_start": count, "core:global_index": index,
                                        "core:frequency": self._freq}
             if not self._captures and self._start_utc is not None:
                 # A callable is asked at the first write: a live stream's first sample time is known by then.
                 start = self._start_utc
                 capture["core:datetime"] = start() if callable(start) else start
             self._captures.append(capture)
-        elif overflow_before and self._count:
-            self.annotate(self._count, 0, OVERFLOW_LABEL)
+        elif overflow_before and count:
+            self.annotate(count, 0, OVERFLOW_LABEL)
         data = np.ascontiguousarray(samples, dtype=np.complex64).tobytes()
         self._unchecked_bytes += len(data)
         if self._unchecked_bytes >= _DISK_CHECK_BYTES:
@@ -363,11 +538,12 @@ class SigmfWriter:
             free = shutil.disk_usage(self.data_path.parent).free
             if free < DISK_RESERVE_BYTES + len(data):
                 raise DiskFullError(f"the disk of {self.data_path} is nearly full ({_gib(free)} free): the recording "
-                                    f"stops here and keeps its first {self._count} samples")
+                                    f"stops here and keeps its first {count} samples")
+        digest = self._written[0].copy()
+        digest.update(data)
+        n = len(data) // BYTES_PER_SAMPLE
         self._fh.write(data)
-        self._hash.update(data)
-        n = int(np.asarray(samples).size)
-        self._count += n
+        self._written = (digest, count + n)
         self._next = index + n
 
     def annotate(self, sample_start: int, sample_count: int, label: str, **fields: Any) -> None:
@@ -384,15 +560,22 @@ class SigmfWriter:
         return int(last["core:sample_start"] + start_sample - last["core:global_index"])
 
     def close(self) -> None:
+        digest, count = self._written
         self._fh.flush()
+        self._fh.truncate(count * BYTES_PER_SAMPLE)   # a chunk an interruption cut short is not kept
         os.fsync(self._fh.fileno())
         self._fh.close()
         self._notes.close()
+        notes = []
         with open(self._tmp_notes) as fh:
-            notes = [json.loads(line) for line in fh if line.strip()]
-        notes.sort(key=lambda a: a["core:sample_start"])
+            for line in fh:
+                try:
+                    notes.append(json.loads(line))
+                except json.JSONDecodeError:   # the last line, cut short by an interruption
+                    continue
+        notes = sorted((a for a in notes if a["core:sample_start"] <= count), key=lambda a: a["core:sample_start"])
         meta = {
-            "global": {**self._global, "core:sha512": self._hash.hexdigest(), "polo:sample_count": self._count},
+            "global": {**self._global, "core:sha512": digest.hexdigest(), "polo:sample_count": count},
             "captures": self._captures or [{"core:sample_start": 0, "core:frequency": self._freq}],
             "annotations": notes,
         }
@@ -416,7 +599,9 @@ class SigmfWriter:
         return self
 
     def __exit__(self, exc_type: type[BaseException] | None, *exc: object) -> None:
-        if exc_type is None or issubclass(exc_type, KeyboardInterrupt | DiskFullError):
+        # An interruption keeps what was recorded; before the first sample there is nothing to keep, and an older
+        # recording at the path stays.
+        if exc_type is None or (issubclass(exc_type, KeyboardInterrupt | DiskFullError) and self.sample_count):
             self.close()
         else:
             self.discard()

@@ -1,5 +1,8 @@
 """Phase reports: what a reader says about each tag read, with the antenna's pose from odometry.
 
+The one record of a live reader's reports (`polo.sar.sllurp_reports`), a phase log (`polo.sar.logs`) and the
+emulated reader (`polo.sdr.emulator.phase_reader`), which the synthetic-aperture localizers read.
+
 One record (`PhaseReport`) per tag read; many records are held column-wise (`PhaseReports`) so the
 localizers work on numpy arrays. The phase follows PEC eq. 1: phi = (4 pi d / lambda + phi_r + phi_t) mod 2 pi,
 in radians in [0, 2 pi). The pose is where the odometry believes the reader antenna was (not the truth), in
@@ -8,7 +11,7 @@ the odometry frame; its covariance is NaN when the robot does not report one.
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, fields
 
 import numpy as np
@@ -16,8 +19,6 @@ import numpy as np
 from polo.errors import PoloError
 
 TWO_PI = 2.0 * np.pi
-# Impinj readers report the phase angle in 4096 steps per 2 pi.
-IMPINJ_PHASE_STEPS = 4096
 # Lowest and highest carrier a UHF RFID reader uses (every regional plan lies in 860-960 MHz); a value
 # outside this range is a unit mistake (MHz or kHz for Hz).
 CARRIER_RANGE_HZ = (800e6, 1000e6)
@@ -47,6 +48,27 @@ REQUIRED: tuple[str, ...] = ("epc", "t_s", "channel_hz", "phase_rad", "x_m", "y_
 FLOAT_COLUMNS: tuple[str, ...] = COLUMNS[1:]
 
 
+def require_columns(columns: Mapping[str, object], required: tuple[str, ...], where: str, what: str) -> None:
+    """One line naming the columns a ``what`` (a phase log, a pose log) lacks."""
+    missing = [c for c in required if c not in columns]
+    if missing:
+        raise PoloError(f"{where}: missing column(s) {', '.join(missing)}; a {what} needs {', '.join(required)} "
+                        "(see polo.sar.logs)")
+
+
+def float_columns(columns: Mapping[str, np.ndarray | list], names: tuple[str, ...], n: int, where: str
+                  ) -> dict[str, np.ndarray]:
+    """The columns ``names`` as float64 (n,) arrays, NaN where a column is missing; one line for a value that is
+    not a number."""
+    out = {}
+    for name in names:
+        try:
+            out[name] = np.asarray(columns[name], dtype=float).reshape(n) if name in columns else np.full(n, np.nan)
+        except ValueError:
+            raise PoloError(f"{where}: column {name} holds a value that is not a number; fix that row") from None
+    return out
+
+
 @dataclass(frozen=True)
 class PhaseReports:
     """Reports column-wise: ``epc`` (N,) str and one float64 (N,) array per other `PhaseReport` field."""
@@ -69,22 +91,10 @@ class PhaseReports:
     @classmethod
     def from_columns(cls, columns: dict[str, np.ndarray | list], *, where: str = "reports") -> PhaseReports:
         """Reports from a column dictionary (missing optional columns become NaN), validated."""
-        missing = [c for c in REQUIRED if c not in columns]
-        if missing:
-            raise PoloError(f"{where}: missing column(s) {', '.join(missing)}; a phase log needs "
-                            f"{', '.join(REQUIRED)} (see polo.sar.logs)")
+        require_columns(columns, REQUIRED, where, "phase log")
         n = len(columns["epc"])
-        out: dict[str, np.ndarray] = {"epc": np.asarray(columns["epc"], dtype=str).reshape(n)}
-        for name in FLOAT_COLUMNS:
-            if name in columns:
-                try:
-                    out[name] = np.asarray(columns[name], dtype=float).reshape(n)
-                except ValueError:
-                    raise PoloError(f"{where}: column {name} holds a value that is not a number; "
-                                    "fix or remove that row") from None
-            else:
-                out[name] = np.full(n, np.nan)
-        reports = cls(**out)
+        reports = cls(epc=np.asarray(columns["epc"], dtype=str).reshape(n),
+                      **float_columns(columns, FLOAT_COLUMNS, n, where))
         reports.validate(where)
         return reports
 

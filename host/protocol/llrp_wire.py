@@ -1,4 +1,5 @@
-"""LLRP's binary framing (EPCglobal LLRP 1.0.1, sections 4 and 15) for the emulated reader's side.
+"""LLRP's binary framing (EPCglobal LLRP 1.0.1, sections 4 and 15): the emulated reader's side, and the header and
+parameter checks of the host's client.
 
 sllurp's codec (`sllurp.llrp_proto`) is written for the client: it encodes the messages a client sends and
 decodes the ones a reader sends, not the reverse (no decoder for ADD_ROSPEC's ROSpec, no encoder for

@@ -61,6 +61,17 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _interrupted(exc: BaseException) -> bool:
+    """Whether ``exc`` was caused, directly or down its chain, by a KeyboardInterrupt."""
+    seen: set[int] = set()
+    cause: BaseException | None = exc
+    while cause is not None and id(cause) not in seen:
+        if isinstance(cause, KeyboardInterrupt):
+            return True
+        seen.add(id(cause))
+        cause = cause.__cause__ or cause.__context__
+    return False
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
@@ -69,6 +80,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"polo: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
+        print("polo: interrupted", file=sys.stderr)
+        return 130
+    except SystemError as exc:
+        # Ctrl-C that lands inside a compiled (numba) call surfaces as a SystemError caused by the interrupt.
+        if not _interrupted(exc):
+            raise
         print("polo: interrupted", file=sys.stderr)
         return 130
     except BrokenPipeError:

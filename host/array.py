@@ -67,17 +67,22 @@ class ArrayDefinition:
         """Hash of the definition's text: calibrations and recordings are tied to it."""
         return hashlib.sha256(self.source_text.encode()).hexdigest()
 
-    def ideal_channel(self, points_m: np.ndarray) -> np.ndarray:
-        """Coupling-free spherical-wave phasors exp(-j k L_OT) from points to every element.
+    def ideal_channel(self, points_m: np.ndarray, frequency_hz: float | None = None) -> np.ndarray:
+        """Coupling-free spherical-wave phasors exp(-j k L_OT) from points to every element, on carrier
+        ``frequency_hz`` (None: the array's own), k = 2 pi f / c.
 
         ``points_m`` has shape (..., 2) (x, y in the array frame, z = 0) or (..., 3); returns (..., N).
-        This is the paper's h_f (eq. 1) up to amplitude, in the e^{-jkr} convention used throughout.
+        This is the paper's h_f (eq. 1) up to amplitude, in the e^{-jkr} convention used throughout. Across
+        the FCC band the carrier moves k by up to 2 % against 922 MHz (0.4 rad of 2 k L at 1 m).
         """
         pts = np.asarray(points_m, dtype=float)
         if pts.shape[-1] == 2:
             pts = np.concatenate([pts, np.zeros(pts.shape[:-1] + (1,))], axis=-1)
         diff = pts[..., None, :] - self.element_positions_m
-        return np.exp(-1j * self.wavenumber_rad_m * np.linalg.norm(diff, axis=-1))
+        k = self.wavenumber_rad_m
+        if frequency_hz is not None and frequency_hz != self.frequency_hz:
+            k *= float(frequency_hz) / self.frequency_hz
+        return np.exp(-1j * k * np.linalg.norm(diff, axis=-1))
 
 
 def paper_to_world(x_m: np.ndarray, y_m: np.ndarray) -> np.ndarray:

@@ -29,7 +29,7 @@ from polo.errors import PoloError
 from polo.link.constants import MAX_ELEMENTS
 from polo.localize.arraytrack import ArrayTrack
 from polo.localize.crb import direction_crb_rad
-from polo.localize.diversity import DiversityFusion, Look
+from polo.localize.diversity import DiversityFusion, Look, NearFusion
 from polo.localize.doa import DirectionFix, SsdeConfig, calibrated_noise_power
 from polo.localize.nrp import LocationFix, Nrp, NrpConfig
 from polo.localize.rfly import RFly
@@ -183,12 +183,15 @@ PAPER_SSDE = SsdeConfig(mode="equivalent", refine=False, path_selection="stronge
 PAPER_NRP = NrpConfig(interpolate_coupling=False, cancel_paths=0, amplitudes=False)
 # Poses fused over a motion of --motion-m when no hopping reader sets the number of looks.
 MOTION_POSES = 9
+# Near looks: the robot stops driving towards its first NRP fix this far from it (broadside distance and range),
+# clear of the 5 cm the emulator's point sources need from the wires.
+NEAR_STANDOFF_M = 0.25
 
 
 @dataclass(frozen=True)
 class Diversity:
-    """Snapshots fused per far object: on a hopping reader's channels (``hop``: a plan of ``hw/regions.toml``)
-    and from poses up to ``motion_m`` along the way to it. ``looks`` None: one per channel of the plan with
+    """Snapshots fused per object: on a hopping reader's channels (``hop``: a plan of ``hw/regions.toml``; far
+    range only) and from poses up to ``motion_m`` along the way to it. ``looks`` None: one per channel of the plan with
     ``hop``, else ``MOTION_POSES`` with motion, else one (no fusion)."""
 
     hop: str | None = None
@@ -352,8 +355,15 @@ class NearResult:
 
 
 def evaluate_near(setup: EvaluationSetup, points: int, seed: int, *, packets: int = 8,
-                  progress: Progress | None = None) -> NearResult:
-    """NRP and RFly on near objects, and the near/far decision over near and far objects mixed."""
+                  diversity: Diversity = Diversity(), progress: Progress | None = None) -> NearResult:
+    """NRP and RFly on near objects, and the near/far decision over near and far objects mixed; with
+    ``diversity.motion_m``, each object's NRP fixes (ours and the paper's) from poses on the way to it fused as
+    well (the top-level keys then)."""
+    if diversity.hop is not None:
+        raise PoloError("--hop is not available for near range: the near model has one calibration carrier and "
+                        "the elements' coupling changes across the band; use --motion-m")
+    if diversity.active and not isinstance(setup.meter, ChannelLevelTce):
+        raise PoloError("--motion-m is emulated at channel level only; drop --signal")
     rng = np.random.default_rng([seed, 4])
     cal = setup.calibration
     nrp = Nrp.from_calibration(setup.array, cal)
@@ -367,6 +377,11 @@ def evaluate_near(setup: EvaluationSetup, points: int, seed: int, *, packets: in
     )
     fixes = {"nrp": [nrp.estimate(s) for s in snaps], "rfly": [rfly.estimate(s) for s in snaps],
              "nrp_paper": [nrp_paper.estimate(s) for s in snaps]}
+    looks: list[list[Look]] = []
+    if diversity.active:
+        looks = near_looks(setup, pts, snaps, fixes["nrp"], diversity, packets, np.random.default_rng([seed, 8]))
+        fixes["fused"] = [NearFusion(nrp).estimate(obj) for obj in looks]
+        fixes["nrp_paper_fused"] = [NearFusion(nrp_paper).estimate(obj) for obj in looks]
     errors = {k: np.array([np.hypot(f.x_m - p[0], f.y_m - p[1]) for f, p in zip(v, pts, strict=True)])
               for k, v in fixes.items()}
     _, far_snaps, far_silent = measure_answering(
@@ -378,13 +393,60 @@ def evaluate_near(setup: EvaluationSetup, points: int, seed: int, *, packets: in
 
     correct = [decide(s) for s in snaps] + [not decide(s) for s in far_snaps]
     report = _report_head(setup, points, seed, packets=packets, unanswered=silent + far_silent)
-    report.update(summary(errors["nrp"], "", "m"))
-    report.update({k: v for k, v in summary(errors["rfly"], "rfly_", "m").items() if "p90" not in k})
-    report.update(summary(errors["nrp_paper"], "nrp_paper_", "m"))
+    report.update(near_summary(errors))
     report["near_far_accuracy"] = float(np.mean(correct))
     report["near_far_n"] = len(correct)
     report["near_far_rule"] = {"gamma_level": cal.near_far.gamma_level, "count_threshold": cal.near_far.count_threshold}
-    return NearResult(report, pts, errors, fixes["nrp"][0])
+    if diversity.active:
+        report.update(motion_m=diversity.motion_m, looks=diversity.count,
+                      looks_used_mean=float(np.mean([len(obj) for obj in looks])))
+    top = "fused" if diversity.active else "nrp"
+    return NearResult(report, pts, errors, fixes[top][0])
+
+
+def near_summary(errors: dict[str, np.ndarray]) -> dict:
+    """The near report's error keys: the fused NRP (if any, else one look's) at the top level, one look's beside
+    it, RFly and the paper's NRP (one look, and fused over the same looks)."""
+    fused = "fused" in errors
+    out: dict[str, Any] = summary(errors["fused" if fused else "nrp"], "", "m")
+    out.update({k: v for k, v in summary(errors["rfly"], "rfly_", "m").items() if "p90" not in k})
+    out.update(summary(errors["nrp_paper"], "nrp_paper_", "m"))
+    if fused:
+        out["single_mean_error_m"] = float(np.mean(errors["nrp"]))
+        out.update(summary(errors["nrp_paper_fused"], "nrp_paper_fused_", "m"))
+    return out
+
+
+def near_looks(setup: EvaluationSetup, objects_paper_m: np.ndarray, first: list[ChannelSnapshot],
+               first_fixes: list[LocationFix], diversity: Diversity, packets: int,
+               rng: np.random.Generator) -> list[list[Look]]:
+    """Each near object's looks: its first snapshot, then one per pose as the robot drives up to ``motion_m``
+    towards its first NRP fix (its own estimate, never the truth), stopping ``NEAR_STANDOFF_M`` short of it, with
+    odometry error (:class:`~polo.sdr.emulator.robot.EmulatedRobot`). Looks the tag did not answer are left out."""
+    assert isinstance(setup.meter, ChannelLevelTce)
+    count = diversity.count
+    rate = setup.meter.config.read_rate_hz
+    speed = RobotConfig().speed_m_s
+    out: list[list[Look]] = []
+    for p, snap, fix in zip(objects_paper_m, first, first_fixes, strict=True):
+        obj = near_position_m(p[0:1], p[1:2]).reshape(3)
+        bearing = float(np.arctan2(fix.y_m, fix.x_m))
+        room_m = min(np.hypot(fix.x_m, fix.y_m) - NEAR_STANDOFF_M,
+                     (fix.x_m - NEAR_STANDOFF_M) / max(np.cos(bearing), 1e-3))
+        step_m = min(diversity.motion_m, max(room_m, 0.0)) / max(count - 1, 1)
+        dt_s = max(step_m / speed, packets / rate)
+        robot = EmulatedRobot(setup.scene, rng)
+        looks = [Look(snap)]
+        for t in snap.time_s + dt_s * np.arange(1, count):
+            robot.drive(bearing, step_m)
+            meter = ChannelLevelTce(setup.physics, robot.view())
+            s = meter.snapshots((obj - np.r_[robot.true_xy_m, 0.0])[None, :], packets, rng,
+                                start_times_s=np.array([t]))[0]
+            if s.valid:
+                odo = robot.odometry()
+                looks.append(Look(s, odo.xy_m, odo.heading_rad))
+        out.append(looks)
+    return out
 
 
 def evaluate_los(setup: EvaluationSetup, trials: int, seed: int, *, steps: int = 6, step_m: float = 0.12,
@@ -456,7 +518,7 @@ def _run_room(task: RoomsTask) -> FarResult | NearResult:
     if task.kind == "far":
         return evaluate_far(setup, task.points, task.seed, packets=task.packets, mode=task.mode,
                             diversity=task.diversity, max_paths=task.max_paths)
-    return evaluate_near(setup, task.points, task.seed, packets=task.packets)
+    return evaluate_near(setup, task.points, task.seed, packets=task.packets, diversity=task.diversity)
 
 
 def evaluate_rooms(tasks: list[RoomsTask], *, workers: int = 1, progress: Progress | None = None) -> tuple[
@@ -495,10 +557,8 @@ def merge_rooms(results: list[FarResult | NearResult], seeds: list[int]) -> dict
         report.update(far_summary(errors, first["mode"]))
         paper = "ssde_paper"
     else:
-        top, paper = "nrp", "nrp_paper"
-        report.update(summary(errors["nrp"], "", "m"))
-        report.update({k: v for k, v in summary(errors["rfly"], "rfly_", "m").items() if "p90" not in k})
-        report.update(summary(errors["nrp_paper"], "nrp_paper_", "m"))
+        top, paper = ("fused", "nrp_paper_fused") if "fused" in errors else ("nrp", "nrp_paper")
+        report.update(near_summary(errors))
         weights = np.array([r.report["near_far_n"] for r in results])
         acc = np.array([r.report["near_far_accuracy"] for r in results])
         report.update(near_far_accuracy=float(np.sum(acc * weights) / np.sum(weights)), near_far_n=int(weights.sum()),

@@ -56,6 +56,13 @@ def _rooms(parser: argparse.ArgumentParser) -> None:
                         help="processes evaluating rooms in parallel (the output does not depend on it)")
 
 
+def _motion(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--motion-m", type=non_negative_float, default=0.0,
+                        help="fuse snapshots from robot poses up to this far along the way to each object (m)")
+    parser.add_argument("--looks", type=positive_int, default=None,
+                        help="snapshots fused per object (default: one per channel with --hop, else 9 poses)")
+
+
 def register(tree: CommandTree) -> None:
     far = tree.eval.add_parser("far", help="far-range directions: SSDE vs ArrayTrack")
     _common(far)
@@ -64,16 +71,14 @@ def register(tree: CommandTree) -> None:
     far.add_argument("--hop", metavar="PLAN", default=None,
                      help="a hopping reader on a regional plan (fcc, china, etsi): fuse each object's snapshots "
                           "over its channels")
-    far.add_argument("--motion-m", type=non_negative_float, default=0.0,
-                     help="fuse snapshots from robot poses up to this far along the way to each object (m)")
-    far.add_argument("--looks", type=positive_int, default=None,
-                     help="snapshots fused per object (default: one per channel with --hop, else 9 poses)")
+    _motion(far)
     far.add_argument("--max-paths", type=positive_int, default=None,
                      help="cap SSDE's model order (to measure how robust the path selection is)")
     far.set_defaults(handler=run_far)
     near = tree.eval.add_parser("near", help="near-range positions: NRP vs RFly, and the near/far decision")
     _common(near)
     _rooms(near)
+    _motion(near)
     near.set_defaults(handler=run_near)
     los = tree.eval.add_parser("los", help="LOS/NLOS recognition on robot runs towards far objects")
     _common(los)
@@ -127,20 +132,26 @@ def run_far(args: argparse.Namespace) -> int:
 
 def run_near(args: argparse.Namespace) -> int:
     setup = _setup(args)
-    results, report = evaluate_rooms(_tasks(args, setup, "near"), workers=args.workers, progress=progress)
+    diversity = Diversity(motion_m=args.motion_m, looks=args.looks)
+    if diversity.active and args.signal:
+        raise PoloError("--motion-m is emulated at channel level only; drop --signal")
+    results, report = evaluate_rooms(_tasks(args, setup, "near", diversity=diversity), workers=args.workers,
+                                     progress=progress)
     result = results[0]
     assert isinstance(result, NearResult)
     report["signal_chain"] = bool(args.signal)
     if args.plot:
         out = Path(args.plot)
         out.mkdir(parents=True, exist_ok=True)
+        top = "fused" if "fused" in result.errors_m else "nrp"
         plots.error_cdf(out / "near_error_cdf.png",
-                        {"NRP": 100 * result.errors_m["nrp"], "RFly": 100 * result.errors_m["rfly"]},
+                        {"NRP": 100 * result.errors_m[top], "RFly": 100 * result.errors_m["rfly"]},
                         "location error (cm)", f"near range, {setup.scene.name}")
         plots.similarity_map(out / "similarity_map.png", setup.calibration, result.example,
                              np.asarray(result.truth_m[0]))
+    fused = ["single_mean_error_m", "nrp_paper_fused_mean_error_m"] if diversity.active else []
     emit_report(report, args.json, ["n", "scene", "seeds", "mean_error_m", "p90_error_m", "room_mean_error_median_m",
-                                    "room_mean_error_worst_m", "nrp_paper_mean_error_m", "rfly_mean_error_m",
+                                    "room_mean_error_worst_m", *fused, "nrp_paper_mean_error_m", "rfly_mean_error_m",
                                     "near_far_accuracy"])
     return 0
 

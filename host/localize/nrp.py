@@ -152,29 +152,31 @@ class Nrp:
         return acc / total
 
     def estimate(self, snapshot: ChannelSnapshot) -> LocationFix:
-        return self.estimate_calibrated(self.ccc.calibrate(snapshot))
+        """Eq. (19)-(23) on one snapshot, on the carrier it was received on (when known)."""
+        return self.estimate_calibrated(self.ccc.calibrate(snapshot), snapshot.channel_hz)
 
-    def _peak(self, corrected: np.ndarray, x0: float, y0: float, half_m: float, step_m: float) -> tuple[
-        float, float, float
-    ]:
+    def _peak(self, corrected: np.ndarray, x0: float, y0: float, half_m: float, step_m: float,
+              frequency_hz: float | None) -> tuple[float, float, float]:
         """Maximum of the location spectrum P_L (POLO eq. 22) on a square grid centred on (x0, y0)."""
         offsets = np.arange(-half_m, half_m + 0.5 * step_m, step_m)
         gx, gy = np.meshgrid(x0 + offsets, y0 + offsets, indexing="ij")
-        ideal = self.array.ideal_channel(paper_to_world(gx, gy))
+        ideal = self.array.ideal_channel(paper_to_world(gx, gy), frequency_hz)
         return grid_peak(np.abs(ideal.conj() @ corrected) / self.array.count, gx, gy, step_m)
 
-    def estimate_calibrated(self, hc: np.ndarray) -> LocationFix:
-        """Eq. (19)-(23) on one calibrated channel vector: the search runs coarse, then fine around the peak."""
+    def estimate_calibrated(self, hc: np.ndarray, frequency_hz: float | None = None) -> LocationFix:
+        """Eq. (19)-(23) on one calibrated channel vector received on ``frequency_hz`` (None: the calibration's
+        carrier): the search runs coarse, then fine around the peak. The coupling is the calibration carrier's;
+        only the ideal phase follows the channel."""
         gamma = self.similarity(hc)
         z = unit_phasors(hc)
         cfg = self.config
         best: tuple[float, float, float, tuple[float, float]] | None = None
-        for f in np.argsort(gamma, axis=None)[::-1][: cfg.candidates]:
-            ix, iy = np.unravel_index(f, gamma.shape)
+        for flat in np.argsort(gamma, axis=None)[::-1][: cfg.candidates]:
+            ix, iy = np.unravel_index(flat, gamma.shape)
             x_l, y_l = float(self.cim.x_m[ix]), float(self.cim.y_m[iy])
             corrected = self._corrected(hc, z, self.coupling[ix, iy], self.delta[ix, iy])
-            xc, yc, _ = self._peak(corrected, x_l, y_l, cfg.window_m, cfg.coarse_step_m)
-            x_hat, y_hat, peak = self._peak(corrected, xc, yc, cfg.coarse_step_m, cfg.fine_step_m)
+            xc, yc, _ = self._peak(corrected, x_l, y_l, cfg.window_m, cfg.coarse_step_m, frequency_hz)
+            x_hat, y_hat, peak = self._peak(corrected, xc, yc, cfg.coarse_step_m, cfg.fine_step_m, frequency_hz)
             if best is None or peak > best[2]:
                 best = (x_hat, y_hat, peak, (x_l, y_l))
         assert best is not None
@@ -183,11 +185,11 @@ class Nrp:
             for _ in range(cfg.coupling_iterations):
                 c = self.coupling_at(x_hat, y_hat)
                 corrected = self._corrected(hc, z, c, unit_phasors(c))
-                xc, yc, _ = self._peak(corrected, x_hat, y_hat, 2 * cfg.coarse_step_m, cfg.coarse_step_m)
-                x_hat, y_hat, peak = self._peak(corrected, xc, yc, cfg.coarse_step_m, cfg.fine_step_m)
+                xc, yc, _ = self._peak(corrected, x_hat, y_hat, 2 * cfg.coarse_step_m, cfg.coarse_step_m, frequency_hz)
+                x_hat, y_hat, peak = self._peak(corrected, xc, yc, cfg.coarse_step_m, cfg.fine_step_m, frequency_hz)
             best = (x_hat, y_hat, peak, best[3])
         if cfg.cancel_paths > 0:
-            x_c, y_c = self._cancel_multipath(hc, best[0], best[1])
+            x_c, y_c = self._cancel_multipath(hc, best[0], best[1], frequency_hz)
             best = (x_c, y_c, best[2], best[3])
         flags: list[str] = []
         xs, ys = self.cim.x_m[self.valid_rows], self.cim.y_m
@@ -205,15 +207,19 @@ class Nrp:
         scale = self.array.count / max(float(np.linalg.norm(coupling) * np.linalg.norm(hc)), 1e-30)
         return coupling.conj() * hc * scale
 
-    def _cancel_multipath(self, hc: np.ndarray, x_m: float, y_m: float) -> tuple[float, float]:
-        """Alternating projection: far-field reflections out of the residual, then the near source re-searched."""
+    def _cancel_multipath(self, hc: np.ndarray, x_m: float, y_m: float, frequency_hz: float | None) -> tuple[
+        float, float
+    ]:
+        """Alternating projection: far-field reflections out of the residual, then the near source re-searched.
+        The far manifold stays the calibration carrier's: on another channel its phase ramp is that of a direction
+        whose sine differs by up to 2 %, which the search over the far grid absorbs."""
         assert self.far_vectors is not None
         cfg = self.config
         far = self.far_vectors
         offsets = np.arange(-cfg.cancel_window_m, cfg.cancel_window_m + 0.5 * cfg.cancel_step_m, cfg.cancel_step_m)
         for _ in range(cfg.cancel_iterations):
             coupling = self.coupling_at(x_m, y_m)
-            b = self.array.ideal_channel(paper_to_world(x_m, y_m)) * coupling
+            b = self.array.ideal_channel(paper_to_world(x_m, y_m), frequency_hz) * coupling
             residual = hc - b * (b.conj() @ hc) / (b.conj() @ b)
             chosen: list[int] = []
             q = np.zeros((hc.size, 0), dtype=complex)
@@ -223,7 +229,7 @@ class Nrp:
                 q, _r = np.linalg.qr(far[chosen].T)
             h_clean = hc - q @ (q.conj().T @ hc)
             gx, gy = np.meshgrid(x_m + offsets, y_m + offsets, indexing="ij")
-            cand = self.array.ideal_channel(paper_to_world(gx, gy)).reshape(-1, hc.size) * coupling
+            cand = self.array.ideal_channel(paper_to_world(gx, gy), frequency_hz).reshape(-1, hc.size) * coupling
             k = int(np.argmax(projected_beam_power(cand, h_clean, q)))
             x_m, y_m = float(gx.ravel()[k]), float(gy.ravel()[k])
         return x_m, y_m

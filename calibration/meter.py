@@ -8,8 +8,9 @@ snapshot with the decode rate it saw (replies with a good CRC over all replies);
 intact. The emulators, which take the position, plug in through :class:`SnapshotMeterAdapter`.
 
 A calibration over several reader channels needs a :class:`ChannelMeter`, which measures on a given channel:
-the channel-level emulator does (its meter's ``at_channel``); a meter without ``measure_on`` measures on one
-channel only and the procedure refuses a plan of several.
+both emulators do (their ``at_channel``: channel level and the signal chain), and so does the live session
+(:class:`polo.session.SessionMeter`, which waits for a snapshot on the channel); a meter without ``measure_on``
+measures on one channel only and the procedure refuses a plan of several.
 """
 
 from __future__ import annotations
@@ -74,5 +75,6 @@ class SnapshotMeterAdapter:
         at = getattr(self.meter, "at_channel", None)
         if at is None:
             raise CalibrationError(f"{type(self.meter).__name__} emulates one reader channel only; calibrate "
-                                   "several channels at channel level (without --emulated)")
+                                   "several channels on an emulator that holds the reader on a channel "
+                                   "(--channel-level or --emulated)")
         return SnapshotMeterAdapter(at(channel_hz)).measure(position_m, packets, rng)

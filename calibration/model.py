@@ -229,9 +229,11 @@ class ChannelModel:
     cim_near: CimNear | None = None
 
 
-# A snapshot this close to a calibrated channel is on it (receivers report the plan's centres; 1 kHz also
-# covers a centre estimated from the samples).
-CHANNEL_MATCH_HZ = 1e3
+# A snapshot this close to a calibrated channel is on it. A receiver told the reader's plan reports its centres;
+# one that is not reports the carrier it measures, off by the unlocked reader and USRP oscillators (a few kHz,
+# up to about 11 kHz at 922 MHz: polo.sdr.emulator.radio; the emulated live radio's 3.7 kHz). 25 kHz covers that
+# and stays a tenth of the narrowest plan's spacing (250 kHz, hw/regions.toml china).
+CHANNEL_MATCH_HZ = 25e3
 
 
 @dataclass(frozen=True)

@@ -136,7 +136,7 @@ class Session:
                                    "is checked against it")
         if any(p.channel_hz is not None for p in wanted) and not callable(getattr(self.meter, "measure_on", None)):
             raise CalibrationError("this meter measures on one reader channel only; calibrate several channels on "
-                                   "the channel-level emulator, or with one --channel-mhz")
+                                   "one that can hold the reader on a channel, or with one --channel-mhz")
         bar = TaskProgress("calibration", len(placements), done=len(records), stream=self.bar_stream,
                            mode=self.bar_mode if self.bar_stream is not None else "quiet")
         h0 = {p.channel_hz: records[p.index].snapshot.h for p in references if p.index in records}

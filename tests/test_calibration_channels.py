@@ -258,9 +258,7 @@ def test_cli_plans_every_channel_and_refuses_bad_lists(tmp_path: Path, capsys: p
     assert main(["calibrate", "--channels", "915.25,920.25", "--channel-mhz", "919", "--out",
                  str(tmp_path / "c.npz")]) == 2
     err = capsys.readouterr().err
-    assert err.count("\n") == 1 and "not one of the --channels" in err
-    assert main(["calibrate", "--emulated", "--channels", "915.25,920.25", "--out", str(tmp_path / "c.npz")]) == 2
-    assert "without --emulated" in capsys.readouterr().err and not list(tmp_path.glob("c.npz*"))
+    assert err.count("\n") == 1 and "not one of the --channels" in err and not list(tmp_path.glob("c.npz*"))
 
 
 def test_near_models_per_channel_locate_near_objects_on_their_channel(tmp_path: Path) -> None:

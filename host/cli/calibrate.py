@@ -3,7 +3,9 @@
 ``polo calibrate --out FILE`` runs every step and writes the file; ``polo calibrate STEP`` runs one step
 (``plan``, ``ccc``, ``far``, ``near``, ``nearfar``, ``finish``) on the journal ``FILE.journal.jsonl``;
 ``--resume`` continues an interrupted run; ``--channels fcc`` (a plan of ``hw/regions.toml``) or a list of MHz
-measures the CCC reference and the far arc on every channel a hopping reader visits. Measurements come from
+measures the CCC reference and the far arc on every channel a hopping reader visits (each source holds the
+reader on a channel: the emulators solve their physics at its carrier, the live session waits for the tag's
+snapshots on it, up to a hop cycle of the reader). Measurements come from
 the emulator's outdoor scene through the signal chain (``--emulated``) or at channel level (``--channel-level``,
 the default when no other source is named, fast enough for tests and the demo), or from the live session
 (``--live``); the tag is moved by the emulator, a person (``--operator``) or a ``--positioner CMD`` hook.
@@ -149,16 +151,14 @@ def _emulated_meter(array: ArrayDefinition, args: argparse.Namespace, signal: bo
                     channel_hz: float | None = None) -> Meter:
     """The emulated outdoor scene's meter, with the reader on ``channel_hz`` (None: the array's frequency; the
     channels of a several-channel plan are set per placement)."""
-    from polo.evaluation import channel_meter, signal_meter
+    from polo.sdr.emulator.signal_chain import SignalChainTce
 
     physics = ArrayPhysics.build(array, seed=UNIT_SEED)
     scene = make_scene("outdoor", seed=args.seed)
-    if channel_hz is None or channel_hz == array.frequency_hz:
-        return SnapshotMeterAdapter((signal_meter if signal else channel_meter)(physics, scene))
+    held = None if channel_hz == array.frequency_hz else channel_hz
     if signal:
-        raise CalibrationError(f"the emulated signal chain runs on the array's {array.frequency_hz / 1e6:.3f} MHz; "
-                               "calibrate another --channel-mhz at channel level (without --emulated)")
-    return SnapshotMeterAdapter(ChannelLevelTce(physics, scene, channel_hz=channel_hz))
+        return SnapshotMeterAdapter(SignalChainTce(physics, scene, channel_hz=held))
+    return SnapshotMeterAdapter(ChannelLevelTce(physics, scene, channel_hz=held))
 
 
 def _source(array: ArrayDefinition, args: argparse.Namespace) -> tuple[Meter, Positioner, Identity]:
@@ -178,9 +178,6 @@ def _source(array: ArrayDefinition, args: argparse.Namespace) -> tuple[Meter, Po
                                   else OperatorPositioner())
         return meter, positioner, identity
     signal = args.emulated and not args.channel_level
-    if signal and plan.channels_hz:
-        raise CalibrationError("the emulated signal chain runs on one reader channel; calibrate --channels at "
-                               "channel level (without --emulated)")
     method = "emulated signal chain" if signal else "channel-level emulator"
     identity = Identity.make(array, plan, seed=args.seed, method=method, scene="outdoor",
                              switch=SwitchConfiguration.default(array.count),

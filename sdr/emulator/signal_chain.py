@@ -5,6 +5,13 @@ swap one for the other (``polo eval far --signal``). The levels follow the same 
 stands ``MeasurementConfig.cw_over_reference_tag_db`` above the reference tag, the tags' illumination is the
 channel-level model's (reader panel pattern included; a tag below the chip sensitivity does not reply), and
 the receiver noise is set so the per-sample SNR at the reference point is ``MeasurementConfig.snr_db``.
+
+A reader held on another channel (``channel_hz``, or :meth:`SignalChainTce.at_channel`: what a calibration over a
+hopping reader's channels measures with) is solved at that carrier as the channel-level model does: the array
+(same wires), the scene and the reader's field at its wavelength, the noise and the carrier level those of the
+array's own carrier (the budget is not re-referenced per channel). The USRP is tuned to the channel and the
+receiver names the channel it measures (snapped to the grid of the ``hw/regions.toml`` plan the channel is on,
+as a receiver told the reader's region does: the USRP's own carrier offset is kHz).
 """
 
 from __future__ import annotations
@@ -16,7 +23,7 @@ import numpy as np
 from polo.link.client import BoardLink
 from polo.link.config import SlotConfig
 from polo.sdr.emulator.board import BoardClock, EmulatedBoard
-from polo.sdr.emulator.measure import ChannelLevelTce, MeasurementConfig
+from polo.sdr.emulator.measure import ChannelLevelTce, MeasurementConfig, physics_at
 from polo.sdr.emulator.physics import ArrayPhysics
 from polo.sdr.emulator.radio import UsrpImpairments, apply_impairments
 from polo.sdr.emulator.reader import ReaderConfig, TagSpec, inventory
@@ -24,6 +31,8 @@ from polo.sdr.emulator.scene import Scene
 from polo.sdr.emulator.signal import SignalConfig, render
 from polo.sdr.emulator.timeline import SwitchTimeline
 from polo.sdr.frontend import FrontEndConfig
+from polo.sdr.gen2.regions import channel_plans
+from polo.sdr.hops import grid_residual_hz
 from polo.sdr.receiver import Receiver, ReceiverConfig, ReceiverResult
 from polo.sdr.slots import SlotPlan
 from polo.sdr.snapshot import ChannelSnapshot
@@ -81,16 +90,21 @@ class SignalChainConfig:
 class SignalChainTce:
     """Snapshots of object tags measured by the emulated receiver, like ``ChannelLevelTce``."""
 
-    def __init__(self, physics: ArrayPhysics, scene: Scene, config: SignalChainConfig = SignalChainConfig()) -> None:
+    def __init__(self, physics: ArrayPhysics, scene: Scene, config: SignalChainConfig = SignalChainConfig(),
+                 channel_hz: float | None = None) -> None:
         self.physics = physics
         self.scene = scene if config.measurement.drift else scene.without_drift()
         self.config = config
+        self.channel_hz = None if channel_hz is None else float(channel_hz)
+        self.solved = physics if self.channel_hz is None else physics_at(physics, self.channel_hz)
+        self._at_channel: dict[float, SignalChainTce] = {}
         fs = config.signal.sample_rate_hz
         rx = ReceiverConfig(
             sample_rate_hz=fs,
             frontend=None if config.learn_link else FrontEndConfig.for_reply(fs, config.reader.blf_hz),
             plan=config.plan,
             reply=None if config.learn_link else config.reader.reply_format,
+            channel_plan=None if self.channel_hz is None else plan_holding(self.channel_hz),
         )
         self.receiver_config = rx
         # The link levels of the channel-level model, so both measurements face the same budget.
@@ -98,6 +112,13 @@ class SignalChainTce:
         self.reference_tag = self.levels.reference_amplitude
         self.last_result: ReceiverResult | None = None  # of the last snapshot, for evaluations
         self.last_sent = 0  # EPC replies the first tag sent in the last capture (ground truth, for eval only)
+
+    def at_channel(self, channel_hz: float) -> SignalChainTce:
+        """This measurement (physics, scene, config) with the reader held on ``channel_hz``; memoised."""
+        f = float(channel_hz)
+        if f not in self._at_channel:
+            self._at_channel[f] = SignalChainTce(self.physics, self.scene, self.config, channel_hz=f)
+        return self._at_channel[f]
 
     def capture(
         self, tags: tuple[TagSpec, ...], duration_s: float, rng: np.random.Generator, time_s: float = 0.0
@@ -112,14 +133,18 @@ class SignalChainTce:
         timeline = SwitchTimeline(tl.change_times_s - phase_s + time_s, tl.open, tl.slot_index)
         if tags and cfg.measurement.drop_unpowered:
             # A tag whose chip gets less than its sensitivity does not answer (it stays in the field, silent).
-            chip = self.levels.chip_power_dbm(np.array([t.position_m for t in tags], dtype=float))
+            at = np.array([t.position_m for t in tags], dtype=float)
+            chip = self.levels.chip_power_dbm(at)
+            if self.solved is not self.physics:  # the field at this carrier over the budget's (the array's)
+                chip = chip + 20.0 * np.log10(np.abs(self.levels.illumination(at, self.scene, self.solved))
+                                              / np.abs(self.levels.illumination(at, self.scene)))
             powered = tuple(t for t, p in zip(tags, chip, strict=True) if p >= cfg.measurement.tag_sensitivity_dbm)
             tags = powered
         schedule = inventory(cfg.reader, tags, time_s + duration_s, rng, start_s=time_s + 0.2e-3)
         self.last_sent = schedule.epc_replies(0)
         pos = np.array([t.position_m for t in tags], dtype=float).reshape(-1, 3)
-        amps = tuple(complex(a) for a in self.levels.illumination(pos, self.scene)) if tags else ()
-        clean = render(self.physics, self.scene, timeline, cfg.reader, schedule, tags, cfg.signal,
+        amps = tuple(complex(a) for a in self.levels.illumination(pos, self.scene, self.solved)) if tags else ()
+        clean = render(self.solved, self.scene, timeline, cfg.reader, schedule, tags, cfg.signal,
                        n_samples=n, tag_amplitudes=amps, reference_tag=self.reference_tag, t0_s=time_s)
         imp = cfg.impairments
         if cfg.measurement.noise:
@@ -146,14 +171,15 @@ class SignalChainTce:
         duration = (packets + 1.5) * self.packet_s() + 2e-3
         samples = self.capture((tag, *self.config.extra_tags), duration, rng, time_s)
         rx = Receiver(replace(self.receiver_config, epcs=(epc,), packets=packets))
-        result = rx.process(samples)
+        result = rx.process(samples, center_freq_hz=self.channel_hz)
         self.last_result = result
         if result.snapshots:
             return result.snapshots[0]
         flags = ("invalid", *(p.split(":")[0] for p in result.status.problems))
         n = self.physics.array.count
         return ChannelSnapshot(epc=epc, h=np.zeros(n, complex), time_s=time_s, packets=0,
-                               noise_std=np.full(n, np.inf), flags=tuple(flags) or ("invalid",))
+                               noise_std=np.full(n, np.inf), flags=tuple(flags) or ("invalid",),
+                               channel_hz=self.channel_hz)
 
     def snapshots(self, tag_positions_m: np.ndarray, packets: int, rng: np.random.Generator,
                   time_s: float = 0.0, epc: str = DEFAULT_EPC) -> list[ChannelSnapshot]:
@@ -163,3 +189,9 @@ class SignalChainTce:
             pos = np.column_stack([pos, np.zeros(len(pos))])
         step = (packets + 1.5) * self.packet_s() + 2e-3
         return [self.snapshot(p, packets, rng, time_s + b * step, epc) for b, p in enumerate(pos)]
+
+
+def plan_holding(channel_hz: float) -> str | None:
+    """The key of the first ``hw/regions.toml`` plan with a channel centred on ``channel_hz`` (within 1 kHz)."""
+    return next((key for key, plan in channel_plans().items()
+                 if plan.channel_of(channel_hz) is not None and abs(grid_residual_hz(plan, channel_hz)) <= 1e3), None)

@@ -14,11 +14,9 @@ from polo.localize.equivalent_array import EquivalentArray
 
 def coupling_figures(array: ArrayDefinition, calibration: Calibration, out: Path) -> list[Path]:
     """Write ``phase_deviation.png`` and ``equivalent_spacing.png`` into ``out``; returns their paths."""
-    import matplotlib
+    from polo.plots import pyplot, save_figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     far = calibration.cim_far
     theta_deg = np.rad2deg(far.theta_rad)
     # Deviation from the coupling-free plane wave (the paper's "theo" lines), the mean element phase removed.
@@ -32,7 +30,7 @@ def coupling_figures(array: ArrayDefinition, calibration: Calibration, out: Path
     ax.set_title(f"anisotropic coupling, array '{array.name}'")
     ax.grid(alpha=0.3)
     ax.legend(title="element", ncol=4, fontsize=7)
-    paths = [_save(plt, fig, out / "phase_deviation.png")]
+    paths = [save_figure(fig, out / "phase_deviation.png")]
     eq = EquivalentArray.fit(far, array.wavelength_m, array.spacing_m)
     fig, ax = plt.subplots(figsize=(6, 4))
     ax.plot(theta_deg, 100 * eq.spacing_v_m, label="d_v (eq. 13)")
@@ -42,12 +40,6 @@ def coupling_figures(array: ArrayDefinition, calibration: Calibration, out: Path
     ax.set_title(f"equivalent uniform array, array '{array.name}'")
     ax.grid(alpha=0.3)
     ax.legend()
-    paths.append(_save(plt, fig, out / "equivalent_spacing.png"))
+    paths.append(save_figure(fig, out / "equivalent_spacing.png"))
     return paths
 
-
-def _save(plt, fig, path: Path) -> Path:
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path

@@ -8,17 +8,10 @@ import time
 from pathlib import Path
 from typing import Any
 
-from polo.cli.common import (
-    check_output_path,
-    emit_json,
-    emit_report,
-    non_negative_int,
-    positive_float,
-    positive_int,
-    progress,
-)
+from polo.cli.common import emit_json, emit_report, non_negative_int, plot_folder, positive_float, positive_int
 from polo.cli.main import CommandTree
 from polo.errors import EstimationError, PoloError
+from polo.output import check_output_path, progress
 from polo.sar.aoa import PhaseResponse, load_response, save_response
 from polo.sar.aperture import Zone, build_aperture
 from polo.sar.hologram import locate_hologram
@@ -42,7 +35,8 @@ def register(tree: CommandTree) -> None:
     locate.add_argument("--radial-max-m", type=float, default=1.5, help="search zone depth from the path (m)")
     locate.add_argument("--per-channel", action="store_true",
                         help="PEC: keep each channel apart (eq. 12) instead of joining them through the reader's delay")
-    locate.add_argument("--plot", metavar="DIR", default=None, help="write hologram and PEC maps as PNG here")
+    locate.add_argument("--plot", metavar="DIR", type=plot_folder, default=None,
+                        help="write hologram and PEC maps as PNG here")
     locate.add_argument("--json", action="store_true", help="print one JSON object")
     locate.set_defaults(handler=run_locate)
     record = sub.add_parser("record", help="a phase log from a live LLRP reader (Impinj phase), with the poses")
@@ -78,7 +72,7 @@ def register(tree: CommandTree) -> None:
     ev = tree.eval.add_parser("pec", help="PEC vs PEC w.o. compensation vs hologram on the book-shelf set-up")
     ev.add_argument("--seed", type=non_negative_int, default=0)
     ev.add_argument("--seeds", type=positive_int, default=10)
-    ev.add_argument("--plot", metavar="DIR", default=None, help="write the error CDFs as PNG here")
+    ev.add_argument("--plot", metavar="DIR", type=plot_folder, default=None, help="write the error CDFs as PNG here")
     ev.add_argument("--json", action="store_true")
     ev.set_defaults(handler=run_eval)
     bench = tree.bench.add_parser("pec", help="CPU time of one PEC fix (20 points, 100 x 100 grid, 5 iterations)")
@@ -131,7 +125,6 @@ def _plot(out: Path, aperture, zone, fix) -> None:
     from polo.plots import pyplot, save_figure
     from polo.sar.hologram import hologram
 
-    out.mkdir(parents=True, exist_ok=True)
     plt = pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(9, 3.5))
     extent = (zone.lateral_m[0], zone.lateral_m[-1], zone.radial_m[0], zone.radial_m[-1])
@@ -276,7 +269,6 @@ def run_eval(args: argparse.Namespace) -> int:
         from polo import plots
 
         out = Path(args.plot)
-        out.mkdir(parents=True, exist_ok=True)
         for axis, name in ((0, "lateral"), (1, "radial")):
             plots.error_cdf(out / f"pec_{name}_error_cdf.png",
                             {m: e[:, axis] for m, e in result.errors_m.items()}, f"{name} error (m)",

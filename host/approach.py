@@ -5,10 +5,13 @@ the emulator.
 the next move; it never sees where the object is. Far: it drives along the object's direction in steps,
 weaving +-``weave_rad`` off it so the rays from successive poses cross (bearing-only range is unobservable
 along a straight line), and uses the fused position (`polo.localize.fusion`) once the rays pin it down, else
-the single-shot bearing. The bearing of each fix is the path recognised as LOS over the recent fixes
-(`polo.localize.losnlos.recognise_los`); while only a reflection is seen it is followed (POLO Fig. 24), and
-once the LOS path appears the fusion rejects the earlier NLOS bearings as inconsistent. Near (the locator's
-near/far decision, III-G): NRP's position, paper frame converted to the world (x = y_paper, y = x_paper),
+the single-shot bearing. Every path of every fix takes part: the paths' rays over the recent poses meet at
+their static sources, the tag and its mirror images (POLO's NLOS paths), and the nearest source is the tag,
+the direct path being the shortest (`ApproachController.nearest_source`). Until a source is pinned down the
+bearing is the path recognised as LOS over the recent fixes (`polo.localize.losnlos.recognise_los`); while
+only a reflection is seen it is followed (POLO Fig. 24) to its wall, where the robot is stopped, and from
+there the next path is followed instead. Near (the locator's near/far decision, III-G, or NRP fixes that
+agree from two poses): NRP's position, paper frame converted to the world (x = y_paper, y = x_paper),
 brings the robot to a probe point ``probe_m`` in front of the object, centred on it; from there the last
 NRP fix is taken and the robot drives blind (odometry) to ``standoff_m`` in front of it and stops.
 
@@ -20,7 +23,7 @@ compares with the truth.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Protocol
 
 import numpy as np
@@ -30,11 +33,20 @@ from polo.calibration.model import Calibration
 from polo.errors import PoloError
 from polo.evaluation import EvaluationSetup, channel_meter, place_far_objects, prepare
 from polo.localize.doa import DirectionFix
-from polo.localize.fusion import Bearing, FusedPosition, FusionConfig, fuse_bearings, wrap_rad
+from polo.localize.fusion import (
+    Bearing,
+    FusedPosition,
+    FusionConfig,
+    PathBearings,
+    SourceConfig,
+    fuse_bearings,
+    path_sources,
+    wrap_rad,
+)
 from polo.localize.locator import Fix, Locator
 from polo.localize.losnlos import recognise_los
 from polo.localize.nrp import LocationFix
-from polo.localize.uncertainty import direction_std_rad, location_cov_m2
+from polo.localize.uncertainty import direction_core_std_rad, location_cov_m2
 from polo.sdr.emulator.physics import MIN_SOURCE_DISTANCE_M
 from polo.sdr.emulator.robot import EmulatedRobot, RobotConfig
 from polo.sdr.snapshot import ChannelSnapshot
@@ -86,10 +98,12 @@ class ApproachConfig:
     Near: ``nrp_min_peak`` / ``nrp_sure_peak`` / ``nrp_bearing_gate_rad``: an NRP fix on a snapshot the
     near/far rule called far is taken as near only with a clean spectrum peak and, below the sure peak, a
     bearing matching SSDE's (measured on seed 1: NRP's peak is 0.98-1.00 for tags 0.2-0.5 m away, 0.86-0.98
-    for tags 2-4 m away); ``near_gate_m``: successive
-    near estimates (world frame) must agree this well, else the near hypothesis is dropped; ``probe_m``:
-    where the last NRP fix is taken in front of the tag, within ``probe_tolerance_m`` and ``lateral_max_m``;
-    ``standoff_m``: where the array centre stops in front of the tag.
+    for tags 2-4 m away); ``nrp_consistent_peak`` / ``nrp_consistent_gate_m`` / ``nrp_consistent_move_m``: the
+    other way in, NRP fixes that agree from two poses (`ApproachController._confirmed_near`);
+    ``near_gate_m``: successive near estimates (world frame) must agree this well, else the near hypothesis is
+    dropped; ``probe_m``: where the last NRP fix is taken in front of the tag, within ``probe_tolerance_m``
+    and ``lateral_max_m``, reached in moves of at most ``near_step_max_m``; ``standoff_m``: where the array
+    centre stops in front of the tag.
     """
 
     far_step_m: float = 0.4
@@ -106,12 +120,19 @@ class ApproachConfig:
     nrp_bearing_gate_rad: float = float(np.deg2rad(10.0))
     near_gate_m: float = 0.25
     nrp_sure_peak: float = 0.985
+    nrp_consistent_peak: float = 0.8
+    nrp_consistent_gate_m: float = 0.1
+    nrp_consistent_move_m: float = 0.1
     probe_m: float = 0.25
+    near_step_max_m: float = 0.3
     probe_tolerance_m: float = 0.08
     lateral_max_m: float = 0.08
     standoff_m: float = 0.05
     cap_step_by_fused: bool = True
+    wall_memory_m: float = 0.6
+    wall_gate_rad: float = float(np.deg2rad(15.0))
     fusion: FusionConfig = FusionConfig()
+    sources: SourceConfig = SourceConfig()
 
 
 @dataclass(frozen=True)
@@ -146,6 +167,7 @@ class ApproachController:
         self.far_fixes: list[DirectionFix] = []
         self.far_headings: list[float] = []
         self.bearings: list[Bearing] = []
+        self.path_fixes: list[PathBearings] = []
         self.fused: FusedPosition | None = None
         self.near_m: np.ndarray | None = None
         self.near_cov_m2: np.ndarray | None = None
@@ -153,6 +175,8 @@ class ApproachController:
         self._far_moves = 0
         self._last_bearing: float | None = None
         self._last_move: tuple[np.ndarray, float] | None = None  # (odometry xy, commanded distance)
+        self._nrp_candidate: tuple[np.ndarray, np.ndarray] | None = None  # (world estimate, odometry xy)
+        self._walls: list[tuple[np.ndarray, float]] = []  # (odometry xy, world bearing) of far moves a wall stopped
 
     def update(self, fix: Fix | None, snapshot: ChannelSnapshot | None, odometry: OdometryPose) -> ApproachCommand:
         """One step: the fix of ``snapshot`` (from ``Locator.locate``) measured at ``odometry``.
@@ -170,12 +194,42 @@ class ApproachController:
         if fix is None or snapshot is None:
             return self._no_reply(odometry)
         location = fix.location if fix.near and fix.location is not None else self.locator.nrp.estimate(snapshot)
-        if self._acceptable_near(location, fix):
+        confirmed = self._confirmed_near(location, odometry)
+        if confirmed or self._acceptable_near(location, fix):
             command = self._near(location, snapshot, odometry)
             if command is not None:
                 return command
         direction = fix.direction if fix.direction is not None else self.locator.ssde.estimate(snapshot)
-        return self._far(direction, snapshot, odometry)
+        command = self._far(direction, snapshot, odometry)
+        if self._nrp_candidate is not None and command.distance_m > self.config.min_step_m:
+            # A near candidate awaits its confirmation: creep, so that the tag is not driven through meanwhile.
+            command = replace(command, distance_m=self.config.min_step_m)
+        return command
+
+    def _confirmed_near(self, location: LocationFix, odo: OdometryPose) -> bool:
+        """Whether NRP fixes below the clean-peak thresholds (multipath next to a wall lowers the peak while
+        the position stays within a few cm, measured in the corridor: peaks 0.83-0.91 with 2-7 cm errors) pin
+        the tag: two successive ones, at least ``nrp_consistent_peak``, inside NRP's model, agreeing in the world
+        frame within ``nrp_consistent_gate_m`` although the robot moved ``nrp_consistent_move_m`` between them
+        or was stopped by a wall (a far tag's NRP estimate moves with the robot)."""
+        cfg = self.config
+        xy = np.asarray(odo.xy_m, dtype=float)
+        previous, self._nrp_candidate = self._nrp_candidate, None
+        if "outside_near_model" in location.flags or location.peak < cfg.nrp_consistent_peak:
+            return False
+        world = xy + _rotation(float(odo.heading_rad)) @ np.array([location.y_m, location.x_m])
+        self._nrp_candidate = (world, xy)
+        if previous is None:
+            return False
+        moved = float(np.hypot(*(xy - previous[1])))
+        return bool(np.hypot(*(world - previous[0])) < cfg.nrp_consistent_gate_m
+                    and (moved >= cfg.nrp_consistent_move_m or self._blocked(xy)))
+
+    def _blocked(self, xy_m: np.ndarray) -> bool:
+        """Whether the last move stopped short (a wall or furniture in the way), by odometry."""
+        if self._last_move is None or self._last_move[1] <= 0:
+            return False
+        return bool(np.hypot(*(xy_m - self._last_move[0])) < 0.5 * self._last_move[1])
 
     def _acceptable_near(self, location: LocationFix, fix: Fix) -> bool:
         """Whether an NRP fix may steer. Once near, any fix inside NRP's model does (`_near` then checks it
@@ -208,16 +262,50 @@ class ApproachController:
         bearings = track.tracks[track.los].bearings_rad
         return float(bearings[-1]) if np.isfinite(bearings[-1]) else float(strongest)
 
+    def nearest_source(self, xy_m: np.ndarray) -> tuple[float, FusedPosition] | None:
+        """The latest fix's world bearing and fused position of the nearest static source its paths
+        triangulate over the fusion window (`polo.localize.fusion.path_sources`), or None. The direct path is
+        the shortest way from the tag to the array (a reflection's image source lies beyond its wall), so of
+        the sources the rays pin down, the nearest is the tag, whether or not its path is the strongest."""
+        sources = path_sources(self.path_fixes[-self.config.fusion_window:], self.config.sources, self.config.fusion)
+        sources = [(j, f) for j, f in sources if not self._walled(xy_m, float(self.path_fixes[-1].bearings_rad[j]))]
+        if not sources:
+            return None
+        j, fused = min(sources, key=lambda s: float(np.hypot(*(s[1].position_m - xy_m))))
+        return float(self.path_fixes[-1].bearings_rad[j]), fused
+
+    def _walled(self, xy_m: np.ndarray, bearing_rad: float) -> bool:
+        """Whether a wall stopped the robot here on its way along ``bearing_rad``: the source of that path lies
+        beyond the wall, a mirror image (an NLOS path, POLO Fig. 24), not the tag."""
+        cfg = self.config
+        return any(np.hypot(*(xy_m - spot)) < cfg.wall_memory_m
+                   and abs(float(wrap_rad(bearing_rad - b))) < cfg.wall_gate_rad for spot, b in self._walls)
+
+    def _open_bearing(self, bearing_rad: float) -> float:
+        """``bearing_rad``, or, if a wall stopped the robot on it here, the strongest path of the latest fix that
+        no wall stopped (the NLOS path followed to its wall; the next path is followed from there)."""
+        xy = self.path_fixes[-1].pose_xy_m
+        if not self._walled(xy, bearing_rad):
+            return bearing_rad
+        open_paths = [float(b) for b in self.path_fixes[-1].bearings_rad if not self._walled(xy, float(b))]
+        return open_paths[0] if open_paths else bearing_rad
+
     def _far(self, direction: DirectionFix, snapshot: ChannelSnapshot, odo: OdometryPose) -> ApproachCommand:
         cfg = self.config
+        if self._blocked(np.asarray(odo.xy_m, dtype=float)) and self._last_bearing is not None:
+            self._walls.append((np.asarray(odo.xy_m, dtype=float).copy(), self._last_bearing))
         xy = np.asarray(odo.xy_m, dtype=float)
         self.far_fixes.append(direction)
         self.far_headings.append(float(odo.heading_rad))
-        bearing = self.los_bearing_rad()
+        std = direction_core_std_rad(self.locator, snapshot, direction)
+        cov_m2 = np.asarray(odo.cov_m2, dtype=float)
+        self.path_fixes.append(PathBearings(xy.copy(), cov_m2, direction.paths_theta_rad + float(odo.heading_rad), std,
+                                            float(odo.heading_std_rad)))
+        source = self.nearest_source(xy)
+        bearing = self._open_bearing(self.los_bearing_rad()) if source is None else source[0]
         self._last_bearing = bearing
-        self.bearings.append(Bearing(xy.copy(), np.asarray(odo.cov_m2, dtype=float), bearing,
-                                     direction_std_rad(self.locator, snapshot, direction), float(odo.heading_std_rad)))
-        self.fused = fuse_bearings(self.bearings[-cfg.fusion_window:], cfg.fusion)
+        self.bearings.append(Bearing(xy.copy(), cov_m2, bearing, std, float(odo.heading_std_rad)))
+        self.fused = fuse_bearings(self.bearings[-cfg.fusion_window:], cfg.fusion) if source is None else source[1]
         estimate = cov = None
         if self.fused.observable:
             estimate, cov = self.fused.position_m, self.fused.cov_m2
@@ -229,8 +317,7 @@ class ApproachController:
             step = float(np.clip(np.hypot(*goal), cfg.min_step_m, cfg.far_step_max_m))
             return ApproachCommand(float(np.arctan2(goal[0], goal[1])), step, False, "far", estimate, cov, bearing,
                                    self.fused)
-        if self._last_move is not None and self._last_move[1] > 0 and \
-                np.hypot(*(xy - self._last_move[0])) < 0.5 * self._last_move[1]:
+        if self._blocked(xy):
             self._weave = -self._weave  # blocked by a wall: weave to the other side
             self._far_moves = 0
         elif abs(bearing - odo.heading_rad) > cfg.steep_rad:
@@ -269,8 +356,17 @@ class ApproachController:
         self.near_m = estimate
         self.near_cov_m2 = rot @ cov_body @ rot.T + np.asarray(odo.cov_m2, dtype=float)
         at_probe = abs(rel_body[0]) <= cfg.lateral_max_m and abs(rel_body[1] - cfg.probe_m) <= cfg.probe_tolerance_m
-        goal = rot @ (rel_body - np.array([0.0, cfg.standoff_m if at_probe else cfg.probe_m]))
-        return ApproachCommand(float(np.arctan2(goal[0], goal[1])), float(np.hypot(*goal)), at_probe,
+        goal_body = rel_body - np.array([0.0, cfg.standoff_m if at_probe else cfg.probe_m])
+        if self._blocked(xy):
+            # A wall beside the robot stopped the last move (a tag on the wall, the array at its clearance):
+            # its lateral part cannot be driven, so go straight ahead, which the wall does not block.
+            goal_body[0] = 0.0
+        goal = rot @ goal_body
+        # Towards the probe point in steps of at most near_step_max_m: NRP is surest close in (measured: a fix
+        # 0.68 m away 0.2 m long, the next 0.07 m from the tag would have been driven through), and each
+        # step's fix is checked against the last (near_gate_m).
+        distance = float(np.hypot(*goal)) if at_probe else min(float(np.hypot(*goal)), cfg.near_step_max_m)
+        return ApproachCommand(float(np.arctan2(goal[0], goal[1])), distance, at_probe,
                                "final" if at_probe else "near", self.near_m, self.near_cov_m2, None, self.fused)
 
     def _no_reply(self, odo: OdometryPose) -> ApproachCommand:

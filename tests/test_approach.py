@@ -95,14 +95,54 @@ def test_far_step_is_cut_when_the_fused_position_is_close() -> None:
     loose = FusedPosition(np.array([0.03, 0.4]), np.eye(2) * 0.3**2, (0, 1), (), 2, True)
     import polo.approach as approach
 
-    original_fuse, original_std = approach.fuse_bearings, approach.direction_std_rad
+    original_fuse, original_std = approach.fuse_bearings, approach.direction_core_std_rad
     try:
         approach.fuse_bearings = lambda bearings, config: loose  # type: ignore[assignment]
-        approach.direction_std_rad = lambda locator, snapshot, direction: 0.03  # type: ignore[assignment]
+        approach.direction_core_std_rad = lambda locator, snapshot, direction: 0.03  # type: ignore[assignment]
         cmd = controller._far(fix, None, odo)  # type: ignore[arg-type]
         assert not controller.fused_usable(odo.xy_m)
         assert cmd.distance_m == pytest.approx(ApproachConfig().min_step_m)
         far = ApproachController(None, ApproachConfig(cap_step_by_fused=False))  # type: ignore[arg-type]
         assert far._far(fix, None, odo).distance_m == pytest.approx(ApproachConfig().far_step_m)  # type: ignore[arg-type]
     finally:
-        approach.fuse_bearings, approach.direction_std_rad = original_fuse, original_std  # type: ignore[assignment]
+        approach.fuse_bearings, approach.direction_core_std_rad = original_fuse, original_std  # type: ignore[assignment]
+
+
+def test_low_peak_nrp_fixes_that_agree_from_two_poses_take_the_near_range() -> None:
+    """NRP fixes below the clean-peak thresholds (a tag next to a wall) confirm the near range once two agree in
+    the world frame from poses 0.2 m apart, and not while they move with the robot (a far tag's estimate)."""
+    from polo.localize.nrp import LocationFix
+    from polo.sdr.emulator.robot import Odometry
+
+    controller = ApproachController(None)  # type: ignore[arg-type]  # no locator: only the NRP bookkeeping
+    tag = np.array([0.1, 1.0])
+
+    def seen_from(xy: np.ndarray, rel: np.ndarray | None = None) -> tuple[LocationFix, Odometry]:
+        d = tag - xy if rel is None else rel  # world (x, y) = paper (y, x) at heading 0
+        return (LocationFix(float(d[1]), float(d[0]), (0.0, 0.0), 0.88, np.zeros(1), ("low_confidence",)),
+                Odometry(xy, 0.0, np.eye(2) * 1e-4, 0.0, 0.0))
+
+    first, second = np.array([0.0, 0.2]), np.array([0.0, 0.4])
+    assert not controller._confirmed_near(*seen_from(first))
+    assert controller._nrp_candidate is not None  # the far move creeps meanwhile
+    assert controller._confirmed_near(*seen_from(second))
+    following = ApproachController(None)  # type: ignore[arg-type]
+    ahead = np.array([0.1, 0.8])  # the same offset from every pose: the estimate moves with the robot
+    assert not following._confirmed_near(*seen_from(first, ahead))
+    assert not following._confirmed_near(*seen_from(second, ahead))
+
+
+def test_a_path_a_wall_stopped_is_not_followed_again_from_there() -> None:
+    """Following a reflection ends at its wall (POLO Fig. 24): from there the image's path is passed over
+    for the next one, elsewhere it is not."""
+    from polo.localize.fusion import PathBearings
+
+    controller = ApproachController(None)  # type: ignore[arg-type]
+    spot = np.array([2.0, 0.5])
+    image, direct = np.deg2rad(60.0), np.deg2rad(-40.0)
+    controller._walls.append((spot, image + np.deg2rad(3.0)))
+    controller.path_fixes.append(PathBearings(spot + [0.05, 0.0], np.eye(2) * 1e-4, np.array([image, direct]), 0.04))
+    assert controller._open_bearing(image) == pytest.approx(direct)
+    assert controller._open_bearing(direct) == pytest.approx(direct)
+    controller.path_fixes.append(PathBearings(spot - [2.0, 0.0], np.eye(2) * 1e-4, np.array([image, direct]), 0.04))
+    assert controller._open_bearing(image) == pytest.approx(image)

@@ -41,3 +41,18 @@ def test_an_odometry_jump_drops_the_bearings_before_it_and_near_fixes_add_none()
     assert fusion.add(_far_fix(pose), pose, jumps=1) is None  # one bearing left: nothing to triangulate
     assert len(fusion.bearings["E2000000000000000000000A"]) == 1
     assert fusion.add({"epc": "E2000000000000000000000A", "mode": "near", "x_m": 0.1, "y_m": 0.7}, pose, 1) is None
+
+
+def test_with_the_fixes_paths_the_tag_is_found_behind_a_stronger_reflection() -> None:
+    """Fixes whose strongest path is a wall's mirror image (LOS shadowed) still fuse to the tag: the rays of
+    every path meet at the tag and at its image, and the tag is the nearer."""
+    image = np.array([2 * 3.0 - OBJECT[0], OBJECT[1]])  # the wall x = 3 m
+    fusion = OdometryFusion()
+    fused = None
+    for k in range(8):
+        pose = _pose(0.15 * k, 0.12 * k, 0.0)
+        seen = [math.degrees(math.atan2(*(s - pose.xy_m))) + (-1) ** k * 0.3 for s in (image, OBJECT)]
+        record = _far_fix(pose) | {"theta_deg": seen[0], "paths_deg": seen}
+        fused = fusion.add(record, pose)
+    assert fused is not None and fused.observable
+    assert np.hypot(*(fused.position_m - OBJECT)) < 0.2

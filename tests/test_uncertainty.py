@@ -13,7 +13,10 @@ from polo.evaluation import EvaluationSetup, prepare
 from polo.localize.locator import Locator
 from polo.localize.nrp import LocationFix
 from polo.localize.uncertainty import (
+    FAR_CORE_FLOOR_RAD,
     FAR_FLOOR_RAD,
+    core_std_rad,
+    direction_core_std_rad,
     direction_crb_part_rad,
     direction_std_rad,
     location_cov_m2,
@@ -34,6 +37,11 @@ def test_far_uncertainty_grows_with_noise(setup: tuple[EvaluationSetup, Locator]
     noisy = replace(snap, noise_std=snap.noise_std * 10.0)
     assert direction_crb_part_rad(locator, noisy, fix) == pytest.approx(10 * direction_crb_part_rad(locator, snap, fix))
     assert direction_std_rad(locator, noisy, fix) > direction_std_rad(locator, snap, fix) >= FAR_FLOOR_RAD
+    # the core std keeps the same CRB part under the core floor, and is recovered from the stated std
+    for s_ in (snap, noisy):
+        core = direction_core_std_rad(locator, s_, fix)
+        assert FAR_CORE_FLOOR_RAD <= core < direction_std_rad(locator, s_, fix)
+        assert core_std_rad(direction_std_rad(locator, s_, fix)) == pytest.approx(core, rel=1e-9)
 
 
 def test_near_covariance_is_in_the_world_frame(setup: tuple[EvaluationSetup, Locator]) -> None:

@@ -22,6 +22,11 @@ from polo.sdr.snapshot import ChannelSnapshot
 # set by a few gross errors, wrong paths taken as the strongest), near_floor_x_m 0.0197, near_floor_y_m 0.0480
 # (CRB part 0.0027 m). Not fitted to the approach results: the approach only reads them.
 FAR_FLOOR_RAD = float(np.deg2rad(6.13))
+# The core of the same errors, the fixes that took the right path: a Gaussian with the measured median error
+# (1.60 deg) has sigma 1.60 / 0.6745 = 2.37 deg, 2.36 deg once the CRB part is taken out (`far_core_floor_deg`
+# of the same command). A robust fit (`polo.localize.fusion`) weights by this core and lets its loss and gate
+# deal with the gross errors, which the RMS floor above spreads over every fix.
+FAR_CORE_FLOOR_RAD = float(np.deg2rad(2.36))
 NEAR_FLOOR_X_M = 0.0197  # world x: along the array
 NEAR_FLOOR_Y_M = 0.0480  # world y: broadside (range)
 
@@ -40,6 +45,18 @@ def direction_crb_part_rad(locator: Locator, snapshot: ChannelSnapshot, fix: Dir
 def direction_std_rad(locator: Locator, snapshot: ChannelSnapshot, fix: DirectionFix) -> float:
     """Standard deviation (radians) of a far fix's strongest direction: CRB and multipath floor in quadrature."""
     return float(np.hypot(direction_crb_part_rad(locator, snapshot, fix), FAR_FLOOR_RAD))
+
+
+def core_std_rad(stated_std_rad: float) -> float:
+    """The core std of a far fix from its stated std (`direction_std_rad`, e.g. a fix line's theta_std_deg):
+    the same CRB part with the core floor in place of the RMS floor."""
+    crb_var = max(float(stated_std_rad) ** 2 - FAR_FLOOR_RAD**2, 0.0)
+    return float(np.sqrt(crb_var + FAR_CORE_FLOOR_RAD**2))
+
+
+def direction_core_std_rad(locator: Locator, snapshot: ChannelSnapshot, fix: DirectionFix) -> float:
+    """The core std (radians) of a far fix's strongest direction, for robust fusion: CRB and core floor."""
+    return float(np.hypot(direction_crb_part_rad(locator, snapshot, fix), FAR_CORE_FLOOR_RAD))
 
 
 def location_crb_part_m2(locator: Locator, snapshot: ChannelSnapshot, fix: LocationFix) -> np.ndarray:
@@ -107,8 +124,10 @@ def measure_floors(seeds: tuple[int, ...] = (1, 2, 3, 4, 5), points: int = 60, p
     far_floor = np.sqrt(max(float(np.mean(far_sq) - np.mean(crb_sq)), 0.0))
     near_floor = np.sqrt(np.maximum(np.mean(near_sq, axis=0) - np.mean(near_crb, axis=0), 0.0))
     err = np.sqrt(far_sq)
+    core = np.sqrt(max(float((np.median(err) / 0.6745) ** 2 - np.mean(crb_sq)), 0.0))  # Gaussian median |e|
     return {"far_floor_deg": float(np.rad2deg(far_floor)), "far_rms_deg": float(np.rad2deg(np.sqrt(np.mean(far_sq)))),
             "far_median_error_deg": float(np.rad2deg(np.median(err))),
+            "far_core_floor_deg": float(np.rad2deg(core)),
             "far_p90_error_deg": float(np.rad2deg(np.percentile(err, 90))),
             "far_crb_rms_deg": float(np.rad2deg(np.sqrt(np.mean(crb_sq)))),
             "near_floor_x_m": float(near_floor[0]), "near_floor_y_m": float(near_floor[1]),

@@ -49,15 +49,15 @@ RECEIVER_GUARD_US = 5.0
 class SessionConfig:
     """How a session runs. ``switch``: the board configuration it sets (the calibration's, frame marker on);
     ``epcs``: the tags to follow (empty: every tag that answers); ``packets``: EPC replies per snapshot;
-    ``block_s``: the receiver's processing block (a packet waits half a block on average before it is
-    processed: 0.1 s halves the fix latency of 0.25 s for about a fifth more CPU, measured with `polo bench
-    e2e`); ``queue_s``: radio samples queued before the oldest are dropped; ``watch_s``: board status poll period;
+    ``block_s``: the receiver's processing block (a packet waits half a block on average for its block's
+    end, then for the block's processing; `polo bench e2e --block-s` measures the trade against CPU);
+    ``queue_s``: radio samples queued before the oldest are dropped; ``watch_s``: board status poll period;
     ``decode_commands``: decode every reader command too (a recording's annotations)."""
 
     switch: SlotConfig = field(default_factory=lambda: SlotConfig(marker=True))
     epcs: tuple[str, ...] = ()
     packets: int = 8
-    block_s: float = 0.1
+    block_s: float = 0.015
     queue_s: float = 1.0
     watch_s: float = 1.0
     decode_commands: bool = False
@@ -120,17 +120,17 @@ class LiveSession:
         self._opened_utc = datetime.now(UTC)
         # A radio with no real-time pace (the emulator as fast as processed) waits for the processing instead.
         self.queue = ThreadedSource(radio, queue_s=config.queue_s, lossless=not getattr(radio, "realtime", True))
+        receiver_config = ReceiverConfig(sample_rate_hz=radio.sample_rate_hz, plan=slot_plan(self.board_config),
+                                         reply=None, epcs=config.epcs, packets=config.packets,
+                                         block_s=config.block_s, decode_commands=config.decode_commands)
+        # The compiled kernels load now, before the radio streams, not behind its first blocks.
+        Receiver(receiver_config).warm_up()
         self.reader: ReaderControl | None = None
         if reader is not None:
             config = self._control_reader(reader, reader_address)
             self.config = config
             self.health.epcs = config.epcs
-        self.receiver = Receiver(
-            ReceiverConfig(sample_rate_hz=radio.sample_rate_hz, plan=slot_plan(self.board_config), reply=None,
-                           epcs=config.epcs, packets=config.packets, block_s=config.block_s,
-                           decode_commands=config.decode_commands),
-            observer=self._observe,
-        )
+        self.receiver = Receiver(replace(receiver_config, epcs=config.epcs), observer=self._observe)
         self.recorder: SigmfWriter | None = None
         self._watchdog = threading.Thread(target=self._watch, name="polo-board-watchdog", daemon=True)
         self._watchdog.start()
@@ -377,6 +377,37 @@ class SessionMeter:
         if snap is None:
             raise DeviceError(f"no snapshot of the tag within {self.timeout_s:g} s: is it in the reader's field "
                               "(and --epc right)? The journal keeps every placement measured so far")
+        replies = status.epc_replies - seen
+        return Measurement(snap, (replies - (status.crc_failures - bad)) / replies if replies else None)
+
+    def measure_on(self, channel_hz: float, position_m: np.ndarray, packets: int, rng: np.random.Generator) -> Any:
+        """:meth:`measure` on one channel of a hopping reader: the first valid snapshot after the start time whose
+        channel is ``channel_hz`` (within the calibration's ``CHANNEL_MATCH_HZ``); those on other channels are
+        skipped, so the wait is up to a hop cycle of the reader."""
+        from polo.calibration.meter import Measurement
+        from polo.calibration.model import CHANNEL_MATCH_HZ
+
+        s = self.session
+        fs = s.radio.sample_rate_hz
+        rx = s.receiver
+        rx.config = replace(rx.config, packets=packets)
+        rx.reset_accumulators()
+        status = rx.status
+        start_s = status.samples / fs + s.config.queue_s
+        seen, bad = status.epc_replies, status.crc_failures
+
+        def too_long() -> bool:
+            return status.samples / fs > start_s + self.timeout_s
+
+        def on_channel(x: ChannelSnapshot) -> bool:
+            return x.channel_hz is not None and abs(x.channel_hz - channel_hz) <= CHANNEL_MATCH_HZ
+
+        snap = next((x for x in s.snapshots(stop=too_long) if x.valid and x.time_s >= start_s and on_channel(x)),
+                    None)
+        if snap is None:
+            raise DeviceError(f"no snapshot of the tag on {channel_hz / 1e6:.3f} MHz within {self.timeout_s:g} s: "
+                              "does the reader hop over that channel (its region and channel list), and is the tag "
+                              "in its field (and --epc right)? The journal keeps every placement measured so far")
         replies = status.epc_replies - seen
         return Measurement(snap, (replies - (status.crc_failures - bad)) / replies if replies else None)
 

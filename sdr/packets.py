@@ -28,6 +28,9 @@ from polo.sdr.gen2.tag_encoding import SHORTEST_EPC_BITS, ReplyFormat, reply_wav
 
 Kind = Literal["RN16", "EPC"]
 MAX_EPC_WORDS = 31  # the PC's 5-bit length field
+# Symbols after the preamble that a detected burst of an EPC reply holds at least (the reply has
+# SHORTEST_EPC_BITS + 1; the detector's run can end a little early).
+SHORTEST_EPC_BURST_SYMBOLS = 30
 
 
 @dataclass(frozen=True)
@@ -90,9 +93,10 @@ class DetectorConfig:
     amplitude: bool = False
 
 
-def max_reply_samples(fmt: ReplyFormat, sample_rate_hz: float) -> int:
-    """Samples of the longest reply (PC + 31-word EPC + CRC-16) at the slowest allowed BLF, plus margin."""
-    bits = 16 + 16 * MAX_EPC_WORDS + 16
+def max_reply_samples(fmt: ReplyFormat, sample_rate_hz: float, epc_words: int = MAX_EPC_WORDS) -> int:
+    """Samples of the longest reply (PC + EPC of ``epc_words`` 16-bit words, 31 at most + CRC-16) at the slowest
+    allowed BLF, plus margin."""
+    bits = 16 + 16 * epc_words + 16
     return int(np.ceil(fmt.reply_s(bits) * sample_rate_hz * 1.15)) + 64
 
 
@@ -225,14 +229,19 @@ def _decode_batched(
     # Without RN16s, the rest of a burst is not decoded when even the shortest EPC reply (at the fastest
     # BLF allowed) cannot fit in it: the decoder would find no EPC reply there.
     rest = fmt.reply_s(SHORTEST_EPC_BITS) * fs / (1.0 + cfg.blf_tolerance) if "RN16" not in kinds else 0.0
+    # Energy that goes on past a reply holds another only if it lasts a preamble (an RN16's), or without
+    # RN16s as long as the shortest burst an EPC reply gives (the detector's run past a reply's end is not one).
+    more = (fmt.preamble_symbols + (0 if "RN16" in kinds else SHORTEST_EPC_BURST_SYMBOLS)) * symbol
     # The detector's run can end a little early in a weak reply: allow a few more symbols after it.
     spans = [(max(b.start - margin, 0), min(b.end + 2 * margin, x.size), b.end) for b in bursts]
     replies: list[Reply] = []
     while spans:
         again = []
-        # Windows of similar length go together, so short RN16 windows are not padded to EPC length.
+        # Windows of similar length go together, so short RN16 windows are not padded to EPC length; without
+        # RN16s, every window holds an EPC reply or its start (at a block's end), and a call's fixed cost is more
+        # than a padded row's (at 4 MS/s, Miller-4: 1.7 ms for one EPC window, 3.2 ms for three).
         spans.sort(key=lambda sp: sp[1] - sp[0])
-        cuts = _length_groups([e - a for a, e, _ in spans])
+        cuts = _length_groups([e - a for a, e, _ in spans], 1.3 if "RN16" in kinds else 4.0)
         for lo, hi in zip(cuts[:-1], cuts[1:], strict=True):
             group = spans[lo:hi]
             results = decode_windows(
@@ -248,8 +257,8 @@ def _decode_batched(
                     reply = replace(reply, agree=_zc_agrees(x, a, e, reply, fs, fmt, cfg, blank))
                 replies.append(reply)
                 nxt = reply.start_sample + reply.n_samples
-                # Another reply only if the detected energy goes on for at least a preamble past this one.
-                if burst_end - nxt >= fmt.preamble_symbols * symbol and e - nxt >= rest:
+                # Another reply only if the detected energy goes on for ``more`` past this one.
+                if burst_end - nxt >= more and e - nxt >= rest:
                     again.append((nxt, e, burst_end))
         spans = again
     return sorted(replies, key=lambda r: r.start_sample)
@@ -266,6 +275,7 @@ def find_replies(
     config: DetectorConfig | None = None,
     kinds: tuple[Kind, ...] = ("RN16", "EPC"),
     until: int | None = None,
+    since: float | None = None,
 ) -> list[Reply]:
     """Decoded tag replies in ``baseband`` (complex, shape (n,)), in time order.
 
@@ -275,7 +285,9 @@ def find_replies(
     Replies with a bad CRC are returned with ``crc_ok=False`` unless ``epc`` is given. ``kinds`` limits
     the kinds returned; without "RN16", bursts too short to be an EPC reply are not even demodulated.
     ``until``: replies that start later are not wanted (a streaming caller decodes them with its next
-    chunk), so bursts that begin more than three symbols past it are not demodulated.
+    chunk), so bursts that begin more than three symbols past it are not demodulated. ``since``: replies that
+    start before it were decoded already (with a streaming caller's previous block), so they are left out and
+    bursts that start eight symbols or more before it are not demodulated.
     """
     cfg = config or DetectorConfig()
     x = np.asarray(baseband).ravel()
@@ -285,15 +297,21 @@ def find_replies(
     if "RN16" not in kinds:
         # An EPC reply is at least SHORTEST_EPC_BITS + 1 symbols, an RN16 burst 17: a burst of 30 symbols
         # (the detector's run can end a little early) tells them apart.
-        shortest = (fmt.preamble_symbols + 30) * fmt.symbol_s * sample_rate_hz
+        shortest = (fmt.preamble_symbols + SHORTEST_EPC_BURST_SYMBOLS) * fmt.symbol_s * sample_rate_hz
         bursts = [b for b in bursts if b.end - b.start >= shortest]
     if until is not None:
         # A burst's detected start can trail its reply's first edge by a little: the demodulator's own
         # margin of three symbols before it.
         latest = until + 3 * fmt.symbol_s * sample_rate_hz
         bursts = [b for b in bursts if b.start < latest]
+    if since is not None:
+        # Bursts are one reply each (a reader command and T1 + T2 lie between two replies) and a burst's detected
+        # start leads its reply's by less than its detector window (8 chips): one that starts 8 symbols before
+        # ``since`` holds a reply decoded already (even the shortest, an RN16, is longer).
+        earliest = since - 8 * fmt.symbol_s * sample_rate_hz
+        bursts = [b for b in bursts if b.start >= earliest]
     replies = _decode_batched(x, bursts, sample_rate_hz, fmt, expect, cfg, blank, kinds)
-    replies = [r for r in replies if r.kind in kinds]
+    replies = [r for r in replies if r.kind in kinds and (since is None or r.start_exact >= since)]
     return select_epc(replies, epc) if epc is not None else replies
 
 

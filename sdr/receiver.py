@@ -4,13 +4,16 @@ Samples are processed in blocks (contiguous runs of the stream), cut at fixed sa
 source's chunks (so a recording replays exactly as it ran live), and snapshots come out as soon as their
 packets are in (:meth:`Receiver.stream`). A block ends after ``block_s``, at an overflow or a gap in the
 sample count (samples were dropped: the slot grid and the carrier phase must be found again), or at the end
-of the stream. Consecutive blocks of one contiguous run overlap by the longest
-reply, so a reply cut by a block edge is decoded whole in the next block; a reply cut by an overflow is lost
-and counted. Every block gets its own carrier, slot grid and state labels: the carrier's frequency and the
-slot grid are refined from the previous block of the same run, and searched afresh after a fault or where
-they are not found again, so the pipeline re-aligns after every fault. Problems never become NaNs: they are
-counted in :class:`ReceiverStatus` and listed in ``problems`` (and in the snapshots' flags where they touch
-a snapshot).
+of the stream. A reply is decoded in the first block it is whole in (clear of the block's end by the channel
+filter's half length and a few symbols), so a packet waits for the next block end only; consecutive blocks of
+one contiguous run overlap by the longest wanted reply (and that edge twice), so a reply cut by a block's end is
+whole in the next block, and what an earlier block decoded is left out (``find_replies(since=...)``). A reply
+cut by an overflow is lost and counted. A receiver loads its compiled kernels before a stream with
+:meth:`Receiver.warm_up`. Every block gets its own carrier, slot grid and state labels: the carrier's
+frequency and the slot grid are refined from the previous block of the same run (tracked, not searched), and
+searched afresh after a fault or where they are not found again, so the pipeline re-aligns after every fault.
+Problems never become NaNs: they are counted in :class:`ReceiverStatus` and listed in ``problems`` (and in the
+snapshots' flags where they touch a snapshot).
 
 A hopping reader mutes its carrier at every hop (`polo.sdr.hops`): a block is cut there into carrier-on runs,
 located to a few samples, and each run is processed with its own carrier, on the slot grid carried over from
@@ -33,13 +36,14 @@ from typing import Any, TypeVar
 import numpy as np
 
 from polo.sdr.frontend import CarrierEstimate, FrontEnd, FrontEndConfig, NoCarrierError
+from polo.sdr.gen2.crc import crc16, hex_to_bits, int_to_bits
 from polo.sdr.gen2.pie import ReaderFrame, decode_commands
 from polo.sdr.gen2.regions import ChannelPlan, channel_plan
-from polo.sdr.gen2.tag_encoding import ReplyFormat, reply_waveforms
+from polo.sdr.gen2.tag_encoding import SHORTEST_EPC_BITS, ReplyFormat, reply_waveforms
 from polo.sdr.hops import carrier_segments, channel_centre, cut_reply, grid_residual_hz, other_carrier
 from polo.sdr.kernels.baseband import decoder_baseband, subtract_dc_and_image
 from polo.sdr.linkparams import reply_format_in, same_link
-from polo.sdr.packets import Reply, find_replies, max_reply_samples
+from polo.sdr.packets import MAX_EPC_WORDS, Reply, find_replies, max_reply_samples
 from polo.sdr.slots import (
     NoSwitchingError,
     SlotAlignment,
@@ -55,9 +59,12 @@ from polo.sdr.tce import TceAccumulator, fit_slots_many, packet_differences
 Decoder = Callable[..., list[Reply]]
 T = TypeVar("T")
 DEFAULT_REPLY = ReplyFormat(blf_hz=250e3, m=4, trext=False)
-# How much of every block is searched for a Query once the reply format is known (a Query opens every
-# inventory round; rounds last a few ms to tens of ms).
+# Once the reply format is known, the blocks that hold the first LINK_WATCH_S of each LINK_PERIOD_S of the stream
+# are searched for a Query (their first LINK_WATCH_S: a Query opens every inventory round; rounds last a few ms to
+# tens of ms), and the band is checked for another reader's carrier in them: a change is seen within about
+# LINK_PERIOD_S, whatever the block length.
 LINK_WATCH_S = 0.025
+LINK_PERIOD_S = 0.25
 # A carrier that moved by more than this between carrier-on runs hopped (channel spacings are >= 200 kHz; a
 # reader's CFO drifts by Hz).
 HOP_MIN_HZ = 50e3
@@ -75,6 +82,8 @@ GRID_TOLERANCE_HZ = 25e3
 # Skipped after the carrier comes back from a hop: the PLL's settling (Gen2 has the reader wait 1.5 ms for its
 # RF envelope to settle before its first command).
 SETTLE_S = 200e-6
+# The fewest slots at each end of a block that its grid is checked on (short blocks: an eighth is too few).
+GRID_CHECK_SLOTS = 40
 # Before the carrier's fall, what the carrier model leaves of the fall itself (the reader's ramp, the filters).
 CUT_GUARD_S = 40e-6
 
@@ -87,8 +96,9 @@ class ReceiverConfig:
     ``packets``: EPC replies averaged into one snapshot (8: POLO section V-B). ``max_pie_symbol_s``: the
     longest gap between a reader command's low pulses (TRcal is at most 3 RTcal = 225 us at Tari 25 us;
     110 us covers Tari up to 12.5 us). ``block_s``: the length of a processing block (the carrier, slot grid
-    and DC/IQ residual are estimated per block). ``decode_rn16``: decode the RN16s too (they carry nothing
-    TCE uses; decoding them only counts them, for debugging a link). ``decode_commands``: decode the reader's
+    and DC/IQ residual are estimated per block; a packet waits up to a block for its block's end).
+    ``decode_rn16``: decode the RN16s too (they carry nothing TCE uses; decoding them only counts them, for
+    debugging a link). ``decode_commands``: decode the reader's
     commands in every block for the observer (a recording's annotations). ``channel_plan``: the reader's
     regional plan (``hw/regions.toml`` key), when known: snapshots and replies are tagged with its channel
     centres, and a reader that leaves the captured band, stops hopping, changes plan or a recording whose
@@ -144,7 +154,7 @@ class ReceiverStatus:
     hop_straddles: int = 0  # replies cut by a hop (discarded)
     hop_dropped_packets: int = 0  # packets of incomplete snapshots dropped at a hop (they were on the old channel)
     carrier_off_s: float = 0.0  # time without the carrier (hop gaps, pauses, absences)
-    other_readers: int = 0  # carrier-on runs where another reader's carrier was in band
+    other_readers: int = 0  # carrier-on runs where another reader's carrier was in band (of those checked)
     channel_hz: float | None = None  # the channel followed last
     # Per channel (centre in MHz, 3 decimals; "unknown" without the source's centre): carrier-on runs, EPC
     # replies, CRC failures, replies straddling a hop, snapshots.
@@ -208,6 +218,39 @@ class BlockReport:
     replies: tuple[Reply, ...]
     commands: tuple[ReaderFrame, ...] = ()
     channel_hz: float | None = None
+
+
+WARM_UP_EPC = "3000" "E20000000000000000000001"  # PC (6 words) + EPC of the warm-up capture's tag
+WARM_UP_OFFSET = 0.05  # its carrier's offset from the centre, in cycles per sample
+
+
+def warm_up_capture(config: ReceiverConfig, seconds: float = 0.05) -> np.ndarray:
+    """A synthetic capture for :meth:`Receiver.warm_up`: the reader's carrier (off DC) through the board's frames
+    of ``config.plan`` (each state its own leakage and tag channel), and an EPC reply of ``config.reply`` every
+    4 ms, in seeded noise. Not a model of anything: it only has to take every stage's path once."""
+    fmt = config.reply or DEFAULT_REPLY
+    fs = config.sample_rate_hz
+    rng = np.random.default_rng(0)
+    n = int(seconds * fs)
+    slot = config.plan.slot_us * 1e-6 * fs
+    state = np.asarray(config.plan.frame)[(np.arange(n) / slot).astype(np.int64) % len(config.plan.frame)]
+    n_states = config.plan.marker_state + 1
+    # A common path and each state's own step on it; all open (the marker) adds every element's own step, as
+    # the slot alignment expects of it.
+    leak, channel = 0.05 * (1.0 + 0.05 * np.exp(2j * np.pi * rng.random((2, n_states))))
+    for per_state in (leak, channel):
+        per_state[-1] = per_state[0] + np.sum(per_state[1:-1] - per_state[0])
+    bits = hex_to_bits(WARM_UP_EPC)
+    bits = np.concatenate([bits, int_to_bits(crc16(bits), 16)])
+    tag = np.zeros(n)
+    wave = reply_waveforms([bits], blf_hz=[fmt.blf_hz], m=fmt.m, trext=fmt.trext, sample_rate_hz=fs,
+                           time_offset_s=[0.0])[0]
+    for at in range(int(1e-3 * fs), n - wave.size, int(4e-3 * fs)):
+        tag[at : at + wave.size] = wave
+    carrier = np.exp(2j * np.pi * WARM_UP_OFFSET * np.arange(n))
+    x = carrier * (1.0 + leak[state] + channel[state] * tag)
+    x += 1e-3 * (rng.standard_normal(n) + 1j * rng.standard_normal(n))
+    return x.astype(np.complex64)
 
 
 class BlockCutter:
@@ -290,6 +333,12 @@ class Receiver:
         # Wall time per stage of the pipeline (seconds, summed over blocks).
         self.stage_s: dict[str, float] = {}
         self._wanted = {epc.upper() for epc in config.epcs}
+        # The longest wanted EPC, in 16-bit words (the longest a PC can say when every tag is wanted), and the
+        # bits of the shortest wanted EPC reply (PC, EPC, CRC-16).
+        self._epc_words = max((-(-len(epc) // 4) for epc in config.epcs), default=MAX_EPC_WORDS)
+        self._shortest_bits = min((32 + 4 * len(epc) for epc in config.epcs), default=SHORTEST_EPC_BITS)
+        # Replies that start before this sample of the stream were decoded already (in an earlier block).
+        self._decoded_to = 0.0
         self._next_sample = 0
         self._center_hz: float | None = None  # the source's centre frequency, when streaming from one
         self.reply: ReplyFormat | None = None
@@ -306,10 +355,26 @@ class Receiver:
         self.reply = fmt
         self.status.reply_format = None if fmt is None else {"blf_hz": round(fmt.blf_hz, 1), "m": fmt.m,
                                                               "trext": fmt.trext}
-        # Consecutive blocks overlap by the longest reply, so one cut by a block's end is whole in the next.
-        self.overlap = 0 if fmt is None else max_reply_samples(fmt, self.config.sample_rate_hz)
         # The channel filter spreads a slot's step over its half length before the edge, too.
         self.tail_samples = -(-(self.frontend.taps.size // 2) // frontend.decimation) + 1
+        # A reply is decoded in the first block it is whole in, clear of the block's last ``edge_samples``
+        # (output samples: the filter's half length and a few symbols, which the block's end distorts), so a
+        # packet waits for the next block end only, not for a whole reply's length more. Consecutive blocks
+        # overlap by the longest wanted reply and twice that edge, so a reply cut by a block's end starts
+        # clear of the next block's start.
+        self.edge_samples = 0 if fmt is None else self.tail_samples + int(
+            np.ceil(4 * fmt.symbol_s * frontend.output_rate_hz))
+        self.overlap = 0 if fmt is None else max_reply_samples(
+            fmt, self.config.sample_rate_hz, self._epc_words) + 2 * self.edge_samples * frontend.decimation
+
+    def warm_up(self) -> ReceiverResult:
+        """Run a receiver of this configuration over :func:`warm_up_capture`, so the compiled kernels are loaded
+        (numba, from their cache: about 0.25 s of CPU at their first calls) before a live stream starts, not
+        while its first blocks queue up behind them. This receiver's state is left as it was; the throwaway
+        receiver's result is returned (its snapshots say whether the whole chain ran)."""
+        cfg = replace(self.config, reply=self.reply or DEFAULT_REPLY, frontend=self.frontend.config, epcs=(),
+                      decode_commands=False, channel_plan=None, packets=2)
+        return Receiver(cfg).process(warm_up_capture(cfg))
 
     # -- streaming ------------------------------------------------------------------------------------------
     def stream(self, source: SampleSource, *, max_samples: int | None = None,
@@ -419,7 +484,7 @@ class Receiver:
         """One block: split where the reader's carrier is off (its hops), each carrier-on run processed on its
         own (its own carrier and channel; the slot grid carried over, since the board does not hop)."""
         cfg = self.config
-        if cfg.reply is None and not self._follow_link(samples):
+        if cfg.reply is None and not self._follow_link(samples, self._watched(start_sample, samples.size)):
             self.status.blocks += 1
             self.status.no_query_blocks += 1
             return []
@@ -460,8 +525,10 @@ class Receiver:
 
     def _segment(self, samples: np.ndarray, start_sample: int, own: int, final: bool,
                  cut: bool) -> list[ChannelSnapshot]:
-        """One carrier-on run: its replies that start in its first ``own`` samples are this call's; ``cut``: it
-        ends at the carrier's falling edge (a hop), so a reply that runs past its end straddles the hop."""
+        """One carrier-on run: its replies that are whole in it (clear of its end by ``edge_samples`` unless
+        ``final`` or ``cut``) and were not decoded before are this call's; ``own``: its samples before the next
+        block's start (the observer's report); ``cut``: it ends at the carrier's falling edge (a hop), so a reply
+        that runs past its end straddles the hop."""
         cfg = self.config
         block = self.prepare(samples, start_sample)
         if block is None:
@@ -483,13 +550,22 @@ class Receiver:
         channel_hz = self._on_channel(samples, start_sample)
         fs_out = self.frontend.config.output_rate_hz
         limit = block.y.size - (samples.size - own) // d
+        # Replies whole before ``whole_by`` are this block's; the rest are whole in the next one.
+        whole_by = block.y.size if final or cut else block.y.size - self.edge_samples
         kinds = ("RN16", "EPC") if cfg.decode_rn16 else ("EPC",)
-        found = self._timed("decoder", self.decoder, block.x, sample_rate_hz=self.frontend.config.output_rate_hz,
-                            fmt=self.reply, blank=block.blank, kinds=kinds, until=limit)
-        usable = [reply for reply in found if reply.start_sample < limit and self._count(reply)]
+        # Bursts that start too late to hold a whole EPC reply (of the shortest wanted EPC; a tag's BLF may run a
+        # fifth fast) are left to the next block.
+        shortest = 0.0 if cfg.decode_rn16 else self.reply.reply_s(self._shortest_bits) * fs_out / 1.25
+        found = self._timed("decoder", self.decoder, block.x, sample_rate_hz=fs_out, fmt=self.reply,
+                            blank=block.blank, kinds=kinds, until=int(whole_by - shortest),
+                            since=(self._decoded_to - start_sample) / d)
+        found = [reply for reply in found if reply.start_sample + reply.n_samples <= whole_by]
+        self._decoded_to = max([self._decoded_to, start_sample + (whole_by * d - self.overlap)]
+                               + [start_sample + (r.start_sample + r.n_samples) * d for r in found])
+        usable = [reply for reply in found if self._count(reply)]
         stats = self.status.channel(channel_hz)
-        stats["epc_replies"] += sum(1 for r in found if r.kind == "EPC" and r.start_sample < limit)
-        stats["crc_failures"] += sum(1 for r in found if r.kind == "EPC" and r.start_sample < limit and not r.crc_ok)
+        stats["epc_replies"] += sum(1 for r in found if r.kind == "EPC")
+        stats["crc_failures"] += sum(1 for r in found if r.kind == "EPC" and not r.crc_ok)
         if cut and self._timed("hops", cut_reply, block.x, block.blank, int(4 * self.reply.symbol_s * fs_out),
                                int(CUT_GUARD_S * fs_out)):
             # A reply the hop cut off: discarded (the decoder reports whole replies only) and counted.
@@ -520,7 +596,8 @@ class Receiver:
             measured = folded
         channel = measured if measured is None else channel_centre(self._plan, measured)
         moved = abs(offset - self._channel_offset_hz) > HOP_MIN_HZ if self._channel_offset_hz is not None else False
-        if self._channel_offset_hz is None or moved:
+        new_channel = self._channel_offset_hz is None or moved
+        if new_channel:
             if moved:
                 st.hops += 1
                 if st.hops >= 2:  # the first hop ends a dwell seen only in part
@@ -549,7 +626,10 @@ class Receiver:
             where = "its channel" if channel is None else f"{channel / 1e6:.3f} MHz"
             st.problem(f"the reader stayed on {where} for over {limit_s:.2f} s, longer than {whose}: it stopped "
                        "hopping (check its region and hop settings)")
-        other = self._timed("hops", other_carrier, samples, fs, offset, max(OTHER_EXCLUDE_HZ, 4 * self._blf_hz()))
+        # On a new channel and every LINK_PERIOD_S on one.
+        watch = new_channel or self._watched(start_sample, samples.size)
+        other = None if not watch else self._timed("hops", other_carrier, samples, fs, offset,
+                                                   max(OTHER_EXCLUDE_HZ, 4 * self._blf_hz()))
         if other is not None:
             st.other_readers += 1
             if st.other_readers == 1:
@@ -602,10 +682,21 @@ class Receiver:
         else:
             st.problem("the reader's carrier was missing in part of the capture (reader stopped?)")
 
-    def _follow_link(self, samples: np.ndarray) -> bool:
-        """Read the reply format off the reader's Queries: the whole block until one is found, then the
-        block's first ``LINK_WATCH_S`` (a Query opens every inventory round) to follow a change. Whether a
+    def _watched(self, start_sample: int, n_samples: int) -> bool:
+        """Whether the link and the band are watched in the block at ``start_sample``: it runs into one of the
+        stream's ``LINK_PERIOD_S`` periods (in its first ``block_samples``) or starts in its first
+        ``LINK_WATCH_S`` (short blocks: a period's first ``LINK_WATCH_S`` is watched whole)."""
+        fs = self.config.sample_rate_hz
+        phase = start_sample % int(LINK_PERIOD_S * fs)
+        own = min(n_samples, self.config.block_samples)
+        return phase < LINK_WATCH_S * fs or phase + own > LINK_PERIOD_S * fs
+
+    def _follow_link(self, samples: np.ndarray, watched: bool) -> bool:
+        """Read the reply format off the reader's Queries: the whole block until one is found, then the first
+        ``LINK_WATCH_S`` of ``watched`` blocks (a Query opens every inventory round) to follow a change. Whether a
         format is known."""
+        if self.reply is not None and not watched:
+            return True
         fs = self.config.sample_rate_hz
         watch = samples if self.reply is None else samples[: int(LINK_WATCH_S * fs)]
         seen = self._timed("link", reply_format_in, watch, fs)
@@ -686,11 +777,12 @@ class Receiver:
         return DecoderInput(x=x, blank=blank, y=y, alignment=al)
 
     def _grid_holds(self, block: DecoderInput) -> bool:
-        """Whether the block's slot grid holds at both its ends, an eighth of the block each (a board restart
-        moves the edges off it: the grid fitted over the whole block is then a compromise that fits neither)."""
+        """Whether the block's slot grid holds at both its ends, an eighth of the block each but at least
+        ``GRID_CHECK_SLOTS`` slots (a board restart moves the edges off it: the grid fitted over the whole block
+        is then a compromise that fits neither; fewer edges would scatter too much to tell)."""
         al = block.alignment
         nominal = self.config.plan.slot_us * 1e-6 * self.frontend.config.output_rate_hz
-        end = block.y.size // 8
+        end = min(max(block.y.size // 8, int(GRID_CHECK_SLOTS * nominal)), block.y.size // 2)
         for a in (0, block.y.size - end):
             first = float(np.mod(al.first_start - a, al.period_samples))
             if self._timed("slot_alignment", grid_moved, block.y[a : a + end], block.blank[a : a + end], nominal,

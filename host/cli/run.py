@@ -11,7 +11,7 @@ import argparse
 import sys
 import time
 from collections.abc import Callable
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from polo.array import ArrayDefinition
 from polo.calibration.fileformat import check_switch_configuration
@@ -30,6 +30,9 @@ from polo.cli.usrp_args import add_usrp_arguments, usrp_config_from
 from polo.errors import CalibrationError, PoloError
 from polo.link.config import SlotConfig
 from polo.ros2.sink import add_ros2_options, ros2_options_from
+
+if TYPE_CHECKING:
+    from polo.sdr.sources.base import Chunk, SampleSource
 
 DEFAULT_EPC = "E2000000000000000000000A"
 
@@ -351,6 +354,39 @@ def register_bench(tree: CommandTree) -> None:
     b.set_defaults(handler=run_bench_e2e)
 
 
+class CpuClock:
+    """A source's stream on one free core's clock: its chunks arrive at their own last sample's time (the
+    radio's pace) and the consumer thread's CPU time between its reads (the processing) advances the clock, so
+    :meth:`now_s` is when the work done so far would end with the core to itself."""
+
+    def __init__(self, source: SampleSource) -> None:
+        self.source = source
+        self._now_s = 0.0
+        self._cpu_s = time.thread_time()
+
+    @property
+    def sample_rate_hz(self) -> float:
+        return self.source.sample_rate_hz
+
+    @property
+    def center_freq_hz(self) -> float:
+        return self.source.center_freq_hz
+
+    def now_s(self) -> float:
+        cpu_s = time.thread_time()
+        self._now_s += cpu_s - self._cpu_s
+        self._cpu_s = cpu_s
+        return self._now_s
+
+    def read(self, n: int) -> Chunk:
+        self.now_s()
+        chunk = self.source.read(n)
+        if chunk.samples.size:
+            self._now_s = max(self._now_s, (chunk.start_sample + chunk.samples.size) / self.source.sample_rate_hz)
+        self._cpu_s = time.thread_time()
+        return chunk
+
+
 def field_tags(count: int, seed: int) -> tuple[tuple[str, tuple[float, float, float]], ...]:
     """The object's tag at (1.0, 2.8) and ``count`` - 1 others, seeded, 1.5-4.5 m in front of the array within
     +-2 m of its axis (where the reader's panel powers them), at least 0.1 m apart from each other."""
@@ -372,7 +408,9 @@ def run_bench_e2e(args: argparse.Namespace) -> int:
     first (the emulated reader's LLRP server, our client): its mode and the Select on the object's tag, with
     ``--tags`` tags in the field; ``first_fix_s`` runs from the reader's acceptance of the ROSpec (stream
     time 0: it inventories from then on) to the first fix written, at the radio's pace (``--lossless``: to the
-    last sample of its last packet, the processing left out)."""
+    last sample of its last packet, the processing left out). ``--lossless`` gives ``cpu_fix_latency_ms`` and
+    its p99 instead: the latency on one free core (:class:`CpuClock`), what a machine shared with other work
+    cannot give in wall time."""
     import io
 
     import numpy as np
@@ -427,20 +465,27 @@ def run_bench_e2e(args: argparse.Namespace) -> int:
     progress("delivering it at the radio's pace through the live pipeline")
     receiver = Receiver(ReceiverConfig(sample_rate_hz=fs, plan=slot_plan(switch), reply=None, epcs=(DEFAULT_EPC,),
                                        block_s=block_s))
+    receiver.warm_up()  # as a live session does before its radio streams
     sink = io.StringIO()
     latencies: list[float] = []
+    cpu_latencies: list[float] = []
     fixes = 0
     first_fix_s = None
     cpu0 = time.process_time()
+    chunk = int(ThreadedSource.READ_S * fs)  # the radio's chunks as a live session reads them
     with ThreadedSource(EmulatedSource(samples, sample_rate_hz=fs, center_freq_hz=radio.center_freq_hz,
-                                       chunk_samples=16384, realtime=not args.lossless),
+                                       chunk_samples=chunk, realtime=not args.lossless),
                         lossless=args.lossless) as source:
-        for snapshot in receiver.stream(source):
+        clock = CpuClock(source)
+        for snapshot in receiver.stream(clock):
             if not snapshot.valid or snapshot.end_sample is None:
                 continue
             record = fix_record(locator.locate(snapshot), snapshot, locator, sample_rate_hz=fs, start_utc=None)
             sink.write(fix_line(record) + "\n")
             fixes += 1
+            # The chunk holding the last sample arrived at its own last sample's time.
+            arrival_s = min(-(-snapshot.end_sample // chunk) * chunk, samples.size) / fs
+            cpu_latencies.append(clock.now_s() - arrival_s)
             arrived = source.arrival_s(snapshot.end_sample - 1)
             if arrived is not None and not args.lossless:
                 latencies.append(time.perf_counter() - arrived)
@@ -450,9 +495,12 @@ def run_bench_e2e(args: argparse.Namespace) -> int:
     cpu_s = time.process_time() - cpu0
     seconds = samples.size / fs
     lat = np.array(latencies) * 1e3
+    cpu_lat = np.array(cpu_latencies) * 1e3
     report = {
         "fix_latency_ms": float(np.median(lat)) if lat.size else None,
         "fix_latency_p99_ms": float(np.percentile(lat, 99)) if lat.size else None,
+        "cpu_fix_latency_ms": float(np.median(cpu_lat)) if args.lossless and cpu_lat.size else None,
+        "cpu_fix_latency_p99_ms": float(np.percentile(cpu_lat, 99)) if args.lossless and cpu_lat.size else None,
         "fixes_per_s": fixes / seconds,
         "reads_per_s": receiver.status.used_replies / seconds,
         "packets_per_fix": receiver.config.packets,

@@ -24,7 +24,9 @@ from polo.sdr.sources.base import Chunk, SampleSource
 
 
 class ThreadedSource:
-    """``source`` read on a thread in chunks of ``read_samples``; at most ``queue_s`` seconds are queued.
+    """``source`` read on a thread in chunks of ``read_samples`` (default ``READ_S`` of samples: a chunk's first
+    sample waits for the rest of it, which adds to a fix's latency, and every chunk costs a hand-over between
+    the threads, which adds CPU); at most ``queue_s`` seconds are queued.
 
     ``lossless``: block the radio thread instead of dropping when the queue is full (a source with no real-time
     pace, such as the emulator delivering as fast as it is processed). The wall time each chunk arrived is kept
@@ -34,11 +36,13 @@ class ThreadedSource:
     """
 
     ARRIVALS = 4096
+    READ_S = 4e-3
 
-    def __init__(self, source: SampleSource, *, read_samples: int = 16384, queue_s: float = 1.0,
+    def __init__(self, source: SampleSource, *, read_samples: int | None = None, queue_s: float = 1.0,
                  poll_s: float = 0.5, lossless: bool = False) -> None:
         self.source = source
-        self.read_samples = int(read_samples)
+        self.read_samples = (max(1024, int(self.READ_S * source.sample_rate_hz)) if read_samples is None
+                             else int(read_samples))
         # Bounded in samples, whatever the sizes of the chunks the source delivers.
         self._max_samples = max(2 * self.read_samples, int(queue_s * source.sample_rate_hz))
         self._queued = 0

@@ -39,7 +39,7 @@ from polo.sdr.frontend import CarrierEstimate, FrontEnd, FrontEndConfig, NoCarri
 from polo.sdr.gen2.crc import crc16, hex_to_bits, int_to_bits
 from polo.sdr.gen2.pie import ReaderFrame, decode_commands
 from polo.sdr.gen2.regions import ChannelPlan, channel_plan
-from polo.sdr.gen2.tag_encoding import SHORTEST_EPC_BITS, ReplyFormat, reply_waveforms
+from polo.sdr.gen2.tag_encoding import SHORTEST_EPC_BITS, ReplyFormat, reply_steps, reply_waveforms
 from polo.sdr.hops import carrier_segments, channel_centre, cut_reply, grid_residual_hz, other_carrier
 from polo.sdr.kernels.baseband import decoder_baseband, subtract_dc_and_image
 from polo.sdr.linkparams import reply_format_in, same_link
@@ -831,20 +831,21 @@ class Receiver:
         they complete."""
         cfg = self.config
         st = self.status
-        # Re-encode at the input rate and pass through the front end's own filter and decimation (all the
-        # block's replies at once).
+        # Re-encode as chip steps on the input-rate grid and filter them through the front end's own filter
+        # and decimation at the output rate (all the block's replies at once).
         d = self.frontend.config.decimation
         fs = cfg.sample_rate_hz
-        waves: list[np.ndarray] = [np.zeros(0)] * len(replies)
+        steps: list[tuple[np.ndarray, np.ndarray, int]] = [(np.zeros(0, dtype=np.int64), np.zeros(0), 0)] * len(
+            replies)
         for fmt in {reply.fmt for reply in replies}:
             same = [i for i, reply in enumerate(replies) if reply.fmt == fmt]
-            encoded = reply_waveforms(
+            encoded = reply_steps(
                 [replies[i].bits for i in same], blf_hz=[replies[i].blf_hz for i in same], m=fmt.m,
                 trext=fmt.trext, sample_rate_hz=fs,
                 time_offset_s=[(replies[i].start_sample - replies[i].start_exact) * d / fs for i in same])
-            for i, w in zip(same, encoded, strict=True):
-                waves[i] = w[: replies[i].n_samples * d]
-        filtered = self.frontend.filter_waveforms(waves)
+            for i, (starts, chips, n) in zip(same, encoded, strict=True):
+                steps[i] = (starts, chips, min(n, replies[i].n_samples * d))
+        filtered = self.frontend.filter_steps([s[0] for s in steps], [s[1] for s in steps], [s[2] for s in steps])
         all_fits = fit_slots_many(y, filtered, [reply.start_sample for reply in replies], al,
                                   sample_rate_hz=self.frontend.config.output_rate_hz,
                                   noise_excess=self.frontend.noise_excess)

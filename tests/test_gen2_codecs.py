@@ -18,7 +18,14 @@ from polo.sdr.gen2.crc import (
     int_to_bits,
 )
 from polo.sdr.gen2.pie import PieTiming, command_envelope, decode_commands, pie_envelope
-from polo.sdr.gen2.tag_encoding import ReplyFormat, preamble_chips, reply_chips, reply_waveform
+from polo.sdr.gen2.tag_encoding import (
+    ReplyFormat,
+    preamble_chips,
+    reply_chips,
+    reply_steps,
+    reply_waveform,
+    reply_waveforms,
+)
 
 CHECK_BITS = bytes_to_bits(b"123456789")
 
@@ -150,3 +157,20 @@ def test_reply_waveform_length_and_levels(m: int, trext: bool) -> None:
     assert set(np.unique(w)) <= {-1.0, 1.0}
     with pytest.raises(PoloError):
         ReplyFormat(blf_hz=1e6)
+
+
+@pytest.mark.parametrize(("m", "trext", "blf_hz", "fs"), [(1, False, 640e3, 25e6), (2, True, 320e3, 4e6),
+                                                          (4, False, 250e3, 4e6), (8, True, 40e3, 3.125e6)])
+def test_reply_steps_hold_the_levels_reply_waveforms_samples(m: int, trext: bool, blf_hz: float, fs: float) -> None:
+    """The steps the receiver filters at the output rate are the very waveform it used to sample, chip by chip."""
+
+    rng = np.random.default_rng(7)
+    bits = [rng.integers(0, 2, 128), rng.integers(0, 2, 128), rng.integers(0, 2, 16)]
+    blfs = [blf_hz, blf_hz * 1.01, blf_hz]
+    offsets = [0.0, 0.3 / fs, 0.7 / fs]
+    waves = reply_waveforms(bits, blf_hz=blfs, m=m, trext=trext, sample_rate_hz=fs, time_offset_s=offsets)
+    steps = reply_steps(bits, blf_hz=blfs, m=m, trext=trext, sample_rate_hz=fs, time_offset_s=offsets)
+    for wave, (starts, levels, n) in zip(waves, steps, strict=True):
+        assert n == wave.size
+        held = np.repeat(levels, np.diff(np.append(starts, n)))
+        assert np.array_equal(held, wave)

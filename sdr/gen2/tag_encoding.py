@@ -187,11 +187,37 @@ def reply_waveforms(
     return out
 
 
-def _sampled_rows(chips: np.ndarray, blf_hz: np.ndarray, offset_s: np.ndarray,
-                  sample_rate_hz: float) -> list[np.ndarray]:
-    """Each row of chips (R, C) held over the samples it covers: sample k (at k / fs + offset) is in chip
-    floor(2 BLF t), clipped to the reply (samples before its first edge, for a negative offset, take chip
-    0). One run length per chip, all rows in one repeat; the rows' waveforms are views of one array."""
+def reply_steps(
+    bits: list[np.ndarray],
+    *,
+    blf_hz: list[float],
+    m: int,
+    trext: bool,
+    sample_rate_hz: float,
+    time_offset_s: list[float],
+) -> list[tuple[np.ndarray, np.ndarray, int]]:
+    """:func:`reply_waveforms` as steps, never sampled: per reply (first sample of each chip, the chip's level,
+    the waveform's length in samples); chip j holds from its first sample to the next chip's."""
+    for blf in blf_hz:
+        if not 30e3 <= blf <= 700e3:
+            raise TagEncodingError(f"blf_hz={blf:g} is outside Gen2's 40-640 kHz")
+    rows = [np.asarray(b).reshape(-1) for b in bits]
+    out: list[tuple[np.ndarray, np.ndarray, int]] = [(np.zeros(0, dtype=np.int64), np.zeros(0), 0)] * len(rows)
+    for size in {r.size for r in rows}:
+        same = [i for i, r in enumerate(rows) if r.size == size]
+        chips = reply_chips_rows(np.stack([rows[i] for i in same]), m=m, trext=trext).astype(np.float64)
+        edges, n = _chip_edges(chips, np.array([blf_hz[i] for i in same], dtype=np.float64),
+                               np.array([time_offset_s[i] for i in same], dtype=np.float64), sample_rate_hz)
+        for r, i in enumerate(same):
+            out[i] = (edges[r, :-1], chips[r], int(n[r]))
+    return out
+
+
+def _chip_edges(chips: np.ndarray, blf_hz: np.ndarray, offset_s: np.ndarray,
+                sample_rate_hz: float) -> tuple[np.ndarray, np.ndarray]:
+    """(R, C + 1) first sample of each chip of the rows of chips (R, C) and each row's end, and the rows'
+    lengths: sample k (at k / fs + offset) is in chip floor(2 BLF t), clipped to the reply (samples before
+    its first edge, for a negative offset, take chip 0)."""
     duration_s = chips.shape[1] * 0.5 / blf_hz - offset_s
     n = np.maximum(np.ceil(duration_s * sample_rate_hz - 1e-9).astype(np.int64), 0)
     step = 2.0 * blf_hz / sample_rate_hz
@@ -199,6 +225,13 @@ def _sampled_rows(chips: np.ndarray, blf_hz: np.ndarray, offset_s: np.ndarray,
     first = np.ceil((np.arange(1, chips.shape[1])[None, :] - (2.0 * blf_hz * offset_s)[:, None])
                     / step[:, None]).astype(np.int64)
     edges = np.concatenate([np.zeros((chips.shape[0], 1), dtype=np.int64), first, n[:, None]], axis=1)
-    edges = np.clip(edges, 0, n[:, None])
+    return np.clip(edges, 0, n[:, None]), n
+
+
+def _sampled_rows(chips: np.ndarray, blf_hz: np.ndarray, offset_s: np.ndarray,
+                  sample_rate_hz: float) -> list[np.ndarray]:
+    """Each row of chips (R, C) held over the samples it covers (:func:`_chip_edges`). One run length per
+    chip, all rows in one repeat; the rows' waveforms are views of one array."""
+    edges, n = _chip_edges(chips, blf_hz, offset_s, sample_rate_hz)
     flat = np.repeat(chips.ravel(), np.diff(edges, axis=1).ravel())
     return np.split(flat, np.cumsum(n)[:-1])

@@ -359,31 +359,15 @@ class SessionMeter:
         self.session.close()
 
     def measure(self, position_m: np.ndarray, packets: int, rng: np.random.Generator) -> Any:
-        from polo.calibration.meter import Measurement
-
-        s = self.session
-        fs = s.radio.sample_rate_hz
-        rx = s.receiver
-        rx.config = replace(rx.config, packets=packets)
-        rx.reset_accumulators()
-        status = rx.status
-        start_s = status.samples / fs + s.config.queue_s
-        seen, bad = status.epc_replies, status.crc_failures
-
-        def too_long() -> bool:
-            return status.samples / fs > start_s + self.timeout_s
-
-        snap = next((x for x in s.snapshots(stop=too_long) if x.valid and x.time_s >= start_s), None)
-        if snap is None:
-            raise DeviceError(f"no snapshot of the tag within {self.timeout_s:g} s: is it in the reader's field "
-                              "(and --epc right)? The journal keeps every placement measured so far")
-        replies = status.epc_replies - seen
-        return Measurement(snap, (replies - (status.crc_failures - bad)) / replies if replies else None)
+        """The first valid snapshot of ``packets`` packets that all came after the call, on any channel."""
+        return self._first_snapshot(None, packets)
 
     def measure_on(self, channel_hz: float, position_m: np.ndarray, packets: int, rng: np.random.Generator) -> Any:
-        """:meth:`measure` on one channel of a hopping reader: the first valid snapshot after the start time whose
-        channel is ``channel_hz`` (within the calibration's ``CHANNEL_MATCH_HZ``); those on other channels are
-        skipped, so the wait is up to a hop cycle of the reader."""
+        """:meth:`measure` on one channel of a hopping reader: snapshots on other channels (farther than the
+        calibration's ``CHANNEL_MATCH_HZ``) are skipped, so the wait is up to a hop cycle of the reader."""
+        return self._first_snapshot(channel_hz, packets)
+
+    def _first_snapshot(self, channel_hz: float | None, packets: int) -> Any:
         from polo.calibration.meter import Measurement
         from polo.calibration.model import CHANNEL_MATCH_HZ
 
@@ -399,18 +383,21 @@ class SessionMeter:
         def too_long() -> bool:
             return status.samples / fs > start_s + self.timeout_s
 
-        def on_channel(x: ChannelSnapshot) -> bool:
-            return x.channel_hz is not None and abs(x.channel_hz - channel_hz) <= CHANNEL_MATCH_HZ
+        def wanted(x: ChannelSnapshot) -> bool:
+            if not x.valid or x.time_s < start_s:
+                return False
+            return channel_hz is None or (x.channel_hz is not None and abs(x.channel_hz - channel_hz)
+                                          <= CHANNEL_MATCH_HZ)
 
-        snap = next((x for x in s.snapshots(stop=too_long) if x.valid and x.time_s >= start_s and on_channel(x)),
-                    None)
+        snap = next((x for x in s.snapshots(stop=too_long) if wanted(x)), None)
         if snap is None:
-            raise DeviceError(f"no snapshot of the tag on {channel_hz / 1e6:.3f} MHz within {self.timeout_s:g} s: "
-                              "does the reader hop over that channel (its region and channel list), and is the tag "
-                              "in its field (and --epc right)? The journal keeps every placement measured so far")
+            where = "" if channel_hz is None else f" on {channel_hz / 1e6:.3f} MHz"
+            hint = ("" if channel_hz is None else
+                    "does the reader hop over that channel (its region and channel list), and ")
+            raise DeviceError(f"no snapshot of the tag{where} within {self.timeout_s:g} s: {hint}is it in the "
+                              "reader's field (and --epc right)? The journal keeps every placement measured so far")
         replies = status.epc_replies - seen
         return Measurement(snap, (replies - (status.crc_failures - bad)) / replies if replies else None)
-
 
 def calibration_meter(array: ArrayDefinition, args: Any) -> tuple[SessionMeter, Any, str]:
     """`polo calibrate --live`: a session on the board at ``args.port`` and the USRP of the USRP options; the

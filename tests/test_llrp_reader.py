@@ -29,6 +29,9 @@ from polo.session import LiveSession, SessionConfig
 # Ten tags in front of the reader, 0.3 m apart, the nearest (index 5) straight ahead.
 EPCS = tuple(f"E2000000000000000000{k:04X}" for k in range(10))
 TAGS = tuple((e, (0.3 * (k - 5), 1.2 + 0.25 * abs(k - 5), 0.0)) for k, e in enumerate(EPCS))
+# How long a connection may take to get ready: the client runs on threads that a loaded test machine may not
+# schedule for seconds (the product default, 5 s, is for a reader on a quiet host).
+READY_S = 30.0
 
 
 @pytest.fixture
@@ -95,7 +98,7 @@ def test_sllurp_without_filter_reads_every_tag_and_nearer_tags_are_stronger(emul
 
 def test_our_client_selects_through_our_emulator_and_finds_the_strongest(emulator: LlrpReaderEmulator) -> None:
     lines: list[str] = []
-    with LlrpReader("127.0.0.1", emulator.port, health=lines.append) as reader:
+    with LlrpReader("127.0.0.1", emulator.port, health=lines.append, timeout_s=READY_S) as reader:
         caps = reader.connect()
         assert caps.max_select_filters == 2 and caps.hopping and len(caps.modes) == len(reader_modes())
         reader.start(ReaderSettings(mode_id=1))
@@ -114,7 +117,7 @@ def test_our_client_selects_through_our_emulator_and_finds_the_strongest(emulato
 @pytest.mark.parametrize("emulator", [ReaderIdentity(max_select_filters=0)], indirect=True)
 def test_a_reader_without_filters_runs_without_selection(emulator: LlrpReaderEmulator) -> None:
     lines: list[str] = []
-    with LlrpReader("127.0.0.1", emulator.port, health=lines.append) as reader:
+    with LlrpReader("127.0.0.1", emulator.port, health=lines.append, timeout_s=READY_S) as reader:
         applied = reader.start(ReaderSettings(epcs=(EPCS[1],)))
         reads = reader.reads(0.5)
     assert applied.select_epcs == [] and any("no Select filters" in line for line in lines)
@@ -124,7 +127,7 @@ def test_a_reader_without_filters_runs_without_selection(emulator: LlrpReaderEmu
 @pytest.mark.parametrize("emulator", [ReaderIdentity(refuse=frozenset({"C1G2Filter"}))], indirect=True)
 def test_a_refused_filter_is_one_line_and_the_inventory_goes_on(emulator: LlrpReaderEmulator) -> None:
     lines: list[str] = []
-    with LlrpReader("127.0.0.1", emulator.port, health=lines.append) as reader:
+    with LlrpReader("127.0.0.1", emulator.port, health=lines.append, timeout_s=READY_S) as reader:
         applied = reader.start(ReaderSettings(mode_id=2, epcs=(EPCS[1],)))
         reads = reader.reads(0.5)
     refusals = [line for line in lines if "refused the Select filter" in line]
@@ -133,7 +136,7 @@ def test_a_refused_filter_is_one_line_and_the_inventory_goes_on(emulator: LlrpRe
 
 
 def test_settings_the_reader_cannot_take_are_clear_errors(emulator: LlrpReaderEmulator) -> None:
-    with LlrpReader("127.0.0.1", emulator.port) as reader:
+    with LlrpReader("127.0.0.1", emulator.port, timeout_s=READY_S) as reader:
         with pytest.raises(PoloError, match="no RF mode 9: use one of 0"):
             reader.start(ReaderSettings(mode_id=9))
         with pytest.raises(PoloError, match="requires frequency hopping"):
@@ -146,7 +149,7 @@ def test_settings_the_reader_cannot_take_are_clear_errors(emulator: LlrpReaderEm
 
 def test_a_dropped_connection_keeps_every_report_sent_before_it(emulator: LlrpReaderEmulator) -> None:
     lines: list[str] = []
-    with LlrpReader("127.0.0.1", emulator.port, health=lines.append) as reader:
+    with LlrpReader("127.0.0.1", emulator.port, health=lines.append, timeout_s=READY_S) as reader:
         reader.start(ReaderSettings())
         time.sleep(0.4)
         emulator.drop()
@@ -159,7 +162,7 @@ def test_a_dropped_connection_keeps_every_report_sent_before_it(emulator: LlrpRe
 
 def test_malformed_messages_cost_only_themselves(emulator: LlrpReaderEmulator) -> None:
     lines: list[str] = []
-    with LlrpReader("127.0.0.1", emulator.port, health=lines.append) as reader:
+    with LlrpReader("127.0.0.1", emulator.port, health=lines.append, timeout_s=READY_S) as reader:
         reader.start(ReaderSettings())
         time.sleep(0.2)
         # An RO_ACCESS_REPORT whose TagReportData claims more bytes than it has, then one of an unknown type.
@@ -175,7 +178,7 @@ def test_malformed_messages_cost_only_themselves(emulator: LlrpReaderEmulator) -
 
 def test_a_header_shorter_than_llrps_is_one_line_from_the_shared_framing(emulator: LlrpReaderEmulator) -> None:
     lines: list[str] = []
-    with LlrpReader("127.0.0.1", emulator.port, health=lines.append) as reader:
+    with LlrpReader("127.0.0.1", emulator.port, health=lines.append, timeout_s=READY_S) as reader:
         reader.start(ReaderSettings())
         emulator.inject(wire.HEADER.pack((1 << 10) | 61, 4, 0))
         deadline = time.monotonic() + 5.0
@@ -241,7 +244,7 @@ def llrpkit_reader() -> Iterator[int]:
 
 def test_our_client_against_llrpkits_emulator(llrpkit_reader: int) -> None:
     lines: list[str] = []
-    with LlrpReader("127.0.0.1", llrpkit_reader, health=lines.append) as reader:
+    with LlrpReader("127.0.0.1", llrpkit_reader, health=lines.append, timeout_s=READY_S) as reader:
         caps = reader.connect()
         assert caps.manufacturer == 25882 and caps.modes and caps.power_table_dbm[-1] == 30.0
         applied = reader.start(ReaderSettings(mode_id=caps.modes[2].mode_id, tx_power_dbm=25.0, epcs=(EPCS[3],)))

@@ -327,6 +327,7 @@ def run_bench_rx(args: argparse.Namespace) -> int:
     least_cpu_s = np.inf
     for _ in range(args.repeats):
         rx = Receiver(receiver_config)
+        rx.warm_up()  # the compiled kernels' first calls are a live session's start-up, not its throughput
         t0 = time.process_time()
         w0 = time.perf_counter()
         result = rx.process(samples, center_freq_hz=centre_hz)

@@ -12,9 +12,9 @@ from polo.cli.common import (
     emit_report,
     non_negative_int,
     positive_int,
-    progress,
 )
 from polo.cli.main import CommandTree, add_array_option
+from polo.output import progress
 
 
 def register(tree: CommandTree) -> None:

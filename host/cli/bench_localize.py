@@ -9,11 +9,12 @@ from collections.abc import Callable
 import numpy as np
 
 from polo.calibration.procedure import far_position_m, near_position_m
-from polo.cli.common import array_from, emit_report, positive_int, progress
+from polo.cli.common import array_from, emit_report, positive_int
 from polo.cli.main import CommandTree, add_array_option
 from polo.evaluation import measure_answering, place_far_objects, place_near_objects, prepare
 from polo.localize.nrp import Nrp
 from polo.localize.ssde import MODES, Ssde, SsdeConfig
+from polo.output import progress
 from polo.sdr.snapshot import ChannelSnapshot
 
 

@@ -27,18 +27,11 @@ from polo.calibration.model import SwitchConfiguration, protocol_hash_text
 from polo.calibration.plan import STEPS, CalibrationPlan, make_plan, plan_csv, resolve_channels
 from polo.calibration.positioner import AutomaticPositioner, CommandPositioner, OperatorPositioner, Positioner
 from polo.calibration.procedure import STEP_NAMES, Session, build_calibration, journal_path_for
-from polo.cli.common import (
-    array_from,
-    check_output_path,
-    emit_report,
-    non_negative_int,
-    positive_float,
-    positive_int,
-    progress,
-)
+from polo.cli.common import array_from, emit_report, non_negative_int, positive_float, positive_int
 from polo.cli.main import CommandTree, add_array_option
 from polo.cli.usrp_args import add_usrp_arguments
 from polo.errors import CalibrationError, DeviceError, PoloError
+from polo.output import check_output_path, progress
 from polo.sdr.emulator.measure import ChannelLevelTce
 from polo.sdr.emulator.physics import UNIT_SEED, ArrayPhysics
 from polo.sdr.emulator.scene import make_scene

@@ -17,8 +17,9 @@ from typing import Any
 
 import numpy as np
 
-from polo.cli.common import array_from, finite_floats, non_negative_int, positive_int, progress
+from polo.cli.common import array_from, finite_floats, non_negative_int, positive_int
 from polo.cli.main import CommandTree, add_array_option
+from polo.output import progress
 
 EPC = "E2000000000000000000000A"
 # Stream time the robot waits at a pose for its tag's next snapshot before it counts as no reply.

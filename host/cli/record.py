@@ -19,19 +19,18 @@ import numpy as np
 from polo.array import ArrayDefinition
 from polo.cli.common import (
     array_from,
-    check_output_path,
     duration_s,
     emit_json,
     finite_float,
     non_negative_int,
     positive_float,
     positive_int,
-    progress,
 )
 from polo.cli.main import CommandTree, add_array_option
 from polo.cli.usrp_args import add_usrp_arguments, usrp_config_from
 from polo.errors import DeviceError, PoloError
 from polo.link.config import SlotConfig
+from polo.output import check_output_path, progress
 from polo.recording import receiver_config_from, recording_metadata
 from polo.ros2.sink import add_ros2_options, ros2_options_from
 from polo.sdr.receiver import Receiver

@@ -46,8 +46,9 @@ def run_bag(args: argparse.Namespace) -> int:
 
 def print_bag(path: str, as_json: bool) -> int:
     """A bag's fixes on stdout as JSON Lines (or one JSON object); also `polo replay FILE.mcap`."""
-    from polo.cli.common import emit_json, progress
+    from polo.cli.common import emit_json
     from polo.fixes import fix_line
+    from polo.output import progress
     from polo.ros2 import require
 
     require("cyclonedds", "mcap", "mcap_ros2")
@@ -79,7 +80,7 @@ def _records(stream: IO[str], name: str) -> Iterator[dict[str, Any]]:
 
 
 def _write_bag(args: argparse.Namespace) -> int:
-    from polo.cli.common import check_output_path
+    from polo.output import check_output_path
     from polo.ros2 import require
 
     check_output_path(args.out)

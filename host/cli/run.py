@@ -16,19 +16,12 @@ from typing import TYPE_CHECKING, Any
 from polo.array import ArrayDefinition
 from polo.calibration.fileformat import check_switch_configuration
 from polo.calibration.model import Calibration, SwitchConfiguration, protocol_hash_text
-from polo.cli.common import (
-    array_from,
-    check_output_path,
-    duration_s,
-    finite_floats,
-    non_negative_int,
-    positive_int,
-    progress,
-)
+from polo.cli.common import array_from, duration_s, finite_floats, non_negative_int, positive_int
 from polo.cli.main import CommandTree, add_array_option
 from polo.cli.usrp_args import add_usrp_arguments, usrp_config_from
 from polo.errors import CalibrationError, PoloError
 from polo.link.config import SlotConfig
+from polo.output import check_output_path, progress
 from polo.ros2.sink import add_ros2_options, ros2_options_from
 
 if TYPE_CHECKING:

@@ -17,9 +17,9 @@ from polo.cli.common import (
     non_negative_int,
     positive_float,
     positive_int,
-    progress,
 )
 from polo.cli.main import CommandTree, add_array_option
+from polo.output import progress
 from polo.sdr.gen2.regions import channel_plans
 
 if TYPE_CHECKING:

@@ -217,12 +217,16 @@ def _metadata_from(value: object) -> CalibrationMetadata:
 
 
 def _rule_from(value: object) -> NearFarRule:
+    if isinstance(value, dict) and not {"fit_paths", "fit_log_ratio"} & set(value):
+        value = {**value, "fit_paths": 0, "fit_log_ratio": 0.0}  # written before the fit statistic: the count rule
     d = _table(value, "near_far", _RULE_KEYS)
     return NearFarRule(
         gamma_level=_number(d["gamma_level"], "near_far.gamma_level", 0.0, 1.0),
         # the chosen cut lies half a count below the smallest training count, so it can be -0.5
         count_threshold=_number(d["count_threshold"], "near_far.count_threshold", -1.0, 1e9),
         training_accuracy=_number(d["training_accuracy"], "near_far.training_accuracy", 0.0, 1.0),
+        fit_paths=_whole(d["fit_paths"], "near_far.fit_paths", 0, 8),
+        fit_log_ratio=_number(d["fit_log_ratio"], "near_far.fit_log_ratio", -1e3, 1e3),
     )
 
 

@@ -134,14 +134,25 @@ class CimNear:
 @dataclass(frozen=True)
 class NearFarRule:
     """Near/far decision (POLO III-G): near when more than ``count_threshold`` reference points have
-    similarity Gamma above ``gamma_level``. The threshold is chosen from calibration data."""
+    similarity Gamma above ``gamma_level``. The threshold is chosen from calibration data.
+
+    With ``fit_paths`` > 0 an object is also near when its near/far fit statistic
+    (:func:`polo.localize.nearfar.fit_log_ratio` with ``fit_paths`` reflections) exceeds ``fit_log_ratio``;
+    0 is the paper's rule alone (and what files written before the fit statistic hold)."""
 
     gamma_level: float
     count_threshold: float
     training_accuracy: float
+    fit_paths: int = 0
+    fit_log_ratio: float = 0.0
 
-    def is_near(self, gamma: np.ndarray) -> bool:
-        return bool(np.count_nonzero(gamma > self.gamma_level) > self.count_threshold)
+    def is_near(self, gamma: np.ndarray, fit: float | None = None) -> bool:
+        """The count rule on ``gamma``; given the fit statistic ``fit`` (and a rule that has one), the count rule
+        or the fit threshold."""
+        by_count = bool(np.count_nonzero(gamma > self.gamma_level) > self.count_threshold)
+        if fit is None or self.fit_paths == 0:
+            return by_count
+        return by_count or fit > self.fit_log_ratio
 
 
 def protocol_hash_text(value: int = constants.DEFINITION_HASH) -> str:

@@ -55,7 +55,8 @@ from polo.calibration.plan import (
 )
 from polo.calibration.positioner import AutomaticPositioner, Positioner
 from polo.errors import CalibrationError
-from polo.localize.nearfar import choose_rule
+from polo.localize.equivalent_array import CalibratedManifold, EquivalentArray
+from polo.localize.nearfar import choose_rule, nrp_fit_log_ratio
 from polo.localize.nrp import Nrp, NrpConfig
 from polo.progress import TaskProgress
 
@@ -224,14 +225,19 @@ def build_calibration(array: ArrayDefinition, identity: Identity, records: dict[
                            models[plan.far_channels_hz.index(f)].ccc, limits) for f in plan.near_channels_hz}
     cim_near = near[plan.near_channel_hz]
 
-    nrp = Nrp(array, ccc, cim_near, NrpConfig(cancel_paths=0))
+    # The far manifold as SSDE sees it (Nrp.from_calibration's), for the near/far fit statistic only.
+    far = cim_far.with_wavefront(array, ccc)
+    manifold = CalibratedManifold.fit(far, EquivalentArray.fit(far, array.wavelength_m, array.spacing_m))
+    nrp = Nrp(array, ccc, cim_near, NrpConfig(cancel_paths=0), far_manifold=manifold.vectors)
     train = [(p, records[p.index]) for p in by_step["nearfar"] if records[p.index].status == "ok"]
     near_h = [ccc.apply(r.snapshot.h) for p, r in train if p.role == "near"]
     far_h = [ccc.apply(r.snapshot.h) for p, r in train if p.role == "far"]
     if not near_h or not far_h:
         raise CalibrationError("no near or no far training placement answered the reader; check the reader and "
                                "the tag")
-    rule = choose_rule([nrp.similarity(h) for h in near_h], [nrp.similarity(h) for h in far_h])
+    rule = choose_rule([nrp.similarity(h) for h in near_h], [nrp.similarity(h) for h in far_h],
+                       near_fits=[nrp_fit_log_ratio(nrp, h) for h in near_h],
+                       far_fits=[nrp_fit_log_ratio(nrp, h) for h in far_h])
     metadata = CalibrationMetadata(
         array_name=array.name,
         array_sha256=array.sha256,

@@ -14,6 +14,7 @@ from dataclasses import dataclass, replace
 from polo.array import ArrayDefinition
 from polo.calibration.model import Calibration, at_channel
 from polo.errors import CalibrationError
+from polo.localize import nearfar
 from polo.localize.doa import DirectionFix, SsdeConfig
 from polo.localize.nrp import LocationFix, Nrp, NrpConfig
 from polo.localize.ssde import Ssde
@@ -71,9 +72,10 @@ class Locator:
         return self._nrp_by_channel[f], flags
 
     def is_near(self, snapshot: ChannelSnapshot) -> bool:
-        """POLO III-G on the snapshot's similarity map (its channel's near model and CCC reference)."""
+        """POLO III-G on the snapshot's similarity map, with the calibration's fit statistic where it has one
+        (`polo.localize.nearfar.is_near`), on its channel's near model and CCC reference."""
         nrp, _ = self.nrp_for(snapshot.channel_hz)
-        return self.calibration.near_far.is_near(nrp.similarity(nrp.ccc.calibrate(snapshot)))
+        return nearfar.is_near(self.calibration.near_far, nrp, nrp.ccc.calibrate(snapshot))
 
     def locate(self, snapshot: ChannelSnapshot) -> Fix:
         if self.is_near(snapshot):

@@ -4,6 +4,8 @@ Only the tests read the emulator's truth (true antenna positions, target positio
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -80,3 +82,17 @@ def test_path_shorter_than_a_wavelength(line_run):
     with pytest.raises(PoloError, match="shorter than a wavelength") as info:
         isar_sar(short, line_run.references_m, line_run.start_m)
     assert "\n" not in str(info.value)
+
+
+def test_l_second_leg_reanchored_on_the_reference_tags(response):
+    """The second leg inherits the first's end error as an offset; the reference tags seen from it take it out."""
+    run = isar_run(3, "lshape", speed_m_s=0.25)
+    reports = run.run.reports
+    config = IsarSarConfig(response=response)
+    kept = isar_sar(reports, run.references_m, run.start_m, replace(config, reanchor=False), start_t_s=0.0)
+    moved = isar_sar(reports, run.references_m, run.start_m, config, start_t_s=0.0)
+    assert moved.reference_error_m[0] == kept.reference_error_m[0]
+    assert moved.reference_error_m[1] < kept.reference_error_m[1]
+    moved_err = _errors(moved.targets_m, run.targets_m).mean()
+    assert moved_err < 0.6 * _errors(kept.targets_m, run.targets_m).mean()
+    assert moved_err < 0.05

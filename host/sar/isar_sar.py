@@ -19,6 +19,11 @@ Where this departs from the paper, and why:
 - The coarse grid is scored on every ``coarse_stride``-th read (the main lobe is as wide, the sidelobes a
   little higher), the fine boxes on every read, in two steps (3 cm -> 1 cm -> 5 mm): the same fixes at a
   fraction of the CPU time.
+- A later segment starts where the earlier one was estimated to end and inherits that error as an offset of its
+  whole trajectory (the paper's L is searched from the turn's estimated position and nothing corrects it). The
+  reference tags seen from that segment show the offset: after the loop, the segment's trajectory is shifted by
+  their mean SAR displacement (``reanchor``). On the emulated L (seeds 100-105, not the reported 0-9) the
+  targets' mean error went from 5.4 to 1.9 cm. The first segment keeps its known start.
 - A reference tag that lands on its search box's edge, or a segment whose reference tags land on average
   more than ``max_reference_error_m`` off, is reported in ``IsarSarResult.reasons`` (a wrong known place, a
   moved tag, or a path that turns more than the step search allows).
@@ -46,8 +51,8 @@ class IsarSarConfig:
     grids (coarse, fine, m) and the thinning of the reads for the coarse one, the reach of the target search
     zone in front of the antenna and its nearest range (m), the reference tags' search box half-width (m), the
     turn (rad) and the corner's offset from the chord (m) that split a path, the loop's residual above which the
-    trajectory is flagged (m), and the antenna's AoA phase
-    response (PEC eq. 13), used by ISAR and by SAR alike."""
+    trajectory is flagged (m), whether later segments are re-anchored on the reference tags, and the antenna's AoA
+    phase response (PEC eq. 13), used by ISAR and by SAR alike."""
 
     epoch_s: float = 0.25
     l_min_factors: tuple[float, ...] = (0.9, 0.95)
@@ -62,6 +67,7 @@ class IsarSarConfig:
     split_turn_rad: float = np.deg2rad(30.0)
     split_offset_m: float = 0.15
     max_reference_error_m: float = 0.1
+    reanchor: bool = True
     response: PhaseResponse = field(default_factory=PhaseResponse)
 
 
@@ -243,8 +249,8 @@ def sar_refine(reports: PhaseReports, antenna_m: np.ndarray, segments: list[Segm
 
 
 def _reference_errors(reports: PhaseReports, positions_m: np.ndarray, references_m: dict[str, np.ndarray],
-                      config: IsarSarConfig) -> dict[str, float]:
-    """Each reference tag's distance (m) between its SAR position and its known place (Sec. III-C's check)."""
+                      config: IsarSarConfig) -> dict[str, np.ndarray]:
+    """Each reference tag's displacement (2,) m from its known place to its SAR position (Sec. III-C's check)."""
     moved = replace(reports, x_m=positions_m[:, 0].copy(), y_m=positions_m[:, 1].copy())
     errors = {}
     for epc, known in references_m.items():
@@ -254,8 +260,28 @@ def _reference_errors(reports: PhaseReports, positions_m: np.ndarray, references
             continue
         known = np.asarray(known, dtype=float)[:2]
         cells = _box(known, config.reference_box_m, config.coarse_m)
-        errors[epc] = float(np.linalg.norm(_locate([pair], cells, config) - known))
+        errors[epc] = _locate([pair], cells, config) - known
     return errors
+
+
+def _mean_error(displacements: dict[str, np.ndarray]) -> float:
+    return float(np.mean([np.linalg.norm(d) for d in displacements.values()])) if displacements else float("inf")
+
+
+def _reanchor(best: tuple[float, Trajectory, IsarConfig, dict[str, np.ndarray]], config: IsarSarConfig
+              ) -> tuple[float, Trajectory, IsarConfig, dict[str, np.ndarray]]:
+    """A later segment starts where the earlier one was estimated to end and inherits that error as an offset
+    of its whole trajectory; the reference tags seen from it show the offset: a translation of the antenna path
+    moves every SAR image by as much, so the path is shifted back by the reference tags' mean displacement
+    (those found inside their search box) and their displacements follow (those on its edge stay there, to be
+    reported)."""
+    error, trajectory, isar_config, each = best
+    inside = {e for e, d in each.items() if np.linalg.norm(d) < 0.9 * config.reference_box_m}
+    if len(inside) < 3:
+        return best
+    shift = np.mean([each[e] for e in inside], axis=0)
+    moved = {e: d - shift if e in inside else d for e, d in each.items()}
+    return (_mean_error(moved), replace(trajectory, positions_m=trajectory.positions_m - shift), isar_config, moved)
 
 
 def isar_sar(reports: PhaseReports, references_m: dict[str, np.ndarray], start_m: np.ndarray,
@@ -282,18 +308,21 @@ def isar_sar(reports: PhaseReports, references_m: dict[str, np.ndarray], start_m
                 reports))[-1]]
         speed = np.linalg.norm(part.positions_m[-1] - part.positions_m[0]) / max(seg.t1_s - seg.t0_s, 1e-9)
         step = speed * config.epoch_s
-        best: tuple[float, Trajectory, IsarConfig, dict[str, float]] | None = None
+        best: tuple[float, Trajectory, IsarConfig, dict[str, np.ndarray]] | None = None
         for lo, hi, w in itertools.product(config.l_min_factors, config.l_max_factors, config.theta_half_widths_rad):
             isar_config = IsarConfig(config.epoch_s, (lo * step, hi * step),
                                      (seg.direction_rad - w, seg.direction_rad + w))
             trajectory = isar(reads, position, t0, seg.t1_s, isar_config, config.response)
             each = _reference_errors(part, trajectory.at(part.t_s), references_m, config)
-            error = float(np.mean(list(each.values()))) if each else float("inf")
+            error = _mean_error(each)
             if best is None or error < best[0]:
                 best = (error, trajectory, isar_config, each)
         assert best is not None
+        if i and config.reanchor:
+            best = _reanchor(best, config)
         residuals.append(best[0])
-        off = {e: d for e, d in best[3].items() if d >= 0.9 * config.reference_box_m}
+        off = {e: float(np.linalg.norm(d)) for e, d in best[3].items()
+               if np.linalg.norm(d) >= 0.9 * config.reference_box_m}
         misplaced.extend(f"reference tag {e} was not found within {config.reference_box_m} m of its known place "
                          f"(segment {i + 1}, {d:.2f} m off): check its position, or leave it out"
                          for e, d in sorted(off.items()))

@@ -14,6 +14,7 @@ overall sign is arbitrary (the receiver sees it times an unknown complex channel
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -171,18 +172,12 @@ def reply_waveforms(
     sample_rate_hz: float,
     time_offset_s: list[float],
 ) -> list[np.ndarray]:
-    """:func:`reply_waveform` of many replies (replies of one length are encoded together)."""
-    for blf in blf_hz:
-        if not 30e3 <= blf <= 700e3:
-            raise TagEncodingError(f"blf_hz={blf:g} is outside Gen2's 40-640 kHz")
-    rows = [np.asarray(b).reshape(-1) for b in bits]
-    out: list[np.ndarray] = [np.zeros(0)] * len(rows)
-    for size in {r.size for r in rows}:
-        same = [i for i, r in enumerate(rows) if r.size == size]
-        chips = reply_chips_rows(np.stack([rows[i] for i in same]), m=m, trext=trext).astype(np.float64)
-        waves = _sampled_rows(chips, np.array([blf_hz[i] for i in same], dtype=np.float64),
-                              np.array([time_offset_s[i] for i in same], dtype=np.float64), sample_rate_hz)
-        for i, w in zip(same, waves, strict=True):
+    """:func:`reply_waveform` of many replies (replies of one length are encoded together; each group's
+    waveforms are views of one array, held in one repeat)."""
+    out: list[np.ndarray] = [np.zeros(0)] * len(bits)
+    for same, chips, edges, n in _encoded_groups(bits, blf_hz, m, trext, sample_rate_hz, time_offset_s):
+        flat = np.repeat(chips.ravel(), np.diff(edges, axis=1).ravel())
+        for i, w in zip(same, np.split(flat, np.cumsum(n)[:-1]), strict=True):
             out[i] = w
     return out
 
@@ -198,19 +193,26 @@ def reply_steps(
 ) -> list[tuple[np.ndarray, np.ndarray, int]]:
     """:func:`reply_waveforms` as steps, never sampled: per reply (first sample of each chip, the chip's level,
     the waveform's length in samples); chip j holds from its first sample to the next chip's."""
+    out: list[tuple[np.ndarray, np.ndarray, int]] = [(np.zeros(0, dtype=np.int64), np.zeros(0), 0)] * len(bits)
+    for same, chips, edges, n in _encoded_groups(bits, blf_hz, m, trext, sample_rate_hz, time_offset_s):
+        for r, i in enumerate(same):
+            out[i] = (edges[r, :-1], chips[r], int(n[r]))
+    return out
+
+
+def _encoded_groups(bits: list[np.ndarray], blf_hz: list[float], m: int, trext: bool, sample_rate_hz: float,
+                    time_offset_s: list[float]) -> Iterator[tuple[list[int], np.ndarray, np.ndarray, np.ndarray]]:
+    """The replies grouped by length: (their indices, chips (R, C) as float64, :func:`_chip_edges`)."""
     for blf in blf_hz:
         if not 30e3 <= blf <= 700e3:
             raise TagEncodingError(f"blf_hz={blf:g} is outside Gen2's 40-640 kHz")
     rows = [np.asarray(b).reshape(-1) for b in bits]
-    out: list[tuple[np.ndarray, np.ndarray, int]] = [(np.zeros(0, dtype=np.int64), np.zeros(0), 0)] * len(rows)
     for size in {r.size for r in rows}:
         same = [i for i, r in enumerate(rows) if r.size == size]
         chips = reply_chips_rows(np.stack([rows[i] for i in same]), m=m, trext=trext).astype(np.float64)
         edges, n = _chip_edges(chips, np.array([blf_hz[i] for i in same], dtype=np.float64),
                                np.array([time_offset_s[i] for i in same], dtype=np.float64), sample_rate_hz)
-        for r, i in enumerate(same):
-            out[i] = (edges[r, :-1], chips[r], int(n[r]))
-    return out
+        yield same, chips, edges, n
 
 
 def _chip_edges(chips: np.ndarray, blf_hz: np.ndarray, offset_s: np.ndarray,
@@ -227,11 +229,3 @@ def _chip_edges(chips: np.ndarray, blf_hz: np.ndarray, offset_s: np.ndarray,
     edges = np.concatenate([np.zeros((chips.shape[0], 1), dtype=np.int64), first, n[:, None]], axis=1)
     return np.clip(edges, 0, n[:, None]), n
 
-
-def _sampled_rows(chips: np.ndarray, blf_hz: np.ndarray, offset_s: np.ndarray,
-                  sample_rate_hz: float) -> list[np.ndarray]:
-    """Each row of chips (R, C) held over the samples it covers (:func:`_chip_edges`). One run length per
-    chip, all rows in one repeat; the rows' waveforms are views of one array."""
-    edges, n = _chip_edges(chips, blf_hz, offset_s, sample_rate_hz)
-    flat = np.repeat(chips.ravel(), np.diff(edges, axis=1).ravel())
-    return np.split(flat, np.cumsum(n)[:-1])

@@ -10,13 +10,14 @@ from __future__ import annotations
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
+from functools import partial
 from multiprocessing import get_context
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
 from polo.array import SPEED_OF_LIGHT_M_S, ArrayDefinition
-from polo.calibration.model import Calibration
+from polo.calibration.model import CHANNEL_MATCH_HZ, Calibration, CccReference, CimFar, at_channel
 from polo.calibration.procedure import (
     SnapshotMeter,
     far_position_m,
@@ -31,6 +32,7 @@ from polo.localize.arraytrack import ArrayTrack
 from polo.localize.crb import direction_crb_rad
 from polo.localize.diversity import DiversityFusion, Look, NearFusion
 from polo.localize.doa import DirectionFix, SsdeConfig, calibrated_noise_power
+from polo.localize.locator import Locator
 from polo.localize.nrp import LocationFix, Nrp, NrpConfig
 from polo.localize.rfly import RFly
 from polo.localize.ssde import MODES, Ssde
@@ -43,6 +45,7 @@ from polo.sdr.snapshot import ChannelSnapshot
 
 MeterFactory = Callable[[ArrayPhysics, Scene], SnapshotMeter]
 Progress = Callable[[str], None]
+T = TypeVar("T")
 
 
 def channel_meter(physics: ArrayPhysics, scene: Scene) -> SnapshotMeter:
@@ -96,16 +99,20 @@ def _inside(scene: Scene, positions: np.ndarray) -> np.ndarray:
     return np.asarray(scene.inside(positions), dtype=bool)
 
 
-def place_far_objects(scene: Scene, rng: np.random.Generator, count: int) -> tuple[np.ndarray, np.ndarray]:
-    """Directions (rad) and distances (m), uniform over [-70, 70] deg and 2-6 m, where the scene has room."""
+def place_far_objects(scene: Scene, rng: np.random.Generator, count: int,
+                      range_m: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Directions (rad) and distances (m), uniform over [-70, 70] deg and 2-6 m (or all at ``range_m``), where the
+    scene has room."""
+    lo_m, hi_m = (2.0, 6.0) if range_m is None else (range_m, range_m)
     thetas, dists = np.empty(0), np.empty(0)
     for _ in range(1000):
-        t, d = sample_far_points(rng, 2 * count)
+        t, d = sample_far_points(rng, 2 * count, min_m=lo_m, max_m=hi_m)
         ok = _inside(scene, far_position_m(t, d))
         thetas, dists = np.concatenate([thetas, t[ok]]), np.concatenate([dists, d[ok]])
         if thetas.size >= count:
             return thetas[:count], dists[:count]
-    raise PoloError(f"scene '{scene.name}' has no room for far-range objects")
+    raise PoloError(f"scene '{scene.name}' has no room for far-range objects"
+                    + ("" if range_m is None else f" at {range_m} m; choose a shorter --range-m"))
 
 
 def place_near_objects(scene: Scene, rng: np.random.Generator, count: int) -> np.ndarray:
@@ -156,6 +163,35 @@ def angle_error_deg(estimate_rad: np.ndarray, truth_rad: np.ndarray) -> np.ndarr
     return np.abs(np.rad2deg(np.asarray(estimate_rad) - np.asarray(truth_rad)))
 
 
+def far_by_channel(setup: EvaluationSetup, build: Callable[[ArrayDefinition, CccReference, CimFar], T]
+                   ) -> Callable[[float | None], T]:
+    """A far localizer per calibrated channel, built once on that channel's CCC reference and far model at its
+    wavelength (:meth:`~polo.calibration.model.Calibration.far_model`: the nearest channel serves one not
+    calibrated), for a snapshot's carrier."""
+    cache: dict[float, T] = {}
+
+    def get(channel_hz: float | None) -> T:
+        choice = setup.calibration.far_model(channel_hz)
+        if choice.channel_hz not in cache:
+            cache[choice.channel_hz] = build(at_channel(setup.array, choice.channel_hz), choice.ccc, choice.cim_far)
+        return cache[choice.channel_hz]
+    return get
+
+
+def near_by_channel(setup: EvaluationSetup, build: Callable[[ArrayDefinition, Calibration], T]
+                    ) -> Callable[[float | None], T]:
+    """A near localizer per channel with a near model (:meth:`~polo.calibration.model.Calibration.near_model`),
+    built once on that channel's view of the calibration at its wavelength, for a snapshot's carrier."""
+    cache: dict[float, T] = {}
+
+    def get(channel_hz: float | None) -> T:
+        view, f, _ = setup.calibration.near_model(channel_hz)
+        if f not in cache:
+            cache[f] = build(at_channel(setup.array, f), view)
+        return cache[f]
+    return get
+
+
 def _report_head(setup: EvaluationSetup, n: int, seed: int, **fields: Any) -> dict:
     """The keys every evaluation report starts with."""
     return {"n": int(n), "scene": setup.scene.name, "array": setup.array.name, "seed": seed, **fields}
@@ -190,9 +226,10 @@ NEAR_STANDOFF_M = 0.25
 
 @dataclass(frozen=True)
 class Diversity:
-    """Snapshots fused per object: on a hopping reader's channels (``hop``: a plan of ``hw/regions.toml``; far
-    range only) and from poses up to ``motion_m`` along the way to it. ``looks`` None: one per channel of the plan with
-    ``hop``, else ``MOTION_POSES`` with motion, else one (no fusion)."""
+    """Snapshots fused per object: on a hopping reader's channels (``hop``: a plan of ``hw/regions.toml``) and from
+    poses up to ``motion_m`` along the way to it. ``looks`` None: one per channel of the plan with ``hop``, else
+    ``MOTION_POSES`` with motion, else one (no fusion). Near range on a hopping reader needs a near model per
+    channel (:func:`check_near_channels`)."""
 
     hop: str | None = None
     motion_m: float = 0.0
@@ -221,15 +258,17 @@ class Diversity:
 
 
 def evaluate_far(setup: EvaluationSetup, points: int, seed: int, *, packets: int = 8, mode: str = "equivalent",
-                 diversity: Diversity = Diversity(), max_paths: int | None = None,
+                 diversity: Diversity = Diversity(), max_paths: int | None = None, range_m: float | None = None,
                  progress: Progress | None = None) -> FarResult:
-    """SSDE (both modes), the paper's SSDE and ArrayTrack on the same snapshots of far objects; with
-    ``diversity``, each object's snapshots over channels and poses fused as well (the top-level keys then)."""
+    """SSDE (both modes), the paper's SSDE and ArrayTrack on the same snapshots of far objects (2-6 m, or all at
+    ``range_m``), each snapshot located on its channel's model; with ``diversity``, each object's snapshots over
+    channels and poses fused as well (the top-level keys then)."""
     rng = np.random.default_rng([seed, 2])
     cal = setup.calibration
-    estimators = {m: Ssde(setup.array, cal.ccc, cal.cim_far, SsdeConfig(mode=m, max_paths=max_paths)) for m in MODES}
-    paper = Ssde(setup.array, cal.ccc, cal.cim_far, PAPER_SSDE)
-    arraytrack = ArrayTrack(setup.array, cal.ccc)
+    configs = {**{m: SsdeConfig(mode=m, max_paths=max_paths) for m in MODES}, "ssde_paper": PAPER_SSDE}
+    estimators: dict[str, Callable[[float | None], Ssde | ArrayTrack]] = {
+        m: far_by_channel(setup, partial(Ssde, config=cfg)) for m, cfg in configs.items()}
+    estimators["arraytrack"] = far_by_channel(setup, lambda a, c, f: ArrayTrack(a, c))
     hop = diversity.schedule(seed)
     if hop is not None:
         if not isinstance(setup.meter, ChannelLevelTce):
@@ -238,14 +277,11 @@ def evaluate_far(setup: EvaluationSetup, points: int, seed: int, *, packets: int
     if progress:
         progress(f"far: measuring {points} objects in '{setup.scene.name}' with {packets} packets")
     (theta, dist), snaps, silent = measure_answering(
-        setup, lambda n: place_far_objects(setup.scene, rng, n), lambda p: far_position_m(*p), points, packets, rng
+        setup, lambda n: place_far_objects(setup.scene, rng, n, range_m), lambda p: far_position_m(*p), points,
+        packets, rng
     )
-    fixes: dict[str, list[DirectionFix]] = {m: [] for m in (*MODES, "ssde_paper", "arraytrack")}
-    for snap in snaps:
-        for m, est in estimators.items():
-            fixes[m].append(est.estimate(snap))
-        fixes["ssde_paper"].append(paper.estimate(snap))
-        fixes["arraytrack"].append(arraytrack.estimate(snap))
+    fixes: dict[str, list[DirectionFix]] = {m: [est(s.channel_hz).estimate(s) for s in snaps]
+                                            for m, est in estimators.items()}
     top = mode
     if diversity.active:
         fusion = DiversityFusion(setup.array, cal)
@@ -254,7 +290,10 @@ def evaluate_far(setup: EvaluationSetup, points: int, seed: int, *, packets: int
         fixes["fused"] = [fusion.estimate(obj) for obj in looks]
         top = "fused"
     errors = {m: angle_error_deg(np.array([f.theta_rad for f in fx]), theta) for m, fx in fixes.items()}
-    report = _report_head(setup, points, seed, packets=packets, mode=mode, unanswered=silent)
+    report = _report_head(setup, points, seed, packets=packets, mode=mode, unanswered=silent,
+                          calibrated_channels=int(cal.channels_hz.size))
+    if range_m is not None:
+        report["range_m"] = range_m
     report.update(far_summary(errors, mode))
     if diversity.active:
         report.update(hop=diversity.hop, motion_m=diversity.motion_m, looks=diversity.count,
@@ -354,51 +393,60 @@ class NearResult:
     example: LocationFix
 
 
+def check_near_channels(calibration: Calibration, plan: str) -> None:
+    """Refuse near range on a hopping reader unless every channel of ``plan`` has its own near model: the elements'
+    coupling changes across the band, so one channel's near model would mislocate the others' snapshots."""
+    near_hz = np.array([c.channel_hz for c in calibration.channels if c.cim_near is not None])
+    centres = channel_plan(plan).centres_hz
+    if near_hz.size == 0 or np.any(np.min(np.abs(centres[:, None] - near_hz[None, :]), axis=1) > CHANNEL_MATCH_HZ):
+        raise PoloError(f"near range with --hop {plan} needs a near model on every channel of the plan; make the file "
+                        f"with `polo calibrate --channels {plan} --near-channels` and pass it with --calibration")
+
+
 def evaluate_near(setup: EvaluationSetup, points: int, seed: int, *, packets: int = 8,
                   diversity: Diversity = Diversity(), progress: Progress | None = None) -> NearResult:
-    """NRP and RFly on near objects, and the near/far decision over near and far objects mixed; with
-    ``diversity.motion_m``, each object's NRP fixes (ours and the paper's) from poses on the way to it fused as
-    well (the top-level keys then)."""
-    if diversity.hop is not None:
-        raise PoloError("--hop is not available for near range: the near model has one calibration carrier and "
-                        "the elements' coupling changes across the band; use --motion-m")
+    """NRP and RFly on near objects, and the near/far decision over near and far objects mixed, each snapshot on
+    its channel's near model; with ``diversity``, each object's NRP fixes (ours and the paper's) over a hopping
+    reader's channels and from poses on the way to it fused as well (the top-level keys then)."""
     if diversity.active and not isinstance(setup.meter, ChannelLevelTce):
-        raise PoloError("--motion-m is emulated at channel level only; drop --signal")
+        raise PoloError("--hop and --motion-m are emulated at channel level only; drop --signal")
+    hop = diversity.schedule(seed)
+    if hop is not None:
+        assert diversity.hop is not None
+        check_near_channels(setup.calibration, diversity.hop)
+        setup = replace_meter(setup, ChannelLevelTce(setup.physics, setup.scene, hop=hop))
     rng = np.random.default_rng([seed, 4])
     cal = setup.calibration
-    nrp = Nrp.from_calibration(setup.array, cal)
-    nrp_paper = Nrp(setup.array, cal.ccc, cal.cim_near, PAPER_NRP)
-    rfly = RFly(setup.array, cal.ccc, cal.cim_near)
+    locator = Locator(setup.array, cal)
+    localizers = {"nrp": lambda f: locator.nrp_for(f)[0],
+                  "nrp_paper": near_by_channel(setup, lambda a, v: Nrp(a, v.ccc, v.cim_near, PAPER_NRP)),
+                  "rfly": near_by_channel(setup, lambda a, v: RFly(a, v.ccc, v.cim_near))}
     if progress:
         progress(f"near: measuring {points} objects in '{setup.scene.name}' with {packets} packets")
     pts, snaps, silent = measure_answering(
         setup, lambda n: place_near_objects(setup.scene, rng, n), lambda p: near_position_m(p[:, 0], p[:, 1]),
         points, packets, rng,
     )
-    fixes = {"nrp": [nrp.estimate(s) for s in snaps], "rfly": [rfly.estimate(s) for s in snaps],
-             "nrp_paper": [nrp_paper.estimate(s) for s in snaps]}
+    fixes = {k: [est(s.channel_hz).estimate(s) for s in snaps] for k, est in localizers.items()}
     looks: list[list[Look]] = []
     if diversity.active:
-        looks = near_looks(setup, pts, snaps, fixes["nrp"], diversity, packets, np.random.default_rng([seed, 8]))
-        fixes["fused"] = [NearFusion(nrp).estimate(obj) for obj in looks]
-        fixes["nrp_paper_fused"] = [NearFusion(nrp_paper).estimate(obj) for obj in looks]
+        looks = near_looks(setup, pts, snaps, fixes["nrp"], diversity, hop, packets, np.random.default_rng([seed, 8]))
+        fixes["fused"] = [NearFusion(localizers["nrp"]).estimate(obj) for obj in looks]
+        fixes["nrp_paper_fused"] = [NearFusion(localizers["nrp_paper"]).estimate(obj) for obj in looks]
     errors = {k: np.array([np.hypot(f.x_m - p[0], f.y_m - p[1]) for f, p in zip(v, pts, strict=True)])
               for k, v in fixes.items()}
     _, far_snaps, far_silent = measure_answering(
         setup, lambda n: place_far_objects(setup.scene, rng, n), lambda p: far_position_m(*p), points, packets, rng
     )
-
-    def decide(s: ChannelSnapshot) -> bool:
-        return cal.near_far.is_near(nrp.similarity(cal.ccc.calibrate(s)))
-
-    correct = [decide(s) for s in snaps] + [not decide(s) for s in far_snaps]
-    report = _report_head(setup, points, seed, packets=packets, unanswered=silent + far_silent)
+    correct = [locator.is_near(s) for s in snaps] + [not locator.is_near(s) for s in far_snaps]
+    report = _report_head(setup, points, seed, packets=packets, unanswered=silent + far_silent,
+                          calibrated_channels=int(cal.channels_hz.size))
     report.update(near_summary(errors))
     report["near_far_accuracy"] = float(np.mean(correct))
     report["near_far_n"] = len(correct)
     report["near_far_rule"] = {"gamma_level": cal.near_far.gamma_level, "count_threshold": cal.near_far.count_threshold}
     if diversity.active:
-        report.update(motion_m=diversity.motion_m, looks=diversity.count,
+        report.update(hop=diversity.hop, motion_m=diversity.motion_m, looks=diversity.count,
                       looks_used_mean=float(np.mean([len(obj) for obj in looks])))
     top = "fused" if diversity.active else "nrp"
     return NearResult(report, pts, errors, fixes[top][0])
@@ -418,11 +466,12 @@ def near_summary(errors: dict[str, np.ndarray]) -> dict:
 
 
 def near_looks(setup: EvaluationSetup, objects_paper_m: np.ndarray, first: list[ChannelSnapshot],
-               first_fixes: list[LocationFix], diversity: Diversity, packets: int,
+               first_fixes: list[LocationFix], diversity: Diversity, hop: HopSchedule | None, packets: int,
                rng: np.random.Generator) -> list[list[Look]]:
-    """Each near object's looks: its first snapshot, then one per pose as the robot drives up to ``motion_m``
-    towards its first NRP fix (its own estimate, never the truth), stopping ``NEAR_STANDOFF_M`` short of it, with
-    odometry error (:class:`~polo.sdr.emulator.robot.EmulatedRobot`). Looks the tag did not answer are left out."""
+    """Each near object's looks: its first snapshot, then one per dwell of the hopping reader (or per pose) as the
+    robot drives up to ``motion_m`` towards its first NRP fix (its own estimate, never the truth), stopping
+    ``NEAR_STANDOFF_M`` short of it, with odometry error (:class:`~polo.sdr.emulator.robot.EmulatedRobot`). Looks
+    the tag did not answer are left out."""
     assert isinstance(setup.meter, ChannelLevelTce)
     count = diversity.count
     rate = setup.meter.config.read_rate_hz
@@ -434,17 +483,22 @@ def near_looks(setup: EvaluationSetup, objects_paper_m: np.ndarray, first: list[
         room_m = min(np.hypot(fix.x_m, fix.y_m) - NEAR_STANDOFF_M,
                      (fix.x_m - NEAR_STANDOFF_M) / max(np.cos(bearing), 1e-3))
         step_m = min(diversity.motion_m, max(room_m, 0.0)) / max(count - 1, 1)
-        dt_s = max(step_m / speed, packets / rate)
-        robot = EmulatedRobot(setup.scene, rng)
+        dt_s = hop.dwell_s if hop is not None else max(step_m / speed, packets / rate)
+        times = snap.time_s + dt_s * np.arange(1, count)
         looks = [Look(snap)]
-        for t in snap.time_s + dt_s * np.arange(1, count):
-            robot.drive(bearing, step_m)
-            meter = ChannelLevelTce(setup.physics, robot.view())
-            s = meter.snapshots((obj - np.r_[robot.true_xy_m, 0.0])[None, :], packets, rng,
-                                start_times_s=np.array([t]))[0]
-            if s.valid:
-                odo = robot.odometry()
-                looks.append(Look(s, odo.xy_m, odo.heading_rad))
+        if diversity.motion_m == 0:
+            more = setup.meter.snapshots(np.repeat(obj[None, :], count - 1, axis=0), packets, rng, start_times_s=times)
+            looks += [Look(s) for s in more if s.valid]
+        else:
+            robot = EmulatedRobot(setup.scene, rng)
+            for t in times:
+                robot.drive(bearing, step_m)
+                meter = ChannelLevelTce(setup.physics, robot.view(), hop=hop)
+                s = meter.snapshots((obj - np.r_[robot.true_xy_m, 0.0])[None, :], packets, rng,
+                                    start_times_s=np.array([t]))[0]
+                if s.valid:
+                    odo = robot.odometry()
+                    looks.append(Look(s, odo.xy_m, odo.heading_rad))
         out.append(looks)
     return out
 
@@ -510,6 +564,7 @@ class RoomsTask:
     mode: str = "equivalent"
     diversity: Diversity = Diversity()
     max_paths: int | None = None
+    range_m: float | None = None
 
 
 def _run_room(task: RoomsTask) -> FarResult | NearResult:
@@ -517,7 +572,7 @@ def _run_room(task: RoomsTask) -> FarResult | NearResult:
     setup = prepare(task.array, task.scene_name, task.seed, meter_factory=meter, calibration=task.calibration)
     if task.kind == "far":
         return evaluate_far(setup, task.points, task.seed, packets=task.packets, mode=task.mode,
-                            diversity=task.diversity, max_paths=task.max_paths)
+                            diversity=task.diversity, max_paths=task.max_paths, range_m=task.range_m)
     return evaluate_near(setup, task.points, task.seed, packets=task.packets, diversity=task.diversity)
 
 

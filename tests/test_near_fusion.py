@@ -57,8 +57,8 @@ def test_fusion_over_motion_beats_one_look_in_the_room(room: EvaluationSetup) ->
     assert r["nrp_paper_fused_mean_error_m"] < r["nrp_paper_mean_error_m"]
 
 
-def test_near_range_refuses_a_hopping_reader(room: EvaluationSetup) -> None:
-    with pytest.raises(PoloError, match="motion-m"):
+def test_near_range_refuses_a_hopping_reader_without_near_models_per_channel(room: EvaluationSetup) -> None:
+    with pytest.raises(PoloError, match="--near-channels"):
         evaluate_near(room, 5, 31, diversity=Diversity(hop="fcc"))
 
 

@@ -29,6 +29,7 @@ from polo.evaluation import (
     RoomsTask,
     angular_noise,
     channel_meter,
+    check_near_channels,
     evaluate_los,
     evaluate_rooms,
     prepare,
@@ -56,6 +57,14 @@ def _rooms(parser: argparse.ArgumentParser) -> None:
                         help="processes evaluating rooms in parallel (the output does not depend on it)")
 
 
+def _hop(parser: argparse.ArgumentParser, near: bool = False) -> None:
+    extra = (" (needs a --calibration file with a near model per channel: polo calibrate --channels PLAN "
+             "--near-channels)") if near else ""
+    parser.add_argument("--hop", metavar="PLAN", default=None,
+                        help="a hopping reader on a regional plan (fcc, china, etsi): fuse each object's snapshots "
+                             f"over its channels{extra}")
+
+
 def _motion(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--motion-m", type=non_negative_float, default=0.0,
                         help="fuse snapshots from robot poses up to this far along the way to each object (m)")
@@ -68,16 +77,17 @@ def register(tree: CommandTree) -> None:
     _common(far)
     _rooms(far)
     far.add_argument("--mode", choices=MODES, default="equivalent", help="SSDE array model for the top-level keys")
-    far.add_argument("--hop", metavar="PLAN", default=None,
-                     help="a hopping reader on a regional plan (fcc, china, etsi): fuse each object's snapshots "
-                          "over its channels")
+    _hop(far)
     _motion(far)
+    far.add_argument("--range-m", type=positive_float, default=None,
+                     help="place every object at this range (m) instead of uniformly over 2-6 m")
     far.add_argument("--max-paths", type=positive_int, default=None,
                      help="cap SSDE's model order (to measure how robust the path selection is)")
     far.set_defaults(handler=run_far)
     near = tree.eval.add_parser("near", help="near-range positions: NRP vs RFly, and the near/far decision")
     _common(near)
     _rooms(near)
+    _hop(near, near=True)
     _motion(near)
     near.set_defaults(handler=run_near)
     los = tree.eval.add_parser("los", help="LOS/NLOS recognition on robot runs towards far objects")
@@ -106,7 +116,8 @@ def run_far(args: argparse.Namespace) -> int:
     if diversity.active and args.signal:
         raise PoloError("--hop and --motion-m are emulated at channel level only; drop --signal")
     results, report = evaluate_rooms(_tasks(args, setup, "far", mode=args.mode, diversity=diversity,
-                                            max_paths=args.max_paths), workers=args.workers, progress=progress)
+                                            max_paths=args.max_paths, range_m=args.range_m), workers=args.workers,
+                                     progress=progress)
     result = results[0]
     assert isinstance(result, FarResult)
     report.update(angular_noise(setup, args.seed, packets=args.packets, mode=args.mode))
@@ -131,10 +142,15 @@ def run_far(args: argparse.Namespace) -> int:
 
 
 def run_near(args: argparse.Namespace) -> int:
+    if args.hop is not None and args.calibration is None:  # the calibration made otherwise has one channel
+        raise PoloError(f"near range with --hop needs a --calibration file with a near model per channel; make it "
+                        f"with `polo calibrate --channels {args.hop} --near-channels`")
     setup = _setup(args)
-    diversity = Diversity(motion_m=args.motion_m, looks=args.looks)
+    diversity = Diversity(hop=args.hop, motion_m=args.motion_m, looks=args.looks)
     if diversity.active and args.signal:
-        raise PoloError("--motion-m is emulated at channel level only; drop --signal")
+        raise PoloError("--hop and --motion-m are emulated at channel level only; drop --signal")
+    if diversity.hop is not None:
+        check_near_channels(setup.calibration, diversity.hop)
     results, report = evaluate_rooms(_tasks(args, setup, "near", diversity=diversity), workers=args.workers,
                                      progress=progress)
     result = results[0]

@@ -10,9 +10,12 @@ delta_L) and with the pose, so the bias averages out of the sum of the looks' sp
 common to all of them, stays (frequency and spatial smoothing of the interference, Shan, Wax & Kailath,
 IEEE T-ASSP 33(4), 1985, in its incoherent form).
 
-Channels: a look on carrier f uses the manifold's envelope measured at the calibration carrier f_0 with the
-equivalent array's phase ramp at f, exp(j k_f u(theta) i) (eq. 12 with k = 2 pi f / c), since u(theta) is a
-path difference in metres. The coupling's own change over the band is not modelled (one calibration carrier).
+Channels: a look on carrier f is calibrated with its channel's CCC reference and matched against the envelope
+and equivalent array u(theta) of its channel's far model (:meth:`polo.calibration.model.Calibration.far_model`,
+fitted at that channel's wavelength), with the phase ramp exp(j k_f u(theta) i) at f (eq. 12 with k = 2 pi f / c;
+u(theta) is a path difference in metres). A channel the file does not hold is served by the nearest calibrated
+one, its ramp moved to f; with a one-channel file that is every look, and the coupling's own change over the band
+is then not modelled.
 
 Poses: looks from poses other than the first are mapped through odometry. For an object at (theta, r) from the
 first pose, look l at believed pose p_l and heading psi_l sees it at the bearing of R(-psi_l)(r u(theta) - p_l);
@@ -24,20 +27,21 @@ look's near-range frame, x_0 = p_l + R(psi_l) x_l, and the fixes are fused by th
 iteration), which a single look pulled away by a reflection cannot drag along as it would a mean. Driving up to
 0.3 m towards a near object moves its reflections by centimetres against the line of sight, so each look's
 multipath bias differs (measured, 10 rooms x 40 objects, seeds 1000-1009, 9 poses within 0.3 m: room 5.40 -> 2.01 cm,
-corridor 5.47 -> 2.80 cm mean). Only looks on the near model's calibration carrier are fused: the coupling of the
+corridor 5.47 -> 2.80 cm mean). Each look is located with the near model of its own channel: the coupling of the
 elements changes across a hopping reader's band (measured outdoors, one calibration at 922 MHz: NRP errors of
-3-20 cm at 904 MHz against 0-4 cm at 924.75 MHz), so a hopping reader needs a near model per channel.
+3-20 cm at 904 MHz against 0-4 cm at 924.75 MHz), so a hopping reader needs a near model per channel
+(``polo calibrate --channels PLAN --near-channels``).
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from polo.array import ArrayDefinition
-from polo.calibration.model import Calibration
+from polo.array import SPEED_OF_LIGHT_M_S, ArrayDefinition
+from polo.calibration.model import Calibration, FarChoice, at_channel
 from polo.errors import EstimationError
 from polo.localize.doa import DirectionFix, projected_beam_power
 from polo.localize.equivalent_array import CalibratedManifold, EquivalentArray
@@ -64,32 +68,44 @@ class DiversityConfig:
 
 
 class DiversityFusion:
-    """Fused far-range direction over looks on several channels and poses (one calibration)."""
+    """Fused far-range direction over looks on several channels and poses, each on its channel's far model."""
 
     def __init__(self, array: ArrayDefinition, calibration: Calibration, config: DiversityConfig = DiversityConfig()):
-        far = calibration.cim_far.with_wavefront(array, calibration.ccc)
-        equivalent = EquivalentArray.fit(far, array.wavelength_m, array.spacing_m)
-        manifold = CalibratedManifold.fit(far, equivalent)
-        lo, hi = np.rad2deg(far.theta_rad[[0, -1]])
+        lo, hi = np.rad2deg(calibration.cim_far.theta_rad[[0, -1]])
         self.grid_theta_rad = np.deg2rad(np.arange(lo, hi + 0.5 * config.grid_step_deg, config.grid_step_deg))
         self.array = array
-        self.ccc = calibration.ccc
+        self.calibration = calibration
         self.config = config
-        self._envelope = manifold.envelope_spline(self.grid_theta_rad)      # (G, N)
-        self._u_m = equivalent.u_at(self.grid_theta_rad)                    # (G,)
+        self._models: dict[float, tuple[np.ndarray, np.ndarray]] = {}
         self._tables: dict[float, np.ndarray] = {}
 
+    def _model(self, choice: FarChoice) -> tuple[np.ndarray, np.ndarray]:
+        """Envelope (G, N) and u(theta) (G,) of one calibrated channel's far model, fitted at its wavelength."""
+        if choice.channel_hz not in self._models:
+            array = at_channel(self.array, choice.channel_hz)
+            far = choice.cim_far.with_wavefront(array, choice.ccc)
+            equivalent = EquivalentArray.fit(far, array.wavelength_m, array.spacing_m)
+            manifold = CalibratedManifold.fit(far, equivalent)
+            self._models[choice.channel_hz] = (manifold.envelope_spline(self.grid_theta_rad),
+                                               equivalent.u_at(self.grid_theta_rad))
+        return self._models[choice.channel_hz]
+
     def vectors(self, frequency_hz: float | None) -> np.ndarray:
-        """The calibrated manifold on the search grid at carrier ``frequency_hz`` (None: the calibration's)."""
-        f = self.array.frequency_hz if frequency_hz is None else float(frequency_hz)
+        """The calibrated manifold on the search grid at carrier ``frequency_hz`` (None: the calibration's): the
+        envelope and u(theta) of that channel's far model (the nearest calibrated channel's), ramped at the
+        carrier."""
+        choice = self.calibration.far_model(frequency_hz)
+        f = choice.channel_hz if frequency_hz is None else float(frequency_hz)
         if f not in self._tables:
-            k = 2.0 * np.pi * f / (self.array.wavelength_m * self.array.frequency_hz)
-            self._tables[f] = self._envelope * np.exp(1j * k * np.outer(self._u_m, np.arange(self.array.count)))
+            envelope, u_m = self._model(choice)
+            k = 2.0 * np.pi * f / SPEED_OF_LIGHT_M_S
+            self._tables[f] = envelope * np.exp(1j * k * np.outer(u_m, np.arange(self.array.count)))
         return self._tables[f]
 
     def spectrum(self, snapshot: ChannelSnapshot) -> np.ndarray:
-        """Normalised beamformer B(theta) of one look on the search grid, in [0, 1]."""
-        hc = self.ccc.calibrate(snapshot)
+        """Normalised beamformer B(theta) of one look on the search grid, in [0, 1], calibrated with the CCC
+        reference of the look's channel (eq. 10)."""
+        hc = self.calibration.far_model(snapshot.channel_hz).ccc.calibrate(snapshot)
         return projected_beam_power(self.vectors(snapshot.channel_hz), hc, None) / float(np.sum(np.abs(hc) ** 2))
 
     def estimate(self, looks: Sequence[Look]) -> DirectionFix:
@@ -152,17 +168,18 @@ def in_first_frame(looks: Sequence[Look], fixes: Sequence[LocationFix]) -> np.nd
 
 
 class NearFusion:
-    """Near-range position over looks from several poses on the near model's carrier, in the first look's paper
-    frame (x away from the array, y along it)."""
+    """Near-range position over looks from several poses and channels, each look located by the NRP of its channel
+    (``nrp_for``: a carrier, None when unknown, to its NRP), in the first look's paper frame (x away from the
+    array, y along it)."""
 
-    def __init__(self, nrp: Nrp):
-        self.nrp = nrp
+    def __init__(self, nrp_for: Callable[[float | None], Nrp]):
+        self.nrp_for = nrp_for
 
     def estimate(self, looks: Sequence[Look]) -> LocationFix:
         """The geometric median of the looks' fixes; the first look's similarity map and reference point."""
         if not looks:
             raise EstimationError("no snapshot of the object to fuse; measure it again")
-        fixes = [self.nrp.estimate(look.snapshot) for look in looks]
+        fixes = [self.nrp_for(look.snapshot.channel_hz).estimate(look.snapshot) for look in looks]
         x_m, y_m = geometric_median(in_first_frame(looks, fixes))
         first = fixes[0]
         return LocationFix(float(x_m), float(y_m), first.reference_m, first.peak, first.gamma, first.flags)

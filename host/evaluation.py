@@ -329,31 +329,34 @@ def far_looks(setup: EvaluationSetup, objects_m: np.ndarray, first: list[Channel
     """Each object's looks: its first snapshot, then one per dwell of the hopping reader (or per pose), the
     robot driving up to ``motion_m`` along its first fix (its own estimate, never the truth) with odometry
     error (:class:`~polo.sdr.emulator.robot.EmulatedRobot`). Looks the tag did not answer are left out."""
+    step_m = diversity.motion_m / max(diversity.count - 1, 1)
+    return [_looks(setup, obj, snap, theta, step_m, diversity, hop, packets, rng)
+            for obj, snap, theta in zip(objects_m, first, first_theta_rad, strict=True)]
+
+
+def _looks(setup: EvaluationSetup, obj: np.ndarray, first: ChannelSnapshot, heading_rad: float, step_m: float,
+           diversity: Diversity, hop: HopSchedule | None, packets: int, rng: np.random.Generator) -> list[Look]:
+    """One object's looks after ``first``: per dwell of the hopping reader (or per pose), the robot driving
+    ``step_m`` per look along ``heading_rad`` with odometry error; looks the tag did not answer left out."""
     assert isinstance(setup.meter, ChannelLevelTce)
     count = diversity.count
-    rate = setup.meter.config.read_rate_hz
-    speed = RobotConfig().speed_m_s
-    step_m = diversity.motion_m / max(count - 1, 1)
-    dt_s = hop.dwell_s if hop is not None else max(step_m / speed, packets / rate)
-    out: list[list[Look]] = []
-    for obj, snap, theta in zip(objects_m, first, first_theta_rad, strict=True):
-        times = snap.time_s + dt_s * np.arange(1, count)
-        looks = [Look(snap)]
-        if diversity.motion_m == 0:
-            more = setup.meter.snapshots(np.repeat(obj[None, :], count - 1, axis=0), packets, rng, start_times_s=times)
-            looks += [Look(s) for s in more if s.valid]
-        else:
-            robot = EmulatedRobot(setup.scene, rng)
-            for t in times:
-                robot.drive(theta, step_m)
-                meter = ChannelLevelTce(setup.physics, robot.view(), hop=hop)
-                s = meter.snapshots((obj - np.r_[robot.true_xy_m, 0.0])[None, :], packets, rng,
-                                    start_times_s=np.array([t]))[0]
-                if s.valid:
-                    odo = robot.odometry()
-                    looks.append(Look(s, odo.xy_m, odo.heading_rad))
-        out.append(looks)
-    return out
+    dt_s = hop.dwell_s if hop is not None else max(step_m / RobotConfig().speed_m_s,
+                                                   packets / setup.meter.config.read_rate_hz)
+    times = first.time_s + dt_s * np.arange(1, count)
+    looks = [Look(first)]
+    if diversity.motion_m == 0:
+        more = setup.meter.snapshots(np.repeat(obj[None, :], count - 1, axis=0), packets, rng, start_times_s=times)
+        return looks + [Look(s) for s in more if s.valid]
+    robot = EmulatedRobot(setup.scene, rng)
+    for t in times:
+        robot.drive(heading_rad, step_m)
+        meter = ChannelLevelTce(setup.physics, robot.view(), hop=hop)
+        s = meter.snapshots((obj - np.r_[robot.true_xy_m, 0.0])[None, :], packets, rng,
+                            start_times_s=np.array([t]))[0]
+        if s.valid:
+            odo = robot.odometry()
+            looks.append(Look(s, odo.xy_m, odo.heading_rad))
+    return looks
 
 
 def angular_noise(setup: EvaluationSetup, seed: int, *, packets: int = 8, repeats: int = 40,
@@ -444,7 +447,9 @@ def evaluate_near(setup: EvaluationSetup, points: int, seed: int, *, packets: in
     report.update(near_summary(errors))
     report["near_far_accuracy"] = float(np.mean(correct))
     report["near_far_n"] = len(correct)
-    report["near_far_rule"] = {"gamma_level": cal.near_far.gamma_level, "count_threshold": cal.near_far.count_threshold}
+    rule = cal.near_far
+    report["near_far_rule"] = {"gamma_level": rule.gamma_level, "count_threshold": rule.count_threshold,
+                               "fit_paths": rule.fit_paths, "fit_log_ratio": rule.fit_log_ratio}
     if diversity.active:
         report.update(hop=diversity.hop, motion_m=diversity.motion_m, looks=diversity.count,
                       looks_used_mean=float(np.mean([len(obj) for obj in looks])))
@@ -472,34 +477,14 @@ def near_looks(setup: EvaluationSetup, objects_paper_m: np.ndarray, first: list[
     robot drives up to ``motion_m`` towards its first NRP fix (its own estimate, never the truth), stopping
     ``NEAR_STANDOFF_M`` short of it, with odometry error (:class:`~polo.sdr.emulator.robot.EmulatedRobot`). Looks
     the tag did not answer are left out."""
-    assert isinstance(setup.meter, ChannelLevelTce)
-    count = diversity.count
-    rate = setup.meter.config.read_rate_hz
-    speed = RobotConfig().speed_m_s
     out: list[list[Look]] = []
     for p, snap, fix in zip(objects_paper_m, first, first_fixes, strict=True):
         obj = near_position_m(p[0:1], p[1:2]).reshape(3)
         bearing = float(np.arctan2(fix.y_m, fix.x_m))
         room_m = min(np.hypot(fix.x_m, fix.y_m) - NEAR_STANDOFF_M,
                      (fix.x_m - NEAR_STANDOFF_M) / max(np.cos(bearing), 1e-3))
-        step_m = min(diversity.motion_m, max(room_m, 0.0)) / max(count - 1, 1)
-        dt_s = hop.dwell_s if hop is not None else max(step_m / speed, packets / rate)
-        times = snap.time_s + dt_s * np.arange(1, count)
-        looks = [Look(snap)]
-        if diversity.motion_m == 0:
-            more = setup.meter.snapshots(np.repeat(obj[None, :], count - 1, axis=0), packets, rng, start_times_s=times)
-            looks += [Look(s) for s in more if s.valid]
-        else:
-            robot = EmulatedRobot(setup.scene, rng)
-            for t in times:
-                robot.drive(bearing, step_m)
-                meter = ChannelLevelTce(setup.physics, robot.view(), hop=hop)
-                s = meter.snapshots((obj - np.r_[robot.true_xy_m, 0.0])[None, :], packets, rng,
-                                    start_times_s=np.array([t]))[0]
-                if s.valid:
-                    odo = robot.odometry()
-                    looks.append(Look(s, odo.xy_m, odo.heading_rad))
-        out.append(looks)
+        step_m = min(diversity.motion_m, max(room_m, 0.0)) / max(diversity.count - 1, 1)
+        out.append(_looks(setup, obj, snap, bearing, step_m, diversity, hop, packets, rng))
     return out
 
 

@@ -1,5 +1,5 @@
-"""Pieces shared by the command modules: JSON output, array and calibration options, argument types. Output
-paths and status lines are `polo.output`'s (the command modules use them from here too)."""
+"""Pieces shared by the command modules: JSON output, array and calibration options, argument types (output
+paths and status lines are `polo.output`'s)."""
 
 from __future__ import annotations
 
@@ -12,11 +12,7 @@ from polo.array import ArrayDefinition, load_array
 from polo.calibration.fileformat import load_calibration
 from polo.calibration.model import Calibration
 from polo.errors import PoloError
-from polo.output import check_output_folder, check_output_path, progress
-
-__all__ = ["add_calibration_option", "array_from", "calibration_from", "check_output_folder", "check_output_path",
-           "duration_s", "element_order", "emit_json", "emit_report", "finite_float", "finite_floats",
-           "non_negative_float", "non_negative_int", "plot_folder", "positive_float", "positive_int", "progress"]
+from polo.output import check_output_folder
 
 
 def emit_json(obj: dict) -> None:

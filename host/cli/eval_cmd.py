@@ -15,9 +15,9 @@ from polo.cli.common import (
     emit_report,
     non_negative_float,
     non_negative_int,
+    plot_folder,
     positive_float,
     positive_int,
-    progress,
 )
 from polo.cli.main import CommandTree, add_array_option
 from polo.errors import PoloError
@@ -36,6 +36,7 @@ from polo.evaluation import (
     signal_meter,
 )
 from polo.localize.ssde import MODES
+from polo.output import progress
 
 
 def _common(parser: argparse.ArgumentParser) -> None:
@@ -44,7 +45,8 @@ def _common(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=non_negative_int, default=0, help="seed of object placement, scene and noise")
     parser.add_argument("--packets", type=positive_int, default=8, help="packets averaged by TCE per fix")
     parser.add_argument("--signal", action="store_true", help="measure through the IQ signal chain")
-    parser.add_argument("--plot", metavar="DIR", default=None, help="write the paper's figures as PNG here")
+    parser.add_argument("--plot", metavar="DIR", type=plot_folder, default=None,
+                        help="write the paper's figures as PNG here")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     add_array_option(parser)
     add_calibration_option(parser)

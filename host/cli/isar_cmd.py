@@ -6,8 +6,9 @@ from __future__ import annotations
 
 import argparse
 
-from polo.cli.common import emit_report, non_negative_int, positive_int, progress
+from polo.cli.common import emit_report, non_negative_int, positive_int
 from polo.cli.main import CommandTree
+from polo.output import progress
 
 
 def register(tree: CommandTree) -> None:

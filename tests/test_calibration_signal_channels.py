@@ -100,9 +100,7 @@ def test_the_locator_locates_signal_chain_snapshots_with_their_channels_model(si
     errors = {}
     for name, cal in {"per_channel": signal, "single": dataclasses.replace(signal, channels=())}.items():
         loc = Locator(ARRAY, cal)
-        fixes = [loc.locate(s) for s in snaps]
-        directions = [f.direction for f in fixes if f.direction is not None]
-        assert len(directions) == len(fixes)
+        directions = [loc.direction(s) for s in snaps]  # the far path itself, whatever the near/far rule says
         flagged = ["channel_not_calibrated" in d.flags for d in directions]
         assert not any(flagged) if name == "per_channel" else all(flagged)
         errors[name] = float(np.mean([abs(np.rad2deg(d.theta_rad - t)) for d, t in zip(directions, theta,

@@ -79,13 +79,17 @@ class Locator:
 
     def locate(self, snapshot: ChannelSnapshot) -> Fix:
         if self.is_near(snapshot):
-            nrp, flags = self.nrp_for(snapshot.channel_hz)
-            location = nrp.estimate(snapshot)
-            if flags:
-                location = replace(location, flags=location.flags + flags)
-            return Fix(snapshot.epc, True, None, location)
+            return Fix(snapshot.epc, True, None, self.location(snapshot))
+        return Fix(snapshot.epc, False, self.direction(snapshot), None)
+
+    def direction(self, snapshot: ChannelSnapshot) -> DirectionFix:
+        """SSDE's far-range fix on the snapshot's channel model, flagged when that channel is not calibrated."""
         ssde, flags = self.ssde_for(snapshot.channel_hz)
         direction = ssde.estimate(snapshot)
-        if flags:
-            direction = replace(direction, flags=direction.flags + flags)
-        return Fix(snapshot.epc, False, direction, None)
+        return replace(direction, flags=direction.flags + flags) if flags else direction
+
+    def location(self, snapshot: ChannelSnapshot) -> LocationFix:
+        """NRP's near-range fix on the snapshot's channel model, flagged when that channel is not calibrated."""
+        nrp, flags = self.nrp_for(snapshot.channel_hz)
+        location = nrp.estimate(snapshot)
+        return replace(location, flags=location.flags + flags) if flags else location

@@ -57,7 +57,10 @@ class SessionConfig:
     switch: SlotConfig = field(default_factory=lambda: SlotConfig(marker=True))
     epcs: tuple[str, ...] = ()
     packets: int = 8
-    block_s: float = 0.015
+    # 50 ms: on one idle core of this project's 2-core machine (`polo bench e2e --block-s`) 15 ms blocks cost more
+    # CPU than their length and fall behind, 20-40 ms gave 54-56 ms median latency at 0.9-1.0 s of CPU per
+    # second, 50 ms 63 ms at 0.84: the margin a real radio's receive thread needs.
+    block_s: float = 0.05
     queue_s: float = 1.0
     watch_s: float = 1.0
     decode_commands: bool = False

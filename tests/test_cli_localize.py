@@ -97,7 +97,7 @@ def test_demo_locates_and_approaches_the_object() -> None:
              if ln.split()[:1] in (["1"], ["2"], ["3"], ["4"])]
     assert len(fixes) == 4 and all(f[2] == "far" for f in fixes)
     # One object in one room: its error is that room's multipath bias at that spot (2.6-3.0 deg with 50 ms blocks,
-    # 2.5-2.9 with 15 ms), not noise; the room's far error is 4.1 deg mean over 10 rooms x 40 objects.
+    # under 3 with 15 ms), not noise; the room's far error is 4.1 deg mean over 10 rooms x 40 objects.
     assert all(abs(float(f[3]) - truth_deg) < 5.0 for f in fixes)
     final = lines[-1]
     assert final.startswith("reached:") and float(final.split()[3]) < 10.0

@@ -157,6 +157,7 @@ class EmulatedRadio:
         self._imp = imp
         self._receiver: ImpairedReceiver | None = None
         self._settled: dict[str, complex] = {}
+        self._illumination: tuple[tuple[bytes, Scene], tuple[complex, ...]] | None = None
         self._segment: _Segment | None = None
         self._chunks = 0
         self._next = 0  # next sample index on the radio's clock
@@ -235,7 +236,12 @@ class EmulatedRadio:
                          for t in seg.tags)
         scene = scene_seen_from(self.world.scene, robot)
         pos = np.array([t.position_m for t in tags], dtype=float).reshape(-1, 3)
-        amps = tuple(complex(a) for a in self.levels.illumination(pos, scene)) if tags else ()
+        key = (pos.tobytes(), scene)
+        if self._illumination is None or self._illumination[0] != key:
+            # The reader's static field at the tags changes only when something moves: kept between chunks.
+            amps = tuple(complex(a) for a in self.levels.illumination(pos, scene)) if tags else ()
+            self._illumination = (key, amps)
+        amps = self._illumination[1]
         clean = render(self.physics, scene, timeline, seg.reader, seg.schedule, tags, cfg.signal, n_samples=n,
                        tag_amplitudes=amps, reference_tag=self.levels.reference_amplitude, t0_s=t0,
                        reader_on_until_s=seg.on_until_s, settled=self._settled)

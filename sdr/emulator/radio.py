@@ -35,10 +35,10 @@ import time
 from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
+import numba
 import numpy as np
 
 from polo.errors import PoloError
-from polo.sdr.frontend import rotator
 
 if TYPE_CHECKING:
     from polo.sdr.sources import Chunk
@@ -86,38 +86,67 @@ class ImpairedReceiver:
     def apply(self, clean: np.ndarray) -> np.ndarray:
         """The samples the USRP delivers (complex64, sc16-quantised to [-1, 1)) for the next block of ``clean``."""
         imp, rng, n = self.imp, self.rng, clean.size
-        rot = rotator(n, 2 * np.pi * (imp.cfo_hz + imp.channel_offset_hz) / self.fs, start=self._next)
-        if imp.linewidth_hz > 0:
-            step_std = np.float32(np.sqrt(2 * np.pi * imp.linewidth_hz / self.fs))
-            walk = self._phase + np.cumsum(rng.standard_normal(n, dtype=np.float32) * step_std, dtype=np.float64)
-            if n:
-                self._phase = float(walk[-1])
-            w = np.mod(walk, 2 * np.pi).astype(np.float32)
-            wander = np.empty(n, dtype=np.complex64)
-            wander.real = np.cos(w)
-            wander.imag = np.sin(w)
-            rot *= wander
-        self._next += n
-        y = np.asarray(clean, dtype=np.complex64) * rot
-        y += np.complex64(self.amp * 10 ** (imp.dc_dbc / 20) * np.exp(1j * 0.7))
-        g = np.float32(10 ** (imp.iq_gain_db / 20))
-        phi = np.deg2rad(imp.iq_phase_deg)
+        step_std = np.sqrt(2 * np.pi * imp.linewidth_hz / self.fs) if imp.linewidth_hz > 0 else 0.0
+        # The phase-noise steps are drawn before the white noise, each block, so a seed gives one capture.
+        steps = (rng.standard_normal(n, dtype=np.float32) * np.float32(step_std) if step_std > 0
+                 else np.zeros(n, dtype=np.float32))
         sigma = np.float32(self.amp * 10 ** (imp.noise_dbc / 20) / np.sqrt(2))
         noise = rng.standard_normal((n, 2), dtype=np.float32)
         noise *= sigma
-        # Receiver IQ imbalance: the Q branch has gain g and a phase error phi.
-        iq = np.empty((n, 2), dtype=np.float32)
-        iq[:, 0] = y.real
-        iq[:, 1] = y.imag
-        iq[:, 1] *= np.float32(g * np.cos(phi))
-        iq[:, 1] += np.float32(g * np.sin(phi)) * iq[:, 0]
-        iq += noise
-        if imp.quantise:
-            iq *= np.float32(32767.0 * 10 ** (-imp.full_scale_dbc / 20) / self.amp)
-            np.rint(iq, out=iq)
-            np.clip(iq, -32768, 32767, out=iq)
-            iq *= np.float32(1 / 32768.0)
-        return iq.view(np.complex64)[:, 0]
+        g = 10 ** (imp.iq_gain_db / 20)
+        phi = np.deg2rad(imp.iq_phase_deg)
+        scale = 32767.0 * 10 ** (-imp.full_scale_dbc / 20) / self.amp if imp.quantise else 0.0
+        out, self._phase = impair(np.ascontiguousarray(clean, dtype=np.complex64), steps, self._phase,
+                                  2 * np.pi * (imp.cfo_hz + imp.channel_offset_hz) / self.fs, self._next,
+                                  complex(self.amp * 10 ** (imp.dc_dbc / 20) * np.exp(1j * 0.7)),
+                                  g * np.cos(phi), g * np.sin(phi), noise, scale,
+                                  1 if step_std > TAYLOR_STEP_MAX_RAD else PHASOR_ANCHOR)
+        self._next += n
+        return out
+
+
+# Past this phase step the per-sample rotation is computed exactly; below it a 3rd-order expansion of
+# exp(j step) errs by < step^4 / 24 = 4e-10 per sample.
+TAYLOR_STEP_MAX_RAD = 0.01
+# Samples between exact re-anchorings of the rotating phasor, which bound the recursion's rounding drift.
+PHASOR_ANCHOR = 64
+
+
+@numba.njit(cache=True, nogil=True, fastmath=True)
+def impair(clean: np.ndarray, steps: np.ndarray, phase0_rad: float, omega_rad: float, start: int, dc: complex,
+           q_from_q: float, q_from_i: float, noise: np.ndarray, scale: float, anchor: int) -> tuple[np.ndarray, float]:
+    """One pass over a block: the carrier offset omega (rad/sample, from the absolute sample ``start``) and the
+    Wiener phase (``phase0_rad`` plus the cumulative ``steps``) rotate ``clean``; then the DC offset, the Q
+    branch's imbalance Q' = q_from_q Q + q_from_i I, the white ``noise`` (n, 2) and, for ``scale`` > 0, sc16
+    quantisation (x scale, rounded, clipped, / 32768). The rotation is a phasor recursion re-anchored to the
+    exact phase every ``anchor`` samples. Returns the samples and the Wiener phase reached."""
+    n = clean.size
+    out = np.empty(n, dtype=np.complex64)
+    two_pi = 2.0 * np.pi
+    wr, wi = np.cos(omega_rad), np.sin(omega_rad)
+    walk = phase0_rad
+    pr = pi = 0.0
+    for k in range(n):
+        e = float(steps[k])
+        walk += e
+        if k % anchor == 0:
+            ph = np.mod(omega_rad * (start + k), two_pi) + walk
+            pr, pi = np.cos(ph), np.sin(ph)
+        else:
+            e2 = e * e
+            cr, ci = 1.0 - 0.5 * e2, e * (1.0 - e2 / 6.0)
+            ar, ai = wr * cr - wi * ci, wr * ci + wi * cr
+            pr, pi = pr * ar - pi * ai, pr * ai + pi * ar
+        xr, xi = float(clean[k].real), float(clean[k].imag)
+        yr = xr * pr - xi * pi + dc.real
+        yi = xr * pi + xi * pr + dc.imag
+        i_val = yr + noise[k, 0]
+        q_val = q_from_q * yi + q_from_i * yr + noise[k, 1]
+        if scale > 0:
+            i_val = min(max(np.rint(i_val * scale), -32768.0), 32767.0) / 32768.0
+            q_val = min(max(np.rint(q_val * scale), -32768.0), 32767.0) / 32768.0
+        out[k] = complex(i_val, q_val)
+    return out, walk
 
 
 N210_MASTER_CLOCK_HZ = 100e6

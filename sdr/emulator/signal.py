@@ -19,6 +19,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from polo.sdr.emulator.measure import MeasurementConfig
@@ -70,33 +71,31 @@ def channel_per_change(
     return values[i0, inverse] * (1 - frac) + values[i0 + 1, inverse] * frac
 
 
-def settle(rows: np.ndarray, idx: np.ndarray, tau_samples: float, before: complex | None = None) -> np.ndarray:
-    """The per-sample values ``rows[idx]`` (a piecewise-constant switch state) through the switches' first-order
-    settling y[n] = x[n] + r (y[n - 1] - x[n]), r = exp(-1 / tau), starting from ``before`` (the value settled
-    to before the first sample; default: ``rows[idx[0]]``, i.e. settled).
+@numba.njit(cache=True, nogil=True)
+def switched_mix(idx: np.ndarray, rows: np.ndarray, before: np.ndarray, r: float, env: np.ndarray, mods: np.ndarray,
+                 amps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """env (c + sum_j a_j m_j h_j) per sample, where the carrier c (``rows[0]``) and each tag's channel h_j
+    (``rows[1 + j]``) take the switch state's value ``rows[:, idx[n]]`` through the switches' first-order
+    settling y[n] = x[n] + r (y[n - 1] - x[n]), from the values ``before`` the first sample.
 
-    The input is constant between state changes, so after a change of d the output is the new value plus
-    d r^(m + 1) at m samples past it: the recursion solved in closed form over a few time constants after
-    each change (state changes are slots apart, hundreds of time constants), equal to the recursion to 1e-9.
+    ``rows`` (1 + J, K), ``mods`` (J, n) the tags' reflection states, ``amps`` (J,) their illumination. Returns
+    the block (n,) and every channel's settled value at its last sample (1 + J,).
     """
-    y = rows[idx].astype(np.complex64)
-    if tau_samples <= 0 or y.size == 0:
-        return y
-    r = np.exp(-1.0 / tau_samples)
-    change = np.flatnonzero(idx[1:] != idx[:-1]) + 1
-    jump = rows[idx[change - 1]] - rows[idx[change]]
-    if before is not None:
-        change = np.concatenate([[0], change])
-        jump = np.concatenate([[before - rows[idx[0]]], jump])
-    if change.size == 0:
-        return y
-    span = int(np.ceil(9 * np.log(10) * tau_samples))  # r^span < 1e-9
-    gaps = np.diff(np.concatenate([change, [y.size]]))
-    span = max(1, min(span, int(gaps.min())))
-    at = change[:, None] + np.arange(span)
-    inside = at < y.size
-    y[at[inside]] += (jump[:, None] * r ** np.arange(1, span + 1))[inside].astype(np.complex64)
-    return y
+    n = idx.size
+    channels = rows.shape[0]
+    out = np.empty(n, dtype=np.complex64)
+    state = before.copy()
+    for k in range(n):
+        i = idx[k]
+        x = rows[0, i]
+        state[0] = x + r * (state[0] - x)
+        acc = state[0]
+        for c in range(1, channels):
+            x = rows[c, i]
+            state[c] = x + r * (state[c] - x)
+            acc += amps[c - 1] * mods[c - 1, k] * state[c]
+        out[k] = acc * env[k]
+    return out, state
 
 
 def overlay(dst: np.ndarray, i0: int, wave: np.ndarray) -> None:
@@ -178,15 +177,13 @@ def render(
     base = np.zeros((1, physics.array.count), dtype=bool)
     cw0 = abs(physics.received_grid(reader_pos, scene, base, np.zeros(1))[0, 0])
     cw_scale = ref_tag * 10 ** (config.cw_over_reference_tag_db / 20) / max(cw0, 1e-300)
-    cw = settle(cw_scale * cw_rows, idx, tau, start.get("cw"))
-    end = {"cw": complex(cw[-1])} if n_samples else {}
     env = reader_envelope(reader, schedule, n_samples, fs, t0_s)
     if reader_on_until_s is not None:
         env[t >= reader_on_until_s] = 0.0
-    y = cw * env
+    rows = np.empty((1 + len(tags), cw_rows.size), dtype=complex)
+    rows[0] = cw_scale * cw_rows
+    mods = np.zeros((len(tags), n_samples), dtype=np.float32)
     for j, tag in enumerate(tags):
-        pos = np.asarray(tag.position_m, float)
-        mod = np.zeros(n_samples, dtype=np.float32)
         blf = reader.blf_hz * (1.0 + tag.blf_error)
         for rep in schedule.replies:
             if rep.tag != j or rep.start_s >= t1_s or rep.start_s + reader.reply_format.reply_s(rep.bits.size) < t0_s:
@@ -197,13 +194,16 @@ def render(
                 rep.bits, blf_hz=blf, m=reader.m, trext=reader.trext, sample_rate_hz=fs,
                 time_offset_s=(i0 - first) / fs,
             )
-            overlay(mod, i0, w)
-        h = settle(channel_per_change(physics, scene, pos, timeline, config.drift_step_s), idx, tau,
-                   start.get(tag.epc_hex))
-        if n_samples:
-            end[tag.epc_hex] = complex(h[-1])
-        if np.any(mod):
-            y += np.complex64(tag_amplitudes[j]) * mod * h * env
+            overlay(mods[j], i0, w)
+        rows[1 + j] = channel_per_change(physics, scene, np.asarray(tag.position_m, float), timeline,
+                                         config.drift_step_s)
+    names = ["cw"] + [tag.epc_hex for tag in tags]
+    # Without a previous block the switches start settled in the first sample's state.
+    first_row = rows[:, idx[0]] if n_samples else rows[:, 0]
+    before = np.array([start.get(name, first_row[c]) for c, name in enumerate(names)], dtype=complex)
+    amps = np.asarray(tag_amplitudes, dtype=complex).reshape(len(tags))
+    y, last = switched_mix(idx, rows, before, float(np.exp(-1.0 / tau)) if tau > 0 else 0.0, env, mods, amps)
+    end = {name: complex(last[c]) for c, name in enumerate(names)} if n_samples else {}
     return CleanCapture(samples=y, carrier_power=float((cw_scale * cw0) ** 2), reference_tag_power=ref_tag**2,
                         settled=end)
 

@@ -1,4 +1,5 @@
-"""The emulated USRP's impairments: the compiled pass against the numpy reference it replaced."""
+"""The emulator's compiled passes against the numpy references they replaced: the USRP's impairments and the
+switched channels' settling and mix."""
 
 from __future__ import annotations
 
@@ -6,6 +7,7 @@ import numpy as np
 import pytest
 
 from polo.sdr.emulator.radio import ImpairedReceiver, UsrpImpairments
+from polo.sdr.emulator.signal import switched_mix
 
 FS_HZ = 4e6
 
@@ -63,3 +65,34 @@ def test_compiled_impairments_match_the_numpy_reference_over_consecutive_blocks(
         if imp.quantise:
             # Rounding may differ by one step where a value sits on a half step; almost all samples agree.
             assert np.mean(got == want) > 0.999
+
+
+def reference_settle(rows: np.ndarray, idx: np.ndarray, r: float, before: complex) -> np.ndarray:
+    """The first-order settling solved in closed form after each state change: the new value plus the jump
+    times r^(m + 1) at m samples past it (the changes are far apart against the time constant here)."""
+    y = rows[idx].astype(complex)
+    change = np.concatenate([[0], np.flatnonzero(idx[1:] != idx[:-1]) + 1])
+    jump = np.concatenate([[before - rows[idx[0]]], rows[idx[change[1:] - 1]] - rows[idx[change[1:]]]])
+    for at, d in zip(change, jump, strict=True):
+        m = np.arange(min(200, y.size - at))
+        y[at + m] += d * r ** (m + 1)
+    return y
+
+
+def test_switched_mix_is_the_settled_carrier_plus_the_modulated_tags_under_the_envelope() -> None:
+    rng = np.random.default_rng(3)
+    n, k, tags = 6000, 40, 2
+    idx = np.repeat(np.arange(k), n // k)
+    rows = rng.standard_normal((1 + tags, k)) + 1j * rng.standard_normal((1 + tags, k))
+    before = rng.standard_normal(1 + tags) + 1j * rng.standard_normal(1 + tags)
+    r = float(np.exp(-1 / 1.2))  # a 0.3 us switch at 4 MS/s
+    env = np.where((np.arange(n) // 700) % 5 == 0, 0.1, 1.0).astype(np.float32)
+    mods = np.zeros((tags, n), dtype=np.float32)
+    mods[0, 1000:3000] = np.where((np.arange(2000) // 8) % 2 == 0, 1.0, -1.0)
+    mods[1, 4000:5200] = 1.0
+    amps = np.array([0.03 * np.exp(0.4j), 0.02 * np.exp(-1.1j)])
+    got, last = switched_mix(idx, rows, before, r, env, mods, amps)
+    settled = [reference_settle(rows[c], idx, r, before[c]) for c in range(1 + tags)]
+    want = env * (settled[0] + sum(amps[j] * mods[j] * settled[1 + j] for j in range(tags)))
+    np.testing.assert_allclose(got, want, rtol=0, atol=2e-6)
+    np.testing.assert_allclose(last, [s[-1] for s in settled], rtol=0, atol=1e-12)

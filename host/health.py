@@ -24,8 +24,9 @@ class HealthMonitor:
         self.emit = emit
         self.epcs = tuple(e.upper() for e in epcs)
         self.active: dict[str, str] = {}
-        # Per block over the last WINDOW_S: (end time, EPC replies, CRC failures, wanted replies used).
-        self._window: deque[tuple[float, int, int, int]] = deque()
+        # Per block over the last WINDOW_S: (end time, EPC replies, CRC failures, wanted replies used, blocks
+        # without a Query to learn the link from).
+        self._window: deque[tuple[float, int, int, int, int]] = deque()
         self._last: dict[str, int] = {}
         self._seen_epcs: dict[str, float] = {}
         self.problems_emitted = 0  # the receiver's problem lines already written (each kind is written once)
@@ -53,7 +54,7 @@ class HealthMonitor:
             if r.epc_hex is not None:
                 self._seen_epcs[r.epc_hex] = end_s
         self._window.append((end_s, self.grew("epc", status.epc_replies), self.grew("crc", status.crc_failures),
-                             len(report.replies)))
+                             len(report.replies), self.grew("no_query", status.no_query_blocks)))
         while self._window and self._window[0][0] < end_s - WINDOW_S:
             self._window.popleft()
         self.set("carrier", "no reader carrier in the captured band: check the reader is on and --freq"
@@ -64,9 +65,13 @@ class HealthMonitor:
         seen = sum(b[1] for b in self._window)
         bad = sum(b[2] for b in self._window)
         wanted = sum(b[3] for b in self._window)
+        self.set("link", f"no Query decoded from the reader for {WINDOW_S:g} s: check it inventories and that its "
+                 "carrier is inside the captured band (--freq)" if full and all(b[4] for b in self._window) else None)
         who = ", ".join(self.epcs) if self.epcs else "any tag"
+        # Not while the reader itself is missing: the line above says why.
+        reader_missing = "carrier" in self.active or "link" in self.active
         self.set("packets", f"no packets from {who} for {WINDOW_S:g} s: is the tag in the reader's field?"
-                 if full and wanted == 0 else None)
+                 if full and wanted == 0 and not reader_missing else None)
         rate = (seen - bad) / seen if seen >= 10 else None
         self.set("decode", f"decode rate {100 * rate:.0f} % over the last {WINDOW_S:g} s: weak tag or interference"
                  if rate is not None and rate < MIN_DECODE_RATE else None)

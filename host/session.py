@@ -57,10 +57,12 @@ class SessionConfig:
     switch: SlotConfig = field(default_factory=lambda: SlotConfig(marker=True))
     epcs: tuple[str, ...] = ()
     packets: int = 8
-    # 50 ms: on one idle core of this project's 2-core machine (`polo bench e2e --block-s`) 15 ms blocks cost more
-    # CPU than their length and fall behind, 20-40 ms gave 54-56 ms median latency at 0.9-1.0 s of CPU per
-    # second, 50 ms 63 ms at 0.84: the margin a real radio's receive thread needs.
-    block_s: float = 0.05
+    # 15 ms, the shortest measured: with the compiled decoder and slot alignment (`polo bench e2e --lossless
+    # --block-s B`, 3 runs each, on this project's 2-core machine shared at a load of 10-13) 15 ms blocks cost
+    # 0.72-0.75 s of CPU per second of capture for a one-core fix latency of 19-20 ms median, 31-33 ms p99
+    # (20 ms: 0.77-0.89 s, 25-29 ms; 30 ms: 0.48-0.64 s, 29-35 ms), the locator's fixes included: a quarter of
+    # a core left for a real radio's receive thread.
+    block_s: float = 0.015
     queue_s: float = 1.0
     watch_s: float = 1.0
     decode_commands: bool = False

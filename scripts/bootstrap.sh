@@ -39,3 +39,6 @@ if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
     .venv/bin/python -m pip install -q -e ".[dev]"
     touch "$stamp"
 fi
+# Compile the receiver's numba kernels into their on-disk cache now (about a minute of CPU after a fresh clone,
+# a few seconds when cached), so that the first `polo demo` or live run does not spend it before its first fix.
+.venv/bin/python -c "from polo.sdr.receiver import Receiver; Receiver().warm_up()"

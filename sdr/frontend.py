@@ -108,12 +108,14 @@ class FrontEndConfig:
 
 @dataclass(frozen=True)
 class CarrierEstimate:
-    """The reader carrier in a block: frequency from the centre, level over the noise, DC offset removed.
-    ``rotating``: the carrier turned over enough cycles in the block to tell it from the DC offset (then DC
-    and IQ imbalance were estimated; else they are one constant with the carrier)."""
+    """The reader carrier in a block: frequency from the centre, DC offset removed.
+    ``carrier_to_noise_db``: the carrier's power over the noise's, per sample (the peak of the block's averaged
+    periodogram over its lower quintile, less the FFT's processing gain; within 1 dB of the true ratio on a
+    carrier in white noise). ``rotating``: the carrier turned over enough cycles in the block to tell it from
+    the DC offset (then DC and IQ imbalance were estimated; else they are one constant with the carrier)."""
 
     freq_hz: float
-    peak_over_median_db: float
+    carrier_to_noise_db: float
     dc: complex
     iq_cross: float = 0.0
     iq_scale: float = 1.0
@@ -185,10 +187,10 @@ class FrontEnd:
         # Peak bin over the noise floor (the lower quintile of bins: the reader's modulation sidebands and the
         # tag fill only part of the band), less the FFT's processing gain: carrier-to-noise per sample.
         floor = max(float(np.percentile(mag2, 20)), 1e-30)
-        peak_db = float(10 * np.log10(mag2[k] / floor / n_fft))
-        if not np.isfinite(peak_db) or peak_db < cfg.min_carrier_db:
+        cnr_db = float(10 * np.log10(mag2[k] / floor / n_fft))
+        if not np.isfinite(cnr_db) or cnr_db < cfg.min_carrier_db:
             raise NoCarrierError(
-                f"no reader carrier in the captured band (carrier-to-noise {peak_db:.0f} dB per sample, need "
+                f"no reader carrier in the captured band (carrier-to-noise {cnr_db:.0f} dB per sample, need "
                 f"{cfg.min_carrier_db:.0f}): check the reader is on and the centre frequency"
             )
         bin_hz = cfg.sample_rate_hz / n_fft
@@ -206,7 +208,7 @@ class FrontEnd:
             dc, cross, scale = 0j, 0.0, 1.0
         part = x[: cfg.fine_max_samples]
         fine_hz = coarse_hz + self._residual(self.correct(part, dc, cross, scale), coarse_hz)[0]
-        return CarrierEstimate(freq_hz=fine_hz, peak_over_median_db=peak_db, dc=dc, iq_cross=cross, iq_scale=scale,
+        return CarrierEstimate(freq_hz=fine_hz, carrier_to_noise_db=cnr_db, dc=dc, iq_cross=cross, iq_scale=scale,
                                rotating=rotating)
 
     @staticmethod

@@ -126,17 +126,26 @@ def grid_residual_hz(plan: ChannelPlan, freq_hz: float) -> float:
     return float(freq_hz - (plan.first_hz + k * plan.spacing_hz))
 
 
+# The share of the unblanked samples the noise floor is read from: a reader inventorying through its hops leaves
+# only its T1, T2 and round gaps quiet, under a tenth of the time for Miller-4 at 250 kHz (T1 and T2 of 10 Tpri
+# around 2.2 ms EPC replies), and over 2 % of it.
+FLOOR_QUANTILE = 0.02
+
+
 def cut_reply(x: np.ndarray, blank: np.ndarray, window: int, guard: int) -> bool:
     """Whether a tag was replying when the carrier fell at the end of ``x`` (the decoder's input: the carrier
     model removed, the reader's commands and the fall itself blanked): the mean power of the ``window``
     unblanked samples before the last ``guard`` ones (the fall's own residue) is that of the replies in ``x``
     (a quarter of the 90th percentile of the unblanked samples' power, which replies fill), and replies stand
-    clear of the floor (its lowest decile) at all. The decoder reports only whole replies; this is how one cut
-    by a hop is still counted."""
+    10 dB clear of the noise at all. The noise's mean power comes from the ``FLOOR_QUANTILE`` quantile of the
+    power, which the quiet samples hold (complex Gaussian noise of mean power s has the quantile -s ln(1 - q)),
+    so a reader that leaves little time quiet does not lift it. The decoder reports only whole replies; this is
+    how one cut by a hop is still counted."""
     free = np.flatnonzero(~blank)
     if free.size < 4 * (window + guard):
         return False
     p = np.abs(x[free]) ** 2
-    floor, replies = np.percentile(p, [10, 90])
+    low, replies = np.percentile(p, [100 * FLOOR_QUANTILE, 90])
+    noise = low / -np.log1p(-FLOOR_QUANTILE)
     tail = float(np.mean(p[-window - guard : -guard or None]))
-    return bool(replies > 100 * floor and tail > 0.25 * replies)
+    return bool(replies > 10 * noise and tail > 0.25 * replies)

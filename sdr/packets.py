@@ -24,7 +24,7 @@ from polo.sdr.gen2.batch import WindowDecode, decode_windows
 from polo.sdr.gen2.chips import block_any, block_mean, highpass, moving_sum, order_statistics, project_real
 from polo.sdr.gen2.crc import bits_to_hex
 from polo.sdr.gen2.demod import demodulate_zc
-from polo.sdr.gen2.tag_encoding import SHORTEST_EPC_BITS, ReplyFormat, reply_waveform
+from polo.sdr.gen2.tag_encoding import SHORTEST_EPC_BITS, ReplyFormat, reply_steps, reply_waveform
 
 Kind = Literal["RN16", "EPC"]
 MAX_EPC_WORDS = 31  # the PC's 5-bit length field
@@ -91,6 +91,25 @@ class DetectorConfig:
     blf_tolerance: float = 0.12
     demodulator: Literal["mf", "both"] = "mf"
     amplitude: bool = False
+
+
+def chip_steps(replies: list[Reply], sample_rate_hz: float, decimation: int) -> list[tuple[np.ndarray, np.ndarray,
+                                                                                          int]]:
+    """Replies decoded at ``sample_rate_hz / decimation`` re-encoded as their chip steps at ``sample_rate_hz``
+    (:func:`polo.sdr.gen2.tag_encoding.reply_steps`, never sampled), from each reply's ``start_sample`` on:
+    per reply (input sample each chip starts at, the chip's level, the length in input samples, at most the
+    decoded reply's)."""
+    steps: list[tuple[np.ndarray, np.ndarray, int]] = [(np.zeros(0, dtype=np.int64), np.zeros(0), 0)] * len(replies)
+    for fmt in {reply.fmt for reply in replies}:
+        same = [i for i, reply in enumerate(replies) if reply.fmt == fmt]
+        encoded = reply_steps(
+            [replies[i].bits for i in same], blf_hz=[replies[i].blf_hz for i in same], m=fmt.m, trext=fmt.trext,
+            sample_rate_hz=sample_rate_hz,
+            time_offset_s=[(replies[i].start_sample - replies[i].start_exact) * decimation / sample_rate_hz
+                           for i in same])
+        for i, (starts, chips, n) in zip(same, encoded, strict=True):
+            steps[i] = (starts, chips, min(n, replies[i].n_samples * decimation))
+    return steps
 
 
 def max_reply_samples(fmt: ReplyFormat, sample_rate_hz: float, epc_words: int = MAX_EPC_WORDS) -> int:
@@ -277,17 +296,41 @@ def find_replies(
     until: int | None = None,
     since: float | None = None,
 ) -> list[Reply]:
-    """Decoded tag replies in ``baseband`` (complex, shape (n,)), in time order.
+    """Decoded tag replies in ``baseband``, in time order.
 
-    ``expect`` forces the reply kind (the receiver knows whether it sent a Query/QueryRep or an ACK);
-    None guesses it from the burst's length. ``epc`` (hex) keeps only EPC replies of that tag with a good
-    CRC. ``blank`` (bool, shape (n,)) marks samples to ignore, such as the reader's own commands.
-    Replies with a bad CRC are returned with ``crc_ok=False`` unless ``epc`` is given. ``kinds`` limits
-    the kinds returned; without "RN16", bursts too short to be an EPC reply are not even demodulated.
-    ``until``: replies that start later are not wanted (a streaming caller decodes them with its next
-    chunk), so bursts that begin more than three symbols past it are not demodulated. ``since``: replies that
-    start before it were decoded already (with a streaming caller's previous block), so they are left out and
-    bursts that start eight symbols or more before it are not demodulated.
+    Replies with a bad CRC are returned with ``crc_ok=False`` unless ``epc`` is given.
+
+    Parameters
+    ----------
+    baseband
+        The decoder's baseband (the carrier model removed, each slot's phase undone), complex, shape (n,).
+    sample_rate_hz
+        Its sample rate, Hz.
+    fmt
+        The tags' reply format (BLF in Hz, FM0 or Miller-M, TRext), from the reader's Query.
+    expect
+        Force the reply kind (the receiver knows whether it sent a Query/QueryRep or an ACK); None guesses it
+        from the burst's length.
+    epc
+        Keep only EPC replies of this tag (hex) with a good CRC.
+    blank
+        Samples to ignore, such as the reader's own commands, bool, shape (n,).
+    config
+        Detector settings (thresholds, the optional amplitude fit).
+    kinds
+        The kinds returned; without "RN16", bursts too short to be an EPC reply are not even demodulated.
+    until
+        Sample index: replies that start later are not wanted (a streaming caller decodes them with its next
+        chunk), so bursts that begin more than three symbols past it are not demodulated.
+    since
+        Sample index: replies that start before it were decoded already (with a streaming caller's previous
+        block), so they are left out and bursts that start eight symbols or more before it are not demodulated.
+
+    Returns
+    -------
+    list of Reply
+        Each with its first sample and exact start (samples of ``baseband``), length in samples, bits, CRC result,
+        measured BLF (Hz) and preamble quality.
     """
     cfg = config or DetectorConfig()
     x = np.asarray(baseband).ravel()

@@ -35,22 +35,22 @@ from typing import Any, TypeVar
 
 import numpy as np
 
+from polo.sdr.baseband import DecoderInput, decoder_input, remove_residual_dc_and_image
 from polo.sdr.frontend import CarrierEstimate, FrontEnd, FrontEndConfig, NoCarrierError
 from polo.sdr.gen2.crc import crc16, hex_to_bits, int_to_bits
 from polo.sdr.gen2.pie import ReaderFrame, decode_commands
 from polo.sdr.gen2.regions import ChannelPlan, channel_plan
-from polo.sdr.gen2.tag_encoding import SHORTEST_EPC_BITS, ReplyFormat, reply_steps, reply_waveforms
+from polo.sdr.gen2.tag_encoding import SHORTEST_EPC_BITS, ReplyFormat, reply_waveforms
 from polo.sdr.hops import carrier_segments, channel_centre, cut_reply, grid_residual_hz, other_carrier
-from polo.sdr.kernels.baseband import decoder_baseband, subtract_dc_and_image
 from polo.sdr.linkparams import reply_format_in, same_link
-from polo.sdr.packets import MAX_EPC_WORDS, Reply, find_replies, max_reply_samples
+from polo.sdr.packets import MAX_EPC_WORDS, Reply, chip_steps, find_replies, max_reply_samples
+from polo.sdr.reader_mask import reader_activity
 from polo.sdr.slots import (
     NoSwitchingError,
     SlotAlignment,
     SlotPlan,
     align_slots,
     grid_moved,
-    reader_activity,
 )
 from polo.sdr.snapshot import ChannelSnapshot
 from polo.sdr.sources.base import Chunk, SampleSource
@@ -183,18 +183,6 @@ class ReceiverStatus:
 
 
 @dataclass(frozen=True)
-class DecoderInput:
-    """One block ready for the reply decoder, at the front end's output rate: ``x`` with the carrier model
-    removed and each slot's phase undone, ``blank`` over the reader's commands and off the slot grid; ``y``
-    the front end's output and ``alignment`` its slots (for TCE)."""
-
-    x: np.ndarray
-    blank: np.ndarray
-    y: np.ndarray
-    alignment: SlotAlignment
-
-
-@dataclass(frozen=True)
 class ReceiverResult:
     snapshots: tuple[ChannelSnapshot, ...]
     status: ReceiverStatus
@@ -209,7 +197,8 @@ class BlockReport:
     format in force, the EPC replies decoded there (``start_sample`` and ``n_samples`` of each on the source's
     clock) and, with ``ReceiverConfig.decode_commands``, the reader's commands (samples on the source's clock).
     A block the reader hopped in is reported once per carrier-on run, each with its ``channel_hz`` (the channel's
-    centre; None without the source's centre frequency)."""
+    centre; None without the source's centre frequency). A block that gave nothing (no Query yet, no carrier, no
+    switching) is reported too, without a carrier offset or replies."""
 
     start_sample: int
     end_sample: int
@@ -439,7 +428,7 @@ class Receiver:
                        "and session) and that its carrier is inside the captured band")
         if st.blocks and st.no_switching_blocks == st.blocks - st.no_carrier_blocks and st.no_switching_blocks:
             st.problem("no slot switching in the capture: check the board is started")
-        if st.used_replies == 0 and st.blocks > st.no_carrier_blocks + st.no_switching_blocks:
+        if st.used_replies == 0 and st.blocks > st.no_carrier_blocks + st.no_switching_blocks + st.no_query_blocks:
             want = f" from EPC {', '.join(self.config.epcs)}" if self.config.epcs else ""
             st.problem(f"no tag replies{want} decoded: check the tag is in range and the EPC")
         self._check_grid()
@@ -487,6 +476,7 @@ class Receiver:
         if cfg.reply is None and not self._follow_link(samples, self._watched(start_sample, samples.size)):
             self.status.blocks += 1
             self.status.no_query_blocks += 1
+            self._nothing(start_sample, samples.size)
             return []
         assert self.reply is not None
         own = samples.size if final else samples.size - self.overlap
@@ -501,6 +491,7 @@ class Receiver:
             self.status.blocks += 1
             self.status.no_carrier_blocks += 1
             self._carrier = None
+            self._nothing(start_sample, own)
             return []
         done: list[ChannelSnapshot] = []
         # What the slot alignment needs at least (a shorter run holds no inventory exchange either).
@@ -532,6 +523,7 @@ class Receiver:
         cfg = self.config
         block = self.prepare(samples, start_sample)
         if block is None:
+            self._nothing(start_sample, own)
             return []
         d = self.frontend.config.decimation
         if not self._grid_holds(block):
@@ -707,6 +699,12 @@ class Receiver:
             self._use(seen, FrontEndConfig.for_reply(fs, seen.blf_hz))
         return self.reply is not None
 
+    def _nothing(self, start: int, own: int) -> None:
+        """A block (or carrier-on run) of ``own`` samples from ``start`` that gave nothing (no Query yet, no
+        carrier, no switching), reported all the same: an observer judges its health lines on every block."""
+        if self.observer is not None:
+            self.observer(BlockReport(start, start + own, None, self.reply, ()))
+
     def _report(self, block: DecoderInput, replies: list[Reply], start: int, own: int,
                 channel_hz: float | None) -> BlockReport:
         d = self.frontend.config.decimation
@@ -742,39 +740,36 @@ class Receiver:
             # 20 dB below what this capture's carrier reached: the reader stopped (what is left is DC).
             self.status.no_carrier_blocks += 1
             return None
-        self.status.carrier_hz = carrier.freq_hz
         y = self._timed("front_end", self.frontend.process, samples, start_sample, carrier)
         fs_out = self.frontend.config.output_rate_hz
         busy = self._timed("reader_mask", reader_activity, y, max_gap=int(cfg.max_pie_symbol_s * fs_out),
                            margin=2 * self.tail_samples)
         d = self.frontend.config.decimation
         try:
-            al = self._timed("slot_alignment", self._align, y, busy, start_sample / d)
+            al: SlotAlignment | None = self._timed("slot_alignment", self._align, y, busy, start_sample / d)
         except NoSwitchingError:
             self._carrier = None  # whatever was followed into this block, search afresh in the next
             self._grid = None
-            if not busy.any():
-                # A steady tone with neither reader commands nor switching: the receiver's own DC offset
-                # (or a stray carrier), not a reader.
+            if not busy.any() or not self._timed("reader_mask", decode_commands, np.abs(y), sample_rate_hz=fs_out):
+                # A steady tone with neither reader commands nor switching: the receiver's own DC offset (or a
+                # stray carrier; a dip of its noise is no command), not a reader: nor its carrier in the status.
                 self.status.no_carrier_blocks += 1
-            else:
-                self.status.no_switching_blocks += 1
+                return None
+            self.status.no_switching_blocks += 1
+            al = None
+        self.status.carrier_hz = carrier.freq_hz
+        if al is None:
             return None
-        omega = 2 * np.pi * carrier.freq_hz / fs_out
-        if carrier.rotating:
-            # The front end told DC and carrier apart: fit what its DC and IQ estimates left.
-            assert self.reply is not None  # _block learns it before preparing
-            block = max(2, int(round(2 * fs_out / self.reply.blf_hz)))
-            passband = 2 * np.pi * self.frontend.config.bandwidth_hz / fs_out
-            self._timed("dc_iq", subtract_dc_and_image, y, busy, omega, al, self.tail_samples + 2, block, passband)
+        span = self.tail_samples + 2
+        if self._timed("dc_iq", remove_residual_dc_and_image, y, busy, carrier, al, self.frontend.config,
+                       self._blf_hz(), span):
             al = self._timed("slot_alignment", align_slots, y, cfg.plan, fs_out, busy,
                              tail_samples=self.tail_samples, grid=(al.period_samples, al.first_start))
         self.status.slot_period_samples = al.period_samples
         self._grid = (al.period_samples, al.first_start + start_sample / d)
         for flag in al.flags:
             self.status.problem(f"slot alignment: {flag} (enable the firmware's frame marker)")
-        x, blank = self._timed("decoder_input", decoder_baseband, y, al, busy, self.tail_samples + 2)
-        return DecoderInput(x=x, blank=blank, y=y, alignment=al)
+        return self._timed("decoder_input", decoder_input, y, busy, al, span)
 
     def _grid_holds(self, block: DecoderInput) -> bool:
         """Whether the block's slot grid holds at both its ends, an eighth of the block each but at least
@@ -831,20 +826,11 @@ class Receiver:
         they complete."""
         cfg = self.config
         st = self.status
-        # Re-encode as chip steps on the input-rate grid and filter them through the front end's own filter
-        # and decimation at the output rate (all the block's replies at once).
+        # The replies' references: re-encoded as chip steps on the input-rate grid and filtered through the front
+        # end's own filter and decimation at the output rate (all the block's replies at once).
         d = self.frontend.config.decimation
         fs = cfg.sample_rate_hz
-        steps: list[tuple[np.ndarray, np.ndarray, int]] = [(np.zeros(0, dtype=np.int64), np.zeros(0), 0)] * len(
-            replies)
-        for fmt in {reply.fmt for reply in replies}:
-            same = [i for i, reply in enumerate(replies) if reply.fmt == fmt]
-            encoded = reply_steps(
-                [replies[i].bits for i in same], blf_hz=[replies[i].blf_hz for i in same], m=fmt.m,
-                trext=fmt.trext, sample_rate_hz=fs,
-                time_offset_s=[(replies[i].start_sample - replies[i].start_exact) * d / fs for i in same])
-            for i, (starts, chips, n) in zip(same, encoded, strict=True):
-                steps[i] = (starts, chips, min(n, replies[i].n_samples * d))
+        steps = chip_steps(replies, fs, d)
         filtered = self.frontend.filter_steps([s[0] for s in steps], [s[1] for s in steps], [s[2] for s in steps])
         all_fits = fit_slots_many(y, filtered, [reply.start_sample for reply in replies], al,
                                   sample_rate_hz=self.frontend.config.output_rate_hz,

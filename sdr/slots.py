@@ -4,19 +4,21 @@ Every slot boundary is a step of the carrier level (opening one element changes 
 the array), so the edge energy ``|mean(right window) - mean(left window)|^2`` is a pulse train at the slot rate.
 Its zoom spectrum gives the slot period (the MCU clock's ppm error) and phase; the edge positions, fitted by
 weighted least squares against the slot number, refine both. In the next block of a stream only that fit runs,
-on the edges near the grid carried over (:func:`track_slot_grid`). The per-slot settled carrier levels, folded
-over the frame, label the slots: with a frame marker (a state the frame repeats, e.g. a double t_0 slot) the
-cyclic shift is the one under which the repeated slots agree; without one the base state t_0 is taken as the
-level closest to all others, which is a guess: the alignment is flagged "frame-unmarked".
-With the firmware's frame marker (every element open) the shift is the one under which the marker's step
-from t_0 equals the sum of the single-element steps (superposition of one-element load changes, exact to
-first order in the coupling; measured on the default array: mismatch 0.13-0.22 of the step for the right
-shift against more than 3.7 for every wrong one).
+on the edges near the grid carried over (:func:`track_slot_grid`).
+
+The per-slot settled carrier levels, folded over the frame, label the slots. The firmware's frame is t_0 (every
+element shorted), each element open alone, then, with its frame marker on, one slot with every element open
+(state N + 1). With the marker, the cyclic shift is the one under which the marker's step from t_0 equals the sum
+of the single-element steps (superposition of one-element load changes, exact to first order in the coupling;
+measured on the default array: mismatch 0.13-0.22 of the step for the right shift against more than 3.7 for every
+wrong one), flagged "frame-ambiguous" unless its mismatch is under half the next shift's. Without the marker, t_0 is
+taken as the frame position whose level is closest to all others, which is a guess: the alignment is flagged
+"frame-unmarked". Whether the frame has the marker, when the plan does not say, is the frame length (N + 2 or
+N + 1) whose fold scatters least.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from functools import lru_cache
 
@@ -25,6 +27,7 @@ from scipy import signal
 
 from polo.errors import PoloError
 from polo.sdr.kernels import slots as kernels
+from polo.sdr.numeric import grouped_mean
 
 
 class NoSwitchingError(PoloError):
@@ -95,55 +98,39 @@ class SlotAlignment:
         return np.searchsorted(self.starts, samples, side="right") - 1
 
 
-def carrier_model(al: SlotAlignment, y: np.ndarray, span: int, phases: int = 16) -> np.ndarray:
-    """The carrier's per-slot levels with their measured switching transients (complex, like ``y``).
-
-    The transient of every step (switch settling, the channel filter's smear on both sides) has one shape
-    scaled by the step, so it is learnt from the block itself: the least-squares mean of
-    (y - piecewise levels) / step over all clean boundaries, per sample offset within ``span`` of the edge
-    and per 1/16-sample phase of the fractional boundary. Subtracting the model leaves the tag's signal.
-    """
-    n = y.size
-    model = kernels.piecewise_levels(al.starts, al.levels.astype(np.complex64), n)
-    if al.levels.size < 3:
-        return model
-    delta = np.diff(al.levels).astype(np.complex64)
-    exact = al.first_start + np.arange(1, al.levels.size) * al.period_samples
-    hard = al.starts[1:-1]
-    inside = np.flatnonzero((hard >= span) & (hard + span < n))
-    delta, hard = delta[inside], hard[inside]
-    frac = np.clip(((exact[inside] - hard + 0.5) * phases).astype(np.int64), 0, phases - 1)
-    # The LS mean of (y - m) / step with weights |step|^2 is sum conj(step) (y - m) / sum |step|^2 (no
-    # division per sample); boundaries between two valid slots only.
-    both = (al.valid[:-1] & al.valid[1:])[inside]
-    weight = np.where(both, np.conj(delta), 0).astype(np.complex64)
-    shape = kernels.transient_shape(y, model, hard, frac, weight, span, phases)
-    kernels.add_transients(model, hard, frac, delta, shape, span)
-    return model
-
-
-def reader_activity(x: np.ndarray, max_gap: int, margin: int = 8) -> np.ndarray:
-    """True over the reader's commands: from the first to the last PIE low pulse of each command.
-
-    Low pulses closer than ``max_gap`` samples (the longest PIE symbol, TRcal) belong to one command; the
-    mask stops ``margin`` samples after a command's last rising edge, so the tag's reply (T1 later) is kept.
-    """
-    # PIE depth is 80-100 %: a low pulse is below half the median amplitude (the median from a subsample:
-    # the carrier is on most of the time; compared in the samples' precision).
-    sub = x[::7]
-    threshold = 0.25 * float(np.median(sub.real**2 + sub.imag**2))
-    return kernels.command_mask(x, x.real.dtype.type(threshold), max_gap, margin)
-
-
 def align_slots(x: np.ndarray, plan: SlotPlan, sample_rate_hz: float, busy: np.ndarray,
                 tail_samples: int = 0, grid: tuple[float, float] | None = None,
                 track: tuple[float, float] | None = None) -> SlotAlignment:
-    """Find slot boundaries and states in a block of front-end output ``x`` (carrier at 0 Hz).
+    """Find the slot boundaries and their TCE states in a block of front-end output.
 
-    ``busy`` marks samples to ignore (reader commands). ``grid`` = (period, first start) skips the timing
-    search (re-levelling after a correction of ``x``); ``track`` = (period, first start) predicted from the
-    previous block only refines it on the edges near the predicted boundaries (:func:`track_slot_grid`).
-    Raises :class:`NoSwitchingError` when the block holds no slot structure.
+    Parameters
+    ----------
+    x : ndarray, complex, shape (n,)
+        The block at ``sample_rate_hz``, the reader's carrier at 0 Hz.
+    plan : SlotPlan
+        The board's slot plan (slot length, frame, marker, guard).
+    sample_rate_hz : float
+        The rate of ``x``, in Hz.
+    busy : ndarray, bool, shape (n,)
+        Samples to leave out (the reader's commands, :func:`polo.sdr.reader_mask.reader_activity`).
+    tail_samples : int
+        Samples before each slot's end left out of its level (the channel filter's smear of the next step).
+    grid : (float, float), optional
+        (period, first boundary) in samples: skips the timing search (re-levelling after a correction of ``x``).
+    track : (float, float), optional
+        (period, first boundary) in samples predicted from the previous block: only refined on the edges near
+        the predicted boundaries (:func:`track_slot_grid`).
+
+    Returns
+    -------
+    SlotAlignment
+        The slots wholly or partly in the block: starts (samples), states, validity, settled levels and
+        carrier phases (shape (n_slots,)), the per-state levels (shape (N + 2,)) and flags.
+
+    Raises
+    ------
+    NoSwitchingError
+        The block is shorter than 4 frames or holds no slot structure (or, tracking, the slots moved).
     """
     nominal = plan.slot_us * 1e-6 * sample_rate_hz
     frame = plan.frame
@@ -226,8 +213,7 @@ def _slot_grid(x: np.ndarray, busy: np.ndarray, nominal: float, tolerance: float
     width = max(4, int(nominal / dec // 8))
     e = kernels.edge_energy(x, busy, dec, width, width + 2)
     period, first = _periodicity(e, nominal / dec, tolerance)
-    offsets = np.arange(-width, width + 1)
-    fit = _refine_edges(lambda centre, mid: (e[centre[:, None] + offsets], e[mid]), e.size, period, first, width)
+    fit = _fit_edges(x, busy, dec, e, e.size, period, first, width)
     period, first = fit.period, fit.first
     # Block d covers samples d*dec .. d*dec + dec - 1: a boundary between blocks d-1 and d is at d*dec - 0.5.
     return period * dec, first * dec - 0.5 * (dec > 1)
@@ -235,11 +221,32 @@ def _slot_grid(x: np.ndarray, busy: np.ndarray, nominal: float, tolerance: float
 
 def track_slot_grid(x: np.ndarray, busy: np.ndarray, nominal: float,
                     predicted: tuple[float, float]) -> tuple[float, float]:
-    """(period, first boundary) refined from a prediction (the previous block's grid carried over: the
-    board's clock is steady). The edge energy is computed only in short windows around a subset of the
-    predicted boundaries and midpoints, a window that touches the reader's commands left out, instead of
-    over the whole block for the periodicity search. Raises :class:`NoSwitchingError` when the edges are not
-    where predicted."""
+    """The slot grid refined from a prediction (the previous block's grid carried over: the board's clock is
+    steady). The edge energy is computed only in short windows around a subset of the predicted boundaries and
+    midpoints, a window that touches the reader's commands left out, instead of over the whole block for the
+    periodicity search.
+
+    Parameters
+    ----------
+    x : ndarray, complex, shape (n,)
+        The block, carrier at 0 Hz.
+    busy : ndarray, bool, shape (n,)
+        Samples to leave out (the reader's commands).
+    nominal : float
+        The nominal slot length, in samples.
+    predicted : (float, float)
+        (period, first boundary) in samples of ``x``.
+
+    Returns
+    -------
+    (float, float)
+        The fitted (period, first boundary), in samples of ``x``.
+
+    Raises
+    ------
+    NoSwitchingError
+        The edges are not where predicted (the board restarted, its clock changed) or too few stand out.
+    """
     fit = _track(x, busy, nominal, predicted)
     # A steady clock stays within a small fraction of a sample of its prediction, with the windows on the
     # edges (the search's peak stands 6 times over the spectrum's median; edges 4 times over the midpoints
@@ -250,9 +257,26 @@ def track_slot_grid(x: np.ndarray, busy: np.ndarray, nominal: float,
 
 
 def grid_moved(x: np.ndarray, busy: np.ndarray, nominal: float, predicted: tuple[float, float]) -> bool:
-    """Whether the slot edges in ``x`` stand clear (as :func:`track_slot_grid` wants them) but off the
-    predicted grid: the board restarted. Edges a strong tag's modulation blurs, or too few to fit (the reader
-    stopped), do not count as moved."""
+    """Whether the slot edges in ``x`` stand clear (as :func:`track_slot_grid` wants them) but off the predicted
+    grid: the board restarted. Edges a strong tag's modulation blurs, or too few to fit (the reader stopped), do
+    not count as moved.
+
+    Parameters
+    ----------
+    x : ndarray, complex, shape (n,)
+        A stretch of front-end output, carrier at 0 Hz.
+    busy : ndarray, bool, shape (n,)
+        Samples to leave out.
+    nominal : float
+        The nominal slot length, in samples.
+    predicted : (float, float)
+        (period, first boundary) in samples of ``x``.
+
+    Returns
+    -------
+    bool
+        True when the edges stand clear off the predicted grid.
+    """
     try:
         fit = _track(x, busy, nominal, predicted)
     except NoSwitchingError:
@@ -283,15 +307,11 @@ def _track(x: np.ndarray, busy: np.ndarray, nominal: float, predicted: tuple[flo
     dec = _edge_decimation(nominal)
     width = max(4, int(nominal / dec // 8))
     n = x.size // dec
-
-    def energy(centre: np.ndarray, mid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        # edge_energy's definition, computed only in the windows, away from the reader's commands (by the
-        # margin _slot_grid dilates them with).
-        return kernels.edge_windows(x, busy, dec, centre, mid, width)
-
     period, first = predicted[0] / dec, (predicted[1] + 0.5 * (dec > 1)) / dec
-    # A thousand edges pin the grid far below a sample; the search's own fit uses all of them.
-    fit = _refine_edges(energy, n, period, first, width, every=max(1, int(n / period) // 1024))
+    # edge_energy's definition, computed only in the windows, away from the reader's commands (by the margin
+    # _slot_grid dilates them with). A thousand edges pin the grid far below a sample; the search's own fit
+    # uses all of them.
+    fit = _fit_edges(x, busy, dec, np.zeros(0), n, period, first, width, every=max(1, int(n / period) // 1024))
     return EdgeFit(fit.period * dec, fit.first * dec - 0.5 * (dec > 1), fit.contrast, fit.k_mean,
                    fit.se_samples * dec, fit.se_period * dec)
 
@@ -329,9 +349,6 @@ def _periodicity(e: np.ndarray, nominal: float, tolerance: float) -> tuple[float
     return float(dec / f), float(first)
 
 
-EdgeEnergy = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
-
-
 @dataclass(frozen=True)
 class EdgeFit:
     """The slot grid fitted on the edges: boundary k at ``first + period k``. ``contrast``: the edge energy per
@@ -348,36 +365,16 @@ class EdgeFit:
     se_period: float
 
 
-def _refine_edges(energy: EdgeEnergy, size: int, period: float, first: float, width: int,
-                  every: int = 1) -> EdgeFit:
-    """Weighted LS fit of measured edge centroids against the slot number (two passes, on every
-    ``every``-th boundary). ``energy(centre, mid)`` gives the edge energy within ``width`` of each
-    predicted boundary, (boundaries, 2 width + 1), and at the midpoints between them (the floor), in a
-    stream of ``size``; the contrast and the standard errors are those of the last pass."""
-    offsets = np.arange(-width, width + 1)
-    for _ in range(2):
-        k = np.arange(int(np.ceil((width - first) / period)), int((size - width - 1 - first) // period), every)
-        centre = np.round(first + k * period).astype(np.int64)
-        win, mid = energy(centre, np.clip(np.round(centre + period / 2).astype(np.int64), 0, size - 1))
-        floor = float(np.median(mid)) * win.shape[1]
-        strength = win.sum(axis=1)
-        weight = np.clip(strength - floor, 0, None)
-        if np.count_nonzero(weight) < 3:
-            raise NoSwitchingError("too few slot edges in the capture: check the board is switching")
-        measured = centre + (win * offsets).sum(axis=1) / np.maximum(strength, 1e-300)
-        # The weighted straight line measured = first + period k, about the weighted centroid (well
-        # conditioned however many slots).
-        total = weight.sum()
-        k_mean = float(weight @ k) / total
-        m_mean = float(weight @ measured) / total
-        dk = k - k_mean
-        sdk2 = float(weight @ (dk * dk))
-        period = float(weight @ (dk * (measured - m_mean))) / sdk2
-        first = m_mean - period * k_mean
-    contrast = float(np.mean(strength)) / max(float(np.mean(mid)) * win.shape[1], 1e-300)
-    wr2 = (weight * (measured - first - period * k)) ** 2
-    return EdgeFit(period, first, contrast, k_mean, float(np.sqrt(wr2.sum())) / total,
-                   float(np.sqrt(wr2 @ (dk * dk))) / sdk2)
+def _fit_edges(x: np.ndarray, busy: np.ndarray, dec: int, e: np.ndarray, size: int, period: float, first: float,
+               width: int, every: int = 1) -> EdgeFit:
+    """Weighted LS fit of the measured edge centroids against the slot number (two passes, on every ``every``-th
+    boundary of a stream of ``size`` means of ``dec`` samples; the windows from the edge energy ``e`` when given,
+    else from ``x`` away from ``busy``; :func:`polo.sdr.kernels.slots.fit_edges`); the contrast and the standard
+    errors are those of the last pass. Raises :class:`NoSwitchingError` when fewer than 3 edges stand out."""
+    *fit, edges = kernels.fit_edges(x, busy, dec, e, size, period, first, width, every)
+    if edges < 3:
+        raise NoSwitchingError("too few slot edges in the capture: check the board is switching")
+    return EdgeFit(*fit)
 
 
 def _has_marker(levels: np.ndarray, clean: np.ndarray, k: np.ndarray, elements: int) -> bool:
@@ -405,16 +402,6 @@ def _frame_average(levels: np.ndarray, valid: np.ndarray, n_frame: int) -> np.nd
     return mean / np.maximum(np.abs(mean), 1e-300)
 
 
-def grouped_mean(index: np.ndarray, values: np.ndarray, weights: np.ndarray, size: int) -> tuple[np.ndarray,
-                                                                                              np.ndarray]:
-    """Weighted mean of complex ``values`` per ``index`` (0 where a group has no weight), and each group's
-    total weight; ``size`` groups."""
-    total = np.bincount(index, weights=weights, minlength=size)
-    sums = (np.bincount(index, weights=weights * values.real, minlength=size)
-            + 1j * np.bincount(index, weights=weights * values.imag, minlength=size))
-    return sums / np.maximum(total, 1e-300), total
-
-
 # Frames apart that the fold's spread pairs slots over: a few milliseconds, far shorter than the background's
 # drift, and enough pairs when the reader's commands leave a position clean only every other frame or so.
 FOLD_LAGS = 3
@@ -432,22 +419,15 @@ def _fold(levels: np.ndarray, valid: np.ndarray, position: np.ndarray, n_frame: 
     few frames a board restart shifts within the block do not make the switching look like noise. Positions
     without a pair are left out; with none at all the spread is unknown (infinite).
     """
-    w = valid.astype(float)
-    mean, cnt = grouped_mean(position, levels, w, n_frame)
+    mean, cnt = grouped_mean(position, levels, valid.astype(float), n_frame)
     if np.any(cnt == 0):
         raise NoSwitchingError("no clean carrier in some slot positions: capture longer or check the reader")
-    lags = [n_frame * j for j in range(1, FOLD_LAGS + 1) if n_frame * j < levels.size]
-    paired = [(w[lag:] * w[:-lag]) > 0 for lag in lags]
-    d2 = np.concatenate([np.abs(levels[lag:] - levels[:-lag])[p] ** 2 for lag, p in zip(lags, paired, strict=True)])
-    first = np.concatenate([position[:-lag][p] for lag, p in zip(lags, paired, strict=True)]).astype(np.int64)
-    # The medians of all positions from one sort by (position, d2): the middle one or two of each run.
-    ranked = d2[np.lexsort((d2, first))]
-    size = np.bincount(first, minlength=n_frame)
-    begin = np.cumsum(size) - size
-    has = size > 0
+    lags = np.array([n_frame * j for j in range(1, FOLD_LAGS + 1) if n_frame * j < levels.size], dtype=np.int64)
+    median = kernels.fold_spread(levels.astype(np.complex128), valid, position.astype(np.int64), n_frame, lags)
+    has = np.isfinite(median)
     if not has.any():
         return mean, np.inf
-    var = (ranked[(begin + (size - 1) // 2)[has]] + ranked[(begin + size // 2)[has]]) / 2 / (2 * np.log(2))
+    var = median[has] / (2 * np.log(2))
     return mean, float(np.sqrt(np.max(var / cnt[has])))
 
 

@@ -17,7 +17,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from polo.sdr.kernels import tce as kernels
-from polo.sdr.slots import SlotAlignment, grouped_mean
+from polo.sdr.numeric import grouped_mean
+from polo.sdr.slots import SlotAlignment
 from polo.sdr.snapshot import ChannelSnapshot
 
 
@@ -71,6 +72,32 @@ def fit_slots_many(
     The states' reference levels for the slots' carrier phase are pooled over all the replies given (the
     fits' intercepts are carrier levels with the tag removed, so every reply in a block serves, whichever
     tag sent it): one call per block, not per reply.
+
+    Parameters
+    ----------
+    y
+        The block's baseband, complex, shape (n,).
+    waves
+        Each reply's re-encoded modulation (+1/-1 chips on the sample grid), real, shape (m_i,).
+    starts
+        Each reply's first sample in ``y`` (may be negative or run past the end: the slots outside are not fitted).
+    alignment
+        The block's slot grid (slot starts and lengths in samples, the switch state of each slot).
+    sample_rate_hz
+        The sample rate of ``y``, Hz.
+    min_fraction
+        Slots with fewer than this share of their settled samples inside a reply (after the guard and before the
+        tail), or marked invalid by the alignment, are not fitted.
+    noise_excess
+        The variance of b over the white-noise formula sigma^2 / sum w^2, for noise the channel filter
+        coloured (:attr:`polo.sdr.frontend.FrontEnd.noise_excess`).
+
+    Returns
+    -------
+    list of SlotFits
+        One per reply: the fitted slots' switch states (k,), the modulation amplitude b per slot (complex, in
+        units of ``y``), its variance E|b - b_true|^2 (k,), and the reply's start in seconds from the first
+        sample of ``y``.
     """
     if not waves:
         return []
@@ -280,8 +307,11 @@ class TceAccumulator:
         return bool(np.all(self._estimate()[2]))
 
     def snapshot(self, extra_flags: tuple[str, ...] = ()) -> ChannelSnapshot:
-        """h_i = mean over packets of h_hat(t_i) - h_hat(t_0) (or the joint solution); an element tied to t_0
-        by no packets gives zeros and the "invalid" flag (never NaN)."""
+        """h_i = mean over packets of h_hat(t_i) - h_hat(t_0) (eq. 8), or the joint solution.
+
+        When any element is tied to t_0 by no packets, the whole snapshot is invalid (a localizer needs every
+        element): all of h is zero and all of ``noise_std`` infinite (never NaN), and the flags are "invalid" and
+        "missing-states:i,j,..." naming the elements that were not tied (1-based, as the board's states)."""
         flags = list(extra_flags)
         h, noise, seen = self._estimate()
         if not seen.all():

@@ -24,9 +24,9 @@ FS = 4e6
 
 
 @pytest.fixture(scope="module")
-def capture() -> tuple[np.ndarray, ReceiverConfig, int]:
+def capture() -> tuple[np.ndarray, ReceiverConfig, int, np.ndarray]:
     """0.12 s of the outdoor scene through the signal chain: samples, the receiver's configuration, EPC replies
-    sent."""
+    sent, their (first, last) samples."""
     physics = ArrayPhysics.build(load_array(), seed=0)
     cfg = SignalChainConfig()
     cfg = replace(cfg, impairments=cfg.impairments.with_(noise_dbc=cfg.noise_dbc()))
@@ -40,12 +40,14 @@ def capture() -> tuple[np.ndarray, ReceiverConfig, int]:
     clean = render(physics, chain.scene, tl, cfg.reader, sched, tags, cfg.signal, n_samples=int(duration_s * FS),
                    tag_amplitudes=amps, reference_tag=chain.reference_tag)
     x = apply_impairments(clean.samples, cfg.impairments, rng, sample_rate_hz=FS, carrier_power=clean.carrier_power)
-    sent = sum(1 for r in sched.replies if r.kind == "EPC")
-    return x.astype(np.complex64), replace(chain.receiver_config, epcs=(DEFAULT_EPC,), packets=2), sent
+    epc = [r for r in sched.replies if r.kind == "EPC"]
+    fmt = replace(cfg.reader.reply_format, blf_hz=cfg.reader.blf_hz * (1 + tags[0].blf_error))
+    spans = np.array([(r.start_s * FS, (r.start_s + fmt.reply_s(r.bits.size)) * FS) for r in epc])
+    return x.astype(np.complex64), replace(chain.receiver_config, epcs=(DEFAULT_EPC,), packets=2), len(epc), spans
 
 
 def test_short_blocks_decode_each_reply_once_as_soon_as_it_is_whole(capture) -> None:
-    x, config, sent = capture
+    x, config, sent, _ = capture
     whole = Receiver(replace(config, block_s=1.0), keep_replies=True).process(x)
     assert whole.status.used_replies == sent and whole.status.crc_failures == 0
     short = Receiver(replace(config, block_s=0.005), keep_replies=True)
@@ -68,19 +70,23 @@ def test_short_blocks_decode_each_reply_once_as_soon_as_it_is_whole(capture) -> 
 
 
 def test_short_blocks_across_an_overflow_lose_only_the_replies_it_cut(capture) -> None:
-    x, config, sent = capture
+    x, config, sent, spans = capture
     rx = Receiver(replace(config, block_s=0.005), keep_replies=True)
-    gap = (200_000, 3000)
+    # The samples lost from the middle of the EPC reply nearest 50 ms on.
+    middle = spans.mean(axis=1)
+    at = int(middle[np.argmin(np.abs(middle - 200_000))])
+    gap = (at, 3000)
+    cut = int(np.count_nonzero((spans[:, 0] < gap[0] + gap[1]) & (spans[:, 1] > gap[0])))
     faults = StreamFaults(overflow_at=(gap[0],), drop=gap[1])
     result = rx.run(EmulatedSource(x, sample_rate_hz=FS, center_freq_hz=922e6, chunk_samples=1000, faults=faults))
     st = result.status
-    assert st.overflows == 1 and st.crc_failures == 0
+    assert st.overflows == 1 and st.crc_failures == 0 and cut >= 1
     starts = np.array([r.start_exact for r in result.replies])
     ends = starts + np.array([r.n_samples for r in result.replies])
     assert np.all(np.diff(starts) > 0)
     assert not np.any((starts < gap[0] + gap[1]) & (ends > gap[0]))  # none across the lost samples
     # The replies cut by the gap are lost, and those the slot grid's search after it needs, no more.
-    assert sent - 2 <= st.used_replies < sent
+    assert sent - cut - 2 <= st.used_replies <= sent - cut
 
 
 def test_the_wanted_epcs_bound_the_overlap() -> None:

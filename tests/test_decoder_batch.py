@@ -1,4 +1,4 @@
-"""The batched decoder's shortcuts: CRC-16 of many rows at once, passes of rows, hard decisions first."""
+"""The batched decoder's shortcuts: CRC-16 of many rows at once, windows decoded together, hard decisions first."""
 
 from __future__ import annotations
 
@@ -48,14 +48,14 @@ def _windows(n: int, seed: int) -> tuple[list[np.ndarray], list[str]]:
     return windows, epcs
 
 
-def test_passes_do_not_change_the_decode() -> None:
+def test_a_window_decodes_alone_as_beside_others() -> None:
     windows, epcs = _windows(9, seed=1)
     kw = dict(fmt=FMT, sample_rate_hz=FS, with_amplitude=False)
-    whole = decode_windows(windows, rows_per_pass=100, **kw)
-    split = decode_windows(windows, rows_per_pass=4, **kw)
-    for a, b, epc in zip(whole, split, epcs, strict=True):
+    together = decode_windows(windows, **kw)
+    for w, a, epc in zip(windows, together, epcs, strict=True):
+        b = decode_windows([w], **kw)[0]
         assert a is not None and b is not None
         assert a.kind == b.kind == "EPC" and a.crc_ok and b.crc_ok
         assert np.array_equal(a.bits, b.bits) and np.array_equal(a.bits, _epc_reply(epc))
-        # Single-precision sums over differently blocked rows round differently, nothing more.
-        assert abs(a.start - b.start) < 1e-6 and abs(a.chip_samples - b.chip_samples) < 1e-9
+        # Alone, the window's FFT is shorter: the clock's line falls between other bins, nothing more.
+        assert abs(a.start - b.start) < 0.05 and abs(a.chip_samples - b.chip_samples) < 1e-3

@@ -18,12 +18,26 @@ def physics():
 
 
 def test_noiseless_snapshot_is_the_eq7_difference(physics):
-    scene = make_scene("room").without_drift()
-    tce = ChannelLevelTce(physics, scene, MeasurementConfig(noise=False, drift=False))
-    snap = tce.snapshot(POSITIONS_M[1], 3, np.random.default_rng(0))
-    r = physics.received(POSITIONS_M[1], scene, tce.states)
-    amp = tce.illumination(POSITIONS_M[1:2], scene)[0]
-    assert np.allclose(snap.h, amp * (r[1:] - r[0]), rtol=1e-9)
+    """POLO eq. 7 written out: h_i = mean over the packets of h(t_i) - h(t_0), with h(t) the reader's field at the
+    tag times the tag's path to the receiver in switch state t (t_0 every element shorted, t_i element i open: the
+    array's physics). In free space the reader's field is a Hertzian z-dipole's (Balanis, Antenna Theory, sec.
+    4.2; near-field terms included) times its panel's gain towards the tag (3GPP TR 38.901 Table 7.3-1, the
+    configured beamwidth)."""
+    scene = make_scene("outdoor").without_multipath().without_drift()
+    cfg = MeasurementConfig(noise=False, drift=False)
+    pos = POSITIONS_M[1]
+    snap = ChannelLevelTce(physics, scene, cfg).snapshot(pos, 3, np.random.default_rng(0))
+    n = physics.array.count
+    path = physics.received(pos, scene, np.vstack([np.zeros((1, n), dtype=bool), np.eye(n, dtype=bool)]))
+    d = pos - np.array(cfg.reader_position_m)
+    r = float(np.linalg.norm(d))
+    k = 2 * np.pi * physics.array.frequency_hz / 299_792_458.0
+    c2 = (d[2] / r) ** 2
+    e_z = np.exp(-1j * k * r) * ((1 - c2) / r + (3 * c2 - 1) * (1 / (k * k * r**3) + 1j / (k * r * r)))
+    off_boresight_deg = np.degrees(np.arccos(d @ np.array(cfg.reader_boresight) / r))
+    gain = 10 ** (-min(12 * (off_boresight_deg / cfg.reader_beamwidth_deg) ** 2, cfg.reader_front_to_back_db) / 20)
+    assert off_boresight_deg > 30  # the pattern matters here: 3.8 dB
+    assert np.allclose(snap.h, e_z * gain * (path[1:] - path[0]), rtol=1e-9)
     assert snap.h.shape == (11,) and snap.noise_std.shape == (11,) and snap.packets == 3
     assert np.allclose(snap.noise_std, 0.0)
 
@@ -47,11 +61,23 @@ def test_noise_std_is_what_the_estimates_scatter_by(physics):
 
 
 def test_single_packet_reports_the_white_noise_std(physics):
-    cfg = MeasurementConfig(drift=False)
-    tce = ChannelLevelTce(physics, make_scene("outdoor"), cfg)
-    snap = tce.snapshot(POSITIONS_M[0], 1, np.random.default_rng(3))
-    expect = np.sqrt(2.0) * tce.sigma_w / np.sqrt(cfg.samples_per_state(11))
-    assert np.allclose(snap.noise_std, expect)
+    """One packet has no scatter to measure: the std it reports is the white noise's. Measured here on the noise
+    itself, the spread of 4000 one-packet estimates around the noiseless channel; and the noise follows the
+    configured SNR (20 dB less, 10 times the noise)."""
+    scene = make_scene("outdoor")
+    pos = POSITIONS_M[0]
+    clean = ChannelLevelTce(physics, scene, MeasurementConfig(noise=False, drift=False)).snapshot(
+        pos, 1, np.random.default_rng(0)).h
+    spreads = []
+    for snr_db in (45.2, 25.2):
+        tce = ChannelLevelTce(physics, scene, MeasurementConfig(drift=False, snr_db=snr_db))
+        snaps = tce.snapshots(np.repeat(pos[None, :], 4000, axis=0), 1, np.random.default_rng(3))
+        spread = np.sqrt(np.mean(np.abs(np.array([s.h for s in snaps]) - clean) ** 2, axis=0))
+        reported = np.array([s.noise_std for s in snaps])
+        assert np.allclose(reported, reported[0])  # the noise's figure, not one draw's
+        assert np.allclose(reported[0], spread, rtol=0.06)  # 4000 draws: the spread is known to 1 %
+        spreads.append(spread)
+    assert np.allclose(spreads[1] / spreads[0], 10.0, rtol=0.05)
 
 
 def test_tag_signal_falls_with_the_two_way_path(physics):

@@ -80,3 +80,15 @@ def test_carrier_tracking_lets_go_of_a_hopped_carrier(hop_hz: float) -> None:
     assert fe.track_carrier(hopped, first) is None
     silent = (1e-3 * (rng.standard_normal(1 << 18) + 1j * rng.standard_normal(1 << 18))).astype(np.complex64)
     assert fe.track_carrier(silent, first) is None
+
+
+@pytest.mark.parametrize("cnr_db", [25.0, 40.0, 55.0])
+def test_the_carrier_to_noise_ratio_is_the_one_injected(cnr_db: float) -> None:
+    """``carrier_to_noise_db`` is the carrier's power over the noise's per sample: a unit carrier in complex white
+    noise of variance 10^(-cnr/10), the ratio read back within 1 dB (the floor is a low quantile of the bins)."""
+    rng = np.random.default_rng(5)
+    n = 1 << 18
+    noise = np.sqrt(10 ** (-cnr_db / 10) / 2) * (rng.standard_normal(n) + 1j * rng.standard_normal(n))
+    x = (np.exp(2j * np.pi * 3.7e3 / FS * np.arange(n)) + noise).astype(np.complex64)
+    est = FrontEnd(FrontEndConfig(sample_rate_hz=FS)).estimate_carrier(x)
+    assert est.carrier_to_noise_db == pytest.approx(cnr_db, abs=1.0)

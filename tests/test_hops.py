@@ -21,7 +21,7 @@ from polo.sdr.emulator.signal_chain import DEFAULT_EPC
 from polo.sdr.emulator.wideband import HopConfig, HoppingCapture, hop_dwells, hopping_capture
 from polo.sdr.frontend import FrontEndConfig
 from polo.sdr.gen2.regions import channel_plan
-from polo.sdr.hops import carrier_segments
+from polo.sdr.hops import carrier_segments, cut_reply
 from polo.sdr.receiver import BlockReport, Receiver, ReceiverConfig, ReceiverResult
 
 TAG_POS = (0.3, 1.0, 0.0)
@@ -180,6 +180,27 @@ def test_snapshots_match_the_physics_at_their_channel(physics: ArrayPhysics, chi
         scale = np.vdot(want, snap.h) / np.vdot(want, want)
         err = np.abs(snap.h / scale - want)
         assert np.all(err < 5 * snap.noise_std / abs(scale) + 0.05 * np.abs(want))
+
+
+def test_a_cut_reply_is_told_from_the_noise_when_replies_fill_the_time() -> None:
+    """A reader inventorying through its hops leaves only its T1, T2 and gaps quiet (here 5 % of the unblanked
+    time, under the lowest decile): a reply running into the fall still counts as cut, quiet before the fall
+    or noise alone does not."""
+    rng = np.random.default_rng(0)
+    n, window, guard = 40000, 160, 100
+    noise = 1e-3 * (rng.standard_normal(n) + 1j * rng.standard_normal(n)) / np.sqrt(2)
+    square = 0.05 * np.sign(np.sin(2 * np.pi * (np.arange(n) + 0.5) / 8))
+    busy = np.zeros(n, dtype=bool)
+    quiet = np.zeros(n, dtype=bool)
+    for a in range(0, n, 2000):
+        busy[a : a + 200] = True  # the reader's commands, blanked
+        quiet[a + 200 : a + 300] = True  # T1 / T2: the only quiet
+    replying = noise + np.where(busy | quiet, 0, square)
+    assert cut_reply(replying, busy, window, guard)
+    before = replying.copy()
+    before[-2 * (window + guard) :] = noise[-2 * (window + guard) :]
+    assert not cut_reply(before, busy, window, guard)
+    assert not cut_reply(noise, busy, window, guard)
 
 
 def test_replies_cut_by_a_hop_are_discarded_and_counted(physics: ArrayPhysics) -> None:

@@ -9,6 +9,7 @@ import pytest
 
 import polo.sdr.receiver as receiver_module
 from polo.array import load_array
+from polo.sdr.carrier_transient import carrier_model
 from polo.sdr.decimation import mix_decimate
 from polo.sdr.emulator.physics import UNIT_SEED, ArrayPhysics
 from polo.sdr.emulator.reader import TagSpec
@@ -19,6 +20,8 @@ from polo.sdr.gen2.chips import block_any, block_mean
 from polo.sdr.gen2.tag_encoding import reply_waveforms
 from polo.sdr.kernels import baseband
 from polo.sdr.kernels import slots as kernels
+from polo.sdr.numeric import grouped_mean
+from polo.sdr.reader_mask import reader_activity
 from polo.sdr.receiver import Receiver
 from polo.sdr.slots import (
     SlotAlignment,
@@ -30,9 +33,6 @@ from polo.sdr.slots import (
     _track,
     _zoom,
     align_slots,
-    carrier_model,
-    grouped_mean,
-    reader_activity,
 )
 from polo.sdr.tce import _moving_phasor, fit_slots_many
 
@@ -555,7 +555,7 @@ def test_mix_decimate_is_the_reference(fs: float, blf: float) -> None:
         assert y.dtype == np.complex64 and y.shape == ref.shape == (-(-n // d),)
         np.testing.assert_allclose(y, ref, rtol=0, atol=2e-6 * np.abs(ref).max())
     # The front end's own path: the carrier estimate's terms, the phase counted from the capture's start.
-    carrier = CarrierEstimate(freq_hz=-2.5e5, peak_over_median_db=50.0, dc=0.2j, iq_cross=-0.02, iq_scale=0.99,
+    carrier = CarrierEstimate(freq_hz=-2.5e5, carrier_to_noise_db=50.0, dc=0.2j, iq_cross=-0.02, iq_scale=0.99,
                               rotating=True)
     y = fe.process(x := x[:1001], 5000, carrier)
     ref = ref_mix_decimate(x, fe.taps, d, 0.2j, -0.02, 0.99, 2 * np.pi * -2.5e5 / fs, 5000)

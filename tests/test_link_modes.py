@@ -22,14 +22,14 @@ from polo.cli.rx_eval import phase_noise_rad
 from polo.errors import PoloError
 from polo.sdr.decimation import cascade_taps, halfband_stages
 from polo.sdr.emulator.physics import UNIT_SEED, ArrayPhysics
-from polo.sdr.emulator.reader import ReaderConfig
+from polo.sdr.emulator.reader import ReaderConfig, TagSpec, inventory
 from polo.sdr.emulator.scene import make_scene
 from polo.sdr.emulator.signal import SignalConfig
 from polo.sdr.emulator.signal_chain import SignalChainConfig, SignalChainTce
 from polo.sdr.frontend import CarrierEstimate, FrontEnd, FrontEndConfig, check_rate_carries
-from polo.sdr.gen2.batch import _Rows
 from polo.sdr.gen2.rf_modes import RfMode, reader_modes
 from polo.sdr.gen2.tag_encoding import reply_waveforms
+from polo.sdr.gen2.timing import t1_nominal_s
 from polo.sdr.tce import SlotFits, TceAccumulator
 
 # The N210's rates are 100 MHz / even decimation: 25 (4), 12.5 (8), 6.25 (16), 3.57 (28) and 3.125 MS/s (32)
@@ -77,6 +77,27 @@ def test_every_mode_decodes_at_every_rate(physics: ArrayPhysics, mode: RfMode, f
     assert snap.valid, snap.flags
 
 
+@pytest.mark.parametrize("fs", [100e6 / 32, 100e6 / 30, 100e6 / 28, 4e6],
+                         ids=("3.125MSps", "3.33MSps", "3.57MSps", "4MSps"))
+def test_fm0_40khz_decodes_every_reply_at_the_slow_rates(physics: ArrayPhysics, fs: float) -> None:
+    """FM0 at BLF 40 kHz (DR 8, Tari 25 us: the slowest link Gen2 allows) at the N210's slowest rates: every
+    EPC reply the emulated tag sent is decoded and every snapshot is valid. Its preambles hold only 0.37-0.68 of
+    the reply's high chip energy after the decoder's 4-symbol high-pass, which the preamble search's gate must
+    admit (it asked 0.6 and lost a reply at 3.57 and 4 MS/s)."""
+    reader = replace(REFERENCE, m=1, blf_hz=40e3, dr=8.0, tari_s=25e-6)
+    chain = chain_for(physics, reader, fs)
+    rng = np.random.default_rng(3)
+    sent = decoded = 0
+    for _ in range(6):
+        snap = chain.snapshot(position(), 8, rng)
+        st = chain.last_result.status if chain.last_result else None
+        assert st is not None
+        sent += chain.last_sent
+        decoded += st.epc_replies - st.crc_failures
+        assert snap.valid, snap.flags
+    assert decoded == sent
+
+
 @pytest.mark.parametrize("fs", (4e6, 25e6), ids=("4MSps", "25MSps"))
 @pytest.mark.parametrize("trext", (False, True), ids=("no-pilot", "pilot"))
 @pytest.mark.parametrize("mode", reader_modes()[1:], ids=lambda m: m.name)
@@ -114,6 +135,31 @@ def reference_noise_rad(physics: ArrayPhysics) -> float:
 def test_tce_noise_per_mode_within_twice_miller4(physics: ArrayPhysics, reference_noise_rad: float,
                                                  mode: RfMode) -> None:
     assert _phase_noise(physics, reader_of(mode)) <= 2.0 * reference_noise_rad
+
+
+def test_the_readers_rounds_drift_over_the_board_frame_as_gen2_makes_them() -> None:
+    """FM0 640 kHz, one tag at Q = 0: no jitter is added to the reader's rounds, yet they are not periodic, for
+    Gen2's own reasons: an ACK lasts (RTcal - 2 Tari) longer per 1 of the RN16 it echoes (PIE), and the tag
+    answers T1 = MAX(RTcal, 10 Tpri) after it on its own BLF. Over one snapshot's rounds (85) the EPC replies'
+    starts modulo the board's 13-slot frame then leave no gap a reply (4 slots) could not close."""
+    mode = reader_modes()[0]
+    reader = reader_of(mode)
+    tag = TagSpec("E2000000000000000000000A", (0.0, 2.0, 0.0), blf_error=0.02)
+    schedule = inventory(reader, (tag,), 0.09, np.random.default_rng(7), start_s=0.2e-3)
+    timing = reader.timing
+    acks = [c for c in schedule.commands if c.bits.size == 18]
+    epcs = [r for r in schedule.replies if r.kind == "EPC"]
+    assert len(acks) == len(epcs) >= 85
+    ones = np.array([int(c.bits[2:].sum()) for c in acks])
+    length = np.array([c.duration_s for c in acks])
+    np.testing.assert_allclose(length - length[0], (timing.rtcal_s - 2 * reader.tari_s) * (ones - ones[0]), atol=1e-12)
+    assert np.ptp(ones) >= 6
+    t1 = np.array([r.start_s - (c.start_s + c.duration_s) for c, r in zip(acks, epcs, strict=True)])
+    np.testing.assert_allclose(t1, t1_nominal_s(timing.rtcal_s, mode.blf_hz * 1.02), atol=1e-12)
+    frame_s = 13 * 50e-6 * (1 + SignalChainConfig().clock_ppm * 1e-6)
+    phase = np.sort(np.mod([r.start_s for r in epcs[:85]], frame_s)) / frame_s
+    gaps = np.diff(np.concatenate([phase, phase[:1] + 1.0]))
+    assert gaps.max() < 3 / 13
 
 
 def _short_packets(h_true: np.ndarray, starts: np.ndarray, length: int, rng: np.random.Generator,
@@ -168,7 +214,7 @@ def test_halfband_stages_equal_the_cascade_filter(fs: float) -> None:
     rng = np.random.default_rng(0)
     n = 60001
     x = (rng.standard_normal(n) + 1j * rng.standard_normal(n)).astype(np.complex64)
-    carrier = CarrierEstimate(freq_hz=1.234e6, peak_over_median_db=50.0, dc=0.1 + 0.05j, iq_cross=0.01,
+    carrier = CarrierEstimate(freq_hz=1.234e6, carrier_to_noise_db=50.0, dc=0.1 + 0.05j, iq_cross=0.01,
                               iq_scale=1.02, rotating=True)
     start = 12345
     y = fe.process(x, start, carrier)
@@ -235,25 +281,3 @@ def test_bad_link_options_are_refused_in_one_line(argv: list[str], words: tuple[
         errors = [line for line in err if "error:" in line]
         assert code == 2 and errors == err[-1:], err
         assert all(w in err[-1] for w in words), err[-1]
-
-
-def ref_grid(rows_int: _Rows, rows: np.ndarray, start: np.ndarray, step: np.ndarray, count: int) -> np.ndarray:
-    """The numpy gather ``_Rows.grid`` ran before its compiled kernel (the reference)."""
-    u = np.multiply.outer(step, np.arange(count, dtype=np.float64))
-    u += (start + 0.5)[:, None]
-    np.clip(u, 0.0, rows_int.n + 1.0, out=u)
-    flat = u.astype(np.int64)
-    frac = u - flat
-    flat += (rows * rows_int.stride)[:, None]
-    lo = rows_int.fp[flat]
-    return lo + (rows_int.fp[flat + 1] - lo) * frac
-
-
-def test_compiled_grid_equals_numpy() -> None:
-    """Chip integrals on a grid running past both ends of the rows, compiled against numpy."""
-    rng = np.random.default_rng(2)
-    integ = _Rows(rng.standard_normal((5, 300)))
-    rows = np.array([0, 3, 4, 1])
-    start = np.array([-3.2, 0.0, 10.7, 250.1])
-    step = np.array([2.5, 3.1, 1.0, 4.4])
-    assert np.array_equal(integ.grid(rows, start, step, 40), ref_grid(integ, rows, start, step, 40))

@@ -85,11 +85,15 @@ def test_a_board_reset_mid_run_is_restored_and_the_fixes_go_on() -> None:
 
 
 def test_an_overflow_is_counted_and_the_channels_after_it_match_the_physics() -> None:
+    """30100 samples dropped: 150.5 slots, so the slot grid before the gap lies half a slot off after it (a whole
+    number of slots would put a grid carried over the gap on the slot edges again). After it, every snapshot is
+    the emulator's ideal channel for the pose (read by the test only), in amplitude and phase."""
     pos = np.array([0.3, 1.0, 0.0])
-    with _session(((EPC_A, tuple(pos)),), scene="outdoor", drop_at_s=(0.55,), drop_samples=30000) as s:
+    drop = 30100
+    with _session(((EPC_A, tuple(pos)),), scene="outdoor", drop_at_s=(0.55,), drop_samples=drop) as s:
         snaps = list(s.snapshots(stop=lambda: s.radio.time_s > 1.2))
         status = s.receiver.status
-    assert status.overflows == 1 and s.radio.counters["dropped_samples"] == 30000
+    assert status.overflows == 1 and s.radio.counters["dropped_samples"] == drop
     late = [snap for snap in snaps if snap.end_sample is not None and snap.end_sample > 0.6 * 4e6]
     assert len(late) >= 5
     physics = s.emulator.physics
@@ -98,7 +102,7 @@ def test_an_overflow_is_counted_and_the_channels_after_it_match_the_physics() ->
     for snap in late:
         ratio = snap.h / (rx[1:] - rx[0])
         ratio /= np.mean(ratio)
-        assert np.max(np.abs(np.angle(ratio))) < 0.1
+        assert np.max(np.abs(np.angle(ratio))) < 0.1 and np.max(np.abs(np.abs(ratio) - 1)) < 0.1
 
 
 def test_a_tag_that_leaves_stops_its_fixes_with_a_health_line_and_another_tag_is_ignored() -> None:
@@ -189,7 +193,7 @@ def test_the_calibration_meter_on_a_live_session_measures_the_tag_where_it_was_m
             rx = s.emulator.physics.received(pos, s.emulator.world.scene, states)
             ratio = m.snapshot.h / (rx[1:] - rx[0])
             ratio /= np.mean(ratio)
-            assert np.max(np.abs(np.angle(ratio))) < 0.05
+            assert np.max(np.abs(np.angle(ratio))) < 0.05 and np.max(np.abs(np.abs(ratio) - 1)) < 0.05
 
 
 def test_a_calibration_of_another_firmware_is_refused_in_one_line(calibration_file: str, tmp_path: Path,

@@ -4,20 +4,25 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from scipy import signal as sps
 
 from polo.array import load_array
+from polo.health import HealthMonitor
 from polo.sdr.emulator.measure import ChannelLevelTce, MeasurementConfig
 from polo.sdr.emulator.physics import ArrayPhysics
-from polo.sdr.emulator.radio import EmulatedSource, StreamFaults, apply_impairments
+from polo.sdr.emulator.radio import EmulatedSource, N210Ddc, StreamFaults, apply_impairments
 from polo.sdr.emulator.reader import TagSpec, inventory
 from polo.sdr.emulator.scene import make_scene
 from polo.sdr.emulator.signal import render
 from polo.sdr.emulator.signal_chain import DEFAULT_EPC, SignalChainConfig, SignalChainTce, board_timeline
 from polo.sdr.emulator.timeline import SwitchTimeline
-from polo.sdr.receiver import Receiver, ReceiverResult
+from polo.sdr.receiver import Receiver, ReceiverConfig, ReceiverResult
+from polo.sdr.snapshot import ChannelSnapshot
 
 TAG_POS = (0.5, 1.4, 0.0)
 OTHER_EPC = "E2000000000000000000BEEF"
+# The reader's carrier offset from the USRP's LO (the two are not locked), as the emulated radio sets it.
+CFO_HZ = SignalChainConfig().impairments.cfo_hz
 
 
 @pytest.fixture(scope="module")
@@ -26,8 +31,13 @@ def physics() -> ArrayPhysics:
 
 
 def _run(physics, *, duration_s=0.05, tags=None, faults=StreamFaults(), corrupt=(), reader_until=None,
-         no_switching=False, carrier_gain=1.0, channel_offset_hz=0.0, epc=DEFAULT_EPC, block_s=0.25,
-         seed=3, q=0, decode_rn16=False) -> tuple[ReceiverResult, int]:
+         no_switching=False, channel_offset_hz=0.0, epc=DEFAULT_EPC, block_s=0.25,
+         seed=3, q=0, decode_rn16=False, learn=False, health=None) -> tuple[ReceiverResult, int]:
+    """The receiver on an emulated capture of the outdoor scene; ``channel_offset_hz``: the reader's channel from
+    the USRP's centre frequency, through the N210 DDC's response there (what lies outside the captured band is
+    attenuated by it and folds in); ``learn``: the reply format learnt from the reader's Queries (as a live
+    session does); ``health``: a list the live session's health lines go to. The result and the EPC replies the
+    first tag sent."""
     cfg = SignalChainConfig()
     cfg = replace(cfg, reader=replace(cfg.reader, q=q),
                   impairments=cfg.impairments.with_(noise_dbc=cfg.noise_dbc(), channel_offset_hz=channel_offset_hz))
@@ -50,13 +60,44 @@ def _run(physics, *, duration_s=0.05, tags=None, faults=StreamFaults(), corrupt=
     amps = tuple(chain.levels.illumination(np.array([t.position_m for t in tags]), chain.scene)) if tags else ()
     clean = render(physics, chain.scene, tl, cfg.reader, sched, tags, cfg.signal, n_samples=int(duration_s * 4e6),
                    tag_amplitudes=amps, reference_tag=chain.reference_tag, reader_on_until_s=reader_until)
-    x = apply_impairments(clean.samples * carrier_gain, cfg.impairments, rng, sample_rate_hz=4e6,
-                          carrier_power=clean.carrier_power)
+    samples = clean.samples
+    if channel_offset_hz:
+        taps = N210Ddc.for_rate(4e6).channel_taps(channel_offset_hz)
+        samples = sps.oaconvolve(samples, taps, mode="full")[taps.size // 2 :][: samples.size]
+    x = apply_impairments(samples, cfg.impairments, rng, sample_rate_hz=4e6, carrier_power=clean.carrier_power)
     src = EmulatedSource(x, sample_rate_hz=4e6, center_freq_hz=922e6, faults=faults)
-    rx = Receiver(replace(chain.receiver_config, epcs=(epc,) if epc else (), packets=4, block_s=block_s,
-                          decode_rn16=decode_rn16))
+    rx_cfg = replace(chain.receiver_config, epcs=(epc,) if epc else (), packets=4, block_s=block_s,
+                     decode_rn16=decode_rn16)
+    rx = _with_health(replace(rx_cfg, reply=None, frontend=None) if learn else rx_cfg, health)
     sent = sum(1 for r in sched.replies if r.kind == "EPC" and r.tag == 0)
     return rx.run(src), sent
+
+
+def _with_health(config: ReceiverConfig, lines: list[str] | None) -> Receiver:
+    """A receiver whose block reports drive a live session's health monitor, writing into ``lines``."""
+    if lines is None:
+        return Receiver(config)
+    monitor = HealthMonitor(lines.append)
+    rx = Receiver(config)
+    rx.observer = lambda report: monitor.block(report, rx.status, config.sample_rate_hz)
+    return rx
+
+
+def _assert_the_physics(physics, snapshots: list[ChannelSnapshot]) -> None:
+    """Each snapshot is the emulator's noiseless eq. 7 channel of the tag (read by the test only), up to the
+    receiver's units and carrier phase, within 8 times the noise the emulator's link budget gives 4 packets
+    (the signal chain adds its own: quantisation, phase noise) and 5 %. Not the receiver's own noise figure:
+    slots misaligned inflate it with the error."""
+    scene = make_scene("outdoor")
+    truth = ChannelLevelTce(physics, scene, MeasurementConfig(noise=False, drift=False))
+    want = truth.snapshot(np.array(TAG_POS), 1, np.random.default_rng(0)).h
+    budget = ChannelLevelTce(physics, scene, MeasurementConfig(drift=False))
+    noise_std = budget.snapshot(np.array(TAG_POS), 4, np.random.default_rng(0)).noise_std
+    for snap in snapshots:
+        assert snap.valid and snap.packets == 4
+        scale = np.vdot(want, snap.h) / np.vdot(want, want)  # receiver units and carrier reference phase
+        err = np.abs(snap.h / scale - want)
+        assert np.all(err < 8 * noise_std + 0.05 * np.abs(want))
 
 
 def test_clean_capture_gives_snapshots_matching_the_physics(physics) -> None:
@@ -65,23 +106,22 @@ def test_clean_capture_gives_snapshots_matching_the_physics(physics) -> None:
     assert st.problems == []
     assert st.epc_replies == sent and st.crc_failures == 0 and st.used_replies == sent
     assert len(result.snapshots) == sent // 4
-    truth = ChannelLevelTce(physics, make_scene("outdoor"), MeasurementConfig(noise=False, drift=False))
-    want = truth.snapshot(np.array(TAG_POS), 1, np.random.default_rng(0)).h
-    for snap in result.snapshots:
-        assert snap.valid and snap.packets == 4
-        scale = np.vdot(want, snap.h) / np.vdot(want, want)  # receiver units and carrier reference phase
-        err = np.abs(snap.h / scale - want)
-        assert np.all(err < 5 * snap.noise_std / abs(scale) + 0.05 * np.abs(want))
+    _assert_the_physics(physics, list(result.snapshots))
 
 
-def test_overflow_marks_and_realigns(physics) -> None:
-    result, sent = _run(physics, faults=StreamFaults(overflow_at=(90_000,), drop=3000))
+def test_overflow_marks_realigns_and_the_channels_after_it_are_the_physics(physics) -> None:
+    """3100 samples dropped: 15.5 slots, so the slot grid before the gap is half a slot off after it. The block
+    is cut at the gap and the grid searched afresh: the snapshots after it are the tag's channel again."""
+    drop_at, drop = 40_000, 3100
+    result, sent = _run(physics, duration_s=0.08, faults=StreamFaults(overflow_at=(drop_at,), drop=drop))
     st = result.status
     assert st.overflows == 1 and st.blocks == 2
     assert any("overflow" in p for p in st.problems)
-    # At most the reply cut by the gap is lost; every snapshot is valid.
-    assert st.used_replies >= sent - 1
-    assert result.snapshots and all(s.valid for s in result.snapshots)
+    # At most the replies cut by the gap are lost.
+    assert st.used_replies >= sent - 2
+    after = [s for s in result.snapshots if s.time_s * 4e6 > drop_at + drop]
+    assert len(after) >= 3
+    _assert_the_physics(physics, after)
 
 
 def test_crc_failure_drops_only_that_reply(physics) -> None:
@@ -114,10 +154,42 @@ def test_reader_stopping_is_reported(physics) -> None:
     assert st.used_replies >= 4
 
 
-def test_wrong_centre_frequency_is_reported(physics) -> None:
-    result, _ = _run(physics, carrier_gain=1e-6)
-    assert not result.snapshots
-    assert any("centre frequency" in p for p in result.status.problems)
+@pytest.mark.parametrize("learn", [False, True])
+def test_a_reader_outside_the_captured_band_is_reported(physics, learn: bool) -> None:
+    """The USRP tuned 3 MHz off the reader (band +-2 MHz): the DDC leaves its carrier 40 dB down, folded to -1 MHz,
+    under the detection threshold; in the live session's 50 ms blocks. The one line says there is no carrier
+    (or, learning the link, no Query) in the band; the radio's own DC offset is not taken for the reader's
+    carrier, nor a dip of its noise for the reader's commands (a board that does not switch)."""
+    lines: list[str] = []
+    result, _ = _run(physics, channel_offset_hz=3.0e6, duration_s=0.2, block_s=0.05, learn=learn, health=lines)
+    st = result.status
+    assert not result.snapshots and st.epc_replies == 0 and st.carrier_hz is None and st.blocks >= 4
+    if learn:
+        assert st.no_query_blocks == st.blocks
+        assert st.problems == ["no Query with a good CRC-5 decoded from the reader: check it inventories (its RF "
+                               "mode and session) and that its carrier is inside the captured band"]
+    else:
+        assert st.no_carrier_blocks == st.blocks
+        assert st.problems == ["no reader carrier in the captured band: check the reader is on and the centre "
+                               "frequency"]
+        # While it streams, too: the first block's health line.
+        assert lines == ["no reader carrier in the captured band: check the reader is on and --freq"]
+
+
+def test_no_reader_for_the_health_window_is_one_health_line() -> None:
+    """The radio's own noise and DC offset only (the reader off, or far outside the band) into a receiver that
+    learns the link, as the live session does: once the health window has seen no Query, one line says so,
+    and not that the tag is missing."""
+    fs = 4e6
+    impairments = SignalChainConfig().impairments
+    quiet = apply_impairments(np.zeros(int(1.8 * fs), dtype=np.complex64), impairments.with_(noise_dbc=-70.0),
+                              np.random.default_rng(0), sample_rate_hz=fs, carrier_power=1.0)
+    lines: list[str] = []
+    rx = _with_health(ReceiverConfig(sample_rate_hz=fs, reply=None, epcs=(DEFAULT_EPC,), block_s=0.05), lines)
+    result = rx.run(EmulatedSource(quiet, sample_rate_hz=fs, center_freq_hz=922e6))
+    assert not result.snapshots and result.status.no_query_blocks == result.status.blocks
+    assert lines == ["no Query decoded from the reader for 2 s: check it inventories and that its carrier is "
+                     "inside the captured band (--freq)"]
 
 
 def test_no_switching_is_reported(physics) -> None:
@@ -128,7 +200,7 @@ def test_no_switching_is_reported(physics) -> None:
 
 def test_reader_on_another_channel_is_followed(physics) -> None:
     result, sent = _run(physics, channel_offset_hz=1.0e6)
-    assert result.status.carrier_hz == pytest.approx(1.0e6 + 3.7e3, abs=5.0)
+    assert result.status.carrier_hz == pytest.approx(1.0e6 + CFO_HZ, abs=5.0)
     assert result.status.used_replies == sent
 
 
@@ -188,7 +260,7 @@ def test_reader_hopping_mid_capture_is_followed(physics) -> None:
              for (a, b), imp in zip(((0, half), (half, clean.samples.size)), radio, strict=True)]
     rx = Receiver(replace(chain.receiver_config, epcs=(DEFAULT_EPC,), packets=4, block_s=0.01))
     result = rx.process(np.concatenate(parts))
-    assert result.status.carrier_hz == pytest.approx(6.0e5 + 3.7e3, abs=5.0)
+    assert result.status.carrier_hz == pytest.approx(6.0e5 + CFO_HZ, abs=5.0)
     sent = sum(1 for r in sched.replies if r.kind == "EPC" and r.tag == 0)
     # The replies of the block that straddles the hop (10 ms: up to three) may be lost; every other one is used.
     assert result.status.used_replies >= sent - 3

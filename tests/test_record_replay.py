@@ -1,6 +1,7 @@
 """polo record / replay round trip, a truncated recording refused, and the eval tce / bench rx commands."""
 
 import json
+import math
 import os
 
 import pytest
@@ -61,12 +62,21 @@ def test_eval_tce_and_bench_rx_keys(capsys) -> None:
     for key in ("phase_noise_rad", "angular_noise_deg", "decode_success", "n", "snr_db"):
         assert key in out
     assert out["n"] == 2 and out["decode_success"] > 0.9
-    # Speed is `polo bench`'s to measure, not a test's: here only what the report holds.
+    # Speed is `polo bench`'s to measure, not a test's: here what the report holds and how its parts agree, no
+    # speed (a loaded machine stretches every wall-clock figure).
     assert main(["bench", "rx", "--seconds", "0.05", "--repeats", "2", "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["samples"] == 200_000 and out["used_replies"] > 0 and out["decode_success"] == 1.0
-    assert out["msps"] > 0 and out["realtime_factor"] > 0
-    assert {"front_end", "slot_alignment", "decoder", "tce"} <= set(out["stage_ms_per_s"])
+    speed_keys = ("msps", "realtime_factor", "capture_realtime_factor", "wall_s", "cpu_s", "cpu_s_per_s",
+                  "cpu_realtime_factor", "capture_cpu_realtime_factor")
+    assert all(math.isfinite(out[key]) for key in speed_keys) and out["repeats"] == 2
+    stages = out["stage_ms_per_s"]
+    assert {"carrier", "front_end", "reader_mask", "slot_alignment", "dc_iq", "decoder_input", "decoder",
+            "tce"} <= set(stages)
+    # The stages are disjoint parts of the run the wall time was taken over (the fastest), on the same clock.
+    assert sum(stages.values()) <= 1e3 * out["wall_s"] / 0.05
+    # The least CPU time of the runs is at most the fastest run's.
+    assert out["cpu_s_per_s"] * 0.05 <= out["cpu_s"] * (1 + 1e-9)
     assert main(["bench", "rx", "--seconds", "0.05", "--sample-rate-hz", "25e6", "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["sample_rate_hz"] == 25e6 and out["samples"] == 1_250_000

@@ -14,8 +14,9 @@ from polo.sdr.emulator.radio import UsrpImpairments
 from polo.sdr.emulator.reader import TagSpec
 from polo.sdr.emulator.scene import Scene, make_scene
 from polo.sdr.emulator.signal_chain import DEFAULT_EPC, SignalChainConfig, SignalChainTce
+from polo.sdr.reader_mask import reader_activity
 from polo.sdr.receiver import Receiver
-from polo.sdr.slots import NoSwitchingError, _slot_grid, reader_activity, track_slot_grid
+from polo.sdr.slots import NoSwitchingError, _slot_grid, track_slot_grid
 
 
 @pytest.fixture(scope="module")

@@ -5,7 +5,7 @@ import pytest
 
 from polo.sdr.emulator.signal import frame_timeline
 from polo.sdr.slots import NoSwitchingError, SlotPlan, align_slots
-from polo.sdr.tce import TceAccumulator, fit_slots
+from polo.sdr.tce import SlotFits, TceAccumulator, fit_slots
 
 FS = 2e6
 N = 11
@@ -102,3 +102,21 @@ def test_missing_states_make_an_invalid_snapshot_not_nans() -> None:
     snap = acc.snapshot()
     assert not snap.valid and "invalid" in snap.flags
     assert not np.any(np.isnan(snap.h))
+
+
+def test_a_snapshot_names_the_elements_no_packet_tied_to_t0() -> None:
+    """Packets that only ever cover t_0 and elements 1-3 (replies locked to the same slots): the snapshot says
+    which elements it lacks, and is invalid as a whole, every element zero with infinite noise."""
+    rng = np.random.default_rng(4)
+    acc = TceAccumulator(N, "TAG")
+    for _ in range(20):
+        state = np.array([0, 1, 2, 3])
+        b = 1.0 + 0.1 * state + 1e-3 * (rng.standard_normal(4) + 1j * rng.standard_normal(4))
+        acc.add(SlotFits(state=state, b=b, var=np.full(4, 1e-6), time_s=0.0))
+    snap = acc.snapshot()
+    assert not snap.valid and not acc.complete
+    assert f"missing-states:{','.join(map(str, range(4, N + 1)))}" in snap.flags
+    assert np.all(snap.h == 0) and np.all(np.isinf(snap.noise_std))
+    # The same packets with the rest of the frame: every element tied, the snapshot valid.
+    acc.add(SlotFits(state=np.arange(N + 1), b=np.ones(N + 1, dtype=complex), var=np.full(N + 1, 1e-6), time_s=0.0))
+    assert acc.snapshot().valid and acc.complete

@@ -21,6 +21,13 @@ sign) and a heading error across it (Gaussian, ``heading_sigma_rad`` of a gyro-a
 cross-track part rotates the whole aperture about its start, which no phase measurement can see. The
 reported covariance is the robot's declared error model (its spec), never the realisation. Ground truth
 stays in `PhaseRun` for the evaluation.
+
+The locator on the antenna's support (`CarriedArray`, `carried_array_snapshots`): when the robot carries POLO's
+tag array beside the reader antenna, POLO's receiver turns the tags' replies into per-element channels (TCE,
+POLO eq. 6-8). They are rendered by the channel-level TCE model (`polo.sdr.emulator.measure.ChannelLevelTce`:
+the array's N-port physics, the scene's multipath, the reader's field, receiver noise) with the world moved
+about the array's true pose (`polo.sdr.emulator.robot.scene_seen_from`), at regular poses along the pass, on the
+reader's channel of that moment, for each tag whose reply the reader gets there.
 """
 
 from __future__ import annotations
@@ -32,8 +39,12 @@ import numpy as np
 from polo.array import SPEED_OF_LIGHT_M_S
 from polo.protocol.impinj import quantised_phase_rad
 from polo.protocol.phase_reports import PhaseReports
+from polo.sdr.emulator.measure import ChannelLevelTce, MeasurementConfig
+from polo.sdr.emulator.physics import ArrayPhysics
+from polo.sdr.emulator.robot import scene_seen_from
 from polo.sdr.emulator.scene import Scene
 from polo.sdr.gen2.regions import channel_plan
+from polo.sdr.snapshot import ChannelSnapshot
 
 
 @dataclass(frozen=True)
@@ -228,3 +239,47 @@ def aoa_calibration_pass(config: PhaseReaderConfig, rng: np.random.Generator, sc
     plan = channel_plan(config.region)
     return simulate_pass(scene, {epc: np.array(AOA_CALIBRATION_TAG_M)}, drive, Odometry(drift_m=0.0), dense, rng,
                          fixed_channel=plan.count // 2, exact_poses=True)
+
+
+@dataclass(frozen=True)
+class CarriedArray:
+    """POLO's tag array on the reader antenna's support, centred on the antenna, broadside along its boresight:
+    a snapshot of ``packets`` replies of each answering tag every ``every_s`` of the pass."""
+
+    physics: ArrayPhysics
+    every_s: float = 0.5
+    packets: int = 1
+    measurement: MeasurementConfig = MeasurementConfig()
+
+
+# The emulated world moves about the array by translation only (`scene_seen_from`), so the array is rendered
+# where its broadside is the scene's +y (the array frame of `polo.sdr.emulator.measure`).
+ARRAY_BORESIGHT_RAD = np.pi / 2
+
+
+def carried_array_snapshots(scene: Scene, run: PhaseRun, carried: CarriedArray, rng: np.random.Generator,
+                            *, miss_probability: float = 0.1) -> list[ChannelSnapshot]:
+    """The per-element channels POLO's receiver measures of the tags of ``run`` while the robot drives it: every
+    ``carried.every_s`` at the antenna's true pose (interpolated between reads), on the channel of the nearest
+    read, each tag answering with probability 1 - ``miss_probability`` (and only if the reader powers it, as
+    `ChannelLevelTce` judges). Poses where the antenna's boresight is not the scene's +y are not rendered
+    (`ARRAY_BORESIGHT_RAD`)."""
+    r = run.reports
+    if len(r) == 0:
+        return []
+    epcs = list(run.tags_m)
+    tags = np.array([np.asarray(run.tags_m[e], dtype=float)[:2] for e in epcs])
+    times = np.arange(float(r.t_s[0]), float(r.t_s[-1]), carried.every_s)
+    nearest = np.clip(np.searchsorted(r.t_s, times), 0, len(r) - 1)
+    out: list[ChannelSnapshot] = []
+    for t, i in zip(times, nearest, strict=True):
+        answering = rng.random(len(epcs)) >= miss_probability
+        if abs(np.angle(np.exp(1j * (r.heading_rad[i] - ARRAY_BORESIGHT_RAD)))) > 1e-6 or not answering.any():
+            continue
+        pose = np.array([np.interp(t, r.t_s, run.true_antenna_m[:, c]) for c in range(2)])
+        meter = ChannelLevelTce(carried.physics, scene_seen_from(scene, pose), carried.measurement,
+                                channel_hz=float(r.channel_hz[i]))
+        rel = np.column_stack([tags[answering] - pose, np.zeros(int(answering.sum()))])
+        shots = meter.snapshots(rel, carried.packets, rng, start_times_s=np.full(len(rel), t))
+        out.extend(replace(s, epc=e) for s, e in zip(shots, np.array(epcs)[answering], strict=True) if s.valid)
+    return out

@@ -37,11 +37,9 @@ class ReaderConfig:
 
     Tari 12.5 us, RTcal 2.75 Tari, TRcal = DR / BLF with DR = 64/3, modulation depth 90 %. ``t2_tpri``: the
     reader's turnaround after a reply, inside Gen2's 3-20 Tpri. ``t3_s``: extra wait in an empty slot.
-    ``round_gap_s``: CW-only time between rounds (the reader's own processing / reporting), lengthened at every
-    round by a uniform draw in [0, ``round_gap_jitter_s``] from the inventory's rng: a real reader's round timing
-    follows its firmware loop (reporting, host traffic), not a fixed clock, so its rounds do not repeat with an
-    exact period. The 0-200 us range (up to the gap again) is an assumption, not measured on a reader; any
-    spread keeps the rounds from locking to the TCE frame, since the offsets add up over the rounds.
+    ``round_gap_s``: CW-only time between rounds (the reader's own processing / reporting; an assumption, not
+    measured on a reader). No jitter is added to it: what Gen2 itself makes vary keeps the rounds off any fixed
+    period (see :func:`inventory`).
     ``selects``: the Selects sent before every Query (none: no selection); ``sel``, ``session``, ``target``: the
     Query's fields; ``dual_target``: alternate the Target every round; ``reselect_s``: the Selects go out before
     the first round and again before the first round this long after (the flags they set persist in between);
@@ -59,7 +57,6 @@ class ReaderConfig:
     t2_tpri: float = 10.0
     t3_s: float = 20e-6
     round_gap_s: float = 200e-6
-    round_gap_jitter_s: float = 200e-6
     selects: tuple[Select, ...] = ()
     sel: int = 0
     session: int = 0
@@ -249,13 +246,28 @@ def inventory(
     population: Population | None = None,
 ) -> ReaderSchedule:
     """Inventory rounds from ``start_s`` until ``duration_s`` (the reader goes silent after ``stop_s``), the
-    tags answering by their states in ``population`` (carried from earlier calls; default: fresh tags)."""
+    tags answering by their states in ``population`` (carried from earlier calls; default: fresh tags).
+
+    The rounds follow Gen2's timing, so they do not repeat with a fixed period even with one tag at Q = 0:
+    the ACK echoes the tag's random RN16 and a PIE data-1 (RTcal - Tari) is longer than a data-0 (Tari), so
+    every round's length moves with the RN16's ones (by (RTcal - 2 Tari) each: 3.1 us at Tari 6.25 us and
+    RTcal 2.5 Tari, a standard deviation of 6.25 us over the 16 bits); dual target alternates the Query's Target
+    bit and with it its CRC-5. A tag answers T1 = MAX(RTcal, 10 Tpri) after a command on its own clock (its
+    Tpri is 1 / its BLF, within Table 6.16's (1 +- FrT) tolerance) and backscatters at its own BLF; the
+    reader sends its next command its fixed T2 (``t2_tpri``, within Table 6.16's 3-20 Tpri) after the last
+    reply ends. The offsets add up from round to round, so the replies drift over the board's switching frame
+    instead of locking to a few of its slots.
+    """
     from dataclasses import replace
 
     timing = cfg.timing
     fmt = cfg.reply_format
     t1 = t1_nominal_s(timing.rtcal_s, cfg.blf_hz)
     t2 = cfg.t2_tpri / cfg.blf_hz
+    # Each tag's own link clock: its T1 and the length of its replies.
+    tag_blf = [cfg.blf_hz * (1.0 + tag.blf_error) for tag in tags]
+    tag_t1 = [t1_nominal_s(timing.rtcal_s, blf) for blf in tag_blf]
+    tag_fmt = [replace(fmt, blf_hz=blf) for blf in tag_blf]
     end = duration_s if stop_s is None else min(duration_s, stop_s)
     pop = Population() if population is None else population
     states = [pop.state(t.epc_hex) for t in tags]
@@ -302,24 +314,24 @@ def inventory(
                 for state in states:
                     state.settle_acknowledged(session, t)
             commands.append(CommandEvent(t, cmd_bits, slot == 0, length))
-            t += length + t1
+            t += length
             answering = np.flatnonzero(counters == slot)
             rn16s = [rng.integers(0, 2, 16).astype(np.uint8) for _ in answering]
             for j, bits in zip(answering, rn16s, strict=True):
-                replies.append(ReplyEvent(t, int(j), "RN16", bits))
+                replies.append(ReplyEvent(t + tag_t1[j], int(j), "RN16", bits))
             if answering.size == 0:
-                t += cfg.t3_s
+                t += t1 + cfg.t3_s
                 continue
-            t += fmt.reply_s(16) + t2
+            t += max(tag_t1[j] + tag_fmt[j].reply_s(16) for j in answering) + t2
             if answering.size > 1:
                 continue
             ack = Ack(rn16=int("".join(map(str, rn16s[0].tolist())), 2)).to_bits()
             ack_s = _command_s(ack, timing, False)
             commands.append(CommandEvent(t, ack, False, ack_s))
-            t += ack_s + t1
             tag = int(answering[0])
+            t += ack_s + tag_t1[tag]
             states[tag].acknowledged = session
             bits = tags[tag].reply_bits
             replies.append(ReplyEvent(t, tag, "EPC", bits))
-            t += fmt.reply_s(bits.size) + t2
-        t += cfg.round_gap_s + rng.uniform(0.0, cfg.round_gap_jitter_s)
+            t += tag_fmt[tag].reply_s(bits.size) + t2
+        t += cfg.round_gap_s

@@ -33,7 +33,7 @@ from polo.errors import PoloError
 from polo.sdr.emulator.measure import ChannelLevelTce, HopSchedule, physics_at
 from polo.sdr.emulator.physics import ArrayPhysics
 from polo.sdr.emulator.radio import EmulatedSource, ImpairedReceiver, N210Ddc
-from polo.sdr.emulator.reader import ReaderSchedule, ReplyEvent, TagSpec, inventory
+from polo.sdr.emulator.reader import ReplyEvent, TagSpec, inventory
 from polo.sdr.emulator.scene import Scene
 from polo.sdr.emulator.signal import reader_envelope, render
 from polo.sdr.emulator.signal_chain import DEFAULT_EPC, SignalChainConfig, board_timeline
@@ -179,11 +179,10 @@ class WidebandReader:
         out = np.zeros(n, dtype=np.complex64)
         replies: list[tuple[ReplyEvent, float]] = []
         carrier_power = None
-        fmt = cfg.reader.reply_format
         for dw in dwells:
-            power, sched = self._dwell(out, dw, tags, timeline, rng, duration_s)
+            power, dwell_replies = self._dwell(out, dw, tags, timeline, rng, duration_s)
             carrier_power = power if carrier_power is None else carrier_power
-            replies += [(r, fmt.reply_s(r.bits.size)) for r in sched.replies]
+            replies += dwell_replies
         second: tuple[Dwell, ...] = ()
         if hop.second_reader_db is not None and carrier_power is not None:
             second = self._second_reader(out, duration_s, rng, carrier_power)
@@ -212,8 +211,9 @@ class WidebandReader:
         out[a:b] += (y[a - i0 : b - i0] * rot).astype(np.complex64)
 
     def _dwell(self, out: np.ndarray, dw: Dwell, tags: tuple[TagSpec, ...], timeline: SwitchTimeline,
-               rng: np.random.Generator, duration_s: float) -> tuple[float, ReaderSchedule]:
-        """Render one dwell into ``out``; the clean carrier's power and the reader's schedule there."""
+               rng: np.random.Generator, duration_s: float) -> tuple[float, list[tuple[ReplyEvent, float]]]:
+        """Render one dwell into ``out``; the clean carrier's power and the replies begun there, each with its
+        duration at the BLF its tag answered with."""
         cfg, hop, fs = self.config, self.hop, self.fs
         levels = self.levels(dw.freq_hz)
         physics = levels.physics
@@ -246,7 +246,8 @@ class WidebandReader:
                         ).astype(np.complex64)
             self._place(out, x, a, self._offset_hz(dw.freq_hz), lock_phase)
         # What the tags began before the hop (a straddling reader's later exchanges never happened).
-        return power, replace(schedule, replies=tuple(r for r in schedule.replies if r.start_s < dw.end_s))
+        formats = [replace(cfg.reader.reply_format, blf_hz=cfg.reader.blf_hz * (1.0 + t.blf_error)) for t in tags]
+        return power, [(r, formats[r.tag].reply_s(r.bits.size)) for r in schedule.replies if r.start_s < dw.end_s]
 
     def _second_reader(self, out: np.ndarray, duration_s: float, rng: np.random.Generator,
                        carrier_power: float) -> tuple[Dwell, ...]:

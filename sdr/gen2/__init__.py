@@ -5,3 +5,8 @@ pie (reader envelope: encoder and command decoder), tag_encoding (FM0 / Miller-M
 batch (the matched-filter reply demodulator, many windows at once: the receiver's hot path), demod (the
 independent zero-crossing demodulator), trellis (Viterbi and symbol rule), chips (shared helpers).
 """
+
+__all__ = [
+    "batch", "chips", "commands", "crc", "demod", "pie", "regions", "rf_modes", "tag_encoding", "timing",
+    "trellis"
+]

@@ -5,9 +5,9 @@ from the spectral line of the squared derivative at the chip rate; chip integral
 filter) correlated with the pilot + preamble to find the reply and its polarity; the kind (RN16 or EPC,
 from a quiet T2 after 17 symbols) and the EPC length from the PC; start and chip length refined over
 the whole reply by an early-late gate at every decided edge; bits by hard decisions where they pass
-the CRC-16, else by Viterbi (maximum-likelihood sequence). Every step is one numpy operation over all
-windows of a pass, so the Python overhead is paid per pass, not per reply. Windows are first
-block-averaged to about 4 samples per chip.
+the CRC-16, else by Viterbi (maximum-likelihood sequence). Windows are first block-averaged to about 4
+samples per chip. The passes over the samples and the work per reply are compiled loops
+(:mod:`polo.sdr.kernels.decoder`); the chip-rate line's FFT is scipy's, over all windows at once.
 
 Time convention as in :mod:`polo.sdr.gen2.chips`: sample n stands for [n - 0.5, n + 0.5).
 """
@@ -18,17 +18,16 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.fft as sfft
-from scipy.ndimage import uniform_filter1d
 
 from polo.peaks import parabolic_offset
-from polo.sdr.gen2.chips import block_any, block_mean, fast_len
-from polo.sdr.gen2.crc import crc16_ok_rows
-from polo.sdr.gen2.kernels import grid_integrals
+from polo.sdr.gen2.chips import fast_len
 from polo.sdr.gen2.tag_encoding import SHORTEST_EPC_BITS, ReplyFormat, preamble_chips, reply_chips_rows
-from polo.sdr.gen2.trellis import initial_state, viterbi_rows
+from polo.sdr.gen2.trellis import initial_state, transition_tables
+from polo.sdr.kernels import decoder as kernels
 
-RN16_BITS = 16
-PC_LENGTH_BITS = 5
+# The longest reply's bits: PC, 31 EPC words (the PC's 5-bit length), CRC-16.
+MAX_REPLY_BITS = 16 + 16 * 31 + 16
+_EXPECT = {None: kernels.EXPECT_ANY, "RN16": kernels.EXPECT_RN16, "EPC": kernels.EXPECT_EPC}
 
 
 @dataclass(frozen=True)
@@ -50,152 +49,64 @@ class WindowDecode:
     crc_ok: bool | None = None
 
 
-class _Rows:
-    """Running integrals of the rows of a (B, L) real array, evaluated on a uniform time grid per row."""
+@dataclass(frozen=True)
+class _Acquired:
+    """The windows after :func:`polo.sdr.kernels.decoder.acquire` and the clock, in blocks of ``q`` samples:
+    running integrals (B, n + 3) of the projection, noise power per block, chip length and first chip edge."""
 
-    def __init__(self, r: np.ndarray) -> None:
-        b, n = r.shape
-        # Row b's integral at time t (samples) is cs[b, t + 0.5], linear in between: on a uniform grid the
-        # interpolation is a gather, no search. Two end columns hold the total, so that the point after
-        # the last one can be gathered too.
-        self.stride = n + 3
-        cs = np.empty((b, n + 3))
-        cs[:, 0] = 0.0
-        # In double, in place (numpy's cumsum is slow when it converts on the fly).
-        cs[:, 1 : n + 1] = r
-        np.cumsum(cs[:, 1 : n + 1], axis=1, out=cs[:, 1 : n + 1])
-        cs[:, n + 1 :] = cs[:, n : n + 1]
-        self.fp = cs.ravel()
-        self.n = n
-
-    def grid(self, rows: np.ndarray, start: np.ndarray, step: np.ndarray, count: int) -> np.ndarray:
-        """Integrals (G, count) of rows (G,) at times start + step x k, k = 0 .. count - 1 (times beyond a row's
-        ends take its end values; a compiled gather, :func:`polo.sdr.gen2.kernels.grid_integrals`)."""
-        return grid_integrals(self.fp, self.stride, self.n, np.ascontiguousarray(rows, dtype=np.int64),
-                              np.ascontiguousarray(start, dtype=np.float64),
-                              np.ascontiguousarray(step, dtype=np.float64), int(count))
-
-    def chips(self, rows: np.ndarray, start: np.ndarray, period: np.ndarray, count: int) -> np.ndarray:
-        """Chip integrals (G, count) for rows (G,), chip edges at start + period x k."""
-        return np.diff(self.grid(rows, start, period, count + 1), axis=1)
+    q: int
+    n: int
+    lengths: np.ndarray
+    integrals: np.ndarray
+    noise: np.ndarray
+    period: np.ndarray
+    first: np.ndarray
 
 
-def _highpass_rows(x: np.ndarray, width: int) -> np.ndarray:
-    """Each complex row minus its centred moving mean over ``width`` samples (zeros beyond the row's ends)."""
-    width = max(int(width), 1)
-    if x.shape[1] <= width:
-        return x - x.mean(axis=1, keepdims=True)
-    # The running mean over [j - width // 2, j - width // 2 + width), on I and Q as a float pair axis
-    # (ndimage keeps its running sum in double precision, one pass).
-    pairs = x.view(x.real.dtype).reshape(*x.shape, 2)
-    mean = uniform_filter1d(pairs, width, axis=1, mode="constant").view(x.dtype)[..., 0]
-    return np.subtract(x, mean, out=mean)
+def _flat(windows: list[np.ndarray], dtype: type) -> tuple[np.ndarray, np.ndarray]:
+    """The windows end to end (one array the kernels index) and their offsets (B + 1)."""
+    offsets = np.zeros(len(windows) + 1, dtype=np.int64)
+    np.cumsum([w.size for w in windows], out=offsets[1:])
+    return np.concatenate(windows).astype(dtype, copy=False), offsets
 
 
-def _spectral_clock_rows(r: np.ndarray, valid: np.ndarray, nominal: float, tol: float) -> tuple[np.ndarray, np.ndarray]:
-    """(chip length, first chip edge) per row from the chip-rate line of the squared derivative."""
-    dv = valid[:, 1:]
-    n_fft = fast_len(2 * dv.shape[1])
-    # Built in place in the zero-padded FFT input; single precision is plenty for one strong line.
-    padded = np.zeros((r.shape[0], n_fft), dtype=np.float32)
-    p = padded[:, : dv.shape[1]]
-    np.subtract(r[:, 1:], r[:, :-1], out=p)
-    p *= p
-    # Zeros where the mask is off, set by copyto (a product with the mask is a slower, casting pass).
-    off = ~dv
-    np.copyto(p, 0, where=off)
-    weight = np.maximum(p.sum(axis=1, dtype=np.float64), 1e-300)
-    # Centroid of the transitions: the phase of the line is referred to it, which keeps the phase right
-    # between FFT bins (the reply need not fill the window).
-    centre = (p @ (np.arange(p.shape[1], dtype=np.float32) + 0.5)).astype(np.float64) / weight
-    p -= (weight / np.maximum(np.count_nonzero(dv, axis=1), 1)).astype(np.float32)[:, None]
-    np.copyto(p, 0, where=off)
-    spec = sfft.rfft(padded, axis=1)
+def _acquire(windows: list[np.ndarray], blank: list[np.ndarray] | None, fmt: ReplyFormat, q: int, n: int,
+             chip_q: float, blf_tolerance: float) -> _Acquired:
+    """The windows projected on the modulation's axis and their spectral clock.
+
+    The high-pass runs over a symbol (Miller, which has no content below the subcarrier) or four (FM0): it takes
+    out the carrier (also a slowly rotating one, under CFO), its settling after a command and the slot steps.
+    """
+    flat, offsets = _flat(windows, np.complex64)
+    mask = np.zeros(0, dtype=bool) if blank is None else _flat(blank, np.bool_)[0]
+    width = max(int(round(fmt.m * 2 * chip_q * (1 if fmt.m > 1 else 4))), 1)
+    n_fft = fast_len(2 * (n - 1))
+    integrals, noise, spectrum_in, centre = kernels.acquire(flat, offsets, mask, q, n, width,
+                                                            max(int(round(chip_q)), 1), n_fft)
+    period, first = _spectral_clock(spectrum_in, centre, chip_q, blf_tolerance)
+    return _Acquired(q, n, np.diff(offsets) // q, integrals, noise, period, first)
+
+
+def _spectral_clock(spectrum_in: np.ndarray, centre: np.ndarray, nominal: float,
+                    tol: float) -> tuple[np.ndarray, np.ndarray]:
+    """(chip length, first chip edge) per row from the chip-rate line of the squared derivative (its FFT
+    input and the centroid of its transitions from :func:`polo.sdr.kernels.decoder.acquire`)."""
+    n_fft = spectrum_in.shape[1]
+    spec = sfft.rfft(spectrum_in, axis=1)
     f0 = 1.0 / nominal
     lo = max(int(np.floor(f0 * (1.0 - tol) * n_fft)), 1)
     hi = min(int(np.ceil(f0 * (1.0 + tol) * n_fft)), spec.shape[1] - 2)
     # Magnitudes of the searched bins and their neighbours only (column j is bin lo - 1 + j).
     mag = np.abs(spec[:, lo - 1 : hi + 2].astype(np.complex128))
     k = lo + np.argmax(mag[:, 1:-1], axis=1)
-    rows = np.arange(r.shape[0])
+    rows = np.arange(spectrum_in.shape[0])
     delta = np.clip(parabolic_offset(*(np.log(mag[rows, k - lo + 1 + j] + 1e-300) for j in (-1, 0, 1))), -0.5, 0.5)
     f = (k + delta) / n_fft
-    # DTFT phase at f, with p[n] at time n + 0.5, from the bin at k: shift by the frequency step times
-    # the centroid time.
+    # The phase of the line is referred to the transitions' centroid, which keeps it right between FFT bins (the
+    # reply need not fill the window): the DTFT phase at f, with p[n] at time n + 0.5, from the bin at k.
     phase = np.angle(spec[rows, k].astype(np.complex128)) - 2 * np.pi * (f - k / n_fft) * centre - np.pi * f
     period = 1.0 / f
-    first = np.mod(-phase / (2 * np.pi * f), period)
-    return period, first
-
-
-def _half_sums(chips: np.ndarray, m: int) -> np.ndarray:
-    """(G, n_chips) -> (G, n_symbols, 2): chips correlated with the subcarrier per half symbol."""
-    g, n = chips.shape
-    end = n // m * m
-    # Subcarrier chips +1, -1, +1, ... by strided slices (numpy reduces over a short axis slowly).
-    halves = chips[:, 0:end:m].copy()
-    for j in range(1, m):
-        (np.subtract if j % 2 else np.add)(halves, chips[:, j:end:m], out=halves)
-    n_sym = halves.shape[1] // 2
-    return halves[:, : 2 * n_sym].reshape(g, n_sym, 2)
-
-
-def _hard_rows(u: np.ndarray, m: int) -> np.ndarray:
-    same = np.signbit(u[:, :, 0]) == np.signbit(u[:, :, 1])
-    return (same if m == 1 else ~same).astype(np.uint8)
-
-
-def _percentile_rows(a: np.ndarray, q: float) -> np.ndarray:
-    """``np.percentile(a, 100 q, axis=1)`` (linear interpolation) from a partition at the two ranks only."""
-    v = (a.shape[1] - 1) * q
-    lo = int(np.floor(v))
-    hi = min(lo + 1, a.shape[1] - 1)
-    part = np.partition(a, [lo, hi], axis=1)
-    return part[:, lo] + (part[:, hi] - part[:, lo]) * (v - lo)
-
-
-def _bits_to_int_rows(bits: np.ndarray) -> np.ndarray:
-    return bits.astype(np.int64) @ (1 << np.arange(bits.shape[1] - 1, -1, -1))
-
-
-def _gate_step(
-    chips: np.ndarray, across: np.ndarray, template: np.ndarray, polarity: np.ndarray, start: np.ndarray,
-    period: np.ndarray, line: tuple[np.ndarray, ...],
-) -> tuple[np.ndarray, np.ndarray]:
-    """One early-late correction of start and chip length from the chip integrals ``chips`` (G, n_t) and
-    ``across`` (G, n_t - 1), the integrals from the middle of each chip to the middle of the next.
-
-    At an edge between chips k - 1 and k of the template, the integrals over the half chips either side
-    measure how late the true edge is: tau = (left x t[k-1] - right x t[k]) / (2 A) = (left + right) x
-    t[k-1] / (2 A), as t[k] = -t[k-1]. A straight line through tau against the edge index corrects start
-    (offset) and chip length (slope). ``line``: :func:`_edge_fit` of the template.
-    """
-    edge_sign, k, s0, s1, det = line
-    n_t = template.shape[1]
-    amp = np.maximum(polarity * np.einsum("gt,gt->g", chips, template) / (n_t * period), 1e-300)
-    tau = across * edge_sign
-    tau *= (polarity / (2.0 * amp))[:, None]
-    half = 0.5 * period[:, None]
-    # Clipped by minimum and maximum: np.clip's wrapper costs more than the two passes here.
-    np.minimum(tau, half, out=tau)
-    np.maximum(tau, -half, out=tau)
-    t0, t1 = tau.sum(axis=1), tau @ k
-    slope = (s0 * t1 - s1 * t0) / det
-    offset = (t0 - slope * s1) / s0
-    return start + offset, period + slope
-
-
-def _edge_fit(template: np.ndarray) -> tuple[np.ndarray, ...]:
-    """The template's chip before each edge (0 where there is none), and the least-squares sums of a
-    line over the edge indices."""
-    k = np.arange(1, template.shape[1], dtype=np.float64)
-    # Chips are +/-1: half the step is the chip before an edge, and 0 where there is none.
-    edge_sign = template[:, :-1] - template[:, 1:]
-    edge_sign *= 0.5
-    w = np.abs(edge_sign)
-    s0 = np.maximum(w.sum(axis=1), 2.0)
-    s1, s2 = w @ k, w @ (k * k)
-    return edge_sign, k, s0, s1, np.maximum(s0 * s2 - s1 * s1, 1e-9)
+    return period, np.mod(-phase / (2 * np.pi * f), period)
 
 
 def _amplitudes(
@@ -225,244 +136,38 @@ def _amplitudes(
     return np.einsum("gt,gt->g", raw - mean_x[:, None], centred) / power
 
 
-def _preamble_search(
-    c: np.ndarray, energy: np.ndarray, high: np.ndarray, pre: np.ndarray, last: np.ndarray, accept: float,
-    n_lags: int,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """The reply's first chip, quality and polarity per row from the chips ``c`` correlated with the preamble
-    ``pre`` at lags 0 .. n_lags - 1, and whether more lags could change them (False where they could).
-
-    The first lag whose normalised correlation reaches ``accept`` opens a look over a quarter preamble for
-    the best one; without such a lag, the best of all. A lag must also hold 0.6 of the row's high chip
-    energy ``high`` (its ``energy`` per lag: the preamble lies inside the reply), so that noise just
-    before the reply cannot match a short (FM0) preamble by chance. ``last``: each row's last lag.
-    """
-    n_pre = pre.size
-    # By FFT, all rows at once ("valid" part only).
-    n_corr = fast_len(n_lags + n_pre - 1)
-    spectrum = sfft.rfft(c[:, : n_lags + n_pre - 1], n_corr, axis=1)
-    spectrum *= np.conj(sfft.rfft(pre.astype(np.float64), n_corr))
-    corr = sfft.irfft(spectrum, n_corr, axis=1)[:, :n_lags]
-    e = energy[:, :n_lags]
-    norm = np.abs(corr) / np.sqrt(np.maximum(e, 1e-300) * n_pre)
-    norm *= np.arange(n_lags)[None, :] <= last[:, None]
-    hits = (norm >= accept) & (e >= 0.6 * high[:, None])
-    found = hits.any(axis=1)
-    k_first = np.where(found, np.argmax(hits, axis=1), np.argmax(norm, axis=1))
-    span = max(n_pre // 4, 1)
-    look = np.minimum(k_first[:, None] + np.arange(span), n_lags - 1)
-    k0 = np.take_along_axis(look, np.argmax(np.take_along_axis(norm, look, axis=1), axis=1)[:, None], axis=1)[:, 0]
-    rows = np.arange(c.shape[0])
-    sure = (found & (k_first + span <= n_lags)) | (n_lags == energy.shape[1])
-    return k0, norm[rows, k0], np.where(corr[rows, k0] >= 0, 1.0, -1.0), sure
+def _decode(acq: _Acquired, fmt: ReplyFormat, total_chips: int, expect: str | None,
+            accept: float) -> tuple[np.ndarray, ...]:
+    """Each row's first reply after its clock, by :func:`polo.sdr.kernels.decoder.decode_rows`."""
+    pre = preamble_chips(m=fmt.m, trext=fmt.trext).astype(np.float64)
+    # The preamble's last half symbol: its level starts the tail's encoding and sets the trellis' first state.
+    last_level = float(pre[-fmt.m])
+    branch_levels, source = transition_tables(fmt.m)
+    return kernels.decode_rows(acq.integrals, acq.n, acq.lengths, acq.noise, acq.period, acq.first, total_chips,
+                               pre, last_level, fmt.m, branch_levels, source, initial_state(last_level), accept,
+                               _EXPECT[expect], SHORTEST_EPC_BITS, MAX_REPLY_BITS)
 
 
-def _acquire(
-    windows: list[np.ndarray], blank: list[np.ndarray] | None, lengths: np.ndarray, n: int, q: int,
-    chip_q: float, fmt: ReplyFormat, blf_tolerance: float,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Rows (padded to ``n``) projected on the modulation's axis, the noise power across it, and the
-    spectral clock: (r, noise, chip length, first chip edge), in blocks of ``q`` samples."""
-    b = len(windows)
-    symbol_q = fmt.m * 2 * chip_q
-    # Single precision up to the projection (memory traffic dominates); running sums in double after it.
-    # Each row less its mean, zeros after it; valid where inside the window and not blanked.
-    raw = np.zeros((b, n), dtype=np.complex64)
-    valid = np.zeros((b, n), dtype=bool)
-    for i, w in enumerate(windows):
-        raw[i, : lengths[i]] = block_mean(w, q)
-        valid[i, : lengths[i]] = True if blank is None else ~block_any(blank[i], q)
-    mean = (raw.sum(axis=1, dtype=np.complex128) / np.maximum(lengths, 1)).astype(np.complex64)
-    for i, row_mean in enumerate(mean):
-        raw[i, : lengths[i]] -= row_mean
-    # High-pass over a symbol (Miller, which has no content below the subcarrier) or four (FM0): takes out
-    # the carrier (also a slowly rotating one, under CFO), its settling after a command and the slot steps.
-    # Blanked samples are zeroed after it: zeroing first would turn the carrier into steps at their edges.
-    hp = _highpass_rows(raw, int(round(symbol_q * (1 if fmt.m > 1 else 4))))
-    del raw  # large temporaries go as soon as they are used up: their memory is reused, not faulted in anew
-    np.copyto(hp, 0, where=~valid)
-    lag = max(int(round(chip_q)), 1)
-    d = hp[:, lag:] - hp[:, :-lag]
-    d *= d
-    m2 = d.sum(axis=1, dtype=np.complex128)
-    del d
-    hp *= np.exp(-0.5j * np.angle(m2)).astype(np.complex64)[:, None]
-    # The projection on the modulation's axis, and the noise power across it.
-    r = np.ascontiguousarray(hp.real)
-    noise = np.square(hp.imag).sum(axis=1, dtype=np.float64) / np.maximum(lengths, 1)
-    del hp
-    period, first = _spectral_clock_rows(r, valid, chip_q, blf_tolerance)
-    return r, noise, period, first
-
-
-def _decode_pass(
-    windows: list[np.ndarray], r: np.ndarray, lengths: np.ndarray, noise: np.ndarray, period: np.ndarray,
-    first: np.ndarray, total_chips: int, *, fmt: ReplyFormat, q: int, expect: str | None, accept: float,
-    with_amplitude: bool,
-) -> list[WindowDecode | None]:
-    """:func:`decode_windows` after the clock, for rows of ``r`` whose clock (chip length ``period``, first
-    edge ``first``) is known; ``total_chips`` the chips of the longest row of all passes."""
-    b = len(windows)
-    integ = _Rows(r)
-    rows = np.arange(b)
-    pre = preamble_chips(m=fmt.m, trext=fmt.trext)
-    n_pre = pre.size
-    counts = np.floor((lengths - first) / period).astype(np.int64) - 1
-    # Integrals at every half chip of the clock, from a chip before the first edge to three after the last
-    # counted chip: the chips, and the first timing of every decode below (a reply starts on a chip edge
-    # of the clock, one chip either side at most).
-    n_half = 2 * (total_chips + 4) + 1
-    halfgrid = integ.grid(rows, first - period, 0.5 * period, n_half)
-    # Chip integrals of the clock, and the integrals between consecutive chip middles (the early-late
-    # gates), unmasked: the first timing of every decode takes its rows' spans of both.
-    c_all = np.diff(halfgrid[:, 2::2], axis=1)
-    across_all = np.diff(halfgrid[:, 1::2], axis=1)
-    c = c_all[:, :total_chips] * (np.arange(total_chips)[None, :] < counts[:, None])
-    cs2 = np.zeros((b, total_chips + 1))
-    np.cumsum(c * c, axis=1, out=cs2[:, 1:])
-    energy = cs2[:, n_pre:] - cs2[:, :-n_pre]
-    # A window follows its detected burst, so its reply starts within its first chips: the lags of two
-    # preambles are searched first, all of them only in the rows without a match there.
-    last = counts - n_pre
-    high = _percentile_rows(energy, 0.9)
-    k0, quality, polarity, sure = _preamble_search(c, energy, high, pre, last, accept, min(2 * n_pre, energy.shape[1]))
-    again = np.flatnonzero(~sure)
-    if again.size:
-        k0[again], quality[again], polarity[again], _ = _preamble_search(
-            c[again], energy[again], high[again], pre, last[again], accept, energy.shape[1]
+def _window_decodes(windows: list[np.ndarray], acq: _Acquired, decoded: tuple[np.ndarray, ...], fmt: ReplyFormat,
+                    with_amplitude: bool) -> list[WindowDecode | None]:
+    """The decoded rows as :class:`WindowDecode`, back at the windows' own sample rate (block j stands for raw
+    samples jq .. jq + q - 1)."""
+    n_bits, bits, start, period, quality, crc, is_epc = decoded
+    q = acq.q
+    at = start * q + 0.5 * (q - 1)
+    amplitude = np.full(len(windows), np.nan + 0j)
+    if with_amplitude:
+        for size in np.unique(n_bits[n_bits > 0]).tolist():
+            sel = np.flatnonzero(n_bits == size)
+            template = reply_chips_rows(bits[sel, :size], m=fmt.m, trext=fmt.trext).astype(np.float64)
+            amplitude[sel] = _amplitudes(windows, sel, at[sel], period[sel] * q, template)
+    results: list[WindowDecode | None] = [None] * len(windows)
+    for i in np.flatnonzero(n_bits > 0).tolist():
+        results[i] = WindowDecode(
+            kind="EPC" if is_epc[i] else "RN16", bits=bits[i, : n_bits[i]].copy(), start=float(at[i]),
+            chip_samples=float(period[i] * q), quality=float(quality[i]), amplitude=complex(amplitude[i]),
+            noise=float(acq.noise[i] * q), crc_ok=None if crc[i] < 0 else bool(crc[i]),
         )
-    start = first + k0 * period
-    chips_per_symbol = 2 * fmt.m
-
-    def refine(
-        sel: np.ndarray, k: np.ndarray, pol: np.ndarray, n_bits: int
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Refined start and chip length, and the hard decisions at the first timing, for the rows
-        ``sel``, the reply first taken to start at their clock's chip edge ``k``.
-
-        The timing is refined over the whole reply by two early-late steps (the gate is linear only
-        within half a chip) against the hard decisions at the first timing.
-        """
-        n_t = n_pre + (n_bits + 1) * chips_per_symbol
-        per = period[sel]
-        st = first[sel] + k * per
-        # Chip k + j of the clock is chip j of the reply; the gate across its edge with chip j + 1 is column
-        # k + j + 1 of across_all (whose first column straddles the clock's first edge).
-        at = (sel * c_all.shape[1] + k)[:, None] + np.arange(n_t)
-        chips = c_all.take(at)
-        guess = _hard_rows(_half_sums(pol[:, None] * chips[:, n_pre : n_pre + n_bits * chips_per_symbol], fmt.m), fmt.m)
-        template = reply_chips_rows(guess, m=fmt.m, trext=fmt.trext).astype(np.float64)
-        line = _edge_fit(template)
-        st, per = _gate_step(chips, across_all.take(at[:, 1:]), template, pol, st, per, line)
-        g = integ.grid(sel, st, 0.5 * per, 2 * n_t + 1)
-        # The chip bounds are the even points, each gate's outer points the odd ones either side of its edge.
-        st, per = _gate_step(np.diff(g[:, 0::2], axis=1), g[:, 3::2] - g[:, 1:-2:2], template, pol, st, per, line)
-        return st, per, guess
-
-    def viterbi_at(
-        sel: np.ndarray, st: np.ndarray, per: np.ndarray, pol: np.ndarray, n_bits: int
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """Viterbi bits and the reply's chips (times polarity) for the rows ``sel`` at their timing."""
-        chips = pol[:, None] * integ.chips(sel, st, per, n_pre + (n_bits + 1) * chips_per_symbol)
-        return viterbi_rows(_half_sums(chips[:, n_pre:], fmt.m), fmt.m, state0)[:, :n_bits], chips
-
-    def decode_epc(
-        sel: np.ndarray, k: np.ndarray, pol: np.ndarray, n_bits: int
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Bits, start, chip length and CRC-16 check of EPC replies (see ``refine``).
-
-        Hard decisions whose CRC-16 holds are the bits the tag sent (barring a 2^-16 coincidence), so the
-        Viterbi runs only on the rows where it fails.
-        """
-        st, per, bits = refine(sel, k, pol, n_bits)
-        good = crc16_ok_rows(bits)
-        redo = np.flatnonzero(~good)
-        if redo.size:
-            bits[redo] = viterbi_at(sel[redo], st[redo], per[redo], pol[redo], n_bits)[0]
-            good[redo] = crc16_ok_rows(bits[redo])
-        return bits, st, per, good
-
-    ok = quality >= accept
-    ok &= start + (n_pre + (RN16_BITS + 1) * chips_per_symbol) * period <= lengths
-    # The first 16 bits' chips are already in c (clipped where no RN16 fits: those rows are not decoded).
-    head_at = np.minimum((k0 + n_pre)[:, None] + np.arange(RN16_BITS * chips_per_symbol), total_chips - 1)
-    head = _hard_rows(_half_sums(polarity[:, None] * np.take_along_axis(c, head_at, axis=1), fmt.m), fmt.m)
-    if expect is None:
-        # An RN16 ends with its dummy 1 and the tag stays quiet for T2 >= 3 Tpri (6 chips); an EPC reply goes
-        # on. The window follows the detected burst, so it must also hold at least the shortest EPC reply
-        # (PC + one word + CRC-16, then the dummy 1); in such a window only a clearly quiet tail is an RN16.
-        # Energies per chip from the running sum of squared chip integrals (noise adds noise x period).
-        k_end = k0 + n_pre + (RN16_BITS + 1) * chips_per_symbol
-        top = cs2.shape[1] - 1
-        body = (cs2[rows, np.minimum(k_end, top)] - cs2[rows, k0]) / np.maximum(k_end - k0, 1)
-        tail = (cs2[rows, np.minimum(k_end + 6, top)] - cs2[rows, np.minimum(k_end + 1, top)]) / 5.0
-        chip_noise = noise * period
-        shortest_epc = start + (n_pre + (SHORTEST_EPC_BITS + 1) * chips_per_symbol) * period
-        is_epc = (tail - chip_noise > 0.1 * (body - chip_noise)) & (shortest_epc <= lengths)
-    else:
-        is_epc = np.full(b, expect == "EPC")
-    words = _bits_to_int_rows(head[:, :PC_LENGTH_BITS])
-    n_bits_rows = np.where(is_epc, 16 + 16 * words + 16, RN16_BITS)
-    results: list[WindowDecode | None] = [None] * b
-    state0 = initial_state(float(_half_sums(pre[None, :].astype(np.float64), fmt.m)[0, -1, 1]))
-    for n_bits in np.unique(n_bits_rows[ok]).tolist():
-        sel = rows[ok & (n_bits_rows == n_bits)]
-        n_total = n_pre + (n_bits + 1) * chips_per_symbol
-        fits = start[sel] + n_total * period[sel] * 1.005 <= lengths[sel]
-        sel = sel[fits]
-        if sel.size == 0:
-            continue
-        if n_bits == RN16_BITS:
-            # No CRC: keep, of the acquired alignment and the two inverted ones a chip either side (where
-            # a Miller preamble also matches), the one whose decoded reply explains the window best. The
-            # three are decoded together, one block of rows each.
-            size = sel.size
-            offsets = np.repeat([0, -1, 1], size)
-            pol3 = np.tile(polarity[sel], 3) * np.where(offsets, -1.0, 1.0)
-            sel3 = np.tile(sel, 3)
-            st3, per3, _ = refine(sel3, np.tile(k0[sel], 3) + offsets, pol3, n_bits)
-            bits3, chips3 = viterbi_at(sel3, st3, per3, pol3, n_bits)
-            score = np.einsum("gt,gt->g", chips3, reply_chips_rows(bits3, m=fmt.m, trext=fmt.trext)).reshape(3, size)
-            cols = np.arange(size)
-            best = np.zeros(size, dtype=np.int64)
-            for candidate in (1, 2):
-                best[score[candidate] > score[best, cols]] = candidate
-            pick = best * size + cols
-            bits, st, per = bits3[pick], st3[pick], per3[pick]
-            crc: list[bool | None] = [None] * size
-        else:
-            bits, st, per, good = decode_epc(sel, k0[sel], polarity[sel], n_bits)
-            # A Miller preamble also matches, inverted, one chip off (the subcarrier's period): where the
-            # CRC fails, try those alignments before giving up.
-            bad = np.flatnonzero(~good)
-            for shift, flip in ((-1, -1.0), (1, -1.0), (-1, 1.0), (1, 1.0)):
-                if bad.size == 0:
-                    break
-                rows_b = sel[bad]
-                b2, st2, per2, fixed = decode_epc(rows_b, k0[rows_b] + shift, flip * polarity[rows_b], n_bits)
-                bits[bad[fixed]], st[bad[fixed]], per[bad[fixed]] = b2[fixed], st2[fixed], per2[fixed]
-                good[bad[fixed]] = True
-                bad = bad[~fixed]
-            crc = good.tolist()
-        amplitude = (
-            _amplitudes(
-                windows, sel, st * q + 0.5 * (q - 1), per * q,
-                reply_chips_rows(bits, m=fmt.m, trext=fmt.trext).astype(np.float64),
-            )
-            if with_amplitude
-            else np.full(sel.size, np.nan + 0j)
-        )
-        kind = "EPC" if bool(is_epc[sel[0]]) else "RN16"
-        # Back to the windows' own sample rate: block j stands for raw samples jq .. jq + q - 1.
-        fields = zip(
-            sel.tolist(), bits, (st * q + 0.5 * (q - 1)).tolist(), (per * q).tolist(), quality[sel].tolist(),
-            amplitude.tolist(), (noise[sel] * q).tolist(), crc, strict=True,
-        )
-        for i, row_bits, at, chip_samples, qual, amp, noise_i, crc_i in fields:
-            results[i] = WindowDecode(
-                kind=kind, bits=row_bits.copy(), start=at, chip_samples=chip_samples, quality=qual,
-                amplitude=complex(amp), noise=noise_i, crc_ok=crc_i,
-            )
     return results
 
 
@@ -476,41 +181,44 @@ def decode_windows(
     blf_tolerance: float = 0.12,
     accept: float = 0.6,
     with_amplitude: bool = True,
-    rows_per_pass: int = 40,
 ) -> list[WindowDecode | None]:
-    """Decode the first reply of every window (complex samples, DC allowed); None where there is none.
+    """Decode the first reply of every window (complex samples, DC allowed).
 
-    ``with_amplitude`` adds the complex modulation constant of each reply (one more pass over it).
-    The windows go through in passes of ``rows_per_pass``, so that the arrays of a pass stay in the
-    CPU's caches; all passes share the padded lengths (FFT sizes), so a window's decode does not depend
-    on the pass it is in.
+    Parameters
+    ----------
+    windows : list of ndarray, complex, shape (n_i,)
+        Baseband samples at ``sample_rate_hz``, each holding a reply near its start (a detected burst).
+    fmt : ReplyFormat
+        The tags' encoding, BLF and pilot.
+    sample_rate_hz : float
+        The windows' sample rate, in Hz.
+    expect : {None, "RN16", "EPC"}
+        The replies' kind when the caller knows it (after a Query or an ACK); None finds it from the window.
+    blank : list of ndarray, bool, shape (n_i,), optional
+        Samples to ignore in each window (the reader's commands).
+    blf_tolerance : float
+        Relative BLF error searched for the clock (Gen2's FrT).
+    accept : float
+        Normalised preamble correlation (0-1) a reply must reach.
+    with_amplitude : bool
+        Also fit each reply's complex modulation constant (one more pass over it).
+
+    Returns
+    -------
+    list of WindowDecode or None, length len(windows)
+        Each window's first reply (times in samples of the window), None where there is none.
     """
     if not windows:
         return []
-    fs = sample_rate_hz
-    chip = fs / (2.0 * fmt.blf_hz)
+    chip = sample_rate_hz / (2.0 * fmt.blf_hz)
     q = max(int(chip // 4), 1)
-    lengths = np.array([w.size // q for w in windows])
-    n = int(lengths.max())
-    b = len(windows)
+    n = max(w.size for w in windows) // q
     chip_q = chip / q
     if n < 8 * chip_q:
-        return [None] * b
-    n_passes = -(-b // rows_per_pass)
-    passes = [slice(b * j // n_passes, b * (j + 1) // n_passes) for j in range(n_passes)]
-    parts = [
-        _acquire(windows[p], None if blank is None else blank[p], lengths[p], n, q, chip_q, fmt, blf_tolerance)
-        for p in passes
-    ]
-    period, first = np.concatenate([part[2] for part in parts]), np.concatenate([part[3] for part in parts])
+        return [None] * len(windows)
+    acq = _acquire(windows, blank, fmt, q, n, chip_q, blf_tolerance)
     n_pre = preamble_chips(m=fmt.m, trext=fmt.trext).size
-    total_chips = int(max((np.floor((lengths - first) / period).astype(np.int64) - 1).max(), 0))
+    total_chips = int(max((np.floor((acq.lengths - acq.first) / acq.period).astype(np.int64) - 1).max(), 0))
     if total_chips < n_pre:
-        return [None] * b
-    results: list[WindowDecode | None] = []
-    for p, (r, noise, _, _) in zip(passes, parts, strict=True):
-        results += _decode_pass(
-            windows[p], r, lengths[p], noise, period[p], first[p], total_chips, fmt=fmt, q=q, expect=expect,
-            accept=accept, with_amplitude=with_amplitude,
-        )
-    return results
+        return [None] * len(windows)
+    return _window_decodes(windows, acq, _decode(acq, fmt, total_chips, expect, accept), fmt, with_amplitude)

@@ -73,7 +73,30 @@ def demodulate_zc(
     preamble_before: int | None = None,
     accept: float = 0.6,
 ) -> Demodulated | None:
-    """Zero-crossing demodulator (see module doc); None when the window holds no complete reply."""
+    """Zero-crossing demodulator (see module doc).
+
+    Parameters
+    ----------
+    r : ndarray, float, shape (n,)
+        The window projected on the modulation's axis (:func:`polo.sdr.gen2.chips.project_real`).
+    fmt : ReplyFormat
+        The tags' encoding, BLF and pilot.
+    sample_rate_hz : float
+        The window's rate, in Hz.
+    n_bits : int
+        Data bits the reply carries (16 for an RN16; PC + EPC + CRC-16 for an EPC reply).
+    blf_tolerance : float
+        Relative BLF error searched for the clock.
+    preamble_before : int, optional
+        The preamble must start before this sample (the window may hold a second reply).
+    accept : float
+        Normalised hard-chip preamble correlation (0-1) a reply must reach.
+
+    Returns
+    -------
+    Demodulated or None
+        The reply (times in samples of ``r``), None when the window holds no complete reply.
+    """
     nominal = sample_rate_hz / (2.0 * fmt.blf_hz)
     width = max(int(round(0.8 * nominal)), 1)
     # Moving average over most of a chip (the chip's matched filter) before looking for sign changes;

@@ -153,6 +153,18 @@ def decode_commands(envelope: np.ndarray, *, sample_rate_hz: float) -> list[Read
 
     Levels come from the envelope itself (CW = 90th percentile, low = 0.5th percentile), so the scale is
     arbitrary; edges are located to a fraction of a sample by linear interpolation at mid level.
+
+    Parameters
+    ----------
+    envelope : ndarray, float, shape (n,)
+        The carrier's amplitude at ``sample_rate_hz`` (any scale).
+    sample_rate_hz : float
+        The envelope's rate, in Hz.
+
+    Returns
+    -------
+    list of ReaderFrame
+        The commands found (times in seconds from the envelope's first sample), in time order.
     """
     env = np.asarray(envelope, dtype=np.float64).ravel()
     if env.size < 3:

@@ -173,7 +173,28 @@ def reply_waveforms(
     time_offset_s: list[float],
 ) -> list[np.ndarray]:
     """:func:`reply_waveform` of many replies (replies of one length are encoded together; each group's
-    waveforms are views of one array, held in one repeat)."""
+    waveforms are views of one array, held in one repeat).
+
+    Parameters
+    ----------
+    bits : list of ndarray, uint8, shape (n_bits_i,)
+        Each reply's data bits (without the dummy 1).
+    blf_hz : list of float
+        Each reply's actual BLF, in Hz (a tag's BLF error included).
+    m : int
+        1 (FM0) or 2, 4, 8 (Miller-M).
+    trext : bool
+        The long pilot.
+    sample_rate_hz : float
+        The rate to sample at, in Hz.
+    time_offset_s : list of float
+        Each reply's time of its sample 0 after its first edge, in seconds.
+
+    Returns
+    -------
+    list of ndarray, float64, shape (n_samples_i,)
+        Each reply's reflection state (+1/-1), pilot through the dummy 1.
+    """
     out: list[np.ndarray] = [np.zeros(0)] * len(bits)
     for same, chips, edges, n in _encoded_groups(bits, blf_hz, m, trext, sample_rate_hz, time_offset_s):
         flat = np.repeat(chips.ravel(), np.diff(edges, axis=1).ravel())

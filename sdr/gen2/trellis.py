@@ -56,6 +56,13 @@ def _incoming(m: int) -> np.ndarray:
 _INCOMING = {m: _incoming(m) for m in (1, 2, 4, 8)}
 
 
+def transition_tables(m: int) -> tuple[np.ndarray, np.ndarray]:
+    """The trellis as (half levels (8, 2), source state (8,)) of its transitions: transitions j and 4 + j are the
+    first and the second into state j (every state has exactly two predecessors)."""
+    pairs = _INCOMING[m].T.ravel()
+    return _TABLES[m][0].reshape(8, 2)[pairs], pairs >> 1
+
+
 def viterbi_rows(u: np.ndarray, m: int, start_state: int) -> np.ndarray:
     """ML bit sequences for rows of half-symbol values u (G, n, 2) from a known start state: (G, n).
 
@@ -63,13 +70,10 @@ def viterbi_rows(u: np.ndarray, m: int, start_state: int) -> np.ndarray:
     predecessors), so the Python loop is over symbols, not over replies. A state's low bit is the bit
     that led to it, so the trace back only follows predecessors.
     """
-    out, _ = _TABLES[m]
     g, n, _ = u.shape
-    # Rows j and 4 + j: the first and the second transition into state j. States run along the first
-    # axis, rows along the last, so every step works on contiguous blocks.
-    pairs = _INCOMING[m].T.ravel()
-    branch = out.reshape(8, 2)[pairs] @ np.ascontiguousarray(u.transpose(1, 2, 0))
-    source = pairs >> 1
+    # States run along the first axis, rows along the last, so every step works on contiguous blocks.
+    levels, source = transition_tables(m)
+    branch = levels @ np.ascontiguousarray(u.transpose(1, 2, 0))
     metric = np.full((4, g), -np.inf)
     metric[start_state] = 0.0
     take = np.empty((n, 4, g), dtype=bool)

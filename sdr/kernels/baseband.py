@@ -7,7 +7,8 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from polo.sdr.slots import SlotAlignment, carrier_model
+from polo.sdr.carrier_transient import carrier_model
+from polo.sdr.slots import SlotAlignment
 
 # Samples per entry of the tone's coarse table: exp(j omega n) = outer[n // ROTATOR_BLOCK] inner[n % ROTATOR_BLOCK].
 ROTATOR_BLOCK = 4096

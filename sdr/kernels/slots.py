@@ -1,5 +1,6 @@
-"""Slot alignment's passes over the samples: per-slot sums of the free carrier, edge energy in windows around
-predicted boundaries, the reader's command mask (see :mod:`polo.sdr.slots` for what each means)."""
+"""Slot alignment's passes over the samples: per-slot sums of the free carrier, the edge energy (over the stream
+and in windows around predicted boundaries), the fit of the grid on the edges, the fold's spread (see
+:mod:`polo.sdr.slots` for what each means)."""
 
 from __future__ import annotations
 
@@ -88,86 +89,6 @@ def edge_windows(x: np.ndarray, busy: np.ndarray, dec: int, centre: np.ndarray, 
 
 
 @numba.njit(cache=True, nogil=True)
-def command_mask(x: np.ndarray, threshold: float, max_gap: int, margin: int) -> np.ndarray:
-    """True from ``margin`` before the first to ``margin`` after the last sample of every run of samples with
-    power below ``threshold`` whose gaps are at most ``max_gap``; runs whose margins touch are one."""
-    n = x.size
-    mask = np.zeros(n, dtype=np.bool_)
-    first = -1
-    last = -1
-    end = 0  # one past the mask written so far
-    for i in range(n):
-        p = x[i].real * x[i].real + x[i].imag * x[i].imag
-        if p < threshold:
-            if first >= 0 and i - last > max_gap:
-                end = _fill(mask, first - margin, last + margin + 1, end)
-                first = i
-            elif first < 0:
-                first = i
-            last = i
-    if first >= 0:
-        _fill(mask, first - margin, last + margin + 1, end)
-    return mask
-
-
-@numba.njit(cache=True, nogil=True)
-def _fill(mask: np.ndarray, a: int, b: int, end: int) -> int:
-    """Set mask[a:b] (clipped; from ``end`` on, what is before is set already); the new end."""
-    a = min(max(a, end, 0), mask.size)
-    b = min(max(b, 0), mask.size)
-    for i in range(a, b):
-        mask[i] = True
-    return max(end, b)
-
-
-@numba.njit(cache=True, nogil=True)
-def piecewise_levels(starts: np.ndarray, levels: np.ndarray, n: int) -> np.ndarray:
-    """The carrier as its slot levels: ``levels[k]`` over [starts[k], starts[k + 1]), the first level before the
-    first slot and the last after the last (complex64, n samples)."""
-    model = np.empty(n, dtype=np.complex64)
-    model[: min(max(starts[0], 0), n)] = levels[0]
-    for k in range(levels.size):
-        model[min(max(starts[k], 0), n) : min(max(starts[k + 1], 0), n)] = levels[k]
-    model[min(max(starts[-1], 0), n) :] = levels[-1]
-    return model
-
-
-@numba.njit(cache=True, nogil=True)
-def transient_shape(y: np.ndarray, model: np.ndarray, hard: np.ndarray, frac: np.ndarray, weight: np.ndarray,
-                    span: int, phases: int) -> np.ndarray:
-    """Weighted LS mean of (y - model) / step around every boundary ``hard`` (weights |step|^2, ``weight`` =
-    conj(step) or 0), per boundary phase ``frac`` and offset -span .. span: (phases, 2 span + 1)."""
-    width = 2 * span + 1
-    sums = np.zeros((phases, width), dtype=np.complex128)
-    total = np.zeros(phases)
-    for i in range(hard.size):
-        w = complex(weight[i])
-        total[frac[i]] += w.real * w.real + w.imag * w.imag
-        row = sums[frac[i]]
-        ys = y[hard[i] - span : hard[i] + span + 1]
-        ms = model[hard[i] - span : hard[i] + span + 1]
-        for o in range(width):
-            row[o] += (complex(ys[o]) - complex(ms[o])) * w
-    for f in range(phases):
-        if total[f] > 0:
-            for o in range(width):
-                sums[f, o] /= total[f]
-    return sums
-
-
-@numba.njit(cache=True, nogil=True)
-def add_transients(model: np.ndarray, hard: np.ndarray, frac: np.ndarray, step: np.ndarray, shape: np.ndarray,
-                   span: int) -> None:
-    """model[hard[i] + o] += step[i] shape[frac[i], o] for o in -span .. span (in place; windows may overlap)."""
-    for i in range(hard.size):
-        s = complex(step[i])
-        row = shape[frac[i]]
-        ms = model[hard[i] - span : hard[i] + span + 1]
-        for o in range(2 * span + 1):
-            ms[o] += s * row[o]
-
-
-@numba.njit(cache=True, nogil=True)
 def edge_energy(x: np.ndarray, busy: np.ndarray, dec: int, width: int, radius: int) -> np.ndarray:
     """|mean(right window) - mean(left window)|^2 at every n of the stream of means of ``dec`` samples (windows
     of ``width`` means; zero where a window leaves the stream or within ``radius`` means of a busy one)."""
@@ -194,3 +115,110 @@ def edge_energy(x: np.ndarray, busy: np.ndarray, dec: int, width: int, radius: i
         v = (c[i + width] - c[i]) / width - (c[i] - c[i - width]) / width
         e[i] = v.real * v.real + v.imag * v.imag
     return e
+
+
+@numba.njit(cache=True, nogil=True)
+def _edge_pass(win: np.ndarray, mid: np.ndarray, centre: np.ndarray, k: np.ndarray,
+               width: int) -> tuple[float, float, float, float, float, float, int]:
+    """One weighted LS line through the edge centroids of the windows ``win`` (rows about ``centre``, offsets
+    -width .. width) against the slot numbers ``k``, each weighted by its energy over the floor (the median of
+    the midpoints' ``mid``): (period, first, contrast, k_mean, se_samples, se_period, edges with weight)."""
+    rows = win.shape[0]
+    floor = np.median(mid) * win.shape[1]
+    weight = np.empty(rows)
+    measured = np.empty(rows)
+    strength_total = 0.0
+    edges = 0
+    for r in range(rows):
+        strength = 0.0
+        moment = 0.0
+        for j in range(win.shape[1]):
+            strength += win[r, j]
+            moment += win[r, j] * (j - width)
+        strength_total += strength
+        weight[r] = max(strength - floor, 0.0)
+        edges += weight[r] > 0
+        measured[r] = centre[r] + moment / max(strength, 1e-300)
+    total = 0.0
+    wk = 0.0
+    wm = 0.0
+    for r in range(rows):
+        total += weight[r]
+        wk += weight[r] * k[r]
+        wm += weight[r] * measured[r]
+    if edges < 3:
+        return 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, edges
+    k_mean = wk / total
+    m_mean = wm / total
+    sdk2 = 0.0
+    sdkm = 0.0
+    for r in range(rows):
+        dk = k[r] - k_mean
+        sdk2 += weight[r] * dk * dk
+        sdkm += weight[r] * dk * (measured[r] - m_mean)
+    period = sdkm / sdk2
+    first = m_mean - period * k_mean
+    wr2 = 0.0
+    wr2k = 0.0
+    for r in range(rows):
+        dk = k[r] - k_mean
+        v = (weight[r] * (measured[r] - first - period * k[r])) ** 2
+        wr2 += v
+        wr2k += v * dk * dk
+    contrast = (strength_total / rows) / max(np.mean(mid) * win.shape[1], 1e-300)
+    return period, first, contrast, k_mean, np.sqrt(wr2) / total, np.sqrt(wr2k) / sdk2, edges
+
+
+@numba.njit(cache=True, nogil=True)
+def fit_edges(x: np.ndarray, busy: np.ndarray, dec: int, e: np.ndarray, size: int, period: float, first: float,
+              width: int, every: int) -> tuple[float, float, float, float, float, float, int]:
+    """The slot grid fitted on its edges, two passes of :func:`_edge_pass` on every ``every``-th predicted
+    boundary of a stream of ``size`` means of ``dec`` samples: the windows gathered from the edge energy ``e``
+    when it is given (the search), else computed from ``x`` by :func:`edge_windows` (tracking)."""
+    out = (period, first, 0.0, 0.0, 0.0, 0.0, 0)
+    for _ in range(2):
+        k0 = int(np.ceil((width - first) / period))
+        k1 = int((size - width - 1 - first) // period)
+        k = np.arange(k0, max(k1, k0), every).astype(np.float64)
+        centre = np.rint(first + k * period).astype(np.int64)
+        mid = np.minimum(np.maximum(np.rint(centre + period / 2).astype(np.int64), 0), size - 1)
+        if e.size:
+            win = np.empty((centre.size, 2 * width + 1))
+            for r in range(centre.size):
+                win[r] = e[centre[r] - width : centre[r] + width + 1]
+            floor = e[mid]
+        else:
+            win, floor = edge_windows(x, busy, dec, centre, mid, width)
+        out = _edge_pass(win, floor, centre, k, width)
+        if out[6] < 3:
+            return out
+        period, first = out[0], out[1]
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def fold_spread(levels: np.ndarray, valid: np.ndarray, position: np.ndarray, n_frame: int,
+                lags: np.ndarray) -> np.ndarray:
+    """Per frame position, the median of |level[i + lag] - level[i]|^2 over the valid pairs ``lags`` apart (NaN
+    where a position has none)."""
+    per = np.zeros(n_frame, dtype=np.int64)
+    for lag in lags:
+        for i in range(levels.size - lag):
+            if valid[i] and valid[i + lag]:
+                per[position[i]] += 1
+    begin = np.zeros(n_frame + 1, dtype=np.int64)
+    for p in range(n_frame):
+        begin[p + 1] = begin[p] + per[p]
+    d2 = np.empty(begin[n_frame])
+    fill = begin[:n_frame].copy()
+    for lag in lags:
+        for i in range(levels.size - lag):
+            if valid[i] and valid[i + lag]:
+                d = levels[i + lag] - levels[i]
+                d2[fill[position[i]]] = abs(d) ** 2
+                fill[position[i]] += 1
+    out = np.full(n_frame, np.nan)
+    for p in range(n_frame):
+        if per[p]:
+            out[p] = np.median(d2[begin[p] : begin[p + 1]])
+    return out

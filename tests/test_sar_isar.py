@@ -4,11 +4,13 @@ Only the tests read the emulator's truth (true antenna positions, target positio
 
 from __future__ import annotations
 
+import json
 from dataclasses import replace
 
 import numpy as np
 import pytest
 
+from polo.cli.main import main
 from polo.errors import EstimationError, PoloError
 from polo.sar.evaluation import measure_aoa_response
 from polo.sar.isar import IsarConfig, ReferenceReads, isar
@@ -96,3 +98,15 @@ def test_l_second_leg_reanchored_on_the_reference_tags(response):
     moved_err = _errors(moved.targets_m, run.targets_m).mean()
     assert moved_err < 0.6 * _errors(kept.targets_m, run.targets_m).mean()
     assert moved_err < 0.05
+
+
+def test_cli_bench_isar_quick_keys(capsys):
+    """The bench's keys on its cheap set-up (what is timed is the full one: `polo bench isar --json`)."""
+    assert main(["bench", "isar", "--quick", "--repeats", "1", "--json"]) == 0
+    bench = json.loads(capsys.readouterr().out)
+    assert bench["quick"] is True and bench["clock"] == "process_time"
+    assert bench["isar_run_s"] > 0.0 and bench["joint_run_s"] > 0.0
+    assert bench["reads"] > 1000 and bench["reference_tags"] == 16 and bench["targets"] == 8
+    with pytest.raises(SystemExit) as bad:
+        main(["bench", "isar", "--repeats", "0"])
+    assert bad.value.code == 2

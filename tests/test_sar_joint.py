@@ -13,7 +13,7 @@ from polo.sar import kernels, model
 from polo.sar.aoa import PhaseResponse
 from polo.sar.evaluation import measure_aoa_response
 from polo.sar.isar import MIN_REFERENCE_READS, ReferenceReads
-from polo.sar.isar_eval import isar_run, trajectory_mae_m
+from polo.sar.isar_eval import isar_run, path_coverage, trajectory_mae_m
 from polo.sar.isar_sar import IsarSarConfig, isar_sar
 from polo.sar.joint import joint_estimate
 
@@ -69,6 +69,23 @@ def test_joint_uncertainty(line_run, estimates):
     assert sd[0] < sd[len(sd) // 2]
     doc = joint.to_json()
     assert len(doc["targets"]) == len(line_run.targets_m)
+
+
+def test_path_covariance_floor_from_the_reference_tags(config):
+    """In the room the path's local precision alone is overconfident; the floor from the reference tags'
+    residuals brings the reported covariance's coverage of the true error near a Gaussian's."""
+    run = isar_run(3, "line")
+    reports = run.run.reports
+    initial = isar_sar(reports, run.references_m, run.start_m, config, start_t_s=0.0)
+    joint = joint_estimate(reports, run.references_m, run.start_m, initial, config, start_t_s=0.0)
+    floor = joint.antenna_covariance_m2 - joint.antenna_local_covariance_m2
+    assert np.all(np.linalg.eigvalsh(floor) >= -1e-12)
+    trace = np.trace(floor, axis1=1, axis2=2)
+    assert trace[0] < 0.1 * np.median(trace)      # the first read is next to the known start
+    coverage = path_coverage(joint, run)
+    assert coverage["path_local_within_2_sigma"] < 0.7
+    assert 0.7 <= coverage["path_within_2_sigma"] <= 0.97
+    assert coverage["path_within_1_sigma"] <= coverage["path_within_2_sigma"]
 
 
 @pytest.mark.parametrize("response", [PhaseResponse(), PhaseResponse((0.0, 0.1, 1.2, 0.3), 0.3, 2.8)])

@@ -18,16 +18,23 @@ Residuals, all whitened:
 - each read's odometry position, (odo_m - a(t_m) - D(s_m)) / sigma_noise, sigma_noise the declared error
   model's floor;
 - the drift's increments between knots against the growth of the declared drift covariance (the odometry
-  error model as a prior; without a declared covariance, ``fallback_drift_per_m`` of the distance).
+  error model as a prior; without a declared covariance, ``fallback_drift_per_m`` of the distance);
+- optionally, when the locator carries POLO's tag array, each tag's bearings from its per-element channels
+  (`polo.sar.bearings`): wrap(theta_m - (beta_m - atan2(x_tag - a(t_m)))) under a Cauchy loss, whitened by the
+  reference tags' own bearing scatter on ISAR-SAR's path (times the square root of its correlation length: the
+  room's reflections bend neighbouring bearings alike).
 
-Solved by scipy's trust-region least squares with the analytic sparse Jacobian, started from ISAR-SAR. The
-covariance of the estimate is s^2 (J^T J)^-1 at the solution (s^2 the residual variance per degree of freedom):
-per target and per trajectory knot.
+Solved by scipy's trust-region least squares with the analytic sparse Jacobian, started from ISAR-SAR. Each
+target is then searched again in a box around its estimate on the new path (SAR, eq. 12-13) and, with bearings,
+also around the point its bearings triangulate to; the candidate with the lower score (its phases' misfit per
+independent read plus its bearings' misfit) starts a second solve. The covariance of the estimate is s^2 (J^T J)^-1
+at the solution (s^2 the residual variance per degree of freedom, times the residuals' correlation length): per
+target and per trajectory knot.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy import sparse
@@ -37,6 +44,7 @@ from polo.array import SPEED_OF_LIGHT_M_S
 from polo.errors import EstimationError
 from polo.protocol.phase_reports import PhaseReports
 from polo.sar.aoa import PhaseResponse
+from polo.sar.bearings import Bearings, cauchy_residual, predicted_theta_rad, triangulate
 from polo.sar.isar_sar import IsarSarConfig, IsarSarResult, Segment, sar_refine
 from polo.sar.model import psi_gradient
 
@@ -55,8 +63,9 @@ REFERENCE_COHERENCE_SHARE = 0.8
 class JointConfig:
     """Knot spacings of the path (s) and of the drift (m of odometry arc length), the phase noise (rad), the
     loss and its scale (in sigmas), the odometry's noise and drift when the log declares no covariance, the
-    solver's evaluation budget, and the half-width (m) of the box each target is searched in again on the
-    first solution's path."""
+    solver's evaluation budget, the half-width (m) of the box each target is searched in again on the
+    first solution's path, and for bearings: the Cauchy loss's scale (rad), the floor of their sigma (rad), the
+    sigma used when too few reference bearings show it, and that least number."""
 
     knot_s: float = 0.5
     drift_knot_m: float = 1.5
@@ -67,13 +76,19 @@ class JointConfig:
     fallback_drift_per_m: float = 0.05
     max_nfev: int = 40
     reseed_box_m: float = 0.3
+    bearing_loss_scale_rad: float = float(np.deg2rad(5.0))
+    bearing_sigma_floor_rad: float = float(np.deg2rad(0.5))
+    bearing_fallback_sigma_rad: float = float(np.deg2rad(4.0))
+    min_reference_bearings: int = 10
 
 
 @dataclass(frozen=True)
 class JointResult:
     """The estimate: the antenna position of every read (N, 2) and its covariance (N, 2, 2), the path's knots
     (K,) s and (K, 2) m, each target's position (2,) and covariance (2, 2), the targets' coherence and the
-    reasons a target is low-confidence (empty when confident), the rms phase residual and the solver's status."""
+    reasons a target is low-confidence (empty when confident), the rms phase residual, the solver's status,
+    the bearings used with the sigma they were weighted by (0 and NaN without bearings), and the path's local
+    precision alone (N, 2, 2): ``antenna_covariance_m2`` adds the floor the reference tags' residuals show."""
 
     antenna_m: np.ndarray
     antenna_covariance_m2: np.ndarray
@@ -86,6 +101,9 @@ class JointResult:
     phase_rms_rad: float
     success: bool
     warnings: tuple[str, ...] = ()
+    bearings_used: int = 0
+    bearing_sigma_rad: float = float("nan")
+    antenna_local_covariance_m2: np.ndarray = field(default_factory=lambda: np.zeros((0, 2, 2)))
 
     def to_json(self) -> dict:
         targets = []
@@ -97,7 +115,8 @@ class JointResult:
         sd = np.sqrt(np.clip(np.trace(self.antenna_covariance_m2, axis1=1, axis2=2), 0.0, None))
         return {"targets": targets, "trajectory_sigma_m_mean": float(sd.mean()),
                 "trajectory_sigma_m_max": float(sd.max()), "phase_rms_rad": self.phase_rms_rad,
-                "success": self.success, "warnings": list(self.warnings)}
+                "success": self.success, "warnings": list(self.warnings), "bearings_used": self.bearings_used,
+                "bearing_sigma_deg": float(np.rad2deg(self.bearing_sigma_rad)) if self.bearings_used else None}
 
 
 def _hat(x: np.ndarray, knots: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -173,6 +192,13 @@ class _Problem:
     tags_m: np.ndarray
     start_m: np.ndarray
     sigma_phase: float
+    b_knot_of: np.ndarray
+    b_knot_w: np.ndarray
+    b_tag_of: np.ndarray
+    b_theta: np.ndarray
+    b_boresight: np.ndarray
+    sigma_bearing: float
+    bearing_scale: float
 
     def unpack(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         a = 2 * (self.n_knots - 1)
@@ -191,17 +217,23 @@ class _Problem:
     def psi(self, antenna: np.ndarray, tags: np.ndarray, response: PhaseResponse) -> tuple[np.ndarray, np.ndarray]:
         """psi per read (N,) and its gradient with respect to the antenna (N, 2), in each segment's frame of
         motion (PEC eq. 13's theta is measured from the direction of motion)."""
-        value = np.empty(antenna.shape[0])
-        grad = np.empty_like(antenna)
+        return self.psi_rows(np.arange(antenna.shape[0]), antenna, tags[self.tag_of], response)
+
+    def psi_rows(self, rows: np.ndarray, antenna: np.ndarray, tags: np.ndarray, response: PhaseResponse
+                 ) -> tuple[np.ndarray, np.ndarray]:
+        """psi and its antenna gradient for the phase rows ``rows``, the antenna (R, 2) and tag (R, 2) of each."""
+        value = np.empty(rows.size)
+        grad = np.empty((rows.size, 2))
+        segment = self.segment_of[rows]
         for s, direction in enumerate(self.directions):
-            rows = np.flatnonzero(self.segment_of == s)
-            if not rows.size:
+            mine = np.flatnonzero(segment == s)
+            if not mine.size:
                 continue
             c, si = np.cos(direction), np.sin(direction)
             rot = np.array([[c, si], [-si, c]])
-            v, g = _pairs(antenna[rows] @ rot.T, tags[self.tag_of[rows]] @ rot.T, self.k_rad_m[rows], response)
-            value[rows] = v
-            grad[rows] = g @ rot
+            v, g = _pairs(antenna[mine] @ rot.T, tags[mine] @ rot.T, self.k_rad_m[rows[mine]], response)
+            value[mine] = v
+            grad[mine] = g @ rot
         return value, grad
 
     def phase_residual(self, x: np.ndarray, response: PhaseResponse) -> tuple[np.ndarray, np.ndarray]:
@@ -209,6 +241,17 @@ class _Problem:
         knots, _, tags, offsets = self.unpack(x)
         value, grad = self.psi(self.antenna(knots), tags, response)
         return np.angle(np.exp(1j * (self.phase_rad - value - offsets[self.group_of]))), grad
+
+    def bearing_antenna(self, knots: np.ndarray) -> np.ndarray:
+        w = self.b_knot_w[:, None]
+        return (1.0 - w) * knots[self.b_knot_of] + w * knots[self.b_knot_of + 1]
+
+    def bearing_residual(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Each bearing's whitened Cauchy residual, its slope d g / d r over sigma, and d theta / d tag (B, 2)."""
+        knots, _, tags, _ = self.unpack(x)
+        theta, grad = predicted_theta_rad(self.bearing_antenna(knots), tags[self.b_tag_of], self.b_boresight)
+        g, slope = cauchy_residual(np.angle(np.exp(1j * (self.b_theta - theta))), self.bearing_scale)
+        return g / self.sigma_bearing, slope / self.sigma_bearing, grad
 
 
 def _pairs(antenna: np.ndarray, tags: np.ndarray, k: np.ndarray, response: PhaseResponse
@@ -227,10 +270,12 @@ def _chord(wrapped_rad: np.ndarray) -> np.ndarray:
 
 def joint_estimate(reports: PhaseReports, references_m: dict[str, np.ndarray], start_m: np.ndarray,
                    initial: IsarSarResult, sar: IsarSarConfig = IsarSarConfig(),
-                   config: JointConfig = JointConfig(), *, start_t_s: float | None = None) -> JointResult:
+                   config: JointConfig = JointConfig(), *, start_t_s: float | None = None,
+                   bearings: Bearings | None = None) -> JointResult:
     """The joint least-squares estimate from ISAR-SAR's ``initial`` (its antenna path and targets, found with
     ``sar``, whose AoA response the phase model uses) and every read of ``reports``, the reference tags at
-    ``references_m``, the path starting at ``start_m``."""
+    ``references_m``, the path starting at ``start_m``; with ``bearings`` (POLO's per-element channels, on the
+    phase log's clock) their directions too."""
     response = sar.response
     t_s = reports.t_s
     t0 = float(t_s[0]) if start_t_s is None else float(start_t_s)
@@ -278,14 +323,20 @@ def joint_estimate(reports: PhaseReports, references_m: dict[str, np.ndarray], s
 
     tags_m = np.array([np.asarray(references_m[e], dtype=float)[:2] for e in sorted(set(references_m))]
                       + [initial.targets_m[e] for e in targets]).reshape(-1, 2)
+    first = len(names) - len(targets)
+    used = _bearings_used(bearings, index, knot_t)
+    b_tag_of = np.array([index[str(e)] for e in used.epc], dtype=int)
+    b_knot_of, b_knot_w = _hat(used.t_s, knot_t)
+    sigma_bearing = _bearing_sigma(used, b_tag_of < first, initial, t_s, tags_m[b_tag_of], config)
     problem = _Problem(
         n_knots=knot_t.size, n_drift=drift_knots.size, n_targets=len(targets), n_groups=groups.size,
         knot_of=_hat(t_s[phase_rows], knot_t)[0], knot_w=_hat(t_s[phase_rows], knot_t)[1],
-        tag_of=tag_of[phase_rows], is_target=np.zeros(len(names), dtype=bool), group_of=group_of,
+        tag_of=tag_of[phase_rows], is_target=np.arange(len(names)) >= first, group_of=group_of,
         segment_of=segment_of[phase_rows], directions=np.array([s.direction_rad for s in initial.segments]),
         k_rad_m=2.0 * np.pi * reports.channel_hz[phase_rows] / SPEED_OF_LIGHT_M_S,
-        phase_rad=reports.phase_rad[phase_rows], tags_m=tags_m, start_m=start, sigma_phase=config.phase_sigma_rad)
-    problem.is_target[len(names) - len(targets):] = True
+        phase_rad=reports.phase_rad[phase_rows], tags_m=tags_m, start_m=start, sigma_phase=config.phase_sigma_rad,
+        b_knot_of=b_knot_of, b_knot_w=b_knot_w, b_tag_of=b_tag_of, b_theta=used.theta_rad,
+        b_boresight=used.boresight_rad, sigma_bearing=sigma_bearing, bearing_scale=config.bearing_loss_scale_rad)
 
     # the start: ISAR-SAR's path on the knots, the drift that explains the odometry around it
     isar_knots = np.stack([np.interp(knot_t, t_s, initial.antenna_m[:, c]) for c in range(2)], axis=-1)
@@ -302,38 +353,42 @@ def joint_estimate(reports: PhaseReports, references_m: dict[str, np.ndarray], s
                            + 1j * np.bincount(group_of, np.sin(problem.phase_rad - value), groups.size))
         return np.concatenate([geometry, offsets])
 
-    x0 = start_from(np.concatenate([isar_knots[1:].ravel(), drift0.ravel(),
-                                    tags_m[len(names) - len(targets):].ravel()]))
+    x0 = start_from(np.concatenate([isar_knots[1:].ravel(), drift0.ravel(), tags_m[first:].ravel()]))
     m = phase_rows.size
-    rows = np.arange(m)
+    nb = b_tag_of.size
 
     def fun(x: np.ndarray) -> np.ndarray:
         wrapped, _ = problem.phase_residual(x, response)
-        return np.concatenate([_chord(wrapped) / problem.sigma_phase, lin @ x[:n_lin] - lin_target])
+        return np.concatenate([_chord(wrapped) / problem.sigma_phase, problem.bearing_residual(x)[0],
+                               lin @ x[:n_lin] - lin_target])
+
+    def geometry_entries(row0: int, knot_of: np.ndarray, knot_w: np.ndarray, tag: np.ndarray,
+                         d_antenna: np.ndarray, d_tag: np.ndarray) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        """Jacobian entries (rows, columns, values) of residuals row0.. on the path's knots and the targets."""
+        rows = row0 + np.arange(knot_of.size)
+        out: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+        for side, weight in ((0, 1.0 - knot_w), (1, knot_w)):
+            knot = knot_of + side
+            free = knot >= 1
+            out.extend((rows[free], 2 * (knot[free] - 1) + d, d_antenna[free, d] * weight[free]) for d in range(2))
+        tgt = problem.is_target[tag]
+        col0 = n_lin + 2 * (tag[tgt] - first)
+        out.extend((rows[tgt], col0 + d, d_tag[tgt, d]) for d in range(2))
+        return out
 
     def jac(x: np.ndarray) -> sparse.csr_matrix:
         wrapped, grad = problem.phase_residual(x, response)
         slope = np.cos(wrapped / 2.0) / problem.sigma_phase
         g = -grad * slope[:, None]
-        r_idx, c_idx, vals = [], [], []
-        for side, weight in ((0, 1.0 - problem.knot_w), (1, problem.knot_w)):
-            knot = problem.knot_of + side
-            free = knot >= 1
-            for d in range(2):
-                r_idx.append(rows[free])
-                c_idx.append(2 * (knot[free] - 1) + d)
-                vals.append(g[free, d] * weight[free])
-        tgt = problem.is_target[problem.tag_of]
-        col0 = n_lin + 2 * (problem.tag_of[tgt] - (len(names) - len(targets)))
-        for d in range(2):
-            r_idx.append(rows[tgt])
-            c_idx.append(col0 + d)
-            vals.append(-g[tgt, d])
-        r_idx.append(rows)
-        c_idx.append(n_lin + n_tgt + group_of)
-        vals.append(-slope)
-        top = sparse.csr_matrix((np.concatenate(vals), (np.concatenate(r_idx), np.concatenate(c_idx))),
-                                shape=(m, x.size))
+        entries = geometry_entries(0, problem.knot_of, problem.knot_w, problem.tag_of, g, -g)
+        entries.append((np.arange(m), n_lin + n_tgt + group_of, -slope))
+        if nb:
+            # r = theta_measured - theta(a, x): d r / d x = -d theta / d x, d r / d a = +d theta / d x
+            _, b_slope, b_grad = problem.bearing_residual(x)
+            gb = b_grad * b_slope[:, None]
+            entries.extend(geometry_entries(m, problem.b_knot_of, problem.b_knot_w, problem.b_tag_of, gb, -gb))
+        r_idx, c_idx, vals = (np.concatenate(v) for v in zip(*entries, strict=True))
+        top = sparse.csr_matrix((vals, (r_idx, c_idx)), shape=(m + nb, x.size))
         bottom = sparse.hstack([lin, sparse.csr_matrix((lin.shape[0], x.size - n_lin))])
         return sparse.vstack([top, bottom]).tocsr()
 
@@ -344,18 +399,85 @@ def joint_estimate(reports: PhaseReports, references_m: dict[str, np.ndarray], s
     solution = solve(x0)
     if targets:
         # a target started a phase wrap or more from its place stays in that basin: search the box around it
-        # again on the joint path (which no longer carries ISAR's error), then solve once more
+        # again on the joint path (which no longer carries ISAR's error), and around where its bearings meet;
+        # the better-scoring candidate starts the second solve
         knots, _, tags, _ = problem.unpack(solution.x)
-        first = len(names) - len(targets)
-        moved = sar_refine(reports, b @ knots, initial.segments,
-                           {e: tags[first + i] for i, e in enumerate(targets)}, config.reseed_box_m, sar)
+        antenna = b @ knots
+        current = {e: tags[first + i] for i, e in enumerate(targets)}
+        moved = sar_refine(reports, antenna, initial.segments, current, config.reseed_box_m, sar)
+        chosen = {e: moved.get(e, current[e]) for e in targets}
+        if nb:
+            other = sar_refine(reports, antenna, initial.segments, _bearing_crossings(problem, knots, first, targets),
+                               config.reseed_box_m, sar)
+            tau = _correlation_reads(problem.phase_residual(solution.x, response)[0], problem.tag_of)
+            for e, p in other.items():
+                t = first + targets.index(e)
+                if (_target_score(problem, knots, t, p, response, tau)
+                        < _target_score(problem, knots, t, chosen[e], response, tau)):
+                    chosen[e] = p
         reseeded = solution.x[:n_lin + n_tgt].copy()
-        reseeded[n_lin:] = np.concatenate([moved[e] if e in moved else tags[first + i]
-                                           for i, e in enumerate(targets)])
+        reseeded[n_lin:] = np.concatenate([chosen[e] for e in targets])
         second = solve(start_from(reseeded))
         if second.cost < solution.cost:
             solution = second
     return _result(problem, solution, reports, b, knot_t, names, targets, response, n_lin)
+
+
+def _bearings_used(bearings: Bearings | None, index: dict[str, int], knot_t: np.ndarray) -> Bearings:
+    """The bearings of the estimate's tags within the path's time span (none without bearings)."""
+    if bearings is None:
+        return Bearings(np.zeros(0, dtype=str), np.zeros(0), np.zeros(0), np.zeros(0))
+    keep = (np.isin(bearings.epc, list(index)) & (bearings.t_s >= knot_t[0]) & (bearings.t_s <= knot_t[-1])
+            & np.isfinite(bearings.theta_rad) & np.isfinite(bearings.boresight_rad))
+    return bearings.select(keep)
+
+
+def _bearing_sigma(used: Bearings, reference: np.ndarray, initial: IsarSarResult, t_s: np.ndarray,
+                   tags_m: np.ndarray, config: JointConfig) -> float:
+    """The bearings' sigma (rad) from the reference tags: their robust scatter (1.4826 median |r|) about the
+    direction from ISAR-SAR's path to their known places, floored, times the square root of the residuals'
+    correlation length in bearings (multipath bends a tag's neighbouring bearings alike); the fallback when
+    fewer than ``min_reference_bearings`` show it."""
+    if int(reference.sum()) < config.min_reference_bearings:
+        return config.bearing_fallback_sigma_rad
+    antenna = np.stack([np.interp(used.t_s, t_s, initial.antenna_m[:, c]) for c in range(2)], axis=-1)
+    theta, _ = predicted_theta_rad(antenna[reference], tags_m[reference], used.boresight_rad[reference])
+    r = np.angle(np.exp(1j * (used.theta_rad[reference] - theta)))
+    tag = np.unique(used.epc[reference], return_inverse=True)[1]
+    spread = max(1.4826 * float(np.median(np.abs(r))), config.bearing_sigma_floor_rad)
+    return spread * float(np.sqrt(_correlation_reads(r, tag)))
+
+
+def _bearing_crossings(problem: _Problem, knots: np.ndarray, first: int, targets: list[str]
+                       ) -> dict[str, np.ndarray]:
+    """Where each target's bearings meet (`polo.sar.bearings.triangulate`), from the path ``knots``; targets
+    with fewer than three bearings are left out."""
+    antenna = problem.bearing_antenna(knots)
+    world = problem.b_boresight - problem.b_theta
+    out = {}
+    for i, e in enumerate(targets):
+        mine = problem.b_tag_of == first + i
+        if mine.sum() >= 3:
+            out[e] = triangulate(antenna[mine], world[mine])
+    return out
+
+
+def _target_score(problem: _Problem, knots: np.ndarray, tag: int, position_m: np.ndarray,
+                  response: PhaseResponse, correlation_reads: float) -> float:
+    """A target's misfit at ``position_m`` on the path ``knots``: its phases' chord misfit (offsets per group
+    at their circular means) per independent read (over ``correlation_reads``), plus its bearings' misfit."""
+    rows = np.flatnonzero(problem.tag_of == tag)
+    antenna = problem.antenna(knots)[rows]
+    value, _ = problem.psi_rows(rows, antenna, np.repeat(position_m[None, :], rows.size, axis=0), response)
+    res = problem.phase_rad[rows] - value
+    _, group = np.unique(problem.group_of[rows], return_inverse=True)
+    offset = np.angle(np.bincount(group, np.cos(res)) + 1j * np.bincount(group, np.sin(res)))
+    phase = float(np.sum(_chord(np.angle(np.exp(1j * (res - offset[group])))) ** 2)) / problem.sigma_phase**2
+    mine = problem.b_tag_of == tag
+    theta, _ = predicted_theta_rad(problem.bearing_antenna(knots)[mine],
+                                   np.repeat(position_m[None, :], int(mine.sum()), axis=0), problem.b_boresight[mine])
+    g, _ = cauchy_residual(np.angle(np.exp(1j * (problem.b_theta[mine] - theta))), problem.bearing_scale)
+    return phase / correlation_reads + float(np.sum(g**2)) / problem.sigma_bearing**2
 
 
 def _correlation_reads(residual_rad: np.ndarray, tag_of: np.ndarray, max_lag: int = 200) -> float:
@@ -379,9 +501,9 @@ def _correlation_reads(residual_rad: np.ndarray, tag_of: np.ndarray, max_lag: in
 def _reference_check(problem: _Problem, knots: np.ndarray, tags: np.ndarray, references: int,
                      response: PhaseResponse, iterations: int = 5) -> np.ndarray:
     """The reference tags as check points: each one located by Gauss-Newton on the joint path as if its place
-    were unknown (its channel offsets eliminated); the mean outer product (2, 2) of their displacements from the
-    known places is the error that no residual shows (multipath bends a tag's phase history smoothly). The path
-    was fitted to these tags, so this is a lower bound of that error for a target."""
+    were unknown (its channel offsets eliminated); their displacements (R, 2) from the known places are the error
+    that no residual shows (multipath bends a tag's phase history smoothly). The path was fitted to these tags,
+    so they are a lower bound of that error for a target."""
     antenna = problem.antenna(knots)
     mine = problem.tag_of < references
     tag_of, group = problem.tag_of[mine], problem.group_of[mine]
@@ -401,8 +523,39 @@ def _reference_check(problem: _Problem, knots: np.ndarray, tags: np.ndarray, ref
         np.add.at(b, tag_of, j * r[:, None])
         step = np.linalg.solve(a + 1e-9 * np.eye(2), b[..., None])[..., 0]
         moved[:references] += np.clip(step, -0.05, 0.05)
-    d = moved[:references] - tags[:references]
-    return np.einsum("ti,tj->ij", d, d) / max(references, 1)
+    return moved[:references] - tags[:references]
+
+
+def _path_floor(problem: _Problem, knots: np.ndarray, tags: np.ndarray, displacement_m: np.ndarray) -> np.ndarray:
+    """The path's error floor at each knot (K, 2, 2) from the reference tags' displacements: a translation of the
+    path moves every SAR image by as much, while the room's multipath moves each tag's image its own way. So the
+    floor is the outer product of the weighted mean displacement of the reference tags seen from near the knot
+    (the path's offset the residuals cannot show) plus their scatter about it over the effective number of tags
+    (that mean's own uncertainty). Each reference tag read on the knot's segment weighs by cos^2 of its angle off
+    the path's normal (the broadside part of an aperture carries its position); knot 0 is the known start."""
+    references = displacement_m.shape[0]
+    seen = np.zeros((problem.directions.size, references), dtype=bool)
+    mine = problem.tag_of < references
+    seen[problem.segment_of[mine], problem.tag_of[mine]] = True
+    knot_segment = np.zeros(knots.shape[0], dtype=int)
+    knot_segment[problem.knot_of] = problem.segment_of
+    knot_segment[problem.knot_of + 1] = np.maximum(knot_segment[problem.knot_of + 1], problem.segment_of)
+    u = np.stack([np.cos(problem.directions), np.sin(problem.directions)], axis=-1)[knot_segment]
+    rel = tags[None, :references] - knots[:, None, :]
+    along = np.einsum("krc,kc->kr", rel, u)
+    across = rel[..., 0] * u[:, None, 1] - rel[..., 1] * u[:, None, 0]
+    weight = across**2 / np.maximum(along**2 + across**2, 1e-12) * seen[knot_segment]
+    total = weight.sum(axis=1)
+    ok = total > 0
+    w = weight[ok] / total[ok, None]
+    mean = w @ displacement_m
+    spread = displacement_m[None, :, :] - mean[:, None, :]
+    scatter = np.einsum("kr,kri,krj->kij", w, spread, spread)
+    effective = 1.0 / np.maximum(np.sum(w**2, axis=1), 1e-12)
+    floor = np.zeros((knots.shape[0], 2, 2))
+    floor[ok] = np.einsum("ki,kj->kij", mean, mean) + scatter / effective[:, None, None]
+    floor[0] = 0.0
+    return floor
 
 
 def _result(problem: _Problem, solution, reports: PhaseReports, b: sparse.csr_matrix, knot_t: np.ndarray,
@@ -424,11 +577,16 @@ def _result(problem: _Problem, solution, reports: PhaseReports, b: sparse.csr_ma
     knot_cov[1:, 1:] = cov[:2 * nk, :2 * nk].reshape(nk, 2, nk, 2).transpose(0, 2, 1, 3)
     i, w = _hat(reports.t_s, knot_t)
     wa, wb = (1.0 - w)[:, None, None], w[:, None, None]
-    antenna_cov = (wa**2 * knot_cov[i, i] + wa * wb * (knot_cov[i, i + 1] + knot_cov[i + 1, i])
-                   + wb**2 * knot_cov[i + 1, i + 1])
+    local_cov = (wa**2 * knot_cov[i, i] + wa * wb * (knot_cov[i, i + 1] + knot_cov[i + 1, i])
+                 + wb**2 * knot_cov[i + 1, i + 1])
     first = len(names) - len(targets)
     out_m, out_cov, coherence, reasons = {}, {}, {}, {}
-    floor = _reference_check(problem, knots, tags, first, response)
+    displacement = _reference_check(problem, knots, tags, first, response)
+    seen = np.isin(np.arange(first), problem.tag_of)
+    floor = (np.einsum("ri,rj->ij", displacement[seen], displacement[seen]) / seen.sum() if seen.any()
+             else np.zeros((2, 2)))
+    knot_floor = _path_floor(problem, knots, tags, displacement)
+    antenna_cov = local_cov + (1.0 - w)[:, None, None] * knot_floor[i] + w[:, None, None] * knot_floor[i + 1]
 
     def coherence_of(tag: int) -> tuple[float, int]:
         mine = problem.tag_of == tag
@@ -464,4 +622,6 @@ def _result(problem: _Problem, solution, reports: PhaseReports, b: sparse.csr_ma
     return JointResult(antenna_m=b @ knots, antenna_covariance_m2=antenna_cov,
                        knot_t_s=knot_t, knot_m=knots, targets_m=out_m, target_covariance_m2=out_cov,
                        coherence=coherence, reasons=reasons, phase_rms_rad=float(np.sqrt(np.mean(phase**2))),
-                       success=bool(solution.success), warnings=tuple(warnings))
+                       success=bool(solution.success), warnings=tuple(warnings), bearings_used=problem.b_tag_of.size,
+                       bearing_sigma_rad=problem.sigma_bearing if problem.b_tag_of.size else float("nan"),
+                       antenna_local_covariance_m2=local_cov)

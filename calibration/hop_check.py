@@ -25,8 +25,8 @@ from polo.evaluation import (
     far_position_m,
     place_far_objects,
 )
-from polo.localize.doa import SsdeConfig
 from polo.localize.locator import Locator
+from polo.localize.ssde import SsdeConfig
 from polo.sdr.emulator.measure import ChannelLevelTce, HopSchedule
 from polo.sdr.emulator.physics import UNIT_SEED, ArrayPhysics
 from polo.sdr.emulator.scene import make_scene

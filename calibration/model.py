@@ -138,7 +138,9 @@ class NearFarRule:
 
     With ``fit_paths`` > 0 an object is also near when its near/far fit statistic
     (:func:`polo.localize.nearfar.fit_log_ratio` with ``fit_paths`` reflections) exceeds ``fit_log_ratio``;
-    0 is the paper's rule alone (and what files written before the fit statistic hold)."""
+    0 is the paper's rule alone (and what files written before the fit statistic hold). The locator takes the count
+    from here and then a score trained on the calibration's own models with indoor multipath added
+    (:class:`polo.localize.nearfar.NearFarDecision`); the fit threshold is what the calibration reports."""
 
     gamma_level: float
     count_threshold: float

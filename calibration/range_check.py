@@ -30,8 +30,7 @@ from polo.calibration.model import FAR_DESIGN_DISTANCE_M, CimFar
 from polo.calibration.plan import CalibrationPlan, far_position_m
 from polo.calibration.procedure import run_calibration
 from polo.errors import PoloError
-from polo.localize.doa import SsdeConfig
-from polo.localize.ssde import Ssde
+from polo.localize.ssde import Ssde, SsdeConfig
 from polo.sdr.emulator.measure import ChannelLevelTce, MeasurementConfig
 from polo.sdr.emulator.physics import UNIT_SEED, ArrayPhysics
 from polo.sdr.emulator.scene import Scene, make_scene

@@ -3,5 +3,7 @@ the portable core for the host (see :mod:`polo.firmware.build`)."""
 
 from pathlib import Path
 
+__all__ = ["SOURCE_DIR"]
+
 SOURCE_DIR = Path(__file__).resolve().parent
 

@@ -6,3 +6,5 @@ hardware as data), :mod:`polo.cli` (the ``polo`` command).
 """
 
 __version__ = "0.1.0"
+
+__all__ = ["__version__"]

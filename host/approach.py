@@ -4,16 +4,20 @@ the emulator.
 `ApproachController` turns each fix (from `Locator.locate`, live or emulated) and the robot's odometry into
 the next move; it never sees where the object is. Far: it drives along the object's direction in steps,
 weaving +-``weave_rad`` off it so the rays from successive poses cross (bearing-only range is unobservable
-along a straight line), and uses the fused position (`polo.localize.fusion`) once the rays pin it down, else
+along a straight line), with a sideways detour when the fused covariance is still long along the bearing
+(`ApproachController._detour`), and uses the fused position (`polo.localize.fusion`) once the rays pin it down, else
 the single-shot bearing. Every path of every fix takes part: the paths' rays over the recent poses meet at
 their static sources, the tag and its mirror images (POLO's NLOS paths), and the nearest source is the tag,
 the direct path being the shortest (`ApproachController.nearest_source`). Until a source is pinned down the
 bearing is the path recognised as LOS over the recent fixes (`polo.localize.losnlos.recognise_los`); while
 only a reflection is seen it is followed (POLO Fig. 24) to its wall, where the robot is stopped, and from
-there the next path is followed instead. Near (the locator's near/far decision, III-G, or NRP fixes that
-agree from two poses): NRP's position, paper frame converted to the world (x = y_paper, y = x_paper),
-brings the robot to a probe point ``probe_m`` in front of the object, centred on it; from there the last
-NRP fix is taken and the robot drives blind (odometry) to ``standoff_m`` in front of it and stops.
+there the next path is followed instead. Near (the locator's near/far decision, III-G,
+or NRP fixes that agree from two poses): NRP's position, paper frame converted to the world (x = y_paper, y = x_paper),
+brings the robot towards a probe point ``probe_m`` in front of the object, centred on it; from ``look_span_m``
+before it the robot takes ``near_looks`` looks on its way there (zig-zagging ``look_lateral_m`` across the line),
+fuses their NRP fixes over the poses, mapped by odometry (`polo.localize.diversity.NearFusion`: a look's multipath
+bias depends on its pose, their geometric median much less), and drives blind (odometry) to ``standoff_m`` in
+front of the fused position and stops.
 
 "Reached": the array centre (the robot's reference point) within 10 cm of the tag in the plane, with the tag
 in front of the array line (the robot did not run through it). `evaluate_approach` is the only code that
@@ -32,6 +36,7 @@ from polo.array import ArrayDefinition, load_array
 from polo.calibration.model import Calibration
 from polo.errors import PoloError
 from polo.evaluation import EvaluationSetup, channel_meter, place_far_objects, prepare
+from polo.localize.diversity import Look, NearFusion
 from polo.localize.doa import DirectionFix
 from polo.localize.fusion import (
     Bearing,
@@ -101,9 +106,14 @@ class ApproachConfig:
     for tags 2-4 m away); ``nrp_consistent_peak`` / ``nrp_consistent_gate_m`` / ``nrp_consistent_move_m``: the
     other way in, NRP fixes that agree from two poses (`ApproachController._confirmed_near`);
     ``near_gate_m``: successive near estimates (world frame) must agree this well, else the near hypothesis is
-    dropped; ``probe_m``: where the last NRP fix is taken in front of the tag, within ``probe_tolerance_m``
-    and ``lateral_max_m``, reached in moves of at most ``near_step_max_m``; ``standoff_m``: where the array
-    centre stops in front of the tag.
+    dropped; ``probe_m``: where the near looks end in front of the tag, reached in moves of at most
+    ``near_step_max_m``; the looks start once the tag is within ``look_span_m`` of range from the probe point
+    (and ``look_span_m`` across), ``near_looks`` of them, evenly on the way to the probe point and ``look_lateral_m``
+    to either side of it in turn, as `NearFusion` was measured (issue 11: 9 poses within 0.3 m towards the object,
+    2.0-2.8 cm); ``standoff_m``: where the array centre stops in front of the tag. ``detour``: a lateral move
+    when the fused covariance is long along the bearing (`ApproachController._detour` gives the ``detour_*``
+    rules). ``wall_memory_m`` / ``wall_gate_rad``: a bearing a wall stopped is not followed again within this
+    distance of where it stopped.
     """
 
     far_step_m: float = 0.4
@@ -125,10 +135,19 @@ class ApproachConfig:
     nrp_consistent_move_m: float = 0.1
     probe_m: float = 0.25
     near_step_max_m: float = 0.3
-    probe_tolerance_m: float = 0.08
-    lateral_max_m: float = 0.08
+    look_span_m: float = 0.2
+    near_looks: int = 9
+    look_lateral_m: float = 0.03
     standoff_m: float = 0.05
     cap_step_by_fused: bool = True
+    detour: bool = True
+    detour_alignment_rad: float = float(np.deg2rad(30.0))
+    detour_relative_std: float = 0.15
+    detour_elongation: float = 3.0
+    detour_min_range_m: float = 1.5
+    detour_spacing_m: float = 1.0
+    detour_min_m: float = 0.2
+    detour_max_m: float = 0.6
     wall_memory_m: float = 0.6
     wall_gate_rad: float = float(np.deg2rad(15.0))
     fusion: FusionConfig = FusionConfig()
@@ -157,6 +176,16 @@ class ApproachCommand:
         return float(self.direction_rad - heading_rad)
 
 
+@dataclass(frozen=True)
+class NearLook:
+    """One near look: the snapshot and the odometry pose it was taken at (world frame)."""
+
+    snapshot: ChannelSnapshot
+    xy_m: np.ndarray
+    heading_rad: float
+    cov_m2: np.ndarray
+
+
 class ApproachController:
     """The approach, step by step; feed it every fix (None when the tag did not answer) with the snapshot it
     came from and the odometry pose it was measured at, then execute the returned command."""
@@ -177,6 +206,13 @@ class ApproachController:
         self._last_move: tuple[np.ndarray, float] | None = None  # (odometry xy, commanded distance)
         self._nrp_candidate: tuple[np.ndarray, np.ndarray] | None = None  # (world estimate, odometry xy)
         self._walls: list[tuple[np.ndarray, float]] = []  # (odometry xy, world bearing) of far moves a wall stopped
+        self.looks: list[NearLook] = []
+        self._look_targets: list[np.ndarray] | None = None  # world poses of the near looks still to take
+        self._wall_beside = False  # a wall stopped one of the looks' moves
+        self._near_fusion: NearFusion | None = None
+        self._last_detour: np.ndarray | None = None  # odometry xy of the last lateral detour
+        self.detours = 0
+        self._near_from: np.ndarray | None = None  # odometry xy of the near estimate the next one confirms
 
     def update(self, fix: Fix | None, snapshot: ChannelSnapshot | None, odometry: OdometryPose) -> ApproachCommand:
         """One step: the fix of ``snapshot`` (from ``Locator.locate``) measured at ``odometry``.
@@ -194,6 +230,10 @@ class ApproachController:
         if fix is None or snapshot is None:
             return self._no_reply(odometry)
         location = fix.location if fix.near and fix.location is not None else self.locator.nrp.estimate(snapshot)
+        if self._look_targets is not None:
+            command = self._look(location, snapshot, odometry)
+            if command is not None:
+                return command
         confirmed = self._confirmed_near(location, odometry)
         if confirmed or self._acceptable_near(location, fix):
             command = self._near(location, snapshot, odometry)
@@ -217,7 +257,7 @@ class ApproachController:
         previous, self._nrp_candidate = self._nrp_candidate, None
         if "outside_near_model" in location.flags or location.peak < cfg.nrp_consistent_peak:
             return False
-        world = xy + _rotation(float(odo.heading_rad)) @ np.array([location.y_m, location.x_m])
+        world = xy + _rotation(float(odo.heading_rad)) @ location.array_xy_m
         self._nrp_candidate = (world, xy)
         if previous is None:
             return False
@@ -247,7 +287,7 @@ class ApproachController:
             return True
         if fix.direction is None:
             return False
-        nrp_bearing = np.arctan2(location.y_m, location.x_m)  # paper frame: y along the array, x away from it
+        nrp_bearing = np.arctan2(*location.array_xy_m)
         return bool(np.min(np.abs(fix.direction.paths_theta_rad - nrp_bearing)) < cfg.nrp_bearing_gate_rad)
 
     def los_bearing_rad(self) -> float:
@@ -320,6 +360,9 @@ class ApproachController:
         if self._blocked(xy):
             self._weave = -self._weave  # blocked by a wall: weave to the other side
             self._far_moves = 0
+        detour = self._detour(xy, bearing)
+        if detour is not None:
+            return ApproachCommand(detour[0], detour[1], False, "far", estimate, cov, bearing, self.fused)
         elif abs(bearing - odo.heading_rad) > cfg.steep_rad:
             # Off to the side: weave outwards, which turns the object towards broadside as the robot nears it.
             self._weave = float(np.sign(bearing - odo.heading_rad))
@@ -334,6 +377,38 @@ class ApproachController:
         return ApproachCommand(bearing + self._weave * cfg.weave_rad, step, False, "far", estimate, cov,
                                bearing, self.fused)
 
+    def _detour(self, xy_m: np.ndarray, bearing_rad: float) -> tuple[float, float] | None:
+        """A sideways move (world bearing, distance) when the fused covariance is long along the bearing: bearings
+        taken along one line leave the range unobservable, and only a baseline across the line of sight gives it.
+
+        Taken when the latest fusion has a covariance (observable or not yet), its major axis within
+        ``detour_alignment_rad`` of the bearing, its major-axis std over ``detour_relative_std`` of the range and
+        ``detour_elongation`` times the minor one, at least ``detour_min_range_m`` away, and the robot has gone
+        ``detour_spacing_m`` since the last detour. Length: two rays with across-ray std sigma from poses a
+        baseline b apart meet with a range std of about sigma r / b (sigma the minor-axis std, already r times
+        the bearings' std), so b = sigma / ``detour_relative_std`` gives a range std of that share of r; bounded
+        to [``detour_min_m``, ``detour_max_m``]. Direction: the minor axis, on the side the weave is on (a wall
+        that stops it flips the side, like any other move)."""
+        cfg = self.config
+        fused = self.fused
+        if fused is None or not (np.all(np.isfinite(fused.cov_m2)) and np.all(np.isfinite(fused.position_m))):
+            return None
+        if not cfg.detour or (self._last_detour is not None
+                              and np.hypot(*(xy_m - self._last_detour)) < cfg.detour_spacing_m):
+            return None
+        r = float(np.hypot(*(fused.position_m - xy_m)))
+        var, axes = np.linalg.eigh(fused.cov_m2)
+        minor, major = np.sqrt(np.maximum(var, 0.0))
+        u = np.array([np.sin(bearing_rad), np.cos(bearing_rad)])
+        if (r < cfg.detour_min_range_m or abs(float(axes[:, 1] @ u)) < np.cos(cfg.detour_alignment_rad)
+                or major < cfg.detour_relative_std * r or major < cfg.detour_elongation * minor):
+            return None
+        self._last_detour = xy_m.copy()
+        self.detours += 1
+        side = axes[:, 0] * np.sign(float(axes[:, 0] @ np.array([u[1], -u[0]]))) * self._weave
+        length = float(np.clip(minor / cfg.detour_relative_std, cfg.detour_min_m, cfg.detour_max_m))
+        return float(np.arctan2(side[0], side[1])), length
+
     def fused_usable(self, xy_m: np.ndarray) -> bool:
         """Whether the fused position is tight enough (relative to its range from ``xy_m``) to steer by."""
         if self.fused is None or not self.fused.observable:
@@ -343,20 +418,37 @@ class ApproachController:
         return major < self.config.fused_max_relative_std * distance
 
     def _near(self, location: LocationFix, snapshot: ChannelSnapshot, odo: OdometryPose) -> ApproachCommand | None:
-        """Towards the probe point, then the final blind move; None if this estimate contradicts the last."""
+        """Towards the probe point, then the first near look (`_look`); None if this estimate contradicts the
+        last."""
         cfg = self.config
         rot = _rotation(float(odo.heading_rad))
-        rel_body = np.array([location.y_m, location.x_m])  # paper -> world: x = y_paper, y = x_paper
+        rel_body = location.array_xy_m
         xy = np.asarray(odo.xy_m, dtype=float)
         estimate = xy + rot @ rel_body
         if self.near_m is not None and np.hypot(*(estimate - self.near_m)) > cfg.near_gate_m:
             self.near_m = self.near_cov_m2 = None
             return None
+        goal_body = rel_body - np.array([0.0, cfg.probe_m])
+        # Confirmed: the previous estimate agreed (the gate above) from a pose nrp_consistent_move_m away, or from
+        # the probe point itself, where there is no step left to confirm it with.
+        confirmed = self.near_m is not None and self._near_from is not None and bool(
+            np.hypot(*(xy - self._near_from)) >= cfg.nrp_consistent_move_m
+            or np.hypot(*goal_body) < cfg.nrp_consistent_move_m)
+        if self.near_m is None or confirmed:
+            self._near_from = xy.copy()
         cov_body = location_cov_m2(self.locator, snapshot, location)
         self.near_m = estimate
         self.near_cov_m2 = rot @ cov_body @ rot.T + np.asarray(odo.cov_m2, dtype=float)
-        at_probe = abs(rel_body[0]) <= cfg.lateral_max_m and abs(rel_body[1] - cfg.probe_m) <= cfg.probe_tolerance_m
-        goal_body = rel_body - np.array([0.0, cfg.standoff_m if at_probe else cfg.probe_m])
+        if confirmed and abs(goal_body[0]) <= cfg.look_span_m and goal_body[1] <= cfg.look_span_m:
+            # Near estimates from two poses agree (a far tag's NRP estimate moves with the robot): the looks
+            # start, evenly from here to the probe point, zig-zagging across the line: every look from its own pose.
+            start, probe = xy, estimate - rot @ np.array([0.0, cfg.probe_m])
+            across = rot @ np.array([cfg.look_lateral_m, 0.0])
+            k = np.arange(1, cfg.near_looks)
+            side = np.where(k < cfg.near_looks - 1, (-1.0) ** k, 0.0)
+            self._look_targets = list(start + (k / (cfg.near_looks - 1))[:, None] * (probe - start)
+                                      + side[:, None] * across)
+            return self._look(location, snapshot, odo)
         if self._blocked(xy):
             # A wall beside the robot stopped the last move (a tag on the wall, the array at its clearance):
             # its lateral part cannot be driven, so go straight ahead, which the wall does not block.
@@ -365,15 +457,73 @@ class ApproachController:
         # Towards the probe point in steps of at most near_step_max_m: NRP is surest close in (measured: a fix
         # 0.68 m away 0.2 m long, the next 0.07 m from the tag would have been driven through), and each
         # step's fix is checked against the last (near_gate_m).
-        distance = float(np.hypot(*goal)) if at_probe else min(float(np.hypot(*goal)), cfg.near_step_max_m)
-        return ApproachCommand(float(np.arctan2(goal[0], goal[1])), distance, at_probe,
-                               "final" if at_probe else "near", self.near_m, self.near_cov_m2, None, self.fused)
+        # Within the looks' span, only the step that confirms the estimate: the looks keep the rest of the way.
+        step = cfg.nrp_consistent_move_m if goal_body[1] <= cfg.look_span_m else cfg.near_step_max_m
+        distance = min(float(np.hypot(*goal)), step)
+        return ApproachCommand(float(np.arctan2(goal[0], goal[1])), distance, False, "near", self.near_m,
+                               self.near_cov_m2, None, self.fused)
+
+    def _look(self, location: LocationFix, snapshot: ChannelSnapshot, odo: OdometryPose) -> ApproachCommand | None:
+        """One near look: keep it, then drive to the next look's pose (a wall may stop a sideways move: that look
+        is then taken where the robot stands); after the last, the fused position and the final move to
+        ``standoff_m`` in front of it. None, the looks dropped, when this look's NRP fix is ``near_gate_m`` from
+        the estimate they started from (a near hypothesis the motion contradicts)."""
+        assert self._look_targets is not None and self.near_m is not None
+        rel = _rotation(float(odo.heading_rad)) @ location.array_xy_m
+        if np.hypot(*(np.asarray(odo.xy_m, dtype=float) + rel - self.near_m)) > self.config.near_gate_m:
+            self._look_targets, self.looks, self._wall_beside = None, [], False
+            self.near_m = self.near_cov_m2 = None
+            return None
+        xy = np.asarray(odo.xy_m, dtype=float)
+        self._wall_beside = self._wall_beside or self._blocked(xy)
+        self.looks.append(NearLook(snapshot, xy.copy(), float(odo.heading_rad), np.asarray(odo.cov_m2, dtype=float)))
+        if self._look_targets:
+            goal = self._look_targets.pop(0) - xy
+            return ApproachCommand(float(np.arctan2(goal[0], goal[1])), float(np.hypot(*goal)), False, "near",
+                                   self.near_m, self.near_cov_m2, None, self.fused)
+        self.near_m, self.near_cov_m2 = self.fused_near()
+        rot = _rotation(float(odo.heading_rad))
+        goal_body = rot.T @ (self.near_m - xy) - np.array([0.0, self.config.standoff_m])
+        if self._wall_beside:
+            # A wall stopped a look's sideways move: a final move with a part into it would not move at all.
+            goal_body[0] = 0.0
+        goal = rot @ goal_body
+        return ApproachCommand(float(np.arctan2(goal[0], goal[1])), float(np.hypot(*goal)), True, "final",
+                               self.near_m, self.near_cov_m2, None, self.fused)
+
+    def fused_near(self) -> tuple[np.ndarray, np.ndarray]:
+        """The world position and covariance (2, 2) of the tag from the near looks: each look mapped into the
+        first look's frame by the odometry between them and fused over the poses by `NearFusion` (geometric
+        median of the looks' NRP fixes, each on its channel's near model). Covariance: the looks' own
+        (`location_cov_m2`) averaged, times 4 / (pi L) (the spatial median's variance for L Gaussian fixes in
+        the plane, its efficiency pi / 4 against the mean), plus the odometry error of the last pose relative to
+        the first (the error model's covariance growth between them)."""
+        first = self.looks[0]
+        rot0 = _rotation(first.heading_rad)
+        looks = [Look(look.snapshot, rot0.T @ (look.xy_m - first.xy_m), look.heading_rad - first.heading_rad)
+                 for look in self.looks]
+        if self._near_fusion is None:
+            locator = self.locator
+            self._near_fusion = NearFusion(lambda f: locator.nrp_for(f)[0])
+        fused = self._near_fusion.estimate(looks)
+        position = first.xy_m + rot0 @ fused.array_xy_m
+        covs = []
+        for look in self.looks:
+            rot = _rotation(look.heading_rad)
+            fix = self.locator.location(look.snapshot)
+            covs.append(rot @ location_cov_m2(self.locator, look.snapshot, fix) @ rot.T)
+        odometry = max(float(np.trace(self.looks[-1].cov_m2) - np.trace(first.cov_m2)), 0.0) / 2
+        cov = np.mean(covs, axis=0) * 4.0 / (np.pi * len(self.looks)) + odometry * np.eye(2)
+        return position, cov
 
     def _no_reply(self, odo: OdometryPose) -> ApproachCommand:
         """The tag did not answer (out of the reader's reach or shadowed): creep towards the last estimate, or
-        go on along the last bearing."""
+        go on along the last bearing; during the near looks, measure again where the robot stands."""
         cfg = self.config
         xy = np.asarray(odo.xy_m, dtype=float)
+        if self._look_targets is not None:
+            return ApproachCommand(float(odo.heading_rad), 0.0, False, "no-reply", self.near_m, self.near_cov_m2,
+                                   None, self.fused)
         target = self.near_m if self.near_m is not None else (
             self.fused.position_m if self.fused is not None and self.fused.observable else None)
         if target is not None:
@@ -401,6 +551,8 @@ class TrialResult:
     fused_errors_rad: tuple[float, ...] = field(default=())
     fused_steered: tuple[bool, ...] = field(default=())  # whether the controller steered by the fusion there
     rejected: int = 0
+    detours: int = 0
+    near_looks: int = 0  # looks fused for the final move (0: the trial ended before)
 
 
 def run_trial(setup: EvaluationSetup, locator: Locator, object_xy_m: np.ndarray, rng: np.random.Generator, *,
@@ -446,7 +598,8 @@ def run_trial(setup: EvaluationSetup, locator: Locator, object_xy_m: np.ndarray,
     error = float(np.hypot(*rel))
     rejected = len(controller.fused.rejected) if controller.fused is not None else 0
     return TrialResult(bool(done and error < REACHED_M and rel[1] > 0), error, t, path, float(np.hypot(*obj)), steps,
-                       tuple(single), tuple(fused), tuple(steered), rejected)
+                       tuple(single), tuple(fused), tuple(steered), rejected, controller.detours,
+                       len(controller.looks) if done else 0)
 
 
 def place_objects(setup: EvaluationSetup, rng: np.random.Generator, count: int, packets: int = 8,
@@ -520,5 +673,7 @@ def evaluate_approach(scene: str, trials: int, seed: int, *, array: ArrayDefinit
         "steered_fused_far_error_deg": mean_deg(fused[steered]),
         "far_poses_steered": int(np.count_nonzero(steered)),
         "rejected_bearings_last_fusion": int(sum(r.rejected for r in results)),
+        "detours_per_trial": float(np.mean([r.detours for r in results])),
+        "near_looks_mean": float(np.mean([r.near_looks for r in results])),
         "reached_m": REACHED_M,
     }

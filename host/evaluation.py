@@ -16,7 +16,7 @@ from typing import Any, TypeVar
 
 import numpy as np
 
-from polo.array import SPEED_OF_LIGHT_M_S, ArrayDefinition
+from polo.array import SPEED_OF_LIGHT_M_S, ArrayDefinition, paper_to_world
 from polo.calibration.model import CHANNEL_MATCH_HZ, Calibration, CccReference, CimFar, at_channel
 from polo.calibration.procedure import (
     SnapshotMeter,
@@ -31,11 +31,11 @@ from polo.link.constants import MAX_ELEMENTS
 from polo.localize.arraytrack import ArrayTrack
 from polo.localize.crb import direction_crb_rad
 from polo.localize.diversity import DiversityFusion, Look, NearFusion
-from polo.localize.doa import DirectionFix, SsdeConfig, calibrated_noise_power
+from polo.localize.doa import DirectionFix, calibrated_noise_power
 from polo.localize.locator import Locator
 from polo.localize.nrp import LocationFix, Nrp, NrpConfig
 from polo.localize.rfly import RFly
-from polo.localize.ssde import MODES, Ssde
+from polo.localize.ssde import MODES, Ssde, SsdeConfig
 from polo.sdr.emulator.measure import ChannelLevelTce, HopSchedule
 from polo.sdr.emulator.physics import UNIT_SEED, ArrayPhysics
 from polo.sdr.emulator.robot import EmulatedRobot, RobotConfig
@@ -436,20 +436,32 @@ def evaluate_near(setup: EvaluationSetup, points: int, seed: int, *, packets: in
         looks = near_looks(setup, pts, snaps, fixes["nrp"], diversity, hop, packets, np.random.default_rng([seed, 8]))
         fixes["fused"] = [NearFusion(localizers["nrp"]).estimate(obj) for obj in looks]
         fixes["nrp_paper_fused"] = [NearFusion(localizers["nrp_paper"]).estimate(obj) for obj in looks]
-    errors = {k: np.array([np.hypot(f.x_m - p[0], f.y_m - p[1]) for f, p in zip(v, pts, strict=True)])
+    truth_xy = paper_to_world(pts[:, 0], pts[:, 1])
+    errors = {k: np.array([np.hypot(*(f.array_xy_m - t)) for f, t in zip(v, truth_xy, strict=True)])
               for k, v in fixes.items()}
     _, far_snaps, far_silent = measure_answering(
         setup, lambda n: place_far_objects(setup.scene, rng, n), lambda p: far_position_m(*p), points, packets, rng
     )
-    correct = [locator.is_near(s) for s in snaps] + [not locator.is_near(s) for s in far_snaps]
+    outcomes = [locator.decide(s) for s in snaps + far_snaps]
+    truth_near = np.arange(len(outcomes)) < len(snaps)
+    correct = np.array([o.near for o in outcomes]) == truth_near
+    rule = cal.near_far
+
+    def paper_near(s: ChannelSnapshot) -> bool:  # POLO III-G's count alone, on the same similarity maps
+        nrp = locator.nrp_for(s.channel_hz)[0]
+        return rule.is_near(nrp.similarity(nrp.ccc.calibrate(s)))
+    paper = np.array([paper_near(s) for s in snaps + far_snaps]) == truth_near
     report = _report_head(setup, points, seed, packets=packets, unanswered=silent + far_silent,
                           calibrated_channels=int(cal.channels_hz.size))
     report.update(near_summary(errors))
     report["near_far_accuracy"] = float(np.mean(correct))
     report["near_far_n"] = len(correct)
-    rule = cal.near_far
+    report["near_far_unsure"] = float(np.mean([o.answer == "unsure" for o in outcomes]))
+    report["near_far_paper_accuracy"] = float(np.mean(paper))
+    score = locator.near_far.fit_gamma
     report["near_far_rule"] = {"gamma_level": rule.gamma_level, "count_threshold": rule.count_threshold,
-                               "fit_paths": rule.fit_paths, "fit_log_ratio": rule.fit_log_ratio}
+                               "fit_paths": locator.near_far.paths, "fit_weight": score.fit_weight,
+                               "gamma_weight": score.gamma_weight, "bias": score.bias, "unsure_band": score.band}
     if diversity.active:
         report.update(hop=diversity.hop, motion_m=diversity.motion_m, looks=diversity.count,
                       looks_used_mean=float(np.mean([len(obj) for obj in looks])))
@@ -480,9 +492,9 @@ def near_looks(setup: EvaluationSetup, objects_paper_m: np.ndarray, first: list[
     out: list[list[Look]] = []
     for p, snap, fix in zip(objects_paper_m, first, first_fixes, strict=True):
         obj = near_position_m(p[0:1], p[1:2]).reshape(3)
-        bearing = float(np.arctan2(fix.y_m, fix.x_m))
-        room_m = min(np.hypot(fix.x_m, fix.y_m) - NEAR_STANDOFF_M,
-                     (fix.x_m - NEAR_STANDOFF_M) / max(np.cos(bearing), 1e-3))
+        x_m, y_m = fix.array_xy_m
+        bearing = float(np.arctan2(x_m, y_m))
+        room_m = min(np.hypot(x_m, y_m) - NEAR_STANDOFF_M, (y_m - NEAR_STANDOFF_M) / max(np.cos(bearing), 1e-3))
         step_m = min(diversity.motion_m, max(room_m, 0.0)) / max(diversity.count - 1, 1)
         out.append(_looks(setup, obj, snap, bearing, step_m, diversity, hop, packets, rng))
     return out
@@ -601,8 +613,13 @@ def merge_rooms(results: list[FarResult | NearResult], seeds: list[int]) -> dict
         report.update(near_summary(errors))
         weights = np.array([r.report["near_far_n"] for r in results])
         acc = np.array([r.report["near_far_accuracy"] for r in results])
+        paper_acc = np.array([r.report["near_far_paper_accuracy"] for r in results])
+        unsure = np.array([r.report["near_far_unsure"] for r in results])
         report.update(near_far_accuracy=float(np.sum(acc * weights) / np.sum(weights)), near_far_n=int(weights.sum()),
-                      room_near_far_accuracy=[float(a) for a in acc], room_near_far_accuracy_worst=float(acc.min()))
+                      near_far_unsure=float(np.sum(unsure * weights) / np.sum(weights)),
+                      near_far_paper_accuracy=float(np.sum(paper_acc * weights) / np.sum(weights)),
+                      room_near_far_accuracy=[float(a) for a in acc], room_near_far_accuracy_worst=float(acc.min()),
+                      room_near_far_paper_accuracy_worst=float(paper_acc.min()))
     for key, name in ((top, ""), (paper, f"{paper}_")):
         means = [float(np.mean(r.errors_deg[key] if isinstance(r, FarResult) else r.errors_m[key])) for r in results]
         report[f"{name}room_mean_error_{unit}"] = means

@@ -55,9 +55,9 @@ def fix_record(fix: Fix, snapshot: ChannelSnapshot, locator: Locator, *, sample_
         flags += list(d.flags)
     if fix.location is not None:
         loc = fix.location
-        # NRP works in the paper's near-range frame (x away from the array): the array frame swaps the axes.
-        out["x_m"] = round(float(loc.y_m), 4)
-        out["y_m"] = round(float(loc.x_m), 4)
+        x_m, y_m = loc.array_xy_m
+        out["x_m"] = round(float(x_m), 4)
+        out["y_m"] = round(float(y_m), 4)
         out["cov_m2"] = [[round(float(v), 8) for v in row] for row in location_cov_m2(locator, snapshot, loc)]
         flags += list(loc.flags)
     out["packets"] = snapshot.packets

@@ -6,6 +6,8 @@ This package only locates the files; :mod:`polo.array` parses array definitions.
 from importlib import resources
 from pathlib import Path
 
+__all__ = ["DEFAULT_ARRAY", "STRONG_COUPLING_ARRAY", "array_path", "data_path", "shipped_arrays"]
+
 DEFAULT_ARRAY = "default"
 STRONG_COUPLING_ARRAY = "strong-coupling"
 

@@ -146,3 +146,61 @@ def test_a_path_a_wall_stopped_is_not_followed_again_from_there() -> None:
     assert controller._open_bearing(direct) == pytest.approx(direct)
     controller.path_fixes.append(PathBearings(spot - [2.0, 0.0], np.eye(2) * 1e-4, np.array([image, direct]), 0.04))
     assert controller._open_bearing(image) == pytest.approx(image)
+
+
+def test_the_final_move_is_made_from_near_looks_fused_over_poses() -> None:
+    """Near the tag the controller takes its looks from 9 distinct poses on the way to the probe point, fuses
+    their NRP fixes by `NearFusion` with the odometry mapping them, and stops within 10 cm in front of the tag
+    (the truth is only read here, to check)."""
+    from polo.evaluation import channel_meter
+
+    setup = prepare(load_array(), "room", 4)
+    locator = Locator(setup.array, setup.calibration)
+    rng = np.random.default_rng(11)
+    tag = np.array([0.35, 1.0])
+    robot = EmulatedRobot(setup.scene, rng)
+    controller = ApproachController(locator)
+    phases = []
+    for _ in range(30):
+        snap = channel_meter(setup.physics, robot.view()).snapshot(np.r_[tag - robot.true_xy_m, 0.0], 8, rng)
+        odo = robot.odometry()
+        cmd = controller.update(locator.locate(snap) if snap.valid else None, snap if snap.valid else None, odo)
+        phases.append(cmd.phase)
+        robot.drive(cmd.body_direction_rad(odo.heading_rad), cmd.distance_m)
+        if cmd.done:
+            break
+    assert cmd.done and cmd.phase == "final"
+    looks = np.array([look.xy_m for look in controller.looks])
+    assert len(looks) == ApproachConfig().near_looks
+    assert np.min(np.linalg.norm(looks[1:] - looks[:-1], axis=1)) > 0.01  # every look from its own pose
+    assert cmd.estimate_cov_m2 is not None and np.all(np.linalg.eigvalsh(cmd.estimate_cov_m2) > 0)
+    rel = tag - robot.true_xy_m
+    assert np.hypot(*rel) < 0.10 and rel[1] > 0
+
+
+def test_a_covariance_long_along_the_bearing_calls_for_a_bounded_sideways_detour() -> None:
+    from polo.localize.fusion import FusedPosition
+
+    cfg = ApproachConfig()
+    controller = ApproachController(None)  # type: ignore[arg-type]  # only the covariance rule
+    bearing = np.deg2rad(10.0)
+    u = np.array([np.sin(bearing), np.cos(bearing)])
+    across = np.array([u[1], -u[0]])
+    r = 4.0
+    cov = 1.2**2 * np.outer(u, u) + 0.08**2 * np.outer(across, across)  # long along the line of sight
+    controller.fused = FusedPosition(r * u, cov, (0, 1, 2), (), 3, False, "range not yet observable")
+    move = controller._detour(np.zeros(2), bearing)
+    assert move is not None
+    direction, length = move
+    assert abs(np.sin(direction - bearing)) == pytest.approx(1.0, abs=1e-6)  # square to the bearing
+    assert length == pytest.approx(np.clip(0.08 / cfg.detour_relative_std, cfg.detour_min_m, cfg.detour_max_m))
+    assert controller._detour(np.array([0.3, 0.0]), bearing) is None  # one detour per detour_spacing_m
+    assert controller._detour(np.array([1.5, 0.0]), bearing) is not None
+    round_cov = ApproachController(None)  # type: ignore[arg-type]
+    round_cov.fused = FusedPosition(r * u, np.eye(2) * 0.5**2, (0, 1, 2), (), 3, False)
+    assert round_cov._detour(np.zeros(2), bearing) is None
+    across_cov = ApproachController(None)  # type: ignore[arg-type]
+    across_cov.fused = FusedPosition(r * u, 1.2**2 * np.outer(across, across) + 0.08**2 * np.outer(u, u), (0, 1, 2),
+                                     (), 3, False)
+    assert across_cov._detour(np.zeros(2), bearing) is None  # the range is known, the bearing is not
+

@@ -47,7 +47,8 @@ def test_flash_with_a_missing_elf(capsys, tmp_path):
 def test_bench_link_json(capsys):
     assert main(["bench", "link", "--json", "--count", "3"]) == 0
     result = json.loads(capsys.readouterr().out)
-    assert result["paced_9600"]["status_round_trip_ms_median"] > result["unpaced"]["status_round_trip_ms_median"]
+    # A paced link cannot answer faster than its bytes take on the wire at 9600 baud, whatever the machine's load.
+    assert result["paced_9600"]["status_round_trip_ms_median"] >= result["wire_time_ms_status"] > 0
     assert result["paced_9600"]["retries"] == 0
 
 

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from polo.array import load_array
+from polo.array import load_array, paper_to_world
 from polo.calibration.fileformat import load_calibration, save_calibration
 from polo.calibration.journal import Identity, Journal, read_journal
 from polo.calibration.meter import Measurement, SnapshotMeterAdapter
@@ -109,11 +109,10 @@ def test_the_snapshots_channel_model_locates_it_best(multi: Calibration) -> None
     errors = {}
     for name, cal in {"per_channel": multi, "single": single}.items():
         loc = Locator(ARRAY, cal)
-        fixes = [loc.locate(s) for s in snaps]
-        assert all(not f.near and f.direction is not None for f in fixes)
-        errors[name] = np.mean([abs(np.rad2deg(f.direction.theta_rad - t)) for f, t in zip(fixes, theta, strict=True)
-                                if f.direction is not None])
-        flagged = ["channel_not_calibrated" in f.direction.flags for f in fixes if f.direction is not None]
+        # The far path itself: this is about the channel's far model, not the near/far decision.
+        fixes = [loc.direction(s) for s in snaps]
+        errors[name] = np.mean([abs(np.rad2deg(f.theta_rad - t)) for f, t in zip(fixes, theta, strict=True)])
+        flagged = ["channel_not_calibrated" in f.flags for f in fixes]
         assert all(flagged) == (name == "single") and any(flagged) == (name == "single")
     assert errors["per_channel"] < 0.7 * errors["single"]
 
@@ -286,5 +285,6 @@ def test_near_models_per_channel_locate_near_objects_on_their_channel(tmp_path: 
         nrp, flags = Locator(ARRAY, c).nrp_for(902.75e6)
         assert flags == (() if name == "per_channel" else ("channel_not_calibrated",))
         fixes = [nrp.estimate(s) for s in snaps]
-        errors[name] = np.mean([np.hypot(f.x_m - p[0], f.y_m - p[1]) for f, p in zip(fixes, pts, strict=True)])
+        truth_xy = paper_to_world(pts[:, 0], pts[:, 1])
+        errors[name] = np.mean([np.hypot(*(f.array_xy_m - t)) for f, t in zip(fixes, truth_xy, strict=True)])
     assert errors["per_channel"] < 0.7 * errors["own_only"]

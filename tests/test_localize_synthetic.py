@@ -9,11 +9,11 @@ from polo.array import load_array
 from polo.calibration.model import CccReference, CimFar, CimNear
 from polo.errors import EstimationError
 from polo.localize.arraytrack import ArrayTrack
-from polo.localize.doa import SsdeConfig
 from polo.localize.music import count_paths, minimum_subarrays, smoothed_covariance
 from polo.localize.nrp import Nrp, NrpConfig
 from polo.localize.rfly import RFly
-from polo.localize.ssde import Ssde
+from polo.localize.ssde import Ssde, SsdeConfig
+from polo.peaks import find_peaks_1d
 from polo.sdr.snapshot import ChannelSnapshot
 
 ARRAY = load_array()
@@ -81,13 +81,15 @@ def ideal_near_model() -> CimNear:
     return CimNear(x, y, h, xx >= 0.1)
 
 
-@pytest.mark.parametrize("xy", [(0.52, 0.13), (0.83, -0.31), (0.41, 0.02)])
+@pytest.mark.parametrize("xy", [(0.13, 0.52), (-0.31, 0.83), (0.02, 0.41)])
 def test_nrp_and_rfly_locate_exactly_without_coupling(xy: tuple[float, float]) -> None:
-    h = ARRAY.ideal_channel(np.array([xy[1], xy[0]]))
+    """The truth in the array frame (x along the array, y away from it), as every user reads the fix."""
+    h = ARRAY.ideal_channel(np.array(xy))
     model = ideal_near_model()
     nrp = Nrp(ARRAY, CCC, model, NrpConfig(cancel_paths=0))
     for fix in (nrp.estimate(snapshot(h)), RFly(ARRAY, CCC, model).estimate(snapshot(h))):
-        assert np.hypot(fix.x_m - xy[0], fix.y_m - xy[1]) < 2e-3
+        assert np.hypot(*(fix.array_xy_m - xy)) < 2e-3
+        assert (fix.x_paper_m, fix.y_paper_m) == (fix.array_xy_m[1], fix.array_xy_m[0])  # NRP's own frame: Fig. 11b
 
 
 @pytest.mark.parametrize("mode", ["equivalent", "interpolated"])
@@ -122,5 +124,15 @@ def test_nrp_never_returns_nan_in_the_unmeasured_strip() -> None:
         return np.exp(1j * ARRAY.wavenumber_rad_m * np.outer(np.sin(theta), ARRAY.element_x_m))
 
     fix = Nrp(ARRAY, CCC, ideal_near_model(), NrpConfig(), far_manifold=far).estimate_calibrated(h)
-    assert np.isfinite(fix.x_m) and np.isfinite(fix.y_m)
+    assert np.all(np.isfinite(fix.array_xy_m))
     assert "outside_near_model" in fix.flags
+
+
+def test_peaks_are_interior_maxima_unless_the_spectrum_has_none() -> None:
+    """`find_peaks_1d` as its docstring says: the ends are not maxima, a flat top counts once at its first
+    sample, and a monotonic spectrum gives its global maximum, an end."""
+    rising_edge = np.array([0.0, 2.0, 1.0, 3.0, 3.0, 1.0, 4.0, 5.0])
+    assert find_peaks_1d(rising_edge, 5).tolist() == [3, 1]
+    assert find_peaks_1d(rising_edge, 1).tolist() == [3]
+    assert find_peaks_1d(np.arange(6.0), 2).tolist() == [5]
+    assert find_peaks_1d(np.arange(6.0)[::-1], 2).tolist() == [0]

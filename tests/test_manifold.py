@@ -11,8 +11,7 @@ import pytest
 from polo.array import load_array
 from polo.errors import EstimationError
 from polo.evaluation import EvaluationSetup, far_position_m, prepare
-from polo.localize.doa import SsdeConfig
-from polo.localize.ssde import MODES, Ssde
+from polo.localize.ssde import MODES, Ssde, SsdeConfig
 from polo.sdr.snapshot import ChannelSnapshot
 
 ARRAY = load_array()

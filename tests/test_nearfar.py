@@ -1,4 +1,5 @@
-"""The near/far decision: the fit statistic on synthetic wavefronts, the trained rule and its file entries."""
+"""The near/far decision: the fit statistic on synthetic wavefronts, the trained rules (the file's and the
+multipath-trained score), the three-way answer through the locator, and the file entries."""
 
 from __future__ import annotations
 
@@ -12,9 +13,20 @@ import pytest
 from polo.array import load_array, paper_to_world
 from polo.calibration import fileformat
 from polo.calibration.fileformat import load_calibration, save_calibration
-from polo.calibration.model import NearFarRule, plane_wave
+from polo.calibration.model import (
+    FAR_DESIGN_DISTANCE_M,
+    Calibration,
+    CalibrationMetadata,
+    CccReference,
+    CimFar,
+    CimNear,
+    NearFarRule,
+    plane_wave,
+)
 from polo.errors import CalibrationError, EstimationError
-from polo.localize.nearfar import FAR_QUANTILE, choose_rule, decide_near, fit_log_ratio
+from polo.localize import nearfar
+from polo.localize.nearfar import FAR_QUANTILE, FitGammaRule, choose_rule, fit_log_ratio
+from polo.sdr.snapshot import ChannelSnapshot
 from tests.test_calibration_file import small_calibration
 
 ARRAY = load_array()
@@ -23,9 +35,10 @@ NEAR = ARRAY.ideal_channel(paper_to_world(*np.meshgrid(XS, YS, indexing="ij"))).
 FAR = plane_wave(ARRAY, np.deg2rad(np.arange(-90.0, 90.01, 0.5)))
 
 
-def _channel(rng: np.random.Generator, direct: np.ndarray, snr_db: float = 25.0) -> np.ndarray:
+def _channel(rng: np.random.Generator, direct: np.ndarray, snr_db: float = 25.0, reflection: float = 0.3) -> np.ndarray:
     """A direct path plus two weaker reflections from far image sources, with white noise."""
-    reflections = plane_wave(ARRAY, rng.uniform(-1.2, 1.2, 2)) * (0.3 * np.exp(2j * np.pi * rng.random(2)))[:, None]
+    phases = reflection * np.exp(2j * np.pi * rng.random(2))
+    reflections = plane_wave(ARRAY, rng.uniform(-1.2, 1.2, 2)) * phases[:, None]
     h = direct + reflections.sum(axis=0)
     noise = rng.standard_normal(h.size) + 1j * rng.standard_normal(h.size)
     return h + noise * 10 ** (-snr_db / 20) * np.linalg.norm(direct) / np.sqrt(2 * h.size)
@@ -66,16 +79,6 @@ def test_rule_takes_the_far_training_quantile_and_reports_its_accuracy() -> None
         choose_rule(near_g, far_g, near_fits=near_f[:3], far_fits=far_f)
 
 
-def test_decision_uses_the_fit_only_when_the_count_says_far() -> None:
-    rule = NearFarRule(0.95, 3.5, 1.0, fit_paths=2, fit_log_ratio=1.0)
-    weak = np.full(10, 0.5)
-    direct = ARRAY.ideal_channel(paper_to_world(0.6, 0.1))
-    assert decide_near(rule, np.full(10, 0.99), np.zeros(ARRAY.count, complex), NEAR, FAR)  # count: no fit needed
-    assert decide_near(rule, weak, direct, NEAR, FAR)
-    assert not decide_near(dataclasses.replace(rule, fit_paths=0), weak, direct, NEAR, FAR)
-    assert not decide_near(rule, weak, plane_wave(ARRAY, np.array([0.4]))[0], NEAR, FAR)
-
-
 def _meta(path: Path) -> tuple[dict, dict]:
     with np.load(path, allow_pickle=False) as npz:
         contents = {name: npz[name] for name in npz.files}
@@ -109,9 +112,8 @@ def test_bad_fit_entries_are_refused(tmp_path: Path, key: str, value: object) ->
         load_calibration(path, ARRAY)
 
 
-def test_nrp_helpers_need_the_far_manifold_and_agree_with_the_plain_functions() -> None:
-    from polo.calibration.model import CccReference, CimNear
-    from polo.localize.nearfar import is_near, nrp_fit_log_ratio
+def test_nrp_helper_needs_the_far_manifold_and_agrees_with_the_plain_function() -> None:
+    from polo.localize.nearfar import nrp_fit_log_ratio
     from polo.localize.nrp import Nrp, NrpConfig
 
     cim = CimNear(XS, YS, NEAR.reshape(XS.size, YS.size, -1), np.ones((XS.size, YS.size), bool))
@@ -121,5 +123,173 @@ def test_nrp_helpers_need_the_far_manifold_and_agree_with_the_plain_functions() 
         nrp_fit_log_ratio(Nrp(ARRAY, ccc, cim, NrpConfig(cancel_paths=0)), hc)
     nrp = Nrp(ARRAY, ccc, cim, far_manifold=lambda theta: plane_wave(ARRAY, theta))
     assert nrp_fit_log_ratio(nrp, hc) == pytest.approx(fit_log_ratio(hc, NEAR, nrp.far_vectors))
-    rule = NearFarRule(0.95, 1e6, 1.0, fit_paths=2, fit_log_ratio=1.0)  # the count can never say near
-    assert is_near(rule, nrp, hc)
+
+
+def _greedy_residual(h: np.ndarray, first: np.ndarray | None, far: np.ndarray, paths: int) -> float:
+    """Orthogonal matching pursuit written out with least squares, the reference for the batched version."""
+    chosen = [] if first is None else [first]
+    for _ in range(paths):
+        gains = []
+        for b in far:
+            a = np.stack(chosen + [b], axis=1)
+            s, *_ = np.linalg.lstsq(a, h, rcond=None)
+            gains.append(-np.sum(np.abs(h - a @ s) ** 2))
+        chosen.append(far[int(np.argmax(gains))])
+    if not chosen:
+        return float(np.vdot(h, h).real)
+    a = np.stack(chosen, axis=1)
+    s, *_ = np.linalg.lstsq(a, h, rcond=None)
+    return float(np.sum(np.abs(h - a @ s) ** 2))
+
+
+def test_batched_matching_pursuit_equals_least_squares_one_basis_at_a_time() -> None:
+    rng = np.random.default_rng(5)
+    far = FAR[::6]
+    h = _channel(rng, ARRAY.ideal_channel(paper_to_world(0.7, 0.1)))
+    h = h / np.linalg.norm(h)
+    starts = NEAR[rng.choice(NEAR.shape[0], 4, replace=False)]
+    q = (starts / np.linalg.norm(starts, axis=1, keepdims=True))[..., None]
+    got = nearfar._residual_powers(h, far, q, 2)
+    want = [_greedy_residual(h, b, far, 2) for b in starts]
+    np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-12)
+    alone = nearfar._residual_powers(h, far, np.zeros((1, h.size, 0), complex), 3)[0]
+    assert alone == pytest.approx(_greedy_residual(h, None, far, 3), rel=1e-9)
+
+
+def _ideal_calibration(count_threshold: float = 1e6) -> Calibration:
+    """A coupling-free calibration: the CCC reference is the ideal channel of a tag 4 m out at broadside, the near
+    model the ideal near channel on the grid over it, the far model geometry-free (the plane wave);
+    ``count_threshold`` 1e6 keeps the paper's count from ever saying near."""
+    n = ARRAY.count
+    md = CalibrationMetadata(ARRAY.name, ARRAY.sha256, ARRAY.frequency_hz, n, 32, "2026-12-17T00:00:00+00:00",
+                             "0.1.0", "outdoor", "test")
+    theta = np.deg2rad(np.arange(-80.0, 80.01, 1.0))
+    h0 = ARRAY.ideal_channel(np.array([0.0, 4.0, 0.0]))
+    near = (NEAR / h0).reshape(XS.size, YS.size, n)
+    return Calibration(md, CccReference(h0, 4.0), CimFar(theta, plane_wave(ARRAY, theta), np.inf),
+                       CimNear(XS, YS, near, np.ones((XS.size, YS.size), bool)),
+                       NearFarRule(0.95, count_threshold, 1.0))
+
+
+def test_score_answers_near_far_or_unsure_around_its_band() -> None:
+    rule = FitGammaRule(fit_weight=2.0, gamma_weight=10.0, bias=-11.0, band=1.0)
+    assert rule.score(1.0, 0.9) == pytest.approx(0.0)
+    assert rule.answer(1.0, 0.9) == "unsure"
+    assert rule.answer(1.6, 0.9) == "near"
+    assert rule.answer(0.4, 0.9) == "far"
+    assert rule.answer(1.1, 0.9) == "unsure"
+    assert rule.answer(1.1, 1.0) == "near"  # a higher peak Gamma tips the same fit towards near
+
+
+def test_synthetic_training_holds_the_models_and_the_prior_reflection_power() -> None:
+    from polo.localize.nrp import Nrp
+
+    cal = _ideal_calibration()
+    nrp = Nrp.from_calibration(ARRAY, cal)
+    clean = nearfar.synthetic_training(nrp, cal, nearfar.MultipathPrior(k_factor_db_mean=300.0, examples=20))
+    assert clean.shape == (2, 20, ARRAY.count)
+    # without reflections a near example is a near-field wavefront the grid matches well, a far one a row of the far
+    # model with a 2-6 m wavefront
+    assert min(nearfar.nrp_fit_log_ratio(nrp, h) for h in clean[0]) > 1.0
+    rows = np.concatenate([cal.cim_far.with_wavefront(ARRAY, cal.ccc, r).h for r in np.arange(2.0, 6.01, 0.5)])
+    assert np.max(np.min(np.linalg.norm(clean[1][:, None, :] - rows[None], axis=-1), axis=1)) < 1e-9
+    prior = nearfar.MultipathPrior(k_factor_db_mean=0.0, k_factor_db_std=0.0, examples=200)
+    dirty = nearfar.synthetic_training(nrp, cal, prior)
+    direct = nearfar.synthetic_training(nrp, cal, dataclasses.replace(prior, k_factor_db_mean=300.0))
+    added = np.sum(np.abs(dirty[1] - direct[1]) ** 2, axis=1) / np.sum(np.abs(direct[1]) ** 2, axis=1)
+    # K = 0 dB at 3 m: the far examples (2-6 m) carry their direct power times (r / 3 m)^2 in reflections, which
+    # add with random phases (so only on average)
+    assert 0.5 < float(np.median(added)) < 3.0
+
+
+def test_trained_score_separates_fresh_multipath_channels() -> None:
+    from polo.localize.nrp import Nrp
+
+    cal = _ideal_calibration()
+    nrp = Nrp.from_calibration(ARRAY, cal)
+    score = nearfar.train_fit_gamma(nrp, cal, nearfar.MultipathPrior(examples=150))
+    assert score.fit_weight > 0 and score.gamma_weight > 0
+    fresh = nearfar.synthetic_training(nrp, cal, nearfar.MultipathPrior(examples=100, seed=99))
+    said = [[score.score(nearfar.nrp_fit_log_ratio(nrp, h), float(np.max(nrp.similarity(h)))) > 0 for h in part]
+            for part in fresh]
+    assert np.mean(said[0]) > 0.9 and np.mean(said[1]) < 0.1
+
+
+def test_near_fit_beats_the_far_fit_only_for_a_near_source() -> None:
+    from polo.localize.nrp import Nrp
+
+    cal = _ideal_calibration()
+    nrp = Nrp.from_calibration(ARRAY, cal)
+    rng = np.random.default_rng(2)
+    near = cal.ccc.apply(_channel(rng, ARRAY.ideal_channel(paper_to_world(0.62, 0.13))))
+    far = cal.ccc.apply(_channel(rng, _far_source(17.0), reflection=0.0))
+    assert nearfar.near_fits_better(nrp, near, nrp.estimate_calibrated(near))
+    assert not nearfar.near_fits_better(nrp, far, nrp.estimate_calibrated(far))
+
+
+def _far_source(theta_deg: float) -> np.ndarray:
+    """The channel of a tag at the far model's design distance on one of its tabulated directions: what the far fit
+    holds exactly (NRP's near fit of it, extrapolated beyond the near grid, can come close for other ranges)."""
+    theta = np.deg2rad(theta_deg)
+    return ARRAY.ideal_channel(FAR_DESIGN_DISTANCE_M * np.array([np.sin(theta), np.cos(theta), 0.0]))
+
+
+def test_far_hypothesis_spans_the_far_ranges() -> None:
+    from polo.localize.nrp import Nrp
+
+    cal = _ideal_calibration()
+    nrp = Nrp.from_calibration(ARRAY, cal)
+    far_vectors = nearfar.far_dictionary(cal, nrp)
+    assert far_vectors.shape[0] == len(nearfar.FAR_HYPOTHESIS_RANGES_M) * nrp.far_vectors.shape[0]
+    rng = np.random.default_rng(3)
+    said_near: dict[str, list[bool]] = {"design distance": [], "far ranges": []}
+    for _ in range(20):
+        theta, r_m = rng.uniform(-1.0, 1.0), rng.uniform(2.0, 6.0)
+        hc = cal.ccc.apply(_channel(rng, ARRAY.ideal_channel(r_m * np.array([np.sin(theta), np.cos(theta), 0.0])),
+                                    reflection=0.1))
+        fix = nrp.estimate_calibrated(hc)
+        said_near["design distance"].append(nearfar.near_fits_better(nrp, hc, fix))
+        said_near["far ranges"].append(nearfar.near_fits_better(nrp, hc, fix, far_vectors=far_vectors))
+    # NRP extrapolated past its grid mimics far tags the 3 m wavefront alone does not fit
+    assert np.mean(said_near["far ranges"]) < np.mean(said_near["design distance"])
+    assert np.mean(said_near["far ranges"]) <= 0.2
+    near = [cal.ccc.apply(_channel(rng, ARRAY.ideal_channel(paper_to_world(x, y))))
+            for x, y in zip(rng.uniform(0.4, 0.9, 10), rng.uniform(-0.4, 0.4, 10), strict=True)]
+    said = [nearfar.near_fits_better(nrp, h, nrp.estimate_calibrated(h), far_vectors=far_vectors) for h in near]
+    assert np.mean(said) >= 0.8, said
+
+
+def _snapshot(h: np.ndarray) -> ChannelSnapshot:
+    return ChannelSnapshot("E200", h, 0.0, 8, np.full(h.size, 1e-3))
+
+
+def test_locator_resolves_unsure_by_the_fits_and_keeps_nrp_fix() -> None:
+    from polo.localize.locator import Locator
+
+    locator = Locator(ARRAY, _ideal_calibration())
+    rng = np.random.default_rng(4)
+    near = _snapshot(_channel(rng, ARRAY.ideal_channel(paper_to_world(0.55, -0.1))))
+    far = _snapshot(_channel(rng, _far_source(-17.0), reflection=0.0))
+    assert locator.decide(near).answer == "near" and locator.locate(near).near
+    assert locator.decide(far).answer == "far" and not locator.locate(far).near
+    unsure = dataclasses.replace(locator.near_far.fit_gamma, band=1e9)  # every snapshot unsure
+    locator.near_far = dataclasses.replace(locator.near_far, fit_gamma=unsure)
+    outcome = locator.decide(near)
+    assert outcome.answer == "unsure" and outcome.near and outcome.location is not None
+    direct = locator.location(near)
+    assert np.array_equal(outcome.location.array_xy_m, direct.array_xy_m)  # NRP's own fix, kept
+    assert np.hypot(direct.x_paper_m - 0.55, direct.y_paper_m + 0.1) < 0.15  # two reflections at 0.3 of the direct path
+    assert locator.locate(near).near
+    outcome = locator.decide(far)
+    assert outcome.answer == "unsure" and not outcome.near
+    assert not locator.locate(far).near
+
+
+def test_locator_trains_once_per_set_of_models() -> None:
+    from polo.localize.locator import Locator
+
+    cal = _ideal_calibration()
+    first = Locator(ARRAY, cal).near_far
+    assert Locator(ARRAY, cal).near_far.fit_gamma is first.fit_gamma
+    other = dataclasses.replace(cal, ccc=CccReference(np.full(ARRAY.count, 2.0 + 0j), 4.0))
+    assert Locator(ARRAY, other).near_far.fit_gamma is not first.fit_gamma

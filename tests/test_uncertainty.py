@@ -49,12 +49,12 @@ def test_near_covariance_is_in_the_world_frame(setup: tuple[EvaluationSetup, Loc
     # paper frame (x away from the array, y along it) = world (y, x): a tag 0.5 m broadside, 0.2 m along +x
     snap = s.meter.snapshot(np.array([0.2, 0.5, 0.0]), 8, np.random.default_rng(2))
     fix = locator.nrp.estimate(snap)
-    assert fix.y_m == pytest.approx(0.2, abs=0.03) and fix.x_m == pytest.approx(0.5, abs=0.03)
+    assert fix.array_xy_m == pytest.approx([0.2, 0.5], abs=0.03)
     crb = location_crb_part_m2(locator, snap, fix)
     # broadside of a 0.8 m aperture at 0.5 m, the range (world y) is worse known than the position along it
     assert crb[1, 1] > crb[0, 0] > 0
     # the CRB of a point moved along the array grows along world x (the array sees it more obliquely)
-    moved = LocationFix(fix.x_m, fix.y_m + 0.3, fix.reference_m, fix.peak, fix.gamma)
+    moved = LocationFix(fix.x_paper_m, fix.y_paper_m + 0.3, fix.reference_m, fix.peak, fix.gamma)
     assert location_crb_part_m2(locator, snap, moved)[0, 0] > crb[0, 0]
     cov = location_cov_m2(locator, snap, fix)
     assert cov.shape == (2, 2) and np.all(np.linalg.eigvalsh(cov) > 0)

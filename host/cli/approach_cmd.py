@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from polo.approach import evaluate_approach
+from polo.approach import ApproachConfig, evaluate_approach
 from polo.cli.common import (
     add_calibration_option,
     array_from,
@@ -25,6 +25,8 @@ def register(tree: CommandTree) -> None:
                         help="seed of object placement, scene, noise and odometry")
     parser.add_argument("--packets", type=positive_int, default=8, help="packets averaged by TCE per fix")
     parser.add_argument("--max-steps", type=positive_int, default=100, help="fixes allowed per trial")
+    parser.add_argument("--no-detour", action="store_true",
+                        help="no lateral detour when the fused position is long along the bearing (for comparison)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     add_array_option(parser)
     add_calibration_option(parser)
@@ -35,7 +37,9 @@ def run_approach(args: argparse.Namespace) -> int:
     array = array_from(args)
     report = evaluate_approach(args.scene, args.trials, args.seed, array=array,
                                calibration=calibration_from(args, array), packets=args.packets,
-                               max_steps=args.max_steps, progress=progress)
+                               max_steps=args.max_steps, config=ApproachConfig(detour=not args.no_detour),
+                               progress=progress)
     emit_report(report, args.json, ["n", "scene", "success_rate", "median_time_s", "path_ratio",
-                                    "single_shot_far_error_deg", "fused_far_error_deg"])
+                                    "single_shot_far_error_deg", "fused_far_error_deg", "detours_per_trial",
+                                    "near_looks_mean"])
     return 0

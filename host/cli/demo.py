@@ -113,8 +113,7 @@ def run(args: argparse.Namespace) -> int:
 def _describe(fix: Any, locator: Any, snap: Any, rel: np.ndarray) -> str:
     """A fix and its error against where the object is relative to the array (the truth, printed beside it)."""
     if fix.location is not None:
-        # NRP's paper frame: x away from the array (array-frame y), y along it (array-frame x).
-        est = np.array([fix.location.y_m, fix.location.x_m])
+        est = fix.location.array_xy_m
         return f"near x {est[0]:+.3f} y {est[1]:.3f} m {100 * np.hypot(*(est - rel)):7.1f} cm"
     theta = fix.direction.theta_deg
     return f"far {theta:+7.2f} deg {abs(theta - np.rad2deg(np.arctan2(rel[0], rel[1]))):12.2f} deg"

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from polo import plots
+from polo.array import paper_to_world
 from polo.cli.common import (
     add_calibration_option,
     array_from,
@@ -46,7 +47,9 @@ def _common(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--packets", type=positive_int, default=8, help="packets averaged by TCE per fix")
     parser.add_argument("--signal", action="store_true", help="measure through the IQ signal chain")
     parser.add_argument("--plot", metavar="DIR", type=plot_folder, default=None,
-                        help="write the paper's figures as PNG here")
+                        help="write the paper's figures here (over every room evaluated)")
+    parser.add_argument("--plot-format", choices=plots.PLOT_FORMATS, default="png",
+                        help="the figures' file format: png, or pdf / svg (vector, for a paper)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     add_array_option(parser)
     add_calibration_option(parser)
@@ -127,15 +130,25 @@ def run_far(args: argparse.Namespace) -> int:
     if args.plot:
         out = Path(args.plot)
         out.mkdir(parents=True, exist_ok=True)
+        errors = {k: np.concatenate([r.errors_deg[k] for r in results if isinstance(r, FarResult)])
+                  for k in result.errors_deg}
+        curves = {f"SSDE {m}": errors[m] for m in MODES}
+        if "fused" in errors:
+            curves[f"SSDE {args.mode}, fused"] = errors["fused"]
+        curves.update({"paper's SSDE (III-E)": errors["ssde_paper"], "ArrayTrack": errors["arraytrack"]})
+        # Every method saw the same snapshots: the objects that never answered count against each alike.
+        silent = {label: int(report["unanswered"]) for label in curves}
+        plots.error_cdf(out / f"far_error_cdf.{args.plot_format}", curves, "angular error (deg)",
+                        f"far range, {_rooms_text(args, setup)}", silent)
         top = "fused" if "fused" in result.errors_deg else args.mode
-        plots.error_cdf(out / "far_error_cdf.png",
-                        {"SSDE": result.errors_deg[top], "ArrayTrack": result.errors_deg["arraytrack"]},
-                        "angular error (deg)", f"far range, {setup.scene.name}")
-        plots.music_spectrum(out / "music_spectrum.png", result.example, float(result.truth_rad[0]))
+        truth_deg = float(np.rad2deg(result.truth_rad[0]))
+        plots.music_spectrum(out / f"music_spectrum.{args.plot_format}", result.example, float(result.truth_rad[0]),
+                             f"SSDE {top}: {setup.scene.name} seed {args.seed}, object 1 at {truth_deg:+.1f} deg")
         from polo.localize.equivalent_array import EquivalentArray
 
         eq = EquivalentArray.fit(setup.calibration.cim_far, setup.array.wavelength_m, setup.array.spacing_m)
-        plots.equivalent_spacing(out / "equivalent_spacing.png", eq)
+        plots.equivalent_spacing(out / f"equivalent_spacing.{args.plot_format}", eq,
+                                 f"array {setup.array.name}, calibrated at {setup.array.frequency_hz / 1e6:g} MHz")
     emit_report(report, args.json, ["n", "scene", "seeds", "mean_error_deg", "p90_error_deg", "max_error_deg",
                                     "room_mean_error_median_deg", "room_mean_error_worst_deg",
                                     "ssde_paper_mean_error_deg", "arraytrack_mean_error_deg",
@@ -161,17 +174,29 @@ def run_near(args: argparse.Namespace) -> int:
     if args.plot:
         out = Path(args.plot)
         out.mkdir(parents=True, exist_ok=True)
-        top = "fused" if "fused" in result.errors_m else "nrp"
-        plots.error_cdf(out / "near_error_cdf.png",
-                        {"NRP": 100 * result.errors_m[top], "RFly": 100 * result.errors_m["rfly"]},
-                        "location error (cm)", f"near range, {setup.scene.name}")
-        plots.similarity_map(out / "similarity_map.png", setup.calibration, result.example,
-                             np.asarray(result.truth_m[0]))
+        errors = {k: 100 * np.concatenate([r.errors_m[k] for r in results if isinstance(r, NearResult)])
+                  for k in result.errors_m}
+        names = {"fused": "NRP, fused", "nrp": "NRP", "nrp_paper_fused": "paper's NRP (III-F), fused",
+                 "nrp_paper": "paper's NRP (III-F)", "rfly": "RFly"}
+        curves = {label: errors[k] for k, label in names.items() if k in errors}
+        plots.error_cdf(out / f"near_error_cdf.{args.plot_format}", curves, "location error (cm)",
+                        f"near range, {_rooms_text(args, setup)}")
+        truth_xy_m = paper_to_world(*result.truth_m[0])
+        plots.similarity_map(out / f"similarity_map.{args.plot_format}", setup.calibration.cim_near, result.example,
+                             truth_xy_m, f"{setup.scene.name} seed {args.seed}, object 1\n"
+                                         f"at x {truth_xy_m[0]:+.2f} m, y {truth_xy_m[1]:.2f} m")
     fused = ["single_mean_error_m", "nrp_paper_fused_mean_error_m"] if diversity.active else []
     emit_report(report, args.json, ["n", "scene", "seeds", "mean_error_m", "p90_error_m", "room_mean_error_median_m",
                                     "room_mean_error_worst_m", *fused, "nrp_paper_mean_error_m", "rfly_mean_error_m",
                                     "near_far_accuracy"])
     return 0
+
+
+def _rooms_text(args: argparse.Namespace, setup: EvaluationSetup) -> str:
+    """The rooms a figure covers, for its title."""
+    if args.seeds == 1:
+        return f"{setup.scene.name}, seed {args.seed}"
+    return f"{setup.scene.name}, seeds {args.seed}-{args.seed + args.seeds - 1} ({args.seeds} rooms)"
 
 
 def run_los(args: argparse.Namespace) -> int:

@@ -9,13 +9,13 @@ health lines, mounting and topics). cyclonedds and mcap are imported only when t
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from collections.abc import Iterator
 from typing import IO, Any
 
 from polo.cli.main import CommandTree
 from polo.errors import PoloError
+from polo.protocol.json_lines import json_objects
 
 
 def register(tree: CommandTree) -> None:
@@ -66,16 +66,10 @@ def print_bag(path: str, as_json: bool) -> int:
 
 
 def _records(stream: IO[str], name: str) -> Iterator[dict[str, Any]]:
-    for n, line in enumerate(stream, 1):
-        if not line.strip():
-            continue
-        try:
-            record = json.loads(line)
-        except json.JSONDecodeError as exc:
-            raise PoloError(f"{name} line {n} is not JSON ({exc.msg}); give the JSON Lines `polo run` writes") from None
-        if not isinstance(record, dict) or record.get("type") != "fix":
-            raise PoloError(f"{name} line {n} is not a fix record (\"type\": \"fix\"); give the JSON Lines "
-                            "`polo run` writes")
+    hint = "give the JSON Lines `polo run` writes"
+    for n, record in json_objects(stream, name, hint):
+        if record.get("type") != "fix":
+            raise PoloError(f"{name}: line {n} is not a fix record (\"type\": \"fix\"); {hint}")
         yield record
 
 

@@ -160,7 +160,7 @@ def geometric_median(points: np.ndarray, iterations: int = 100, tolerance: float
 def in_first_frame(looks: Sequence[Look], fixes: Sequence[LocationFix]) -> np.ndarray:
     """Each look's near fix in the first look's paper frame, (L, 2): x_0 = p_l + R(psi_l) x_l in the array frame
     (the inverse of the body-frame mapping of :meth:`DiversityFusion._fused_over_ranges`)."""
-    b = np.array([[f.y_m, f.x_m] for f in fixes])                           # (L, 2) each look's array frame
+    b = np.array([f.array_xy_m for f in fixes])                             # (L, 2) each look's array frame
     pose = np.array([look.pose_xy_m for look in looks], dtype=float)
     psi = np.array([look.heading_rad for look in looks], dtype=float)
     c, s = np.cos(psi), np.sin(psi)

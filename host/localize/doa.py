@@ -1,29 +1,26 @@
-"""Direction finding on a shift-invariant array model: spatial smoothing, MUSIC, model order, refinement.
+"""Direction-finding steps shared by SSDE (POLO III-E) and the ArrayTrack baseline: the refinement of MUSIC's
+directions by deterministic maximum likelihood on the full aperture, path ranking and the direction fix.
 
-Shared by SSDE (POLO III-E, on the equivalent or an interpolated array) and the ArrayTrack baseline (on the
-nominal array). MUSIC on a K-subarray smoothed matrix uses only N - K + 1 elements of aperture; the
-deterministic maximum-likelihood refinement uses all N.
+MUSIC on a K-subarray smoothed matrix (:class:`polo.localize.ssde.SmoothedMusic`) uses only N - K + 1
+elements of aperture; the refinement here uses all N.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from polo.calibration.model import CccReference
 from polo.errors import EstimationError
-from polo.localize.music import (
-    count_paths,
-    eigen_descending,
-    find_peaks_1d,
-    minimum_subarrays,
-    music_spectrum,
-    smoothed_covariance,
-)
+from polo.localize.music import minimum_subarrays
 from polo.peaks import parabolic_offset
 from polo.sdr.snapshot import ChannelSnapshot
+
+if TYPE_CHECKING:  # ssde.py builds on this module; the config is only named here
+    from polo.localize.ssde import SsdeConfig
 
 # Relative misfit assumed for an array model nobody measured (the nominal array of a baseline).
 DEFAULT_MODEL_ERROR = 1e-3
@@ -44,26 +41,24 @@ _EDGE_MARGIN_DEG = 0.5
 
 
 @dataclass(frozen=True)
-class SsdeConfig:
-    """SSDE options. ``subarrays`` None = the smallest K with K >= (N + 1) / 2 (the paper's condition)."""
-
-    mode: str = "equivalent"
-    subarrays: int | None = None
-    grid_step_deg: float = 0.1
-    # The calibrated span (CIM far, POLO III-D2): beyond it the array model is extrapolated, and a path put
-    # there only soaks up model error (measured: spurious endfire paths biasing 2-3 m objects by 2 deg).
-    search_min_deg: float = -75.0
-    search_max_deg: float = 75.0
-    max_paths: int | None = None
-    refine: bool = True
-    # Which detected path is the object's: "strongest" (the paper's rule: the largest beam power), or
-    # "beamformer": the path nearest the full-aperture beamformer's peak, an order-free anchor (see finish_fix).
-    path_selection: str = "beamformer"
-
-
-@dataclass(frozen=True)
 class DirectionFix:
-    """One SSDE result. ``theta_rad`` is the strongest path; every detected path is listed, strongest first."""
+    """One direction fix (SSDE, ArrayTrack). Directions are radians from broadside, positive towards +x.
+
+    Attributes
+    ----------
+    theta_rad
+        The object's path, chosen by the config's ``path_selection`` (the strongest, or the one at the
+        beamformer's peak); it is ``paths_theta_rad[0]``.
+    paths_theta_rad, paths_amplitude
+        Every detected path, shape (M,): the chosen one first, then by beam power; their least-squares complex
+        amplitudes on the full-aperture model (h^c units).
+    grid_theta_rad, spectrum
+        MUSIC's search grid and pseudo-spectrum P(theta) on it (eq. 18), both shape (G,).
+    eigenvalues
+        R_bar's eigenvalues, descending (one sector's after another for the interpolated mode).
+    flags
+        "outside_calibrated_range" when the path or the spectrum's peak lies at the searched range's edge.
+    """
 
     theta_rad: float
     paths_theta_rad: np.ndarray
@@ -120,7 +115,24 @@ def refine_paths(h: np.ndarray, theta0_rad: np.ndarray, table: ManifoldTable,
     puts it. A path whose own contribution to the fit (the drop in residual energy it alone explains) is below
     ``_PATH_SIGNIFICANCE`` times the noise power is noise being fitted: the weakest such path is dropped and
     the others re-estimated.
-    Returns (theta, LS amplitudes s).
+
+    Parameters
+    ----------
+    h
+        h^c, shape (N,), complex.
+    theta0_rad
+        The starting directions (MUSIC's peaks), shape (M,), radians.
+    table
+        The full-aperture model on its fine grid.
+    noise_power
+        sigma^2 per element (|h|^2 units); 0 keeps every path.
+
+    Returns
+    -------
+    theta
+        The refined directions, shape (M',), M' <= M, radians.
+    s
+        Their least-squares complex amplitudes, shape (M',).
     """
     theta, idx = _alternating_projection(h, theta0_rad, table)
     while theta.size > 1 and noise_power > 0:
@@ -188,6 +200,25 @@ def finish_fix(h: np.ndarray, theta0_rad: np.ndarray, table: ManifoldTable, conf
     half a beamwidth of it, else B's peak itself: B does not depend on the model order, so a spurious path
     that the order estimate let in, or a true one it left out, cannot move the choice far from where the
     energy arrives.
+
+    Parameters
+    ----------
+    h
+        h^c, shape (N,), complex.
+    theta0_rad
+        MUSIC's directions, shape (M,), radians.
+    table
+        The full-aperture model on its fine grid.
+    config
+        SSDE's options (``refine``, ``path_selection``, the search range).
+    grid_theta_rad, spectrum, eigenvalues
+        MUSIC's grid (G,), spectrum (G,) and eigenvalues, passed into the fix.
+    noise_power
+        sigma^2 per element (|h|^2 units).
+
+    Returns
+    -------
+    The direction fix, its paths ordered as :class:`DirectionFix` says.
     """
     if config.refine:
         theta, amp = refine_paths(h, theta0_rad, table, noise_power)
@@ -256,42 +287,3 @@ def check_channel(h: np.ndarray, n_elements: int) -> None:
         raise EstimationError(f"expected {n_elements} channel coefficients, got shape {h.shape}")
     if not np.all(np.isfinite(h)):
         raise EstimationError("channel vector contains NaN or inf; discard this snapshot and measure again")
-
-
-class SmoothedMusic:
-    """Spatial smoothing + MUSIC + refinement over a given shift-invariant subarray model (eq. 16-18)."""
-
-    def __init__(
-        self,
-        n_elements: int,
-        subarray_steering: Callable[[np.ndarray], np.ndarray],
-        full_manifold: Callable[[np.ndarray], np.ndarray],
-        config: SsdeConfig,
-        model_error: float = DEFAULT_MODEL_ERROR,
-    ) -> None:
-        self.subarrays, self.m = checked_subarrays(n_elements, config)
-        self.n_elements = n_elements
-        self.config = config
-        self.model_error = model_error
-        self.grid_theta_rad = np.deg2rad(
-            np.arange(config.search_min_deg, config.search_max_deg + 0.5 * config.grid_step_deg, config.grid_step_deg)
-        )
-        self.steering = subarray_steering(self.grid_theta_rad)
-        self.table = ManifoldTable.tabulate(full_manifold, config.search_min_deg, config.search_max_deg)
-
-    def estimate(self, h: np.ndarray, noise_power: float | None = None) -> DirectionFix:
-        """Directions in one calibrated channel vector ``h`` (N,)."""
-        check_channel(h, self.n_elements)
-        r = smoothed_covariance(h, self.subarrays)
-        eig, vectors = eigen_descending(r)
-        n_paths = count_paths(eig, noise_power or 0.0, self.model_error)
-        if self.config.max_paths is not None:
-            n_paths = min(n_paths, self.config.max_paths)
-        spectrum = music_spectrum(self.steering, vectors[:, n_paths:])
-        peaks = find_peaks_1d(spectrum, n_paths)
-        step = self.grid_theta_rad[1] - self.grid_theta_rad[0]
-        inner = np.clip(peaks, 1, spectrum.size - 2)
-        theta = self.grid_theta_rad[peaks] + step * parabolic_offset(
-            spectrum[inner - 1], spectrum[inner], spectrum[inner + 1]
-        ) * (peaks == inner)
-        return finish_fix(h, theta, self.table, self.config, self.grid_theta_rad, spectrum, eig, noise_power or 0.0)

@@ -23,10 +23,26 @@ _BROADSIDE_GAP_RAD = np.deg2rad(4.0)
 def fit_phase_slope(phase_rad: np.ndarray, wavelength_m: float, spacing_m: float, theta_rad: np.ndarray) -> tuple[
     np.ndarray, np.ndarray
 ]:
-    """Per row of ``phase_rad`` (L, N), the u maximising |sum_i exp(j[k i u - phi_i])| (POLO eq. 13 in u).
+    """Per calibration direction, the u maximising |sum_i exp(j[k i u - phi_i])| (POLO eq. 13 in u).
 
-    Returns u (L,) in metres and the fit quality |sum| / N in [0, 1]. The search is restricted to within
-    lambda/4 of the nominal d sin(theta) so the fit cannot jump to an aliased slope.
+    The search is restricted to within lambda/4 of the nominal d sin(theta) so the fit cannot jump to an aliased
+    slope.
+
+    Parameters
+    ----------
+    phase_rad
+        phi_i(theta_l), the calibrated phases, shape (L, N), radians.
+    wavelength_m, spacing_m
+        lambda and the physical spacing d, metres.
+    theta_rad
+        The directions theta_l, shape (L,), radians.
+
+    Returns
+    -------
+    u
+        The equivalent path difference per element, d_v(theta_l) sin(theta_l), shape (L,), metres.
+    quality
+        The fit quality |sum| / N, shape (L,), in [0, 1].
     """
     k = 2.0 * np.pi / wavelength_m
     n = phase_rad.shape[1]
@@ -54,17 +70,32 @@ def fit_phase_slope(phase_rad: np.ndarray, wavelength_m: float, spacing_m: float
 
 @dataclass(frozen=True)
 class EquivalentArray:
-    """u(theta) and d_v(theta) of the equivalent uniform array, fitted on the CIM far model."""
+    """u(theta) and d_v(theta) of the equivalent uniform array, fitted on the CIM far model (POLO eq. 12-14).
 
-    theta_rad: np.ndarray  # (L,) calibration directions
-    u_m: np.ndarray  # (L,) equivalent path difference per element
-    fit_quality: np.ndarray  # (L,) |eq. 13 sum| / N
+    Attributes
+    ----------
+    theta_rad
+        The calibration directions, shape (L,), radians.
+    u_m
+        The equivalent path difference per element, shape (L,), metres.
+    fit_quality
+        |eq. 13 sum| / N per direction, shape (L,), in [0, 1].
+    wavelength_m, spacing_m
+        lambda and the physical spacing d, metres.
+    model_error
+        The worst relative power of eq. (14)'s approximation error w_i0 over the directions (dimensionless).
+    """
+
+    theta_rad: np.ndarray
+    u_m: np.ndarray
+    fit_quality: np.ndarray
     wavelength_m: float
     spacing_m: float
-    model_error: float  # worst relative power of eq. (14)'s approximation error w_i0 over the directions
+    model_error: float
 
     @classmethod
     def fit(cls, cim_far: CimFar, wavelength_m: float, spacing_m: float) -> EquivalentArray:
+        """Fit eq. (13) on every direction of ``cim_far`` (h_cm, shape (L, N)); lambda and d in metres."""
         u, q = fit_phase_slope(cim_far.phase_rad, wavelength_m, spacing_m, cim_far.theta_rad)
         k = 2.0 * np.pi / wavelength_m
         a = np.exp(1j * k * np.outer(u, np.arange(cim_far.h.shape[1])))
@@ -81,7 +112,8 @@ class EquivalentArray:
         return CubicSpline(self.theta_rad, self.u_m)
 
     def u_at(self, theta_rad: np.ndarray) -> np.ndarray:
-        """u(theta) for any theta; beyond the calibrated range d_v is held at its edge value."""
+        """u(theta) for any theta (radians, any shape), metres, same shape; beyond the calibrated range d_v is held
+        at its edge value."""
         theta = np.asarray(theta_rad, dtype=float)
         lo, hi = self.theta_rad[0], self.theta_rad[-1]
         inside = self._spline(np.clip(theta, lo, hi))
@@ -99,7 +131,8 @@ class EquivalentArray:
         return np.interp(self.theta_rad, self.theta_rad[ok], d[ok])
 
     def steering(self, theta_rad: np.ndarray, n_elements: int) -> np.ndarray:
-        """a_v(theta) (POLO eq. 12), shape (G, n_elements), first element 1."""
+        """a_v(theta) (POLO eq. 12) for directions ``theta_rad`` (G,) in radians: shape (G, n_elements), unit
+        modulus, first element 1."""
         k = 2.0 * np.pi / self.wavelength_m
         return np.exp(1j * k * np.outer(self.u_at(theta_rad), np.arange(n_elements)))
 
@@ -118,6 +151,7 @@ class CalibratedManifold:
 
     @classmethod
     def fit(cls, cim_far: CimFar, equivalent: EquivalentArray) -> CalibratedManifold:
+        """The envelope spline over ``cim_far``'s directions (h_cm, shape (L, N)), on ``equivalent``'s ramp."""
         n = cim_far.h.shape[1]
         ramp = equivalent.steering(cim_far.theta_rad, n)
         g = cim_far.h * ramp.conj()
@@ -126,6 +160,7 @@ class CalibratedManifold:
         return cls(equivalent, CubicSpline(cim_far.theta_rad, g, axis=0), n)
 
     def vectors(self, theta_rad: np.ndarray) -> np.ndarray:
-        """Array response for each direction, shape (G, N), mean element magnitude 1."""
+        """Array response for directions ``theta_rad`` (G,) in radians: shape (G, N), complex, mean element
+        magnitude 1; beyond the calibrated span the envelope is held at its edge."""
         theta = np.clip(np.asarray(theta_rad, dtype=float), self.equivalent.theta_rad[0], self.equivalent.theta_rad[-1])
         return self.envelope_spline(theta) * self.equivalent.steering(np.asarray(theta_rad), self.n_elements)

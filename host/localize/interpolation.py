@@ -11,6 +11,7 @@ directions are refined by maximum likelihood on the calibrated manifold itself.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -19,7 +20,6 @@ from polo.localize.doa import (
     DEFAULT_MODEL_ERROR,
     DirectionFix,
     ManifoldTable,
-    SsdeConfig,
     check_channel,
     checked_subarrays,
     finish_fix,
@@ -28,11 +28,13 @@ from polo.localize.equivalent_array import CalibratedManifold
 from polo.localize.music import (
     count_paths,
     eigen_descending,
-    find_peaks_1d,
     music_spectrum,
     smoothed_covariance,
 )
-from polo.peaks import parabolic_offset
+from polo.peaks import find_peaks_1d, parabolic_offset
+
+if TYPE_CHECKING:  # ssde.py builds on this module; the config is only named here
+    from polo.localize.ssde import SsdeConfig
 
 # One sector over the whole calibrated span by default: with multipath arriving from every direction, narrow
 # sectors leak the sources outside them into the virtual data (measured: mean errors of 9-30 deg with 10-20 deg
@@ -66,8 +68,23 @@ def interpolation_matrices(a: np.ndarray, av: np.ndarray) -> tuple[np.ndarray, n
 
     A sector's manifold has a few strong singular directions and many weak ones; the full-rank least-squares
     B amplifies the weak ones, and the noise with them, by orders of magnitude (measured: noise gain 6000 on
-    the default array at rank 11, 1.0 at rank 8). Returns the maps (R, N, N), their relative interpolation
-    errors (R,) and noise power gains (R,), so the estimator can trade one against the other per snapshot.
+    the default array at rank 11, 1.0 at rank 8). The estimator trades error against noise gain per snapshot.
+
+    Parameters
+    ----------
+    a
+        The calibrated manifold on the sector's design directions, shape (N, L), complex.
+    av
+        The virtual uniform array on the same directions, shape (N, L), unit modulus.
+
+    Returns
+    -------
+    maps
+        B_r for r = 1..R (R = min(N, L)), shape (R, N, N), complex.
+    relative_errors
+        ||B_r a - av||_F / ||av||_F, shape (R,).
+    noise_gains
+        The mean row power of B_r, shape (R,): how much B_r scales white noise power.
     """
     u, sv, vh = np.linalg.svd(a, full_matrices=False)
     norm = np.linalg.norm(av)
@@ -81,7 +98,17 @@ def interpolation_matrices(a: np.ndarray, av: np.ndarray) -> tuple[np.ndarray, n
 
 
 class InterpolatedMusic:
-    """Spatial smoothing MUSIC on sector-wise interpolated virtual uniform arrays."""
+    """Spatial smoothing MUSIC on sector-wise interpolated virtual uniform arrays (SSDE's "interpolated" mode).
+
+    Parameters
+    ----------
+    array
+        The array definition: N, the physical spacing (the virtual array's) and the wavenumber.
+    manifold
+        The calibrated far-field manifold the sectors' maps are designed on.
+    config
+        SSDE's options (K, grid, search range, model-order cap, refinement, path selection).
+    """
 
     def __init__(self, array: ArrayDefinition, manifold: CalibratedManifold, config: SsdeConfig) -> None:
         n = array.count
@@ -115,6 +142,20 @@ class InterpolatedMusic:
         self.table = ManifoldTable.tabulate(manifold.vectors, lo_cal, hi_cal)
 
     def estimate(self, h: np.ndarray, noise_power: float | None = None) -> DirectionFix:
+        """Directions of the paths in one calibrated channel vector.
+
+        Parameters
+        ----------
+        h
+            h^c (eq. 10), shape (N,), complex, finite.
+        noise_power
+            sigma^2, the per-element noise power of ``h`` (|h|^2 units); None or 0 when unknown.
+
+        Returns
+        -------
+        The fix: directions in radians from broadside, positive towards +x; ``spectrum`` each sector's MUSIC
+        spectrum on its part of the grid (shape (G,)).
+        """
         check_channel(h, self.n_elements)
         spectrum = np.zeros(self.grid_theta_rad.size)
         candidates: list[tuple[float, float]] = []

@@ -5,6 +5,10 @@ channel (:meth:`polo.calibration.model.Calibration.far_model`), at that channel'
 does not hold is served by the nearest one and the fix is flagged ("channel_not_calibrated"). The near fix
 likewise uses the near model of the snapshot's channel when the file has one per channel, else the file's own
 (flagged when the snapshot is on another channel); the near/far rule is the file's own channel's.
+
+The near/far decision (:class:`polo.localize.nearfar.NearFarDecision`) answers near, far or unsure; on unsure the
+locator runs NRP and keeps its fix when NRP's own fit beats the far fit
+(:func:`polo.localize.nearfar.near_fits_better`), else it runs SSDE.
 """
 
 from __future__ import annotations
@@ -15,10 +19,20 @@ from polo.array import ArrayDefinition
 from polo.calibration.model import Calibration, at_channel
 from polo.errors import CalibrationError
 from polo.localize import nearfar
-from polo.localize.doa import DirectionFix, SsdeConfig
+from polo.localize.doa import DirectionFix
 from polo.localize.nrp import LocationFix, Nrp, NrpConfig
-from polo.localize.ssde import Ssde
+from polo.localize.ssde import Ssde, SsdeConfig
 from polo.sdr.snapshot import ChannelSnapshot
+
+
+@dataclass(frozen=True)
+class NearFarOutcome:
+    """What the decision answered (near, far or unsure), what the locator chose (``near``), and NRP's fix when
+    an unsure answer made it run NRP."""
+
+    answer: nearfar.Answer
+    near: bool
+    location: LocationFix | None = None
 
 
 @dataclass(frozen=True)
@@ -49,6 +63,7 @@ class Locator:
         self.nrp_config = nrp
         self.nrp = Nrp.from_calibration(at_channel(array, calibration.metadata.frequency_hz), calibration, nrp)
         self._nrp_by_channel: dict[float, Nrp] = {}
+        self.near_far = nearfar.NearFarDecision.train(self.nrp, calibration)
 
     def _far_ssde(self, channel_hz: float) -> Ssde:
         choice = self.calibration.far_model(channel_hz)
@@ -71,15 +86,26 @@ class Locator:
             self._nrp_by_channel[f] = Nrp.from_calibration(at_channel(self.array, f), view, self.nrp_config)
         return self._nrp_by_channel[f], flags
 
-    def is_near(self, snapshot: ChannelSnapshot) -> bool:
-        """POLO III-G on the snapshot's similarity map, with the calibration's fit statistic where it has one
-        (`polo.localize.nearfar.is_near`), on its channel's near model and CCC reference."""
+    def decide(self, snapshot: ChannelSnapshot) -> NearFarOutcome:
+        """The near/far decision on the snapshot's channel near model and CCC reference: POLO III-G's count, the
+        trained score, and on unsure NRP's own fit against the far fit."""
         nrp, _ = self.nrp_for(snapshot.channel_hz)
-        return nearfar.is_near(self.calibration.near_far, nrp, nrp.ccc.calibrate(snapshot))
+        hc = nrp.ccc.calibrate(snapshot)
+        answer = self.near_far.answer(nrp, hc)
+        if answer != "unsure":
+            return NearFarOutcome(answer, answer == "near")
+        location = self.location(snapshot)
+        near = nearfar.near_fits_better(nrp, hc, location, snapshot.channel_hz, self.near_far.far_vectors)
+        return NearFarOutcome(answer, near, location)
+
+    def is_near(self, snapshot: ChannelSnapshot) -> bool:
+        """Whether :meth:`locate` treats the snapshot as near (:meth:`decide`)."""
+        return self.decide(snapshot).near
 
     def locate(self, snapshot: ChannelSnapshot) -> Fix:
-        if self.is_near(snapshot):
-            return Fix(snapshot.epc, True, None, self.location(snapshot))
+        outcome = self.decide(snapshot)
+        if outcome.near:
+            return Fix(snapshot.epc, True, None, outcome.location or self.location(snapshot))
         return Fix(snapshot.epc, False, self.direction(snapshot), None)
 
     def direction(self, snapshot: ChannelSnapshot) -> DirectionFix:

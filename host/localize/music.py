@@ -14,9 +14,19 @@ NOISE_EIGEN_EDGE = 4.0
 def smoothed_covariance(h: np.ndarray, subarrays: int) -> np.ndarray:
     """Forward spatially smoothed correlation matrix R_bar (POLO eq. 16-17).
 
-    ``h`` has shape (N,); the K = ``subarrays`` overlapping subarrays have length m = N - K + 1. Eq. (16)
-    writes the row-vector product h_k^H h_k; the correlation matrix of a column snapshot is h_k h_k^H,
+    Eq. (16) writes the row-vector product h_k^H h_k; the correlation matrix of a column snapshot is h_k h_k^H,
     which is what this computes (the two differ by a transpose/conjugate and give the same subspaces).
+
+    Parameters
+    ----------
+    h
+        One calibrated channel vector h^c, shape (N,), complex (dimensionless: h / h^0).
+    subarrays
+        K, the number of overlapping subarrays, each of length m = N - K + 1 >= 2.
+
+    Returns
+    -------
+    R_bar, shape (m, m), complex Hermitian: the mean of h_k h_k^H over the K subarrays.
     """
     n = h.shape[-1]
     m = n - subarrays + 1
@@ -27,7 +37,17 @@ def smoothed_covariance(h: np.ndarray, subarrays: int) -> np.ndarray:
 
 
 def minimum_subarrays(n_elements: int) -> int:
-    """Smallest K with K >= (N + 1) / 2, the paper's full-rank condition for R_bar."""
+    """Smallest K with K >= (N + 1) / 2, the paper's full-rank condition for R_bar (POLO III-E).
+
+    Parameters
+    ----------
+    n_elements
+        N, the array's element count.
+
+    Returns
+    -------
+    K, the number of subarrays.
+    """
     return (n_elements + 2) // 2
 
 
@@ -38,7 +58,19 @@ def count_paths(eigenvalues_desc: np.ndarray, noise_power: float, model_error: f
     (Marchenko-Pastur edge), where sigma^2 is the calibrated noise power the snapshot itself reports; the array
     model's own misfit (``model_error``, relative power) puts a floor under the strongest eigenvalue. Information
     criteria such as MDL need many more snapshots than the K = 6 subarrays available here, and overcount.
-    Returns at least 1 and at most m - 1, since MUSIC needs a noise subspace.
+
+    Parameters
+    ----------
+    eigenvalues_desc
+        Eigenvalues of R_bar, largest first, shape (m,), in the power units of h^c (|h^c|^2).
+    noise_power
+        sigma^2, the calibrated per-element noise power, same units; 0 when unknown.
+    model_error
+        The array model's relative misfit power (dimensionless, e.g. 1e-3).
+
+    Returns
+    -------
+    M, the number of paths: at least 1 and at most m - 1, since MUSIC needs a noise subspace.
     """
     lam = np.asarray(eigenvalues_desc, dtype=float)
     floor = max(NOISE_EIGEN_EDGE * noise_power, model_error * lam[0])
@@ -46,8 +78,21 @@ def count_paths(eigenvalues_desc: np.ndarray, noise_power: float, model_error: f
 
 
 def eigen_descending(r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Eigenvalues, largest first, and eigenvectors of the Hermitian R_bar (POLO eq. 17); the first M columns
-    span the signal subspace E_S, the rest the noise subspace E_N."""
+    """Eigen-decomposition of R_bar (POLO eq. 17), largest eigenvalue first.
+
+    Parameters
+    ----------
+    r
+        R_bar, shape (m, m), complex Hermitian.
+
+    Returns
+    -------
+    eigenvalues
+        Shape (m,), real, descending.
+    eigenvectors
+        Shape (m, m), column i belonging to eigenvalue i: the first M columns span the signal subspace E_S, the
+        rest the noise subspace E_N.
+    """
     w, v = np.linalg.eigh(r)
     return w[::-1], v[:, ::-1]
 
@@ -55,23 +100,17 @@ def eigen_descending(r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def music_spectrum(steering: np.ndarray, noise: np.ndarray) -> np.ndarray:
     """MUSIC pseudo-spectrum P(theta) = 1 / ||E_N^H a(theta)||^2 (POLO eq. 18).
 
-    ``steering`` has shape (G, m): one subarray steering vector per grid direction, unit-modulus entries.
+    Parameters
+    ----------
+    steering
+        Shape (G, m): one subarray steering vector a(theta) per grid direction, unit-modulus entries.
+    noise
+        E_N, shape (m, m - M): orthonormal columns spanning the noise subspace.
+
+    Returns
+    -------
+    P(theta) on the grid, shape (G,), real, >= 1 / m (dimensionless; at most 1e15 where a(theta) lies in E_S).
     """
     proj = steering @ noise.conj()  # conj(a^H E_N): the same magnitudes without conjugating the grid
     denom = np.einsum("gk,gk->g", proj.real, proj.real) + np.einsum("gk,gk->g", proj.imag, proj.imag)
     return 1.0 / np.maximum(denom, 1e-15)
-
-
-def find_peaks_1d(spectrum: np.ndarray, count: int) -> np.ndarray:
-    """Indices of the ``count`` highest interior local maxima of a 1-D spectrum, highest first.
-
-    The ends do not count: a spectrum rising to the edge belongs to a path beyond the searched range, whose
-    direction the model there cannot give (measured: taking edge maxima as paths raised the room's mean error
-    from 2.17 to 2.39 deg on the seed-1 set). Callers flag that case instead.
-    """
-    s = spectrum
-    interior = np.flatnonzero((s[1:-1] > s[:-2]) & (s[1:-1] >= s[2:])) + 1
-    if interior.size == 0:
-        interior = np.array([int(np.argmax(s))])
-    return interior[np.argsort(s[interior])[::-1][:count]]
-

@@ -19,8 +19,8 @@ from polo.localize.doa import projected_beam_power
 from polo.peaks import parabolic_offset
 from polo.sdr.snapshot import ChannelSnapshot
 
-# Directions at which the far-field manifold is tabulated for the multipath cancellation.
-_FAR_GRID_RAD = np.deg2rad(np.arange(-90.0, 90.01, 0.5))
+# Directions at which the far-field manifold is tabulated for the multipath cancellation and the near/far fits.
+FAR_GRID_RAD = np.deg2rad(np.arange(-90.0, 90.01, 0.5))
 
 
 @dataclass(frozen=True)
@@ -64,14 +64,24 @@ class NrpConfig:
 
 @dataclass(frozen=True)
 class LocationFix:
-    """One NRP result in the paper frame (metres)."""
+    """One NRP result. Users read :attr:`array_xy_m`, the array frame of the README's conventions (x along the
+    array, y away from it). The fields are NRP's own paper frame (Fig. 11b: ``x_paper_m`` away from the array,
+    ``y_paper_m`` along it, metres), as is ``reference_m``, the reference point (x_l, y_l) the search started
+    from; ``gamma`` is Gamma (eq. 19) on the near model's grid, shape (len(CimNear.x_m), len(CimNear.y_m));
+    ``peak`` the location spectrum's maximum P_L (eq. 22), 1 for a perfect match."""
 
-    x_m: float
-    y_m: float
+    x_paper_m: float
+    y_paper_m: float
     reference_m: tuple[float, float]
     peak: float
     gamma: np.ndarray
     flags: tuple[str, ...] = field(default=())
+
+    @property
+    def array_xy_m(self) -> np.ndarray:
+        """The position in the array frame, (x along the array, y away from it) in metres, shape (2,): the one
+        conversion out of the paper frame."""
+        return paper_to_world(self.x_paper_m, self.y_paper_m)
 
 
 def unit_phasors(h: np.ndarray) -> np.ndarray:
@@ -92,7 +102,23 @@ def grid_peak(spectrum: np.ndarray, gx: np.ndarray, gy: np.ndarray, step_m: floa
 
 
 class Nrp:
-    """NRP for one array and calibration."""
+    """NRP for one array and calibration (POLO III-F, eq. 19-23).
+
+    Parameters
+    ----------
+    array
+        The array definition (element positions, carrier).
+    ccc
+        The CCC reference h^0 (eq. 10).
+    cim_near
+        The CIM near model: h_cm on the reference grid, shape (len(x_m), len(y_m), N), in the paper's frame (x
+        away from the array, y along it, metres), with its mask of measured points.
+    config
+        The options (search steps and window, coupling interpolation, amplitudes, multipath cancellation).
+    far_manifold
+        theta (G,) in radians -> the calibrated far-field vectors, shape (G, N); needed when
+        ``config.cancel_paths`` > 0.
+    """
 
     def __init__(self, array: ArrayDefinition, ccc: CccReference, cim_near: CimNear, config: NrpConfig = NrpConfig(),
                  far_manifold: Callable[[np.ndarray], np.ndarray] | None = None):
@@ -110,18 +136,42 @@ class Nrp:
             raise EstimationError("the near-range model has no measured reference point; calibrate again")
         if config.cancel_paths > 0 and far_manifold is None:
             raise EstimationError("multipath cancellation in NRP needs the far-field manifold (CIM far)")
-        self.far_vectors = None if far_manifold is None else far_manifold(_FAR_GRID_RAD)
+        self.far_vectors = None if far_manifold is None else far_manifold(FAR_GRID_RAD)
         self.cm_conj = cm.conj().reshape(-1, array.count)
 
     def similarity(self, hc: np.ndarray) -> np.ndarray:
-        """Gamma(x_l, y_l) (POLO eq. 19) for a calibrated channel ``hc`` (N,); invalid points are 0."""
+        """Gamma(x_l, y_l) (POLO eq. 19) of a calibrated channel on every reference point.
+
+        Parameters
+        ----------
+        hc
+            h^c, shape (N,), complex.
+
+        Returns
+        -------
+        Gamma, shape (len(cim.x_m), len(cim.y_m)), in [0, 1]; 0 at points never measured.
+        """
         z = unit_phasors(hc)
         gamma = np.abs(self.cm_conj @ z).reshape(self.cim.valid.shape) / self.array.count
         return np.where(self.cim.valid, gamma, 0.0)
 
     @classmethod
     def from_calibration(cls, array: ArrayDefinition, calibration: Calibration, config: NrpConfig = NrpConfig()) -> Nrp:
-        """NRP with everything a calibration provides, the far manifold for multipath cancellation included."""
+        """NRP with everything a calibration provides, the far manifold for multipath cancellation included.
+
+        Parameters
+        ----------
+        array
+            The array definition.
+        calibration
+            The calibration (CCC, CIM far and near).
+        config
+            The options.
+
+        Returns
+        -------
+        The estimator.
+        """
         from polo.localize.equivalent_array import CalibratedManifold, EquivalentArray
 
         far = calibration.cim_far.with_wavefront(array, calibration.ccc)  # as SSDE sees it, on h^c's scale
@@ -129,10 +179,19 @@ class Nrp:
         return cls(array, calibration.ccc, calibration.cim_near, config, far_manifold=manifold.vectors)
 
     def coupling_at(self, x_m: float, y_m: float) -> np.ndarray:
-        """Complex coupling h_cm / h_ideal at any point, bilinear between valid reference points (N,).
+        """Complex coupling h_cm / h_ideal at any point, bilinear between valid reference points.
 
         Closer to the array than the first measured row, the nearest measured row is used (the strip there was
         never measured); the weights of the valid corners are renormalised.
+
+        Parameters
+        ----------
+        x_m, y_m
+            The point in the paper's frame (x away from the array, y along it), metres.
+
+        Returns
+        -------
+        The coupling, shape (N,), complex (dimensionless).
         """
         xs, ys = self.cim.x_m, self.cim.y_m
         first = self.valid_rows[0]
@@ -152,7 +211,17 @@ class Nrp:
         return acc / total
 
     def estimate(self, snapshot: ChannelSnapshot) -> LocationFix:
-        """Eq. (19)-(23) on one snapshot, on the carrier it was received on (when known)."""
+        """Eq. (19)-(23) on one snapshot, on the carrier it was received on (when known).
+
+        Parameters
+        ----------
+        snapshot
+            The TCE channel h (N,) with its noise estimate and, when known, its carrier ``channel_hz``.
+
+        Returns
+        -------
+        The fix: read the position as ``array_xy_m`` (array frame, metres, shape (2,)).
+        """
         return self.estimate_calibrated(self.ccc.calibrate(snapshot), snapshot.channel_hz)
 
     def _peak(self, corrected: np.ndarray, x0: float, y0: float, half_m: float, step_m: float,
@@ -164,9 +233,21 @@ class Nrp:
         return grid_peak(np.abs(ideal.conj() @ corrected) / self.array.count, gx, gy, step_m)
 
     def estimate_calibrated(self, hc: np.ndarray, frequency_hz: float | None = None) -> LocationFix:
-        """Eq. (19)-(23) on one calibrated channel vector received on ``frequency_hz`` (None: the calibration's
-        carrier): the search runs coarse, then fine around the peak. The coupling is the calibration carrier's;
-        only the ideal phase follows the channel."""
+        """Eq. (19)-(23) on one calibrated channel vector: the search runs coarse, then fine around the peak.
+        The coupling is the calibration carrier's; only the ideal phase follows the channel.
+
+        Parameters
+        ----------
+        hc
+            h^c, shape (N,), complex.
+        frequency_hz
+            The carrier ``hc`` was received on, Hz; None: the calibration's.
+
+        Returns
+        -------
+        The fix: read the position as ``array_xy_m`` (array frame, metres, shape (2,)); flags
+        "outside_near_model" (beyond the measured reference grid) and "low_confidence" (P_L peak below 0.9).
+        """
         gamma = self.similarity(hc)
         z = unit_phasors(hc)
         cfg = self.config

@@ -17,7 +17,18 @@ FINE_HALF_WIDTH_M = 0.015
 
 
 class RFly:
-    """Hologram over the near-range area of the calibration's reference grid."""
+    """Hologram over the near-range area of the calibration's reference grid, scanned at ``COARSE_STEP_M``,
+    then at ``FINE_STEP_M`` within ``FINE_HALF_WIDTH_M`` of the coarse peak.
+
+    Parameters
+    ----------
+    array
+        The array definition (nominal element positions, carrier).
+    ccc
+        The CCC reference h^0 (eq. 10).
+    cim_near
+        The CIM near model; only its grid's extent (measured rows) is used, never its coupling.
+    """
 
     def __init__(self, array: ArrayDefinition, ccc: CccReference, cim_near: CimNear):
         self.array = array
@@ -32,6 +43,18 @@ class RFly:
         return np.abs(ideal_conj @ z) / z.size
 
     def estimate(self, snapshot: ChannelSnapshot) -> LocationFix:
+        """Position of the object in one snapshot.
+
+        Parameters
+        ----------
+        snapshot
+            The TCE channel h (N,).
+
+        Returns
+        -------
+        The fix: ``array_xy_m`` in the array frame (metres, shape (2,)); ``gamma`` is the coarse hologram on
+        RFly's own grid, ``reference_m`` its coarse peak (paper frame).
+        """
         hc = self.ccc.calibrate(snapshot)
         z = unit_phasors(hc)
         coarse = self._hologram(z, self.coarse_conj)

@@ -67,7 +67,7 @@ def location_crb_part_m2(locator: Locator, snapshot: ChannelSnapshot, fix: Locat
     scales amplitudes and offsets phases per element, so it is left out of the derivatives.
     """
     array = locator.array
-    p = paper_to_world(fix.x_m, fix.y_m)
+    p = fix.array_xy_m
     pts = np.array([p, p + [_STEP_M, 0.0], p - [_STEP_M, 0.0], p + [0.0, _STEP_M], p - [0.0, _STEP_M]])
     b = array.ideal_channel(pts)
     d = np.column_stack([(b[1] - b[2]) / (2 * _STEP_M), (b[3] - b[4]) / (2 * _STEP_M)])
@@ -107,7 +107,7 @@ def _floor_samples(seed: int, points: int, packets: int) -> tuple[list[float], l
     near_sq, near_crb = [], []
     for q, s in zip(pts, snaps, strict=True):
         loc = locator.nrp.estimate(s)
-        near_sq.append((paper_to_world(loc.x_m, loc.y_m) - paper_to_world(q[0], q[1])) ** 2)
+        near_sq.append((loc.array_xy_m - paper_to_world(q[0], q[1])) ** 2)
         near_crb.append(np.diag(location_crb_part_m2(locator, s, loc)))
     return far_sq, crb_sq, near_sq, near_crb
 

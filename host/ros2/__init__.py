@@ -11,6 +11,8 @@ import importlib
 
 from polo.errors import PoloError
 
+__all__ = ["require"]
+
 
 def require(*modules: str) -> None:
     """Import check of the optional ``ros2`` extra (cyclonedds, mcap, mcap_ros2), with a one-line fix."""

@@ -50,6 +50,7 @@ import numpy as np
 from polo.calibration.fileformat import write_atomically
 from polo.errors import PoloError
 from polo.localize.fusion import wrap_rad
+from polo.protocol.json_lines import json_objects
 from polo.protocol.phase_reports import (
     COLUMNS,
     FLOAT_COLUMNS,
@@ -128,15 +129,7 @@ def _read_jsonl(text: str, path: Path, names: tuple[str, ...] = COLUMNS,
                 required: tuple[str, ...] = REQUIRED) -> dict[str, list]:
     columns: dict[str, list] = {}
     count = 0
-    for line, raw in enumerate(text.splitlines(), start=1):
-        if not raw.strip():
-            continue
-        try:
-            obj = json.loads(raw)
-        except json.JSONDecodeError as exc:
-            raise PoloError(f"{path}: line {line} is not JSON ({exc.msg}); fix or remove it") from None
-        if not isinstance(obj, dict):
-            raise PoloError(f"{path}: line {line} is not a JSON object; each line holds one read")
+    for line, obj in json_objects(text.splitlines(), str(path), "each line holds one read as a JSON object"):
         for name in names:
             if name not in obj:
                 continue

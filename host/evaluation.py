@@ -451,7 +451,7 @@ def evaluate_near(setup: EvaluationSetup, points: int, seed: int, *, packets: in
         nrp = locator.nrp_for(s.channel_hz)[0]
         return rule.is_near(nrp.similarity(nrp.ccc.calibrate(s)))
     paper = np.array([paper_near(s) for s in snaps + far_snaps]) == truth_near
-    report = _report_head(setup, points, seed, packets=packets, unanswered=silent + far_silent,
+    report = _report_head(setup, points, seed, packets=packets, unanswered=silent + far_silent, near_unanswered=silent,
                           calibrated_channels=int(cal.channels_hz.size))
     report.update(near_summary(errors))
     report["near_far_accuracy"] = float(np.mean(correct))
@@ -601,6 +601,8 @@ def merge_rooms(results: list[FarResult | NearResult], seeds: list[int]) -> dict
     report = {k: v for k, v in first.items() if not k.startswith(("mean_", "p90_", "max_", "worst"))}
     report.update(n=int(sum(r.report["n"] for r in results)), seed=seeds[0], seeds=len(seeds), room_seeds=seeds,
                   unanswered=int(sum(r.report["unanswered"] for r in results)))
+    if "near_unanswered" in first:
+        report["near_unanswered"] = int(sum(r.report["near_unanswered"] for r in results))
     if "looks_used_mean" in first:
         report["looks_used_mean"] = float(np.mean([r.report["looks_used_mean"] for r in results]))
     unit = "deg" if far else "m"

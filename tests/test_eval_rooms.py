@@ -56,6 +56,8 @@ def test_near_rooms_keep_the_near_far_decision_per_room(calibration) -> None:  #
     assert report["n"] == 10 and len(report["room_mean_error_m"]) == 2
     assert len(report["room_near_far_accuracy"]) == 2
     assert report["mean_error_m"] < 0.02 and "nrp_paper_room_mean_error_m" in report
+    # The near objects that never answered are summed over the rooms apart from the far objects of the decision.
+    assert 0 <= report["near_unanswered"] <= report["unanswered"]
 
 
 def test_bad_diversity_options_are_one_line_errors() -> None:

@@ -179,8 +179,11 @@ def run_near(args: argparse.Namespace) -> int:
         names = {"fused": "NRP, fused", "nrp": "NRP", "nrp_paper_fused": "paper's NRP (III-F), fused",
                  "nrp_paper": "paper's NRP (III-F)", "rfly": "RFly"}
         curves = {label: errors[k] for k, label in names.items() if k in errors}
+        # The near objects that never answered count against every method alike (the report's "unanswered" also
+        # holds the far objects of the near/far check).
+        silent = {label: int(report["near_unanswered"]) for label in curves}
         plots.error_cdf(out / f"near_error_cdf.{args.plot_format}", curves, "location error (cm)",
-                        f"near range, {_rooms_text(args, setup)}")
+                        f"near range, {_rooms_text(args, setup)}", silent)
         truth_xy_m = paper_to_world(*result.truth_m[0])
         plots.similarity_map(out / f"similarity_map.{args.plot_format}", setup.calibration.cim_near, result.example,
                              truth_xy_m, f"{setup.scene.name} seed {args.seed}, object 1\n"

@@ -15,6 +15,9 @@ from polo.sdr.receiver import BlockReport, ReceiverStatus
 # Judged over the last WINDOW_S of stream time: long enough for a few inventory rounds at any read rate.
 WINDOW_S = 2.0
 MIN_DECODE_RATE = 0.8
+# A board that is not switching leaves every block without slots; one block that fails alone is a sudden change of
+# the channel inside it (the emulated robot is moved between two chunks), not the board: the line waits this long.
+NO_SWITCHING_S = 0.1
 
 
 class HealthMonitor:
@@ -29,6 +32,7 @@ class HealthMonitor:
         self._window: deque[tuple[float, int, int, int, int]] = deque()
         self._last: dict[str, int] = {}
         self._seen_epcs: dict[str, float] = {}
+        self._no_switching_s = 0.0  # stream time of the blocks without switching in a row
         self.problems_emitted = 0  # the receiver's problem lines already written (each kind is written once)
 
     def set(self, key: str, message: str | None) -> None:
@@ -59,8 +63,11 @@ class HealthMonitor:
             self._window.popleft()
         self.set("carrier", "no reader carrier in the captured band: check the reader is on and --freq"
                  if self.grew("no_carrier", status.no_carrier_blocks) else None)
+        own_s = (report.end_sample - report.start_sample) / sample_rate_hz
+        self._no_switching_s = self._no_switching_s + own_s if self.grew("no_switching", status.no_switching_blocks) \
+            else 0.0
         self.set("switching", "no slot switching: check the board is started and wired (polo board status)"
-                 if self.grew("no_switching", status.no_switching_blocks) else None)
+                 if self._no_switching_s >= NO_SWITCHING_S else None)
         full = self._window[-1][0] - self._window[0][0] >= WINDOW_S - 0.5
         seen = sum(b[1] for b in self._window)
         bad = sum(b[2] for b in self._window)

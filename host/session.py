@@ -57,12 +57,11 @@ class SessionConfig:
     switch: SlotConfig = field(default_factory=lambda: SlotConfig(marker=True))
     epcs: tuple[str, ...] = ()
     packets: int = 8
-    # 15 ms, the shortest measured: with the compiled decoder and slot alignment (`polo bench e2e --lossless
-    # --block-s B`, 3 runs each, on this project's 2-core machine shared at a load of 10-13) 15 ms blocks cost
-    # 0.72-0.75 s of CPU per second of capture for a one-core fix latency of 19-20 ms median, 31-33 ms p99
-    # (20 ms: 0.77-0.89 s, 25-29 ms; 30 ms: 0.48-0.64 s, 29-35 ms), the locator's fixes included: a quarter of
-    # a core left for a real radio's receive thread.
-    block_s: float = 0.015
+    # 12 ms: with the compiled decoder and slot alignment, `polo bench e2e --json --seconds 4 --block-s B` on this
+    # project's 2-core machine, otherwise idle, gave a fix latency of 17.0-18.5 ms median and 26.5-28 ms p99 at
+    # 12 ms blocks (3 runs; 0.73-0.87 s of CPU per second of capture, the emulator's rendering included, no queue
+    # drops), against 21.7-22.5 / 32 ms at 15 ms and 17.7 / 32.7 ms at 10 ms (0.88 s of CPU).
+    block_s: float = 0.012
     queue_s: float = 1.0
     watch_s: float = 1.0
     decode_commands: bool = False

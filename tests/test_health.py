@@ -24,3 +24,24 @@ def test_a_receiver_problem_is_a_health_line_once_when_it_appears() -> None:
     assert lines == ["the reader's carrier left the captured band (channel 927.25 MHz): centre the radio on the band",
                      "a second reader's carrier is in the band"]
     assert monitor.problems_emitted == 2
+
+
+def test_no_switching_is_a_line_when_it_lasts_not_for_one_block() -> None:
+    lines: list[str] = []
+    monitor = HealthMonitor(lines.append)
+    status = ReceiverStatus()
+    fs, block_n = 4e6, 48_000  # 12 ms blocks
+
+    def block(k: int, switching: bool) -> None:
+        status.blocks += 1
+        status.no_switching_blocks += 0 if switching else 1
+        monitor.block(BlockReport(k * block_n, (k + 1) * block_n, 0.0, None, ()), status, fs)
+
+    for k, switching in enumerate([True, False, True, False, True]):
+        block(k, switching)
+    assert not any("switching" in line for line in lines)
+    for k in range(5, 15):  # 120 ms without switching
+        block(k, False)
+    assert sum("no slot switching" in line for line in lines) == 1
+    block(15, True)
+    assert lines[-1] == "ok: switching recovered"

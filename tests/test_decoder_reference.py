@@ -21,7 +21,6 @@ from scipy.ndimage import uniform_filter1d
 import polo.sdr.gen2.batch as batch
 import polo.sdr.packets as packets
 from polo.cli.decode import decode_recording
-from polo.peaks import parabolic_offset
 from polo.sdr.gen2.batch import WindowDecode, _amplitudes, decode_windows
 from polo.sdr.gen2.chips import block_any, block_mean, fast_len
 from polo.sdr.gen2.crc import crc16, crc16_ok_rows, int_to_bits
@@ -105,22 +104,8 @@ def _spectral_clock_rows(r: np.ndarray, valid: np.ndarray, nominal: float, tol: 
     centre = (p @ (np.arange(p.shape[1], dtype=np.float32) + 0.5)).astype(np.float64) / weight
     p -= (weight / np.maximum(np.count_nonzero(dv, axis=1), 1)).astype(np.float32)[:, None]
     np.copyto(p, 0, where=off)
-    spec = sfft.rfft(padded, axis=1)
-    f0 = 1.0 / nominal
-    lo = max(int(np.floor(f0 * (1.0 - tol) * n_fft)), 1)
-    hi = min(int(np.ceil(f0 * (1.0 + tol) * n_fft)), spec.shape[1] - 2)
-    # Magnitudes of the searched bins and their neighbours only (column j is bin lo - 1 + j).
-    mag = np.abs(spec[:, lo - 1 : hi + 2].astype(np.complex128))
-    k = lo + np.argmax(mag[:, 1:-1], axis=1)
-    rows = np.arange(r.shape[0])
-    delta = np.clip(parabolic_offset(*(np.log(mag[rows, k - lo + 1 + j] + 1e-300) for j in (-1, 0, 1))), -0.5, 0.5)
-    f = (k + delta) / n_fft
-    # DTFT phase at f, with p[n] at time n + 0.5, from the bin at k: shift by the frequency step times
-    # the centroid time.
-    phase = np.angle(spec[rows, k].astype(np.complex128)) - 2 * np.pi * (f - k / n_fft) * centre - np.pi * f
-    period = 1.0 / f
-    first = np.mod(-phase / (2 * np.pi * f), period)
-    return period, first
+    # The chip-rate line's search is numpy in the product too (no kernel replaced it): the same function serves.
+    return batch._spectral_clock(padded, centre, nominal, tol)
 
 
 def _half_sums(chips: np.ndarray, m: int) -> np.ndarray:

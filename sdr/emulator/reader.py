@@ -74,6 +74,10 @@ class ReaderConfig:
     def reply_format(self) -> ReplyFormat:
         return ReplyFormat(blf_hz=self.blf_hz, m=self.m, trext=self.trext)
 
+    def tag_reply_format(self, tag: TagSpec) -> ReplyFormat:
+        """How ``tag`` answers this reader: the Query's format at the tag's own BLF (Gen2 allows 1 +- FrT)."""
+        return ReplyFormat(blf_hz=self.blf_hz * (1.0 + tag.blf_error), m=self.m, trext=self.trext)
+
     @property
     def query(self) -> Query:
         return Query(dr=self.dr, m=self.m, trext=self.trext, sel=self.sel, session=self.session, target=self.target,
@@ -265,9 +269,8 @@ def inventory(
     t1 = t1_nominal_s(timing.rtcal_s, cfg.blf_hz)
     t2 = cfg.t2_tpri / cfg.blf_hz
     # Each tag's own link clock: its T1 and the length of its replies.
-    tag_blf = [cfg.blf_hz * (1.0 + tag.blf_error) for tag in tags]
-    tag_t1 = [t1_nominal_s(timing.rtcal_s, blf) for blf in tag_blf]
-    tag_fmt = [replace(fmt, blf_hz=blf) for blf in tag_blf]
+    tag_fmt = [cfg.tag_reply_format(tag) for tag in tags]
+    tag_t1 = [t1_nominal_s(timing.rtcal_s, f.blf_hz) for f in tag_fmt]
     end = duration_s if stop_s is None else min(duration_s, stop_s)
     pop = Population() if population is None else population
     states = [pop.state(t.epc_hex) for t in tags]

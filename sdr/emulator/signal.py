@@ -184,14 +184,14 @@ def render(
     rows[0] = cw_scale * cw_rows
     mods = np.zeros((len(tags), n_samples), dtype=np.float32)
     for j, tag in enumerate(tags):
-        blf = reader.blf_hz * (1.0 + tag.blf_error)
+        fmt = reader.tag_reply_format(tag)
         for rep in schedule.replies:
-            if rep.tag != j or rep.start_s >= t1_s or rep.start_s + reader.reply_format.reply_s(rep.bits.size) < t0_s:
+            if rep.tag != j or rep.start_s >= t1_s or rep.start_s + fmt.reply_s(rep.bits.size) < t0_s:
                 continue
             first = (rep.start_s - t0_s) * fs
             i0 = int(np.ceil(first))
             w = reply_waveform(
-                rep.bits, blf_hz=blf, m=reader.m, trext=reader.trext, sample_rate_hz=fs,
+                rep.bits, blf_hz=fmt.blf_hz, m=fmt.m, trext=fmt.trext, sample_rate_hz=fs,
                 time_offset_s=(i0 - first) / fs,
             )
             overlay(mods[j], i0, w)

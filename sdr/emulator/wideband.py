@@ -246,8 +246,8 @@ class WidebandReader:
                         ).astype(np.complex64)
             self._place(out, x, a, self._offset_hz(dw.freq_hz), lock_phase)
         # What the tags began before the hop (a straddling reader's later exchanges never happened).
-        formats = [replace(cfg.reader.reply_format, blf_hz=cfg.reader.blf_hz * (1.0 + t.blf_error)) for t in tags]
-        return power, [(r, formats[r.tag].reply_s(r.bits.size)) for r in schedule.replies if r.start_s < dw.end_s]
+        return power, [(r, cfg.reader.tag_reply_format(tags[r.tag]).reply_s(r.bits.size)) for r in schedule.replies
+                       if r.start_s < dw.end_s]
 
     def _second_reader(self, out: np.ndarray, duration_s: float, rng: np.random.Generator,
                        carrier_power: float) -> tuple[Dwell, ...]:

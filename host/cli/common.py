@@ -6,13 +6,41 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import signal
 import sys
+import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
 
 from polo.array import ArrayDefinition, load_array
 from polo.calibration.fileformat import load_calibration
 from polo.calibration.model import Calibration
 from polo.errors import PoloError
 from polo.output import check_output_folder
+
+
+@contextmanager
+def deferred_interrupt() -> Iterator[threading.Event]:
+    """Ctrl-C as a request to stop: SIGINT sets the event the work polls, so it stops between two steps with
+    nothing in hand lost (a KeyboardInterrupt can land between taking an item off a queue and keeping it), and the
+    interrupt is raised when the block ends (exit 130 as before). A second Ctrl-C interrupts at once."""
+    requested = threading.Event()
+    if threading.current_thread() is not threading.main_thread():
+        yield requested
+        return
+
+    def request(_signum: int, _frame: object) -> None:
+        if requested.is_set():
+            raise KeyboardInterrupt
+        requested.set()
+
+    previous = signal.signal(signal.SIGINT, request)
+    try:
+        yield requested
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    if requested.is_set():
+        raise KeyboardInterrupt
 
 
 def emit_json(obj: dict) -> None:

@@ -5,10 +5,19 @@ from __future__ import annotations
 
 import argparse
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from polo.cli.common import emit_json, emit_report, non_negative_int, plot_folder, positive_float, positive_int
+from polo.cli.common import (
+    deferred_interrupt,
+    emit_json,
+    emit_report,
+    non_negative_int,
+    plot_folder,
+    positive_float,
+    positive_int,
+)
 from polo.cli.main import CommandTree
 from polo.errors import EstimationError, PoloError
 from polo.output import check_output_path, progress
@@ -170,7 +179,8 @@ def run_record(args: argparse.Namespace) -> int:
             duration_s = duration_s or drive_s
         recorder = PhaseRecorder(stream.channels_hz, poses)
         try:
-            _record(stream, recorder, out, duration_s)
+            with deferred_interrupt() as interrupted:
+                _record(stream, recorder, out, duration_s, interrupted.is_set)
         finally:
             recorder.add([r for batch in stream.close() for r in batch])
             _finish(recorder, out, args.odometry)
@@ -180,11 +190,11 @@ def run_record(args: argparse.Namespace) -> int:
     return 1 if stream.dropped else 0
 
 
-def _record(stream: Any, recorder: Any, out: Path, duration_s: float | None) -> None:
-    """Reads into the recorder; the whole log rewritten atomically at each checkpoint, at most a tenth of the
-    time spent writing (a long log takes longer to write)."""
+def _record(stream: Any, recorder: Any, out: Path, duration_s: float | None, stop: Callable[[], bool]) -> None:
+    """Reads into the recorder until ``duration_s`` or ``stop()``; the whole log rewritten atomically at each
+    checkpoint, at most a tenth of the time spent writing (a long log takes longer to write)."""
     checkpoint = time.monotonic() + CHECKPOINT_S
-    for batch in stream.batches(duration_s):
+    for batch in stream.batches(duration_s, stop):
         recorder.add(batch)
         if time.monotonic() >= checkpoint:
             started = time.monotonic()

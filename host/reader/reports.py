@@ -59,11 +59,12 @@ class TagReportStream:
                                f"{table[0] / 1e6:.3f} MHz) is not region '{region}'s plan; the reader's is used")
         return table
 
-    def batches(self, duration_s: float | None = None) -> Iterator[list[dict[str, Any]]]:
+    def batches(self, duration_s: float | None = None,
+                stop: Callable[[], bool] | None = None) -> Iterator[list[dict[str, Any]]]:
         """The tag reports of each RO_ACCESS_REPORT until ``duration_s`` has passed (None: until the caller
-        stops or the reader drops the connection)."""
+        stops, ``stop()`` says so, or the reader drops the connection)."""
         end = None if duration_s is None else time.monotonic() + duration_s
-        while end is None or time.monotonic() < end:
+        while (end is None or time.monotonic() < end) and not (stop is not None and stop()):
             if not self.reader.connected.is_set():
                 self.dropped = True
                 break

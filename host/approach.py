@@ -92,6 +92,14 @@ def sidestep_length_m(robot: RobotConfig, obstacle_width_m: float = 1.0, spare_m
     return obstacle_width_m / 2 + robot.half_width_m + robot.clearance_m + spare_m
 
 
+def pass_length_m(robot: RobotConfig, obstacle_depth_m: float = 0.5, spare_m: float = 0.05) -> float:
+    """The move along the bearing, after a sidestep, that takes the robot past the obstacle that held it: from
+    its clearance in front of the obstacle's face through the obstacle's depth (default a 1000 x 500 mm storage
+    cupboard's, the common catalogue size) to its clearance behind it (`RobotConfig.margins_m` along the heading),
+    ``spare_m`` to spare; the sidestep's backing-off (`ApproachConfig.sidestep_back_rad`) comes on top."""
+    return obstacle_depth_m + 2 * robot.clearance_m + spare_m
+
+
 @dataclass(frozen=True)
 class ApproachConfig:
     """Controller parameters (metres, radians).
@@ -131,14 +139,22 @@ class ApproachConfig:
     path inside it (an NLOS path from a side wall, measured in the nlos scene, leads the robot along the wall
     and out of reach). ``look_misses``: no replies in a row during the near looks after which the robot goes
     on to the next look's pose (after the last, the looks taken are fused). ``stuck_moves`` / ``stuck_max_rad`` /
-    ``sidestep_m``: after this many moves in a row within this angle of the bearing that an obstacle stopped,
-    a sideways move of this length (`ApproachController._sidestep`, `sidestep_length_m`): from the obstacle's
+    ``sidestep_m``: after this many moves in a row within this angle of what they headed for that an obstacle
+    stopped (`ApproachController._count_stuck`), a sideways move of this length (`ApproachController._sidestep`,
+    `sidestep_length_m`): from the obstacle's
     centre line past half a 1 m wide cupboard's front (a common storage cupboard, 1000 x 500 mm) with the robot's
     own half-width (its widest part, the array's 0.9 m support) and its 0.15 m clearance (`RobotConfig.margins_m`),
     5 cm to spare: 1.15 m (0.7 m, derived for a point robot, left the support's ends behind the obstacle).
     ``source_support_slack``: of the static sources, the nearest is taken among those whose bearing count is within
     this of the best-supported (the plain nearest picked chance crossings of two or three bearings, 1.5 m away from a
     tag 5.4 m off).
+    ``sidestep_back_rad``: the sidestep goes this far back from square to the bearing, so that it moves away from
+    an obstacle face turned up to this angle from square to the bearing (measured in the nlos scene: square to the
+    bearing, the sidestep ran into a screen turned 13-20 deg from it and did not move at all); its length is
+    ``sidestep_m`` / cos of it, ``sidestep_m`` across. ``pass_m``: after the sidestep, the move along the bearing
+    past the obstacle (`pass_length_m`, plus the sidestep's backing-off), before the robot turns in towards the
+    tag (measured: turned in straight after the sidestep, the robot ran back into the screen's footprint, held
+    1.9-2.1 m from the tag until the steps ran out); a pass the obstacle stops calls for the next sidestep at once.
     """
 
     far_step_m: float = 0.4
@@ -186,6 +202,8 @@ class ApproachConfig:
     fusion: FusionConfig = FusionConfig()
     sources: SourceConfig = SourceConfig()
     source_support_slack: int = 1
+    sidestep_back_rad: float = float(np.deg2rad(20.0))
+    pass_m: float = pass_length_m(RobotConfig())
 
 
 @dataclass(frozen=True)
@@ -255,6 +273,9 @@ class ApproachController:
         self._stuck = 0  # moves in a row an obstacle stopped on the way to the tag (`_count_stuck`)
         self._side = 0.0  # the side `_sidestep` goes round obstacles by (0: none yet)
         self._sidestepped = False  # the last move was a sidestep
+        self._last_aim: float | None = None  # world bearing of what the last move headed for (`_aim_rad`)
+        self._pass_rad: float | None = None  # the bearing of the pass past an obstacle due after a sidestep
+        self._passed = False  # the last move was that pass (`_around`)
 
     def update(self, fix: Fix | None, snapshot: ChannelSnapshot | None, odometry: OdometryPose) -> ApproachCommand:
         """One step: the fix of ``snapshot`` (from ``Locator.locate``) measured at ``odometry``.
@@ -269,15 +290,30 @@ class ApproachController:
         command = self._decide(fix, snapshot, odometry)
         self._last_move = (np.asarray(odometry.xy_m, dtype=float).copy(), command.distance_m)
         self._last_direction = command.direction_rad
+        self._last_aim = self._aim_rad(command, np.asarray(odometry.xy_m, dtype=float))
         return command
+
+    def _aim_rad(self, command: ApproachCommand, xy_m: np.ndarray) -> float | None:
+        """The world bearing of what ``command`` heads for: the bearing followed, or for a move towards a near
+        estimate (not a near look's) that estimate's bearing; None when neither (`_count_stuck` then takes the
+        last bearing followed). Measured in the nlos scene (seed 5): NRP fixes behind the screen drove near moves
+        into it, 58 deg off the last far bearing, that no rule counted, until the steps ran out."""
+        if command.bearing_rad is not None:
+            return command.bearing_rad
+        if command.phase != "near" or self._look_targets is not None or command.estimate_m is None:
+            return None
+        goal = command.estimate_m - xy_m
+        return float(np.arctan2(goal[0], goal[1]))
 
     def _count_stuck(self, xy_m: np.ndarray) -> None:
         """Count the moves in a row that an obstacle stopped short on the way to the tag (within ``stuck_max_rad``
-        of the bearing followed), not those that a wall beside the robot stopped (sideways moves)."""
-        towards = (self._last_bearing is not None and self._last_direction is not None
-                   and abs(float(wrap_rad(self._last_direction - self._last_bearing))) < self.config.stuck_max_rad)
+        of what they headed for, `_aim_rad`), not those that a wall beside the robot stopped (sideways moves)."""
+        aim = self._last_aim if self._last_aim is not None else self._last_bearing
+        towards = (aim is not None and self._last_direction is not None
+                   and abs(float(wrap_rad(self._last_direction - aim))) < self.config.stuck_max_rad)
         if self._sidestepped and self._blocked(xy_m):
             self._side = -self._side  # a wall on that side: go round the obstacle by the other
+            self._pass_rad = None
         self._stuck = self._stuck + 1 if towards and self._blocked(xy_m) else 0
 
     def _decide(self, fix: Fix | None, snapshot: ChannelSnapshot | None, odometry: OdometryPose) -> ApproachCommand:
@@ -286,6 +322,9 @@ class ApproachController:
             # Before the no-reply rules too (measured, nlos seed 5: a tag shadowed by the screen had the robot push
             # into it along the last bearing, no reply after no reply, until the steps ran out).
             return self._sidestep(odometry)
+        around = self._around(odometry, fix)
+        if around is not None:
+            return around
         if fix is None or snapshot is None:
             return self._no_reply(odometry)
         location = fix.location if fix.near and fix.location is not None else self.locator.nrp.estimate(snapshot)
@@ -334,18 +373,48 @@ class ApproachController:
 
     def _sidestep(self, odo: OdometryPose) -> ApproachCommand:
         """Around an obstacle that stopped ``stuck_moves`` moves in a row towards the tag (an NLOS blocker, POLO
-        Fig. 24: the direct path appears once the robot leaves its shadow): ``sidestep_m`` square to the bearing on
-        the weave's side the first time, then on the same side until a sidestep is blocked (a wall there). A near
-        estimate beyond the obstacle is dropped (measured in the nlos scene: NRP fixes 0.4-0.6 m ahead of a robot
-        held at the blocker, 1.7 m from the tag, kept it pushing into the blocker until the steps ran out)."""
-        assert self._last_bearing is not None
+        Fig. 24: the direct path appears once the robot leaves its shadow): ``sidestep_m`` across the bearing the
+        stopped moves headed for, backing off by ``sidestep_back_rad`` from square to it, on the weave's side the
+        first time, then on the same side until a sidestep is blocked (a wall there); then the pass along that
+        bearing (`_around`). A near estimate beyond the obstacle is dropped (measured in the nlos scene: NRP fixes
+        0.4-0.6 m ahead of a robot held at the blocker, 1.7 m from the tag, kept it pushing into the blocker until
+        the steps ran out)."""
+        cfg = self.config
+        aim = self._last_aim if self._last_aim is not None else self._last_bearing
+        assert aim is not None
         self._stuck = 0
         self.near_m = self.near_cov_m2 = None
         self._nrp_candidate = None
         self._side = self._side or self._weave
         self._sidestepped = True
-        return ApproachCommand(float(wrap_rad(self._last_bearing + self._side * np.pi / 2)), self.config.sidestep_m,
-                               False, "far", None, None, self._last_bearing, self.fused)
+        self._pass_rad, self._passed = aim, False
+        return ApproachCommand(float(wrap_rad(aim + self._side * (np.pi / 2 + cfg.sidestep_back_rad))),
+                               cfg.sidestep_m / float(np.cos(cfg.sidestep_back_rad)), False, "far", None, None, aim,
+                               self.fused)
+
+    def _around(self, odo: OdometryPose, fix: Fix | None) -> ApproachCommand | None:
+        """After a sidestep that went through, the pass: ``pass_m`` plus the sidestep's backing-off along the
+        bearing the robot was held on, which takes it past the obstacle's far side before it turns in towards the
+        tag (a bug algorithm's boundary following, with contact alone: V. Lumelsky and A. Stepanov, "Path-planning
+        strategies for a point mobile automaton moving amidst unknown obstacles of arbitrary shape", Algorithmica
+        2, 1987). A pass the obstacle stopped short means it goes on on that side: the next sidestep at once. A pass
+        not yet made is dropped when the near/far rule calls the tag near (measured in the corridor, seed 2: a wall
+        reflection led the robot to the wall, and the pass after its sidestep drove it 0.98 m past a tag 0.5 m away).
+        None when no pass is due or it is done (the approach goes on from the fix)."""
+        cfg = self.config
+        if self._pass_rad is not None and not self._passed and fix is not None and fix.near:
+            self._pass_rad = None
+        if self._pass_rad is None:
+            return None
+        if not self._passed:
+            self._passed = True
+            length_m = cfg.pass_m + cfg.sidestep_m * float(np.tan(cfg.sidestep_back_rad))
+            return ApproachCommand(self._pass_rad, length_m, False, "far", None, None, self._pass_rad, self.fused)
+        self._passed = False
+        if self._blocked(np.asarray(odo.xy_m, dtype=float)):
+            return self._sidestep(odo)
+        self._pass_rad = None
+        return None
 
     def _runs_over(self, location: LocationFix, command: ApproachCommand, odo: OdometryPose) -> bool:
         """Whether ``command`` would bring the array line within ``probe_m`` of where NRP puts the tag, across the

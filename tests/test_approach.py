@@ -215,10 +215,19 @@ def test_a_far_move_that_would_run_over_an_nrp_fix_goes_to_the_probe_point_inste
     assert controller.near_m is None  # not yet in the near range: the next fix confirms it
 
 
+def _is_sidestep(cmd: ApproachCommand, bearing: float, cfg: ApproachConfig = ApproachConfig()) -> bool:
+    """Whether ``cmd`` is the sidestep from a robot held on ``bearing``: sidestep_m across it, backing off by
+    sidestep_back_rad from square to it."""
+    move = cmd.distance_m * np.array([np.sin(cmd.direction_rad - bearing), np.cos(cmd.direction_rad - bearing)])
+    return bool(abs(move[0]) == pytest.approx(cfg.sidestep_m)
+                and move[1] == pytest.approx(-cfg.sidestep_m * np.tan(cfg.sidestep_back_rad)))
+
+
 def test_moves_an_obstacle_stops_on_the_way_to_the_tag_call_for_a_sidestep() -> None:
     """Two moves in a row towards the tag that an obstacle stopped (an NLOS blocker) give a sideways move of
-    sidestep_m square to the bearing, dropping a near estimate beyond the obstacle; a sideways move a wall beside
-    the robot stopped does not count, and a blocked sidestep turns the next one to the other side."""
+    sidestep_m across the bearing, backing off a little, dropping a near estimate beyond the obstacle; a sideways
+    move a wall beside the robot stopped does not count, and a blocked sidestep turns the next one to the other
+    side."""
     from polo.localize.locator import Fix
     from polo.sdr.emulator.robot import Odometry
 
@@ -239,8 +248,7 @@ def test_moves_an_obstacle_stops_on_the_way_to_the_tag_call_for_a_sidestep() -> 
     assert controller._stuck == 1
     blocked_move(bearing - 0.2)
     cmd = controller.update(Fix("tag", False, None, None), object(), odo)  # type: ignore[arg-type]
-    assert cmd.distance_m == pytest.approx(cfg.sidestep_m) and controller.near_m is None
-    assert abs(float(np.cos(cmd.direction_rad - bearing))) < 1e-9  # square to the bearing
+    assert _is_sidestep(cmd, bearing, cfg) and controller.near_m is None
     side = controller._side
     controller._count_stuck(xy)  # the sidestep did not move: a wall on that side
     assert controller._side == -side and controller._stuck == 0
@@ -338,8 +346,7 @@ def test_moves_an_obstacle_stops_while_the_tag_does_not_answer_call_for_a_sidest
     xy, bearing = np.array([1.0, 1.0]), 0.3
     controller = _stuck_controller(xy, bearing)
     cmd = controller.update(None, None, Odometry(xy, 0.0, np.eye(2) * 1e-4, 0.0, 1.0))
-    assert cmd.distance_m == pytest.approx(ApproachConfig().sidestep_m)
-    assert abs(float(np.cos(cmd.direction_rad - bearing))) < 1e-9  # square to the bearing
+    assert _is_sidestep(cmd, bearing)
 
 
 @pytest.mark.parametrize("closing", [False, True])
@@ -360,5 +367,55 @@ def test_looks_whose_fused_position_an_obstacle_kept_the_robot_from_end_in_a_sid
         controller._round_start = 1 if closing else 0
         controller.fused_near = lambda c=controller: (c.near_m, np.eye(2) * 1e-4)  # type: ignore[method-assign]
         cmd = controller._end_round(odo)
-        assert (cmd.distance_m == pytest.approx(cfg.sidestep_m) and not controller.looks) is held
+        assert (_is_sidestep(cmd, bearing, cfg) and not controller.looks) is held
         assert (cmd.phase == "far") is held
+
+
+def test_near_moves_an_obstacle_stops_short_of_their_estimate_count_as_stuck() -> None:
+    """A move towards a near estimate (NRP fixes behind the nlos screen) heads for that estimate, not for the last
+    far bearing: stopped short, it counts towards the sidestep (no rule counted it, and the robot pushed into the
+    screen until the steps ran out); the near looks' moves do not (their own rule, `_held_back`)."""
+    xy, towards = np.array([1.0, 1.0]), 0.3
+    estimate = xy + 0.9 * np.array([np.sin(towards), np.cos(towards)])
+    controller = _stuck_controller(xy, -0.7)  # the last far bearing, 58 deg off the near move
+    near = ApproachCommand(towards, 0.1, False, "near", estimate)
+    assert controller._aim_rad(near, xy) == pytest.approx(towards)
+    controller._last_direction, controller._last_aim = towards, controller._aim_rad(near, xy)
+    controller._count_stuck(xy)
+    assert controller._stuck == 2
+    controller._look_targets = [estimate]
+    assert controller._aim_rad(near, xy) is None
+
+
+def test_a_sidestep_then_the_pass_take_the_robot_past_a_turned_screen() -> None:
+    """Held in front of a cupboard front turned 15 deg from square to its bearing (the nlos screen faces the
+    robot's start, not the robot), the robot sidesteps away from the face (square to the bearing, the sidestep ran
+    into it and went nowhere), passes the screen along the bearing, and then drives to the tag behind it unhindered;
+    a pass that the obstacle stops calls for the next sidestep on the same side at once."""
+    from polo.sdr.emulator.robot import Odometry
+    from polo.sdr.emulator.scene import Body, Scene
+
+    screen = Body((0.0, 1.5, 0.975), float(np.deg2rad(195.0)), 1.0, 0.0, 1.95)  # faces the start, turned 15 deg
+    tag = np.array([0.0, 1.5]) + 1.5 * np.array([np.sin(np.deg2rad(15.0)), np.cos(np.deg2rad(15.0))])
+    exact = RobotConfig(scale_std=0.0, step_noise_m_per_sqrt_m=0.0, heading_rate_std_rad_per_m=0.0,
+                        heading_walk_rad_per_sqrt_m=0.0)
+    robot = EmulatedRobot(Scene("lab", bounds_m=((-6.0, 6.0), (-2.0, 8.0))), np.random.default_rng(0), exact,
+                          (screen,))
+    assert robot.drive(0.0, 3.0).blocked
+    controller = _stuck_controller(robot.odometry().xy_m, 0.0)
+    sidestep = controller.update(None, None, robot.odometry())
+    assert _is_sidestep(sidestep, 0.0)
+    assert not robot.drive(sidestep.body_direction_rad(0.0), sidestep.distance_m).blocked
+    passing = controller.update(None, None, robot.odometry())
+    cfg = ApproachConfig()
+    assert passing.direction_rad == pytest.approx(0.0)
+    assert passing.distance_m == pytest.approx(cfg.pass_m + cfg.sidestep_m * np.tan(cfg.sidestep_back_rad))
+    assert not robot.drive(passing.body_direction_rad(0.0), passing.distance_m).blocked
+    goal = tag - np.array([0.0, cfg.standoff_m]) - robot.true_xy_m
+    assert not robot.drive(float(np.arctan2(goal[0], goal[1])), float(np.hypot(*goal))).blocked
+
+    held = _stuck_controller(np.zeros(2), 0.0)  # the pass, towards bearing 0, went nowhere
+    held._pass_rad, held._passed, held._side, held._stuck = 0.0, True, -1.0, 0
+    again = held.update(None, None, Odometry(np.zeros(2), 0.0, np.eye(2) * 1e-4, 0.0, 1.0))
+    assert _is_sidestep(again, 0.0) and np.sin(again.direction_rad) < 0  # the same side
+

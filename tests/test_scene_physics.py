@@ -205,3 +205,25 @@ def test_a_robot_an_obstacle_stopped_stays_stopped():
     assert robot.drive(0.0, 1.0).distance_m == pytest.approx(0.0)
     assert robot.drive(np.pi / 2, 0.3).distance_m == pytest.approx(0.3)
     assert robot.drive(np.pi, 0.3).distance_m == pytest.approx(0.3)
+
+
+@pytest.mark.parametrize("facing_deg", [0.0, 28.0, 45.0, 69.0])
+def test_the_robot_is_stopped_where_its_footprint_meets_a_turned_screen(facing_deg):
+    """The robot (its footprint the array's support grown by its clearance, `RobotConfig.margins_m`) drives past
+    and into a cupboard front turned by ``facing_deg``: it stops where its footprint first touches the screen,
+    found here by brute force (points along the screen against the footprint's rectangle at each pose), not up to
+    0.45 m before, as the screen's own slabs alone held it off the corners of a turned screen."""
+    screen = Body((0.0, 1.5, 0.975), float(np.deg2rad(facing_deg)), 1.0, 0.0, 1.95)
+    side = np.array([np.cos(np.deg2rad(facing_deg)), -np.sin(np.deg2rad(facing_deg))])
+    plate = np.array([0.0, 1.5]) + np.linspace(-0.5, 0.5, 501)[:, None] * side
+    margins = RobotConfig().margins_m()
+    for start_x in (-1.6, -1.0, 0.0, 0.9, 1.4):
+        for direction in (0.0, np.deg2rad(30.0), np.deg2rad(-30.0)):
+            u = np.array([np.sin(direction), np.cos(direction)])
+            poses = np.array([start_x, 0.0]) + np.arange(0.0, 3.0, 0.002)[:, None] * u
+            touch = np.all(np.abs(plate[None] - poses[:, None]) <= margins, axis=-1).any(axis=1)
+            truth = 0.002 * int(np.argmax(touch)) if touch.any() else np.inf
+            robot = EmulatedRobot(Scene("lab", bounds_m=((-20.0, 20.0), (-20.0, 20.0))), np.random.default_rng(0),
+                                  obstacles=(screen,), true_xy_m=np.array([start_x, 0.0]))
+            reach = robot.reach_m(direction)
+            assert reach > 3.0 if np.isinf(truth) else reach == pytest.approx(truth, abs=0.003)

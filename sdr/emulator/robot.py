@@ -79,14 +79,18 @@ BOUNDARY_M = 1e-9  # far below a drive's 5 cm integration step, far above the ro
 
 def _entry_m(body: Body, start_xy_m: np.ndarray, u: np.ndarray, margins_m: np.ndarray) -> float:
     """Distance along the unit ray u from start to the body's footprint grown by the robot's (world x, y margins,
-    `RobotConfig.margins_m`) (inf: never); the slab test in the body's frame, each of the body's axes grown by the
-    footprint's extent along it (exact for a body square to the world axes, conservative at the corners of a
-    turned one). A start already inside does not block (it may drive out). A robot the body stopped stands on the
-    boundary: within ``BOUNDARY_M`` of it, it is outside and its entry distance 0, so that rounding never lets
-    its next move through (it did: after a stop, the next move towards the nlos screen went through it)."""
+    `RobotConfig.margins_m`) (inf: never); the slab test on the axes of both rectangles, the body's and the world's
+    (the robot's: its heading is truly 0), each slab the sum of the two rectangles' extents along its axis. By the
+    separating axis theorem two rectangles overlap only if their extents overlap on each of these four axes
+    (S. Gottschalk, M. C. Lin, D. Manocha, "OBBTree", SIGGRAPH 1996), so the four slabs cut out the grown footprint
+    exactly, also for a turned body (the body's two slabs alone held the robot up to 0.45 m off the corners of a
+    turned nlos screen). A start already inside does not block (it may drive out). A robot the body stopped stands
+    on the boundary: within ``BOUNDARY_M`` of it, it is outside and its entry distance 0, so that rounding never
+    lets its next move through (it did: after a stop, the next move towards the nlos screen went through it)."""
     front = np.array([np.sin(body.facing_rad), np.cos(body.facing_rad)])
-    axes = np.array([front, [front[1], -front[0]]])
-    half = np.array([body.depth_m / 2, body.width_m / 2]) + np.abs(axes) @ margins_m
+    body_axes = np.array([front, [front[1], -front[0]]])
+    axes = np.vstack([body_axes, np.eye(2)])
+    half = np.abs(axes @ body_axes.T) @ np.array([body.depth_m / 2, body.width_m / 2]) + np.abs(axes) @ margins_m
     rel = axes @ (start_xy_m - np.asarray(body.center_m[:2]))
     dirs = axes @ u
     if np.all(np.abs(rel) < half - BOUNDARY_M):

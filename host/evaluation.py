@@ -30,7 +30,7 @@ from polo.errors import PoloError
 from polo.link.constants import MAX_ELEMENTS
 from polo.localize.arraytrack import ArrayTrack
 from polo.localize.crb import direction_crb_rad
-from polo.localize.diversity import DiversityFusion, Look, NearFusion
+from polo.localize.diversity import DiversityConfig, DiversityFusion, Look, NearFusion
 from polo.localize.doa import DirectionFix, calibrated_noise_power
 from polo.localize.locator import Locator
 from polo.localize.nrp import LocationFix, Nrp, NrpConfig
@@ -288,6 +288,8 @@ def evaluate_far(setup: EvaluationSetup, points: int, seed: int, *, packets: int
         looks = far_looks(setup, far_position_m(theta, dist), snaps, [f.theta_rad for f in fixes[mode]], diversity,
                           hop, packets, np.random.default_rng([seed, 6]))
         fixes["fused"] = [fusion.estimate(obj) for obj in looks]
+        spectrum_only = DiversityFusion(setup.array, cal, DiversityConfig(delay=None))
+        fixes["fused_spectrum"] = [spectrum_only.estimate(obj) for obj in looks]
         top = "fused"
     errors = {m: angle_error_deg(np.array([f.theta_rad for f in fx]), theta) for m, fx in fixes.items()}
     report = _report_head(setup, points, seed, packets=packets, mode=mode, unanswered=silent,
@@ -306,10 +308,13 @@ def evaluate_far(setup: EvaluationSetup, points: int, seed: int, *, packets: int
 
 
 def far_summary(errors: dict[str, np.ndarray], mode: str) -> dict:
-    """The far report's error keys: the fused estimate (if any, else SSDE ``mode``) at the top level, the
-    single-snapshot SSDE ``mode`` beside it, the paper's SSDE, ArrayTrack and each mode."""
+    """The far report's error keys: the fused estimate (if any, else SSDE ``mode``) at the top level, the fused
+    spectrum's peak without the delay choice (``fused_spectrum_*``) and the single-snapshot SSDE ``mode`` beside
+    it, the paper's SSDE, ArrayTrack and each mode."""
     top = "fused" if "fused" in errors else mode
     out: dict[str, Any] = summary(errors[top], "", "deg")
+    if "fused_spectrum" in errors:
+        out.update(summary(errors["fused_spectrum"], "fused_spectrum_", "deg"))
     out.update(summary(errors["ssde_paper"], "ssde_paper_", "deg"))
     at = summary(errors["arraytrack"], "arraytrack_", "deg")
     out.update({k: v for k, v in at.items() if "p90" not in k})
@@ -329,9 +334,33 @@ def far_looks(setup: EvaluationSetup, objects_m: np.ndarray, first: list[Channel
     """Each object's looks: its first snapshot, then one per dwell of the hopping reader (or per pose), the
     robot driving up to ``motion_m`` along its first fix (its own estimate, never the truth) with odometry
     error (:class:`~polo.sdr.emulator.robot.EmulatedRobot`). Looks the tag did not answer are left out."""
+    if diversity.motion_m == 0:
+        return static_looks(setup, objects_m, first, diversity.count, hop, packets, rng)
     step_m = diversity.motion_m / max(diversity.count - 1, 1)
     return [_looks(setup, obj, snap, theta, step_m, diversity, hop, packets, rng)
             for obj, snap, theta in zip(objects_m, first, first_theta_rad, strict=True)]
+
+
+def _look_interval_s(setup: EvaluationSetup, step_m: float, hop: HopSchedule | None, packets: int) -> float:
+    """Time from one look to the next: a dwell of the hopping reader, else the drive of ``step_m`` or the packets."""
+    assert isinstance(setup.meter, ChannelLevelTce)
+    return hop.dwell_s if hop is not None else max(step_m / RobotConfig().speed_m_s,
+                                                   packets / setup.meter.config.read_rate_hz)
+
+
+def static_looks(setup: EvaluationSetup, objects_m: np.ndarray, first: list[ChannelSnapshot], count: int,
+                 hop: HopSchedule | None, packets: int, rng: np.random.Generator) -> list[list[Look]]:
+    """Each object's looks from where it was first measured (no motion): its first snapshot, then ``count`` - 1
+    more a dwell (or a look's time) apart, all objects' looks measured in one batch so that each carrier's paths
+    are traced once for every object (the scene's path tracing dominates the cost per call). Looks the tag did
+    not answer are left out."""
+    assert isinstance(setup.meter, ChannelLevelTce)
+    dt_s = _look_interval_s(setup, 0.0, hop, packets)
+    starts = np.array([s.time_s for s in first])[:, None] + dt_s * np.arange(1, count)[None, :]   # (B, L - 1)
+    positions = np.repeat(np.asarray(objects_m, dtype=float), count - 1, axis=0)
+    more = setup.meter.snapshots(positions, packets, rng, start_times_s=starts.ravel())
+    per_object = [more[i * (count - 1):(i + 1) * (count - 1)] for i in range(len(first))]
+    return [[Look(snap)] + [Look(s) for s in rest if s.valid] for snap, rest in zip(first, per_object, strict=True)]
 
 
 def _looks(setup: EvaluationSetup, obj: np.ndarray, first: ChannelSnapshot, heading_rad: float, step_m: float,
@@ -339,14 +368,8 @@ def _looks(setup: EvaluationSetup, obj: np.ndarray, first: ChannelSnapshot, head
     """One object's looks after ``first``: per dwell of the hopping reader (or per pose), the robot driving
     ``step_m`` per look along ``heading_rad`` with odometry error; looks the tag did not answer left out."""
     assert isinstance(setup.meter, ChannelLevelTce)
-    count = diversity.count
-    dt_s = hop.dwell_s if hop is not None else max(step_m / RobotConfig().speed_m_s,
-                                                   packets / setup.meter.config.read_rate_hz)
-    times = first.time_s + dt_s * np.arange(1, count)
+    times = first.time_s + _look_interval_s(setup, step_m, hop, packets) * np.arange(1, diversity.count)
     looks = [Look(first)]
-    if diversity.motion_m == 0:
-        more = setup.meter.snapshots(np.repeat(obj[None, :], count - 1, axis=0), packets, rng, start_times_s=times)
-        return looks + [Look(s) for s in more if s.valid]
     robot = EmulatedRobot(setup.scene, rng, obstacles=setup.scene.obstacles_for(obj))
     for t in times:
         robot.drive(heading_rad, step_m)
@@ -528,6 +551,9 @@ def near_looks(setup: EvaluationSetup, objects_paper_m: np.ndarray, first: list[
     robot drives up to ``motion_m`` towards its first NRP fix (its own estimate, never the truth), stopping
     ``NEAR_STANDOFF_M`` short of it, with odometry error (:class:`~polo.sdr.emulator.robot.EmulatedRobot`). Looks
     the tag did not answer are left out."""
+    if diversity.motion_m == 0:
+        objects_m = near_position_m(objects_paper_m[:, 0], objects_paper_m[:, 1])
+        return static_looks(setup, objects_m, first, diversity.count, hop, packets, rng)
     out: list[list[Look]] = []
     for p, snap, fix in zip(objects_paper_m, first, first_fixes, strict=True):
         obj = near_position_m(p[0:1], p[1:2]).reshape(3)
@@ -665,7 +691,9 @@ def merge_rooms(results: list[FarResult | NearResult], seeds: list[int]) -> dict
                       room_near_far_accuracy=[float(a) for a in acc], room_near_far_accuracy_worst=float(acc.min()),
                       room_near_far_paper_accuracy_worst=float(paper_acc.min()),
                       room_near_far_seen_accuracy_worst=float(seen_acc.min()))
-    for key, name in ((top, ""), (paper, f"{paper}_")):
+    rooms = ((top, ""), (paper, f"{paper}_")) + ((("fused_spectrum", "fused_spectrum_"),)
+                                                 if "fused_spectrum" in errors else ())
+    for key, name in rooms:
         means = [float(np.mean(r.errors_deg[key] if isinstance(r, FarResult) else r.errors_m[key])) for r in results]
         report[f"{name}room_mean_error_{unit}"] = means
         report[f"{name}room_mean_error_median_{unit}"] = float(np.median(means))

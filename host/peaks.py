@@ -19,6 +19,15 @@ def parabolic_offset(y_minus: np.ndarray | float, y0: np.ndarray | float,
     return np.where((denom < 0) & (np.abs(offset) <= 1.0), offset, 0.0)
 
 
+def refined_peak(grid: np.ndarray, spectrum: np.ndarray, index: int) -> float:
+    """The grid value of sample ``index`` of ``spectrum`` moved to the parabola's vertex through it and its
+    neighbours (`parabolic_offset`; an end sample is not moved)."""
+    value = float(grid[index])
+    if 0 < index < grid.size - 1:
+        value += float(grid[1] - grid[0]) * float(parabolic_offset(*spectrum[index - 1:index + 2]))
+    return value
+
+
 def find_peaks_1d(spectrum: np.ndarray, count: int) -> np.ndarray:
     """Indices of the ``count`` highest local maxima of a 1-D spectrum, highest first.
 

@@ -8,8 +8,8 @@ import pytest
 
 from polo.array import load_array
 from polo.errors import PoloError
-from polo.evaluation import EvaluationSetup, angle_error_deg, far_position_m, prepare
-from polo.localize.diversity import DiversityFusion, Look
+from polo.evaluation import EvaluationSetup, angle_error_deg, far_position_m, prepare, replace_meter, static_looks
+from polo.localize.diversity import DiversityConfig, DiversityFusion, Look
 from polo.localize.ssde import Ssde
 from polo.sdr.emulator.measure import ChannelLevelTce, HopSchedule, physics_at
 from polo.sdr.gen2.regions import channel_plan
@@ -49,6 +49,23 @@ def test_snapshots_are_measured_and_tagged_on_their_channel(outdoor: EvaluationS
     assert other.array.frequency_hz == snaps[1].channel_hz
 
 
+def test_static_looks_are_measured_for_all_objects_on_the_dwells_that_follow(outdoor: EvaluationSetup) -> None:
+    hop = HopSchedule.from_plan("fcc", 6)
+    setup = replace_meter(outdoor, ChannelLevelTce(outdoor.physics, outdoor.scene, hop=hop))
+    objects = far_position_m(np.deg2rad([-20.0, 5.0, 40.0]), np.array([2.5, 3.0, 4.0]))
+    first = setup.meter.snapshots(objects, 8, np.random.default_rng(2))
+    looks = static_looks(setup, objects, first, 5, hop, 8, np.random.default_rng(3))
+    for obj, snap, own in zip(objects, first, looks, strict=True):
+        assert own[0].snapshot is snap and len(own) == 5
+        expected = hop.channel_hz(snap.time_s + hop.dwell_s * np.arange(5))
+        assert [lk.snapshot.channel_hz for lk in own] == pytest.approx(expected.tolist())
+        # each look is its own object's channel: measuring that object alone on that carrier gives it, up to the
+        # receiver noise (4 standard deviations of the difference)
+        b = own[2].snapshot
+        a = setup.meter.snapshots(obj[None], 8, np.random.default_rng(4), start_times_s=np.array([b.time_s]))[0]
+        assert np.linalg.norm(a.h - b.h) < 4.0 * np.sqrt(np.sum(a.noise_std**2 + b.noise_std**2))
+
+
 def test_fusion_over_fcc_channels_beats_one_snapshot(outdoor: EvaluationSetup) -> None:
     cal = outdoor.calibration
     hop = HopSchedule.from_plan("fcc", 9)
@@ -85,3 +102,23 @@ def test_fusion_over_poses_uses_odometry(outdoor: EvaluationSetup) -> None:
     unmoved = angle_error_deg(fusion.estimate([Look(lk.snapshot) for lk in looks]).theta_rad, theta0)
     assert err < 0.7
     assert unmoved > 3.0
+
+
+def test_delay_choice_finds_the_line_of_sight_in_the_aisle(outdoor: EvaluationSetup) -> None:
+    """In the warehouse aisle the shelving's images are nearly as strong as the line of sight, and the fused
+    spectrum's peak often sits on one; the paths' delays over the FCC band pick the line of sight."""
+    aisle = prepare(ARRAY, "warehouse", 41, calibration=outdoor.calibration)
+    hop = HopSchedule.from_plan("fcc", 41)
+    meter = ChannelLevelTce(aisle.physics, aisle.scene, hop=hop)
+    rng = np.random.default_rng(41)
+    theta, dist = np.deg2rad(rng.uniform(-35, 35, 6)), rng.uniform(2.5, 5.5, 6)
+    looks = [meter.snapshots(np.repeat(obj[None], 50, axis=0), 8, rng,
+                             start_times_s=(50 * j + np.arange(50)) * hop.dwell_s + 0.01)
+             for j, obj in enumerate(far_position_m(theta, dist))]
+    errors = {}
+    for name, config in (("delay", DiversityConfig()), ("spectrum", DiversityConfig(delay=None))):
+        fusion = DiversityFusion(ARRAY, outdoor.calibration, config)
+        errors[name] = angle_error_deg(np.array([fusion.estimate([Look(s) for s in obj if s.valid]).theta_rad
+                                                 for obj in looks]), theta)
+    assert np.mean(errors["delay"]) < 0.5 * np.mean(errors["spectrum"])
+    assert np.max(errors["delay"]) < 10.0

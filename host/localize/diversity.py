@@ -22,6 +22,13 @@ first pose, look l at believed pose p_l and heading psi_l sees it at the bearing
 the fused spectrum S(theta, r) = sum_l B_l(bearing_l(theta, r)) is maximised over a range grid too, and the
 direction from the first pose is reported.
 
+Line of sight by delay: the sum of spectra resolves an aisle's wall images but cannot tell which path is the
+line of sight, and a 1.2-1.5 m excess path turns by only ~0.8 rad across the FCC band, so it does not average
+out. When the looks span three channels or more, the paths are fitted jointly to all looks and the earliest one
+with adequate power is taken (:mod:`polo.localize.delay`; with motion, each path's phase change with the pose is
+taken out by odometry first). Measured on development rooms (seeds 2000-2001, 20 objects, --hop fcc): warehouse
+17.2 -> 1.8 deg and 29.5 -> 2.9 deg, corridor 6.8 -> 2.7, room 3.5 -> 2.4 (with 0.5 m of motion 2.1 -> 1.2).
+
 Near range (:class:`NearFusion`): each look's NRP fix (POLO III-F) is mapped through odometry into the first
 look's near-range frame, x_0 = p_l + R(psi_l) x_l, and the fixes are fused by their geometric median (Weiszfeld's
 iteration), which a single look pulled away by a reflection cannot drag along as it would a mean. Driving up to
@@ -36,17 +43,18 @@ elements changes across a hopping reader's band (measured outdoors, one calibrat
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from polo.array import SPEED_OF_LIGHT_M_S, ArrayDefinition
 from polo.calibration.model import Calibration, FarChoice, at_channel
 from polo.errors import EstimationError
+from polo.localize.delay import DelayConfig, PathDelays, delay_choice
 from polo.localize.doa import DirectionFix, projected_beam_power
 from polo.localize.equivalent_array import CalibratedManifold, EquivalentArray
 from polo.localize.nrp import LocationFix, Nrp
-from polo.peaks import parabolic_offset
+from polo.peaks import refined_peak
 from polo.sdr.snapshot import ChannelSnapshot
 
 
@@ -61,10 +69,17 @@ class Look:
 
 @dataclass(frozen=True)
 class DiversityConfig:
-    """Search grid of the fused spectrum; ``ranges_m``: the range hypotheses used when the looks moved."""
+    """Search grid of the fused spectrum; ``ranges_m``: the range hypotheses used when the looks moved;
+    ``delay``: the line of sight chosen by its delay over the looks' channels (:mod:`polo.localize.delay`;
+    None: the fused spectrum's peak), on a grid of ``delay_grid_step``
+    fused-spectrum steps; with motion the chosen path's direction is then the fused spectrum's maximum within
+    ``peak_window_deg`` of it (:func:`with_earliest_path`)."""
 
     grid_step_deg: float = 0.05
     ranges_m: tuple[float, ...] = (1.5, 2.0, 2.5, 3.0, 3.5, 4.0, 5.0, 6.0, 8.0, 12.0)
+    delay: DelayConfig | None = DelayConfig()
+    delay_grid_step: int = 5
+    peak_window_deg: float = 4.0  # under half the paths' least separation (DelayConfig.min_separation_deg)
 
 
 class DiversityFusion:
@@ -102,11 +117,28 @@ class DiversityFusion:
             self._tables[f] = envelope * np.exp(1j * k * np.outer(u_m, np.arange(self.array.count)))
         return self._tables[f]
 
+    def calibrated(self, snapshot: ChannelSnapshot) -> np.ndarray:
+        """h^c of one look, calibrated with the CCC reference of the look's channel (eq. 10)."""
+        return self.calibration.far_model(snapshot.channel_hz).ccc.calibrate(snapshot)
+
     def spectrum(self, snapshot: ChannelSnapshot) -> np.ndarray:
-        """Normalised beamformer B(theta) of one look on the search grid, in [0, 1], calibrated with the CCC
-        reference of the look's channel (eq. 10)."""
-        hc = self.calibration.far_model(snapshot.channel_hz).ccc.calibrate(snapshot)
+        """Normalised beamformer B(theta) of one look on the search grid, in [0, 1]."""
+        hc = self.calibrated(snapshot)
         return projected_beam_power(self.vectors(snapshot.channel_hz), hc, None) / float(np.sum(np.abs(hc) ** 2))
+
+    def path_delays(self, looks: Sequence[Look], moved: bool) -> PathDelays | None:
+        """The looks' paths with their delays (:func:`~polo.localize.delay.delay_choice`; ``moved``: the looks'
+        odometry taken into the paths' phases), or None when the delay choice is off or the looks do not span
+        three channels (a delay needs a slope over carriers)."""
+        channels = [look.snapshot.channel_hz for look in looks]
+        if self.config.delay is None or None in channels or len(set(channels)) < 3:
+            return None
+        step = self.config.delay_grid_step
+        f = np.array(channels, dtype=float)
+        h = np.array([self.calibrated(look.snapshot) for look in looks])
+        tables = np.array([self.vectors(x)[::step] for x in f])
+        displacement = np.array([look.pose_xy_m for look in looks], dtype=float) if moved else None
+        return delay_choice(tables, h, f, self.grid_theta_rad[::step], self.config.delay, displacement)
 
     def estimate(self, looks: Sequence[Look]) -> DirectionFix:
         """Direction of the object from the first look's pose (radians from broadside)."""
@@ -116,17 +148,17 @@ class DiversityFusion:
         spectra = np.array([self.spectrum(look.snapshot) for look in looks])          # (L, G)
         poses = np.array([look.pose_xy_m for look in looks], dtype=float)              # (L, 2)
         headings = np.array([look.heading_rad for look in looks], dtype=float)
-        if np.allclose(poses, 0.0) and np.allclose(headings, 0.0):
-            fused = spectra.sum(axis=0)
-        else:
-            fused = self._fused_over_ranges(spectra, poses, headings)
+        static = np.allclose(poses, 0.0) and np.allclose(headings, 0.0)
+        fused = spectra.sum(axis=0) if static else self._fused_over_ranges(spectra, poses, headings)
         best = int(np.argmax(fused))
-        theta = float(grid[best])
-        if 0 < best < grid.size - 1:
-            theta += float(grid[1] - grid[0]) * float(parabolic_offset(fused[best - 1], fused[best], fused[best + 1]))
+        theta = refined_peak(grid, fused, best)
         flags = ("outside_calibrated_range",) if best in (0, grid.size - 1) else ()
-        return DirectionFix(theta_rad=theta, paths_theta_rad=np.array([theta]), paths_amplitude=np.array([1.0 + 0j]),
-                            grid_theta_rad=grid, spectrum=fused / len(looks), eigenvalues=np.empty(0), flags=flags)
+        fix = DirectionFix(theta_rad=theta, paths_theta_rad=np.array([theta]), paths_amplitude=np.array([1.0 + 0j]),
+                           grid_theta_rad=grid, spectrum=fused / len(looks), eigenvalues=np.empty(0), flags=flags)
+        paths = self.path_delays(looks, moved=not static)
+        if paths is None:
+            return fix
+        return with_earliest_path(fix, paths, None if static else np.deg2rad(self.config.peak_window_deg))
 
     def _fused_over_ranges(self, spectra: np.ndarray, poses: np.ndarray, headings: np.ndarray) -> np.ndarray:
         """max over the range hypotheses of sum_l B_l(bearing_l(theta, r)), per theta."""
@@ -141,6 +173,29 @@ class DiversityFusion:
             bx, by = c * d[..., 0] - s * d[..., 1], s * d[..., 0] + c * d[..., 1]
             fused += np.interp(np.arctan2(bx, by), grid, spec, left=0.0, right=0.0)
         return fused.max(axis=0)
+
+
+def with_earliest_path(fix: DirectionFix, paths: PathDelays, window_rad: float | None) -> DirectionFix:
+    """The fused fix moved to the path the delays chose (:func:`~polo.localize.delay.earliest_path`) when the
+    channels resolved the paths' delays; the fused spectrum's peak kept when they did not. The chosen path's
+    direction is the path fit's, or with ``window_rad`` (looks that moved) the fused spectrum's maximum within
+    that of it: the fit holds the paths still across the looks, the spectrum maps each look through its
+    odometry. Without motion the fit's direction is the better one, since fitting the paths jointly undoes the
+    pull the neighbouring paths give the spectrum's peak (measured on the development rooms, 20 objects, seed
+    2000, --hop fcc: aisle 1.82 deg against 2.26, corridor 2.69 against 3.77; with 0.5 m of motion, aisle 2.45
+    against 1.82, room 1.58 against 1.21). Every fitted path is listed, the chosen one first, with its mean
+    power as amplitude."""
+    if not paths.resolved:
+        return fix
+    theta = float(paths.theta_rad[paths.chosen])
+    if window_rad is not None:
+        grid, spectrum = fix.grid_theta_rad, fix.spectrum
+        window = np.flatnonzero(np.abs(grid - theta) <= window_rad)
+        theta = refined_peak(grid, spectrum, int(window[np.argmax(spectrum[window])]))
+    order = np.r_[paths.chosen, np.delete(np.arange(paths.theta_rad.size), paths.chosen)]
+    return replace(fix, theta_rad=theta, paths_theta_rad=np.r_[theta, paths.theta_rad[order[1:]]],
+                   paths_amplitude=np.sqrt(paths.power[order]).astype(complex),
+                   flags=("outside_calibrated_range",) if paths.at_edge[paths.chosen] else ())
 
 
 def geometric_median(points: np.ndarray, iterations: int = 100, tolerance: float = 1e-7) -> np.ndarray:

@@ -157,7 +157,9 @@ class _Bad(ValueError):
 def _number(value: object, name: str, low: float, high: float) -> float:
     if isinstance(value, bool) or not isinstance(value, int | float):
         raise _Bad(f"'{name}' is {type(value).__name__}, not a number")
-    if not (np.isfinite(value) and low <= value <= high):
+    # Compared before any conversion: NaN fails the comparison, and a JSON integer beyond int64 or float range
+    # (which np.isfinite and float() reject with a TypeError or OverflowError) is simply out of range.
+    if not low <= value <= high:
         raise _Bad(f"'{name}' = {value!r} is outside {low:g}..{high:g}")
     return float(value)
 

@@ -6,6 +6,6 @@ Nothing is imported here: the modules are imported by name.
 """
 
 __all__ = [
-    "arraytrack", "crb", "diversity", "doa", "equivalent_array", "fusion", "interpolation", "locator", "losnlos",
-    "music", "nearfar", "nrp", "rfly", "ssde", "uncertainty"
+    "arraytrack", "crb", "delay", "diversity", "doa", "equivalent_array", "fusion", "interpolation", "locator",
+    "losnlos", "music", "nearfar", "nrp", "rfly", "ssde", "uncertainty"
 ]

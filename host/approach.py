@@ -398,18 +398,21 @@ class ApproachController:
         tag (a bug algorithm's boundary following, with contact alone: V. Lumelsky and A. Stepanov, "Path-planning
         strategies for a point mobile automaton moving amidst unknown obstacles of arbitrary shape", Algorithmica
         2, 1987). A pass the obstacle stopped short means it goes on on that side: the next sidestep at once. A pass
-        not yet made is dropped when the near/far rule calls the tag near (measured in the corridor, seed 2: a wall
-        reflection led the robot to the wall, and the pass after its sidestep drove it 0.98 m past a tag 0.5 m away).
-        None when no pass is due or it is done (the approach goes on from the fix)."""
+        that would run over the tag where the near/far rule and NRP put it (`_runs_over`) is dropped (measured in
+        the corridor, seed 2: a wall reflection led the robot to the wall, and the pass after its sidestep drove it
+        0.98 m past a tag 0.5 m away). None when no pass is due or it is done (the approach goes on from the fix)."""
         cfg = self.config
-        if self._pass_rad is not None and not self._passed and fix is not None and fix.near:
-            self._pass_rad = None
         if self._pass_rad is None:
             return None
         if not self._passed:
-            self._passed = True
             length_m = cfg.pass_m + cfg.sidestep_m * float(np.tan(cfg.sidestep_back_rad))
-            return ApproachCommand(self._pass_rad, length_m, False, "far", None, None, self._pass_rad, self.fused)
+            command = ApproachCommand(self._pass_rad, length_m, False, "far", None, None, self._pass_rad, self.fused)
+            if fix is not None and fix.near and fix.location is not None and self._runs_over(fix.location, command,
+                                                                                              odo):
+                self._pass_rad = None
+                return None
+            self._passed = True
+            return command
         self._passed = False
         if self._blocked(np.asarray(odo.xy_m, dtype=float)):
             return self._sidestep(odo)

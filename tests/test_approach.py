@@ -419,3 +419,32 @@ def test_a_sidestep_then_the_pass_take_the_robot_past_a_turned_screen() -> None:
     again = held.update(None, None, Odometry(np.zeros(2), 0.0, np.eye(2) * 1e-4, 0.0, 1.0))
     assert _is_sidestep(again, 0.0) and np.sin(again.direction_rad) < 0  # the same side
 
+
+
+def test_a_pass_that_would_run_over_a_tag_called_near_is_dropped() -> None:
+    """The pass after a sidestep is made blind to the fix; where the near/far rule calls the tag near and NRP puts
+    it in the pass's way (measured in the corridor: 0.5 m ahead, and the pass drove 0.98 m past it), the pass is
+    dropped and the approach goes on from the fix; a near tag beside the pass's way leaves it due."""
+    from types import SimpleNamespace
+
+    from polo.localize.locator import Fix
+    from polo.localize.nrp import LocationFix
+    from polo.sdr.emulator.robot import Odometry
+
+    odo = Odometry(np.zeros(2), 0.0, np.eye(2) * 1e-4, 0.0, 1.0)
+
+    def near_fix(along_m: float, away_m: float) -> Fix:
+        location = LocationFix(x_paper_m=away_m, y_paper_m=along_m, reference_m=(0.0, 0.0), peak=0.95,
+                               gamma=np.zeros((1, 1)))
+        return Fix("E200", True, None, location)
+
+    def due() -> ApproachController:
+        controller = ApproachController(SimpleNamespace(array=load_array()))
+        controller._pass_rad, controller._passed = 0.0, False
+        return controller
+
+    ahead = due()
+    assert ahead._around(odo, near_fix(0.0, 0.5)) is None and ahead._pass_rad is None
+    beside = due()
+    passing = beside._around(odo, near_fix(1.5, 0.5))
+    assert passing is not None and passing.direction_rad == pytest.approx(0.0) and passing.distance_m > 0.9

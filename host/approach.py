@@ -141,10 +141,10 @@ class ApproachConfig:
     on to the next look's pose (after the last, the looks taken are fused). ``stuck_moves`` / ``stuck_max_rad`` /
     ``sidestep_m``: after this many moves in a row within this angle of what they headed for that an obstacle
     stopped (`ApproachController._count_stuck`), a sideways move of this length (`ApproachController._sidestep`,
-    `sidestep_length_m`): from the obstacle's
-    centre line past half a 1 m wide cupboard's front (a common storage cupboard, 1000 x 500 mm) with the robot's
-    own half-width (its widest part, the array's 0.9 m support) and its 0.15 m clearance (`RobotConfig.margins_m`),
-    5 cm to spare: 1.15 m (0.7 m, derived for a point robot, left the support's ends behind the obstacle).
+    `sidestep_length_m`): from the obstacle's centre line past half a 1 m wide cupboard's front (a common storage
+    cupboard, 1000 x 500 mm) with the robot's own half-width (its widest part, the array's 0.9 m support) and its
+    0.15 m clearance (`RobotConfig.margins_m`), 5 cm to spare: 1.15 m (0.7 m, derived for a point robot, left the
+    support's ends behind the obstacle).
     ``source_support_slack``: of the static sources, the nearest is taken among those whose bearing count is within
     this of the best-supported (the plain nearest picked chance crossings of two or three bearings, 1.5 m away from a
     tag 5.4 m off).

@@ -121,21 +121,19 @@ class DiversityFusion:
         """h^c of one look, calibrated with the CCC reference of the look's channel (eq. 10)."""
         return self.calibration.far_model(snapshot.channel_hz).ccc.calibrate(snapshot)
 
-    def spectrum(self, snapshot: ChannelSnapshot) -> np.ndarray:
-        """Normalised beamformer B(theta) of one look on the search grid, in [0, 1]."""
-        hc = self.calibrated(snapshot)
-        return projected_beam_power(self.vectors(snapshot.channel_hz), hc, None) / float(np.sum(np.abs(hc) ** 2))
+    def spectrum(self, hc: np.ndarray, channel_hz: float | None) -> np.ndarray:
+        """Normalised beamformer B(theta) of one look's calibrated channel ``hc`` on the search grid, in [0, 1]."""
+        return projected_beam_power(self.vectors(channel_hz), hc, None) / float(np.sum(np.abs(hc) ** 2))
 
-    def path_delays(self, looks: Sequence[Look], moved: bool) -> PathDelays | None:
-        """The looks' paths with their delays (:func:`~polo.localize.delay.delay_choice`; ``moved``: the looks'
-        odometry taken into the paths' phases), or None when the delay choice is off or the looks do not span
-        three channels (a delay needs a slope over carriers)."""
+    def path_delays(self, looks: Sequence[Look], h: np.ndarray, moved: bool) -> PathDelays | None:
+        """The looks' paths with their delays (:func:`~polo.localize.delay.delay_choice`; ``h``: the looks'
+        calibrated channels (L, N); ``moved``: the looks' odometry taken into the paths' phases), or None when the
+        delay choice is off or the looks do not span three channels (a delay needs a slope over carriers)."""
         channels = [look.snapshot.channel_hz for look in looks]
         if self.config.delay is None or None in channels or len(set(channels)) < 3:
             return None
         step = self.config.delay_grid_step
         f = np.array(channels, dtype=float)
-        h = np.array([self.calibrated(look.snapshot) for look in looks])
         tables = np.array([self.vectors(x)[::step] for x in f])
         displacement = np.array([look.pose_xy_m for look in looks], dtype=float) if moved else None
         return delay_choice(tables, h, f, self.grid_theta_rad[::step], self.config.delay, displacement)
@@ -145,7 +143,8 @@ class DiversityFusion:
         if not looks:
             raise EstimationError("no snapshot of the object to fuse; measure it again")
         grid = self.grid_theta_rad
-        spectra = np.array([self.spectrum(look.snapshot) for look in looks])          # (L, G)
+        h = np.array([self.calibrated(look.snapshot) for look in looks])              # (L, N)
+        spectra = np.array([self.spectrum(hc, look.snapshot.channel_hz) for hc, look in zip(h, looks, strict=True)])
         poses = np.array([look.pose_xy_m for look in looks], dtype=float)              # (L, 2)
         headings = np.array([look.heading_rad for look in looks], dtype=float)
         static = np.allclose(poses, 0.0) and np.allclose(headings, 0.0)
@@ -155,7 +154,7 @@ class DiversityFusion:
         flags = ("outside_calibrated_range",) if best in (0, grid.size - 1) else ()
         fix = DirectionFix(theta_rad=theta, paths_theta_rad=np.array([theta]), paths_amplitude=np.array([1.0 + 0j]),
                            grid_theta_rad=grid, spectrum=fused / len(looks), eigenvalues=np.empty(0), flags=flags)
-        paths = self.path_delays(looks, moved=not static)
+        paths = self.path_delays(looks, h, moved=not static)
         if paths is None:
             return fix
         return with_earliest_path(fix, paths, None if static else np.deg2rad(self.config.peak_window_deg))
